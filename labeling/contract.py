@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -80,11 +81,32 @@ def label_to_centre_ml(label: int) -> float:
     return BIN_WIDTH_ML * label + BIN_WIDTH_ML / 2
 
 
+def clip_roi(roi_px: Sequence[int], frame_hw: tuple[int, int]) -> tuple[int, int, int, int]:
+    """``[x, y, width, height]`` clipped to a frame of ``(height, width)``; ValueError if empty."""
+    if len(roi_px) != 4:
+        raise ValueError(f"a camera region is [x, y, width, height], got {list(roi_px)}")
+    x, y, w, h = (int(v) for v in roi_px)
+    x0, y0 = max(x, 0), max(y, 0)
+    x1, y1 = min(x + w, frame_hw[1]), min(y + h, frame_hw[0])
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        raise ValueError(
+            f"camera region {[x, y, w, h]} leaves less than 8 x 8 px of a "
+            f"{frame_hw[1]} x {frame_hw[0]} frame"
+        )
+    return x0, y0, x1 - x0, y1 - y0
+
+
 def fit_image(
-    image: np.ndarray, *, size: tuple[int, int] = IMAGE_SIZE, fit: str = "squash"
+    image: np.ndarray,
+    *,
+    size: tuple[int, int] = IMAGE_SIZE,
+    fit: str = "squash",
+    roi_px: Sequence[int] | None = None,
 ) -> np.ndarray:
     """A decoded camera frame (H x W x 3, uint8) brought to ``size`` = (height, width).
 
+    ``roi_px`` (``[x, y, width, height]``, clipped to the frame): the frame is first cut to
+    that region, where the grasped cup sits, so the liquid spans more of the stored pixels.
     ``crop``: the largest centred window with the target's aspect ratio (the central 480 x 480
     of a 640 x 480 frame), then resized. ``squash``: the whole frame resized, aspect ignored.
     Downscaling uses area averaging (``cv2.INTER_AREA``), upscaling bilinear. The labeler
@@ -92,6 +114,9 @@ def fit_image(
     """
     if fit not in IMAGE_FITS:
         raise ValueError(f"image fit {fit!r}, expected one of {', '.join(IMAGE_FITS)}")
+    if roi_px is not None:
+        x, y, rw, rh = clip_roi(roi_px, (image.shape[0], image.shape[1]))
+        image = image[y : y + rh, x : x + rw]
     height, width = size
     h, w = image.shape[:2]
     if fit == "crop":

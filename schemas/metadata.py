@@ -65,6 +65,9 @@ class TrialMetadata:
     format_version: str = FORMAT_VERSION
     rig_config: dict[str, Any] = field(default_factory=dict)
     """The resolved rig config (devices, nuisances), as JSON."""
+    camera_roi_px: list[int] | None = None
+    """``[x, y, width, height]`` of the camera frame where the grasped cup sits (the camera rides
+    on the arm, so the region is fixed per rig); the labeler crops to it before resizing."""
     notes: str = ""
 
     def to_record(self) -> dict[str, str]:
@@ -73,7 +76,7 @@ class TrialMetadata:
             value = getattr(self, f.name)
             if value is None:
                 continue
-            if isinstance(value, dict):
+            if isinstance(value, dict | list):
                 out[f.name] = json.dumps(value, sort_keys=True)
             else:
                 out[f.name] = str(value)
@@ -87,7 +90,7 @@ class TrialMetadata:
                 continue
             raw = record[f.name]
             kind = str(f.type)
-            if "dict" in kind:
+            if "dict" in kind or "list" in kind:
                 kwargs[f.name] = json.loads(raw)
             elif "float" in kind:
                 kwargs[f.name] = float(raw)

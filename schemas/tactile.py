@@ -43,3 +43,25 @@ def as_grid(frame: np.ndarray) -> np.ndarray:
 BX: Final = tuple(range(0, N_CHANNELS, 3))
 BY: Final = tuple(range(1, N_CHANNELS, 3))
 BZ: Final = tuple(range(2, N_CHANNELS, 3))
+
+
+# -- the skin's pre-contact baseline (tare) ----------------------------------------------------
+
+#: The protocol phase whose tactile frames are the skin's baseline: gripper open, nothing touching.
+BASELINE_PHASE: Final = "approach"
+#: Tactile frames the protocol guarantees in the baseline phase before the fingers close.
+MIN_BASELINE_FRAMES: Final = 5
+
+
+def pre_contact_baseline(frames_ut: np.ndarray) -> np.ndarray:
+    """The skin's baseline: the per-channel median of the pre-contact frames, float32 ``(27,)``.
+
+    ``frames_ut`` is ``(n, 27)`` microtesla, the frames logged in :data:`BASELINE_PHASE`. The
+    median ignores a read glitch among them. Non-finite frames are dropped first. Raises
+    ValueError when no finite frame is left (a log without an approach phase has no baseline).
+    """
+    frames = np.asarray(frames_ut, dtype=np.float64).reshape(-1, N_CHANNELS)
+    frames = frames[np.isfinite(frames).all(axis=1)]
+    if len(frames) == 0:
+        raise ValueError("no finite pre-contact tactile frame to take a baseline from")
+    return np.median(frames, axis=0).astype(np.float32)
