@@ -84,6 +84,16 @@ class ModelInfo:
     label_rule: str
     image_mean: tuple[float, float, float]
     image_std: tuple[float, float, float]
+    tactile_input: str = "raw"
+    """``raw``: the 27 values as logged (the paper); ``tared``: minus the trial's pre-contact
+    baseline (:func:`schemas.tactile.pre_contact_baseline`). The statistics are of that input."""
+    image_roi_px: list[int] | None = None
+    """``[x, y, width, height]`` the labeler cut camera frames to before fitting them to
+    ``stored_size`` (None: the whole frame); a raw frame is cut to it the same way."""
+    interval_ml: float | None = None
+    """Half-width of the split-conformal interval at ``interval_level``, ml: the quantile of the
+    absolute errors on held-out trials (cross-validation folds). None: no interval."""
+    interval_level: float = 0.9
     autocast_bf16: bool = False
     """Inference runs under bf16 autocast, as the model was trained and evaluated."""
     channels_last: bool = False

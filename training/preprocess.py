@@ -153,6 +153,31 @@ def tactile_stats(values_ut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean.astype(np.float32), std.astype(np.float32)
 
 
+TACTILE_INPUTS: Final = ("raw", "tared")
+
+
+def tactile_input(
+    values_ut: np.ndarray, baseline_ut: np.ndarray | None, mode: str
+) -> np.ndarray:
+    """The model's tactile input before z-scoring, float32 ``(..., 27)`` microtesla.
+
+    ``raw``: the values as logged (the paper). ``tared``: minus the trial's pre-contact baseline
+    (``(..., 27)``, broadcast), which removes the per-grasp offset of the skin. Raises
+    ValueError for ``tared`` without a baseline or with a non-finite one.
+    """
+    values = np.asarray(values_ut, dtype=np.float32)
+    if mode == "raw":
+        return values
+    if mode != "tared":
+        raise ValueError(f"tactile input {mode!r}, expected one of {', '.join(TACTILE_INPUTS)}")
+    if baseline_ut is None:
+        raise ValueError("a tared model needs the trial's pre-contact baseline")
+    baseline = np.asarray(baseline_ut, dtype=np.float32)
+    if not np.isfinite(baseline).all():
+        raise ValueError("the pre-contact baseline is not finite (no approach frames?)")
+    return values - baseline
+
+
 def normalise_tactile(
     values_ut: Tensor | np.ndarray,
     mean: Tensor | np.ndarray | Sequence[float],
