@@ -76,6 +76,7 @@ def test_integers_are_accepted_for_float_keys() -> None:
         ({"cup": 3}, r"cup: expected a table"),
         ({"contact": {"mu_kinetic": 1.2}}, r"contact\.mu_kinetic must be <= contact\.mu_static"),
         ({"camera": {"fps": 7}}, r"camera\.fps must be > 0 and divide physics_rate_hz"),
+        ({"geometry_rate_hz": 7}, r"geometry_rate_hz must be > 0 and divide physics_rate_hz"),
         ({"skin": {"rate_hz": 0}}, r"skin\.rate_hz must be > 0"),
         ({"cup": {"grasp_height_mm": 95}}, r"cup\.grasp_height_mm must be inside the cup"),
         ({"pump": {"nominal_flow_ml_s": 30}}, r"pump\.nominal_flow_ml_s must be within"),

@@ -16,7 +16,8 @@ from sim_support import Recording, drive_trial, new_rig
 
 from recorder.rig import TrialSpec
 from recorder.sim import SimConfig, SimRig
-from recorder.sim.cup import G_M_S2, CupGeometry, level_mm
+from recorder.sim.cup import G_M_S2, CupGeometry, level_mm, slosh_omega_rad_s
+from recorder.sim.world import Draws, World
 from schemas import vt_liquid_pb2 as pb
 from schemas.tactile import BX, BZ
 
@@ -232,6 +233,36 @@ def test_slosh_rings_at_the_cylinder_frequency_and_decays() -> None:
     assert 3.0 < f_expected < 5.0
     first, second = np.abs(s[:600]).max(), np.abs(s[600:]).max()
     assert second < first  # damped
+
+
+def test_the_liquid_geometry_is_refreshed_by_the_physics_alone() -> None:
+    # A bare World, stepped without a rig or a renderer: the level and the sloshing mode still
+    # follow the volume, refreshed every geometry period on the physics path.
+    cfg = SimConfig()
+    geo = CupGeometry.from_config(cfg.cup)
+    draws = Draws(
+        volume_ml=0.0,
+        grip_force_perturbation_n=0.0,
+        contact_offset_along_gravity_mm=0.0,
+        contact_offset_along_finger_mm=0.0,
+        mu_static=0.9,
+        mu_kinetic=0.7,
+    )
+    rngs = np.random.default_rng(1), np.random.default_rng(2)
+    world = World(cfg, geo, draws, pump_rng=rngs[0], liquid_rng=rngs[1])
+    assert world.geometry_every == cfg.physics_rate_hz // cfg.geometry_rate_hz == 20
+    world.pump.command(0.0, on=True, flow_ml_s=10.0)  # the cup on the table, under the nozzle
+    levels = []
+    for _ in range(4 * cfg.physics_rate_hz):
+        world.step()
+        if world.n % world.geometry_every == 0:
+            assert world.level_mm == level_mm(world.table_ml, geo.z_grid, world.volume_ml)
+            levels.append(world.level_mm)
+    assert world.volume_ml > 25.0 and levels[-1] > 10.0
+    assert np.all(np.diff(levels) >= 0) and len(set(levels)) > 50
+    r = float(world.semi_x[int(world.level_mm / 0.5)])
+    omega = slosh_omega_rad_s(r, world.level_mm)
+    assert world.slosh_frequency_hz[0] == pytest.approx(omega / (2 * math.pi))
 
 
 def test_ground_truth_is_the_exact_integral_of_the_delivered_flow() -> None:

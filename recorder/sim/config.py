@@ -227,6 +227,10 @@ class SimConfig:
     name: str = "default"
     physics_rate_hz: int = 600
     """Fixed physics steps per second; camera and tactile rates must divide it."""
+    geometry_rate_hz: int = 30
+    """Refreshes per second of the quasi-static liquid geometry (the level table of the
+    squeezed cup, the level, the sloshing modes' frequencies and damping), on the physics path;
+    must divide ``physics_rate_hz``."""
     static_volume_max_ml: float = 150.0
     """Static trials without a volume draw it uniformly from [0, this]."""
     cup: CupConfig = field(default_factory=CupConfig)
@@ -355,6 +359,12 @@ def _validate(c: SimConfig) -> None:
             _check(0 <= v <= 1, f"{prefix}.{n}", "between 0 and 1", v)
 
     _check(c.physics_rate_hz >= 100, "physics_rate_hz", ">= 100", c.physics_rate_hz)
+    _check(
+        c.geometry_rate_hz > 0 and c.physics_rate_hz % c.geometry_rate_hz == 0,
+        "geometry_rate_hz",
+        f"> 0 and divide physics_rate_hz ({c.physics_rate_hz})",
+        c.geometry_rate_hz,
+    )
     for rate_name, rate in (("camera.fps", c.camera.fps), ("skin.rate_hz", c.skin.rate_hz)):
         steps = c.physics_rate_hz / rate if rate > 0 else 0.0
         _check(

@@ -442,7 +442,6 @@ class SimRig(Rig):
         world = self._world
         renderer = self._renderer
         assert world is not None and renderer is not None
-        world.refresh_geometry()
         data = renderer.encode(renderer.render())
         stamp = Timestamp(seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
         return CompressedImage(

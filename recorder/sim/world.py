@@ -81,6 +81,8 @@ class World:
         self.geo = geometry
         self.draws = draws
         self.dt = 1.0 / cfg.physics_rate_hz
+        self.geometry_every = cfg.physics_rate_hz // cfg.geometry_rate_hz
+        """Physics steps between refreshes of the quasi-static geometry (level, slosh modes)."""
         self.n = 0
         self.t = 0.0
 
@@ -201,7 +203,10 @@ class World:
         return self.squeeze_mm / (2.0 * self.geo.outer_radius_mm(self.contact_mm))
 
     def refresh_geometry(self) -> None:
-        """Recompute the level table, level and slosh parameters for the current squeeze."""
+        """Recompute the level table, level and slosh parameters for the current squeeze.
+
+        Called by :meth:`step` every :attr:`geometry_every` steps (``geometry_rate_hz``), on the
+        physics path alone: what the camera draws never changes the physics."""
         geo = self.geo
         if (
             abs(self.squeeze_mm - self._tab_squeeze) > 2e-3
@@ -426,6 +431,10 @@ class World:
             or self.squeeze_mm > self._deform_watch_mm
         ):
             self._detect_events(force)
+
+        # the quasi-static geometry follows the squeeze and the volume at its own fixed rate
+        if self.n % self.geometry_every == 0:
+            self.refresh_geometry()
 
     def _update_jet(self, jet_n: float, m_liq: float) -> None:
         jet_sd = min(
