@@ -9,6 +9,12 @@ process CPU time (what one core spends; other load on the machine does not count
 the hold of a static trial and on a fill (the pump's stream drawn too), each the median of
 ``--repeats`` runs. Baseline measured in the same run: JPEG-encoding the same frames alone
 (the floor no renderer can go under), so ``vs encode`` says how much the simulation adds.
+
+Camera-free fills (``SimRig(camera=False)``, ``vt-record --no-camera``), in the same run: the
+fill phase of the rig alone with and without the camera (same seeds), and whole open-loop fill
+trials recorded through ``record_trial`` (protocol, writer thread, fsync) with and without it,
+as CPU time of the process (all threads) and wall time per simulated second; the ratios are
+the camera-free speed-up.
 """
 
 from __future__ import annotations
@@ -16,12 +22,15 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import cv2
 
 from recorder.rig import TrialSpec
+from recorder.session import record_trial
 from recorder.sim import SimRig
 
 TARGET_RATIO = 20.0
@@ -67,15 +76,14 @@ class _Timed:
         setattr(obj, name, timed)
 
 
-def _run(seed: int, seconds: float, *, fill: bool) -> dict[str, float]:
+def _run(seed: int, seconds: float, *, fill: bool, camera: bool = True) -> dict[str, float]:
     """CPU and wall seconds per simulated second, and the shares of rendering and encoding."""
-    rig = SimRig()
+    rig = SimRig(camera=camera)
     rig.subscribe(lambda *_msg: None)
     _ready_trial(rig, seed, fill=fill)
     renderer = rig.renderer
-    assert renderer is not None
-    render = _Timed(renderer, "render")
-    encode = _Timed(renderer, "encode")
+    render = _Timed(renderer, "render") if renderer is not None else None
+    encode = _Timed(renderer, "encode") if renderer is not None else None
     c0, w0 = time.process_time(), time.perf_counter()
     rig.wait(seconds)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
@@ -83,16 +91,82 @@ def _run(seed: int, seconds: float, *, fill: bool) -> dict[str, float]:
     return {
         "cpu": cpu / seconds,
         "wall": wall / seconds,
-        "render": render.cpu_s / seconds,
-        "encode": encode.cpu_s / seconds,
-        "quality": float(renderer.quality),
+        "render": render.cpu_s / seconds if render is not None else 0.0,
+        "encode": encode.cpu_s / seconds if encode is not None else 0.0,
     }
+
+
+def _recorded_fill(seed: int, folder: Path, *, camera: bool, target_ml: float) -> dict[str, float]:
+    """A whole open-loop fill trial (protocol, writer thread, fsync): CPU and wall seconds per
+    simulated second."""
+    rig = SimRig(camera=camera)
+    rig.connect()
+    spec = TrialSpec(
+        trial_id="bench-fill",
+        scenario="fill",
+        volume_ml=0.0,
+        target_ml=target_ml,
+        flow_ml_s=5.0,
+        hold_s=1.0,
+        seed=seed,
+    )
+    path = folder / f"fill_{seed}_{'cam' if camera else 'nocam'}.mcap"
+    c0, w0 = time.process_time(), time.perf_counter()
+    result = record_trial(rig, spec, path)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    assert result.status == "complete", result.message()
+    sim_s = (result.outcome.end_time_ns - result.metadata.start_time_ns) / 1e9
+    size = path.stat().st_size
+    path.unlink()
+    return {"cpu": cpu / sim_s, "wall": wall / sim_s, "sim_s": sim_s, "mib": size / 2**20}
+
+
+def _camera_free(args: argparse.Namespace) -> None:
+    print()
+    print("camera-free fills (same seeds, same run): x real time with / without the camera")
+    print(f"{'':34s} {'camera':>8s} {'no camera':>10s} {'speed-up':>9s}")
+    runs = {
+        cam: [_run(100 + i, args.seconds, fill=True, camera=cam) for i in range(args.repeats)]
+        for cam in (True, False)
+    }
+    for key, label in (
+        ("cpu", "fill phase, rig alone, CPU"),
+        ("wall", "fill phase, rig alone, wall"),
+    ):
+        with_cam = statistics.median(r[key] for r in runs[True])
+        without = statistics.median(r[key] for r in runs[False])
+        print(f"{label:34s} {1 / with_cam:8.1f} {1 / without:10.1f} {with_cam / without:8.1f}x")
+    with tempfile.TemporaryDirectory(prefix="bench_sim_") as tmp:
+        folder = Path(tmp)
+        rec = {
+            cam: [
+                _recorded_fill(200 + i, folder, camera=cam, target_ml=60.0)
+                for i in range(args.repeats)
+            ]
+            for cam in (True, False)
+        }
+    for key, label in (("cpu", "recorded fill trial, CPU"), ("wall", "recorded fill trial, wall")):
+        with_cam = statistics.median(r[key] for r in rec[True])
+        without = statistics.median(r[key] for r in rec[False])
+        print(f"{label:34s} {1 / with_cam:8.1f} {1 / without:10.1f} {with_cam / without:8.1f}x")
+    sim_s = statistics.median(r["sim_s"] for r in rec[True])
+    mib = (
+        statistics.median(r["mib"] for r in rec[True]),
+        statistics.median(r["mib"] for r in rec[False]),
+    )
+    print(
+        f"  (a fill to 60 ml at 5 ml/s: {sim_s:.1f} simulated s; log {mib[0]:.1f} MiB with the "
+        f"camera, {mib[1]:.2f} MiB without)"
+    )
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="simulated seconds per run")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--no-camera-free", action="store_true", help="skip the camera-free comparison"
+    )
     args = parser.parse_args()
     cv2.setNumThreads(1)
 
@@ -138,6 +212,8 @@ def main() -> int:
     print(
         f"target >= {TARGET_RATIO:g}x real time on one core (median): {'met' if ok else 'MISSED'}"
     )
+    if not args.no_camera_free:
+        _camera_free(args)
     return 0 if ok else 1
 
 

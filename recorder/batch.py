@@ -67,6 +67,10 @@ class RecordConfig:
     """Hold duration, s (default 5; fill trials: the settling hold after the fill)."""
     realtime: bool = False
     """Pace the simulated rig to the wall clock (hardware always runs in real time)."""
+    camera: bool | None = None
+    """False (``--no-camera``): a camera-free simulated rig, for tactile-only evaluation (no
+    frames drawn, encoded or logged). None: the batch's setting on ``--resume``, else what the
+    sim config says (a camera by default). Hardware rigs always record their camera."""
     resume: bool = False
     flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S
     rerun: str | None = None
@@ -78,6 +82,10 @@ class RecordConfig:
             raise ConfigError(f"--rig must be 'sim' or 'hardware', got {self.rig!r}")
         if self.rig == "hardware" and self.config_path is None:
             raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
+        if self.rig == "hardware" and self.camera is False:
+            raise ConfigError(
+                "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
+            )
         if self.trials is not None and self.trials < 1:
             raise ConfigError(f"--trials must be at least 1, got {self.trials}")
         if self.seed is not None and not 0 <= self.seed < 2**63:
@@ -116,6 +124,9 @@ class BatchSettings:
     flow_ml_s: float | None = None
     hold_s: float = 5.0
     rig: str = "sim"
+    camera: bool = True
+    """False: recorded with ``--no-camera`` (a camera-free simulated rig). Batches recorded
+    before the option existed had a camera."""
     batch_id: str = ""
     """Prefix of the batch's trial ids, so that trials of different batches never share an id
     (the dataset and the grouped folds key on it). Empty in batches recorded before it existed:
@@ -154,9 +165,11 @@ def trial_id(index: int) -> str:
 
 def default_batch_id(settings: BatchSettings) -> str:
     """Simulated batches are named by what makes them reproducible (scenario and seed);
-    hardware batches by the UTC time they started, since a rig never records the same trial twice."""
+    hardware batches by the UTC time they started, since a rig never records the same trial twice.
+    A camera-free simulated batch ends in ``-nocam``: its trials have the tactile streams of the
+    batch with a camera and the same seed, but no frames."""
     if settings.rig == "sim":
-        return f"sim-{settings.scenario}-s{settings.seed}"
+        return f"sim-{settings.scenario}-s{settings.seed}" + ("" if settings.camera else "-nocam")
     return f"{settings.rig}-{settings.scenario}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
 
 
@@ -231,6 +244,7 @@ def _given_settings(cfg: RecordConfig) -> dict[str, Any]:
         "flow_ml_s": cfg.flow_ml_s,
         "hold_s": cfg.hold_s,
         "rig": cfg.rig,
+        "camera": None if cfg.camera is None else bool(cfg.camera),
     }
 
 
@@ -242,6 +256,11 @@ def _resume_settings(batch_file: Path, given: dict[str, Any]) -> BatchSettings:
         raise ConfigError(f"{batch_file}: unreadable batch settings ({exc})") from None
     for key, value in given.items():
         if value is not None and value != getattr(settings, key):
+            if key == "camera":
+                raise ConfigError(
+                    f"--no-camera contradicts the batch being resumed (recorded with a camera, "
+                    f"{batch_file}); drop it or use another --out"
+                )
             flag = {"fill_to_ml": "--fill-to", "volume_ml": "--volume", "flow_ml_s": "--flow"}.get(
                 key, f"--{key.removesuffix('_s')}"
             )
@@ -305,7 +324,7 @@ def make_rig(cfg: RecordConfig) -> Rig:
         sim_config = None
         if rig_config is not None and rig_config.sim:
             sim_config = SimConfig.from_dict(rig_config.sim)
-        return SimRig(sim_config, realtime=cfg.realtime)
+        return SimRig(sim_config, realtime=cfg.realtime, camera=cfg.camera)
     from recorder.drivers import HardwareRig
 
     assert rig_config is not None  # validate(): hardware needs --config
@@ -328,6 +347,8 @@ def run_batch(
     Ctrl-C raises KeyboardInterrupt at once.
     """
     plan = plan_batch(cfg)
+    if cfg.camera is None and not plan.settings.camera:
+        cfg = replace(cfg, camera=False)  # resuming a camera-free batch
     out = cfg.out
     err = stderr if stderr is not None else sys.stderr
     result = BatchResult(skipped=len(plan.existing))

@@ -72,6 +72,12 @@ def _record_parser() -> ArgumentParser:
         "--realtime", action="store_true", help="pace the simulated rig to the wall clock"
     )
     parser.add_argument(
+        "--no-camera",
+        action="store_true",
+        help="simulated rig without a camera, for tactile-only evaluation: no frames are drawn, "
+        "encoded or logged; every other stream is that of the rig with a camera",
+    )
+    parser.add_argument(
         "--resume", action="store_true", help="continue the batch in DIR (never overwrites)"
     )
     parser.add_argument(
@@ -107,6 +113,7 @@ def _record(argv: Sequence[str] | None) -> int:
         flow_ml_s=args.flow,
         hold_s=args.hold,
         realtime=args.realtime,
+        camera=False if args.no_camera else None,
         resume=args.resume,
         flush_interval_s=args.flush_interval,
         rerun=args.rerun,

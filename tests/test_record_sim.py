@@ -247,3 +247,36 @@ def test_a_sim_rig_config_sets_the_simulator(
     assert record_main(["--config", str(config), "--out", str(tmp_path / "raw3"), "-q"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "physics_rate_hz" in err
+
+
+def test_no_camera_records_the_same_fill_without_frames(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--fill-to", "30", "--flow", "10", "--hold", "0.5", "--seed", "4", "-q"]
+    assert record_main(["--out", str(tmp_path / "cam"), *argv]) == 0
+    assert record_main(["--out", str(tmp_path / "free"), "--no-camera", *argv]) == 0
+    cam = open_log(tmp_path / "cam" / "trial_0000.mcap")
+    free = open_log(tmp_path / "free" / "trial_0000.mcap")
+    assert cam.counts()[T.CAMERA] > 100 and free.counts().get(T.CAMERA, 0) == 0
+    for topic in (T.TACTILE, T.GROUND_TRUTH, T.GRIPPER_STATE, T.PUMP_STATE):
+        a = [(m.log_time_ns, m.data) for m in cam.raw if m.topic == topic]
+        b = [(m.log_time_ns, m.data) for m in free.raw if m.topic == topic]
+        assert a and a == b, topic
+    assert _phases(free) == _phases(cam)
+    assert free.metadata.rig_config["camera"]["enabled"] is False
+    assert free.metadata.rig_config["trial"]["camera_enabled"] is False
+    assert cam.metadata.rig_config["camera"]["enabled"] is True
+    assert free.metadata.trial_id.endswith("-nocam-0000")
+    assert free.outcome is not None and free.outcome.status == "complete"
+    # The batch remembers it: --resume goes on without a camera, and refuses to add one.
+    assert record_main(["--out", str(tmp_path / "free"), "--trials", "2", "--resume", "-q"]) == 0
+    assert open_log(tmp_path / "free" / "trial_0001.mcap").counts().get(T.CAMERA, 0) == 0
+    argv = ["--out", str(tmp_path / "cam"), "--trials", "2", "--resume", "--no-camera", "-q"]
+    assert record_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--no-camera contradicts" in err
+    paper_rig = Path(__file__).resolve().parents[1] / "configs" / "paper_rig.toml"
+    hw = ["--rig", "hardware", "--config", str(paper_rig), "--no-camera"]
+    assert record_main(["--out", str(tmp_path / "hw"), *hw, "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--no-camera applies to the simulated rig only" in err

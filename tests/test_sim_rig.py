@@ -7,7 +7,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-from sim_support import drive_trial, new_rig
+from sim_support import Recording, drive_trial, new_rig
 
 from recorder.rig import Rig, TrialSpec
 from recorder.sim import SIM_EPOCH_NS, SimConfig, SimRig, sub_seeds
@@ -249,3 +249,47 @@ def test_realtime_paces_waits_to_the_wall_clock() -> None:
     start = time.monotonic()
     rig.wait(0.3)
     assert time.monotonic() - start >= 0.28
+
+
+def test_a_camera_free_rig_has_the_same_physics_value_for_value() -> None:
+    def fill(rig: SimRig) -> Recording:
+        return drive_trial(
+            rig, volume_ml=5.0, seed=21, fill_flow_ml_s=8.0, fill_to_ml=35.0, hold_s=1.0
+        )
+
+    with_camera = fill(new_rig())
+    free_rig = new_rig(SimConfig.from_dict({"camera": {"enabled": False}}))
+    assert not free_rig.camera_enabled and not free_rig.camera.enabled
+    without = fill(free_rig)
+    assert len(with_camera.of(topics.CAMERA)) > 200 and not without.of(topics.CAMERA)
+    for topic in (
+        topics.TACTILE,
+        topics.GROUND_TRUTH,
+        topics.GRIPPER_STATE,
+        topics.PUMP_STATE,
+        topics.EVENTS,
+    ):
+        a = [(t, m.SerializeToString(deterministic=True)) for t, m in with_camera.of(topic)]
+        b = [(t, m.SerializeToString(deterministic=True)) for t, m in without.of(topic)]
+        assert a == b, topic
+    volumes = [m.volume_ml for _t, m in without.of(topics.GROUND_TRUTH)]
+    assert volumes[-1] > 35.0 and len(set(volumes)) > 20, "a real fill, not a constant"
+    assert with_camera.outcome == without.outcome
+    # The metadata says which rig drew frames; everything else it records is the same.
+    assert with_camera.metadata["rig_config"]["camera"]["enabled"] is True
+    assert without.metadata["rig_config"]["camera"]["enabled"] is False
+    assert without.metadata["camera_enabled"] is False
+    assert "camera_jpeg_quality" not in without.metadata
+
+
+def test_camera_free_rig_from_the_constructor() -> None:
+    rig = SimRig(camera=False)
+    assert not rig.camera_enabled and rig.config.camera.enabled is False
+    assert SimRig(SimConfig.from_dict({"camera": {"enabled": False}}), camera=True).camera_enabled
+    rig.connect()
+    rig.begin_trial(TrialSpec(trial_id="n", volume_ml=10.0, seed=1))
+    assert rig.renderer is None
+    seen: list[str] = []
+    rig.subscribe(lambda topic, t, p, m: seen.append(topic))
+    rig.wait(0.5)
+    assert topics.TACTILE in seen and topics.CAMERA not in seen

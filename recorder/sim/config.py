@@ -189,6 +189,9 @@ class ArmConfig:
 class CameraConfig:
     """A fixed 640x480 colour camera in front of and above the gripper."""
 
+    enabled: bool = True
+    """False: a camera-free rig (tactile-only evaluation): no frame is drawn, encoded or
+    published; the physics and every other stream are exactly those of the rig with a camera."""
     width: int = 640
     height: int = 480
     fps: float = 30.0

@@ -10,6 +10,7 @@ a pure function of its spec, seed and config, bytes for bytes.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import secrets
 import time
@@ -70,6 +71,8 @@ class _SimClock:
 class SimCamera:
     def __init__(self, rig: SimRig) -> None:
         cam = rig.config.camera
+        self.enabled = cam.enabled
+        """False on a camera-free rig: nothing is published on the camera topic."""
         self.width = cam.width
         self.height = cam.height
         self.fps = cam.fps
@@ -170,7 +173,14 @@ def _finite(v: float, name: str) -> None:
 
 
 class SimRig(Rig):
-    """The simulated rig (``kind = "sim"``)."""
+    """The simulated rig (``kind = "sim"``).
+
+    ``camera``: False gives a camera-free rig (no frame drawn, encoded or published; for
+    tactile-only evaluation), True one with a camera, None what ``config.camera.enabled`` says.
+    The physics does not depend on it: the tactile, gripper, pump, event and ground-truth
+    streams of a seed are identical value for value either way. ``realtime``: pace the waits
+    to the wall clock.
+    """
 
     kind = "sim"
     camera: SimCamera
@@ -179,9 +189,14 @@ class SimRig(Rig):
     pump: SimPump
     arm: SimArm
 
-    def __init__(self, config: SimConfig | None = None, *, realtime: bool = False) -> None:
+    def __init__(
+        self, config: SimConfig | None = None, *, realtime: bool = False, camera: bool | None = None
+    ) -> None:
         super().__init__()
-        self.config = config if config is not None else SimConfig()
+        cfg = config if config is not None else SimConfig()
+        if camera is not None and camera != cfg.camera.enabled:
+            cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, enabled=camera))
+        self.config = cfg
         self.realtime = realtime
         self.geometry = CupGeometry.from_config(self.config.cup)
         self.skin_sensor = SkinSensor(self.config.skin)
@@ -194,6 +209,7 @@ class SimRig(Rig):
         self.clock = _SimClock(self)
         rate = self.config.physics_rate_hz
         self._steps_per_frame = round(rate / self.config.camera.fps)
+        self._camera_on = self.config.camera.enabled
         self._steps_per_tactile = round(rate / self.config.skin.rate_hz)
         self._base_ns = SIM_EPOCH_NS
         self._n = 0
@@ -221,7 +237,13 @@ class SimRig(Rig):
 
     @property
     def renderer(self) -> CameraRenderer | None:
+        """The running trial's camera renderer; None between trials and on a camera-free rig."""
         return self._renderer
+
+    @property
+    def camera_enabled(self) -> bool:
+        """Whether this rig draws and publishes camera frames (``config.camera.enabled``)."""
+        return self._camera_on
 
     def begin_trial(self, spec: TrialSpec) -> dict[str, Any]:
         cfg = self.config
@@ -276,7 +298,10 @@ class SimRig(Rig):
             offset_along_finger_mm=draws.contact_offset_along_finger_mm,
             cup_radius_mm=self.geometry.outer_radius_mm(world.contact_mm),
         )
-        renderer = CameraRenderer(cfg, world, rngs["camera"], rngs["scene"])
+        # The camera draws from its own generators only, so leaving it out changes nothing else.
+        renderer = (
+            CameraRenderer(cfg, world, rngs["camera"], rngs["scene"]) if self._camera_on else None
+        )
         self._base_ns = SIM_EPOCH_NS + spec.batch_index * BATCH_SPACING_NS
         self._n = 0
         self._published_n = -1
@@ -284,7 +309,7 @@ class SimRig(Rig):
         self._grip_rng = rngs["gripper"]
         self._pump_source = "protocol"
         self._wall0 = time.monotonic()
-        return {
+        info: dict[str, Any] = {
             "container": cfg.cup.name,
             "premeasured_volume_ml": volume,
             "seed": seed,
@@ -304,13 +329,16 @@ class SimRig(Rig):
             "friction_limit_per_newton_grip": 2.0 * world.mu_s_down,
             "pump_calibration": world.pump.calibration,
             "skin_gain": skin.gain,
-            "camera_exposure": renderer.exposure,
-            "camera_defocus_px": renderer.defocus,
-            "camera_jpeg_quality": renderer.quality,
+            "camera_enabled": self._camera_on,
             "cup_brim_volume_ml": brim,
             "cup_wall_mm": self.geometry.wall_mm,
             "physics_rate_hz": cfg.physics_rate_hz,
         }
+        if renderer is not None:
+            info["camera_exposure"] = renderer.exposure
+            info["camera_defocus_px"] = renderer.defocus
+            info["camera_jpeg_quality"] = renderer.quality
+        return info
 
     def end_trial(self) -> dict[str, Any]:
         world = self._world_or_fail()
@@ -373,7 +401,11 @@ class SimRig(Rig):
         assert world is not None
         world.step()
         n = self._n = world.n
-        if n % self._steps_per_frame and n % self._steps_per_tactile and not world.events:
+        if (
+            (not self._camera_on or n % self._steps_per_frame)
+            and n % self._steps_per_tactile
+            and not world.events
+        ):
             self._published_n = n  # nothing falls due on this step
             return None
         return self._publish_due(topic)
@@ -398,7 +430,7 @@ class SimRig(Rig):
         hit: tuple[int, Message] | None = None
         if n == 0:
             hit = self._emit(PUMP_STATE, t_ns, self._pump_msg(t_ns), topic, hit)
-        if n % self._steps_per_frame == 0:
+        if self._camera_on and n % self._steps_per_frame == 0:
             hit = self._emit(CAMERA, t_ns, self._camera_msg(t_ns), topic, hit)
         if n % self._steps_per_tactile == 0:
             hit = self._emit(TACTILE, t_ns, self._tactile_msg(t_ns), topic, hit)
