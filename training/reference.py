@@ -1,0 +1,351 @@
+"""Reference estimators: closed-form ridge regressions on the tactile input.
+
+A learned model earns its place in Table 1 only if it beats what a linear (or quadratic) law on
+the same 27 skin values already gets. ``vt-train`` therefore cross-validates two references on
+every run, in numpy and in closed form (seconds for a whole run):
+
+- ``ridge``: ridge regression on the standardised features;
+- ``poly2-ridge``: ridge on the standardised features, all their pairwise products and their
+  squares (the products of the standardised features, each column standardised again).
+
+The features are the run's tactile input (:func:`training.preprocess.tactile_input`: ``raw``
+or ``tared``) plus the grip force when the dataset has it. Each reference is fitted on exactly
+the training rows of each fold and scored on the held-out rows the learned models are scored
+on (the same frames of each held-out trial), with predictions clipped to ``[0, max_volume]``
+as the learned models' are. The ridge penalty is chosen by an inner split, grouped by trial,
+of the training rows only (:func:`choose_alpha`): no held-out frame, feature or volume enters
+the choice, nor the standardisation.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from labeling.contract import trial_files
+from schemas.errors import DatasetError
+from schemas.tactile import N_CHANNELS
+from training.data import LoadedDataset
+from training.folds import Fold, grouped_folds
+from training.metrics import FoldMetrics
+from training.preprocess import tactile_input
+
+REFERENCES: Final = ("ridge", "poly2-ridge")
+#: Ridge penalties searched (the design's columns are standardised, so these are on the scale of
+#: the number of training rows: 1e-6 is least squares, 1e5 almost the mean).
+ALPHAS: Final = tuple(float(a) for a in np.logspace(-6, 5, 23))
+INNER_FOLDS: Final = 3
+#: The standard deviation below which a feature counts as constant (it is then only centred).
+_MIN_STD: Final = 1e-9
+
+
+def _expand(kind: str, z: np.ndarray) -> np.ndarray:
+    if kind == "ridge":
+        return z
+    if kind == "poly2-ridge":
+        i, j = np.triu_indices(z.shape[1])
+        return np.concatenate([z, z[:, i] * z[:, j]], axis=1)
+    raise ValueError(f"reference {kind!r}: expected one of {', '.join(REFERENCES)}")
+
+
+def _scale(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mean = x.mean(axis=0)
+    std = x.std(axis=0)
+    return mean, np.where(std > _MIN_STD, std, 1.0)
+
+
+@dataclass(frozen=True, slots=True)
+class Design:
+    """The feature map of a reference, fitted on training rows only."""
+
+    kind: str
+    mean: np.ndarray
+    std: np.ndarray
+    col_mean: np.ndarray
+    col_std: np.ndarray
+
+    @classmethod
+    def fit(cls, kind: str, x: np.ndarray) -> Design:
+        x = np.asarray(x, dtype=np.float64)
+        mean, std = _scale(x)
+        cols = _expand(kind, (x - mean) / std)
+        col_mean, col_std = _scale(cols)
+        return cls(kind, mean, std, col_mean, col_std)
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        z = (np.asarray(x, dtype=np.float64) - self.mean) / self.std
+        return (_expand(self.kind, z) - self.col_mean) / self.col_std
+
+    @property
+    def n_columns(self) -> int:
+        return len(self.col_mean)
+
+
+@dataclass(frozen=True, slots=True)
+class _Solution:
+    """Ridge solutions for every penalty at once: ``w(alpha) = V diag(1 / (s + alpha)) V^T X^T y``
+    from one eigendecomposition of the Gram matrix ``X^T X = V diag(s) V^T``."""
+
+    vecs: np.ndarray
+    eigs: np.ndarray
+    proj: np.ndarray
+    """``V^T X^T (y - mean y)``."""
+    y_mean: float
+
+    @classmethod
+    def of(cls, design_x: np.ndarray, y: np.ndarray) -> _Solution:
+        y = np.asarray(y, dtype=np.float64)
+        y_mean = float(y.mean())
+        eigs, vecs = np.linalg.eigh(design_x.T @ design_x)
+        return cls(vecs, np.maximum(eigs, 0.0), vecs.T @ (design_x.T @ (y - y_mean)), y_mean)
+
+    def weights(self, alphas: np.ndarray) -> np.ndarray:
+        """``(columns, len(alphas))``."""
+        return self.vecs @ (self.proj[:, None] / (self.eigs[:, None] + alphas[None, :]))
+
+
+def _clip(pred: np.ndarray, max_volume_ml: float | None) -> np.ndarray:
+    return pred if max_volume_ml is None else np.clip(pred, 0.0, max_volume_ml)
+
+
+@dataclass(frozen=True, slots=True)
+class RidgeModel:
+    """A fitted reference: ``predict(x)`` in millilitres, clipped like the learned models."""
+
+    design: Design
+    weights: np.ndarray
+    intercept: float
+    alpha: float
+    max_volume_ml: float | None = None
+
+    def predict(self, x: np.ndarray) -> np.ndarray:
+        pred = self.design.transform(x) @ self.weights + self.intercept
+        return _clip(pred, self.max_volume_ml)
+
+
+def choose_alpha(
+    kind: str,
+    x: np.ndarray,
+    y: np.ndarray,
+    groups: np.ndarray,
+    *,
+    alphas: tuple[float, ...] = ALPHAS,
+    inner_folds: int = INNER_FOLDS,
+    seed: int = 0,
+    max_volume_ml: float | None = None,
+) -> tuple[float, list[float]]:
+    """The penalty with the lowest mean absolute error over an inner K-fold split of the rows
+    given (grouped by ``groups``, the trial ids; design refitted on each inner training part),
+    and that error for every penalty. With fewer than 2 groups, the middle penalty.
+    """
+    grid = np.asarray(alphas, dtype=np.float64)
+    n_groups = len(np.unique(groups))
+    if n_groups < 2:
+        return float(grid[len(grid) // 2]), [math.nan] * len(grid)
+    abs_err = np.zeros(len(grid))
+    n = 0
+    for fold in grouped_folds(groups, y, k=min(inner_folds, n_groups), seed=seed):
+        design = Design.fit(kind, x[fold.train])
+        sol = _Solution.of(design.transform(x[fold.train]), y[fold.train])
+        pred = design.transform(x[fold.test]) @ sol.weights(grid) + sol.y_mean
+        abs_err += np.abs(_clip(pred, max_volume_ml) - y[fold.test][:, None]).sum(axis=0)
+        n += len(fold.test)
+    mae = abs_err / n
+    return float(grid[int(np.argmin(mae))]), [float(v) for v in mae]
+
+
+def fit_reference(
+    kind: str,
+    x: np.ndarray,
+    y: np.ndarray,
+    groups: np.ndarray,
+    *,
+    alphas: tuple[float, ...] = ALPHAS,
+    inner_folds: int = INNER_FOLDS,
+    seed: int = 0,
+    max_volume_ml: float | None = None,
+) -> tuple[RidgeModel, list[float]]:
+    """Choose the penalty on ``(x, y)`` (:func:`choose_alpha`), then fit on all of it; returns
+    the model and the inner mean absolute error per penalty."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.ndim != 2 or len(x) != len(y) or len(x) == 0:
+        raise ValueError(f"expected (n > 0, d) features and n volumes, got {x.shape}, {y.shape}")
+    alpha, inner = choose_alpha(
+        kind,
+        x,
+        y,
+        np.asarray(groups),
+        alphas=alphas,
+        inner_folds=inner_folds,
+        seed=seed,
+        max_volume_ml=max_volume_ml,
+    )
+    design = Design.fit(kind, x)
+    sol = _Solution.of(design.transform(x), y)
+    weights = sol.weights(np.asarray([alpha]))[:, 0]
+    return RidgeModel(design, weights, sol.y_mean, alpha, max_volume_ml), inner
+
+
+@dataclass(slots=True)
+class ReferenceResult:
+    """One reference cross-validated: per-fold metrics and held-out predictions."""
+
+    name: str
+    tactile_input: str
+    features: list[str]
+    folds: list[FoldMetrics] = field(default_factory=list)
+    alphas: list[float] = field(default_factory=list)
+    """The penalty chosen in each fold (on that fold's training rows)."""
+    test_rows: list[np.ndarray] = field(default_factory=list)
+    predictions_ml: list[np.ndarray] = field(default_factory=list)
+    truths_ml: list[np.ndarray] = field(default_factory=list)
+    models: list[RidgeModel] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def cross_validate(
+    kind: str,
+    x: np.ndarray,
+    y: np.ndarray,
+    trial_ids: np.ndarray,
+    folds: list[Fold],
+    test_rows: list[np.ndarray],
+    *,
+    seed: int = 0,
+    max_volume_ml: float | None = None,
+    alphas: tuple[float, ...] = ALPHAS,
+    tactile_mode: str = "raw",
+    features: list[str] | None = None,
+) -> ReferenceResult:
+    """Fit ``kind`` on each fold's training rows, score it on ``test_rows[k]`` (the rows the
+    learned models are scored on, a subset of ``folds[k].test``)."""
+    if len(folds) != len(test_rows):
+        raise ValueError(f"{len(folds)} folds but {len(test_rows)} sets of test rows")
+    t0 = time.perf_counter()
+    y = np.asarray(y, dtype=np.float64)
+    ids = np.asarray(trial_ids)
+    out = ReferenceResult(kind, tactile_mode, list(features or []))
+    for fold, rows in zip(folds, test_rows, strict=True):
+        tr = fold.train
+        model, _ = fit_reference(
+            kind,
+            x[tr],
+            y[tr],
+            ids[tr],
+            alphas=alphas,
+            seed=seed + 7919 * (fold.index + 1),
+            max_volume_ml=max_volume_ml,
+        )
+        pred = model.predict(x[rows])
+        truth = y[rows]
+        err = pred - truth
+        out.folds.append(
+            FoldMetrics(
+                fold=fold.index,
+                mae_ml=float(np.abs(err).mean()) if len(err) else math.nan,
+                rmse_ml=float(np.sqrt((err**2).mean())) if len(err) else math.nan,
+                accuracy=None,
+                n_test=len(rows),
+                n_test_trials=len(set(ids[rows].tolist())),
+            )
+        )
+        out.alphas.append(model.alpha)
+        out.test_rows.append(np.asarray(rows))
+        out.predictions_ml.append(pred)
+        out.truths_ml.append(truth)
+        out.models.append(model)
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+# -- features from a dataset -------------------------------------------------------------------
+
+
+def _tactile(data: LoadedDataset, mode: str) -> np.ndarray:
+    """The run's tactile input for every row (before z-scoring), float64 ``(N, 27)``."""
+    pairs = data.pairs
+    baseline = getattr(pairs, "tactile_baseline_ut", None)
+    try:
+        values = tactile_input(pairs.tactile_ut, baseline, mode)
+    except ValueError as exc:
+        raise DatasetError(f"{data.root}: {exc}") from None
+    return np.asarray(values, dtype=np.float64)
+
+
+def grip_force(data: LoadedDataset) -> np.ndarray | None:
+    """Each row's grip force (N) from the dataset's ``grip_force_n`` column, or None when the
+    dataset has none (or it is not finite)."""
+    loaded = getattr(data.pairs, "grip_force_n", None)
+    if loaded is not None:
+        force = np.asarray(loaded, dtype=np.float64)
+        return force if force.shape == (len(data.pairs),) and np.isfinite(force).all() else None
+    parts, ids, index = [], [], []
+    try:
+        for path in trial_files(data.root, data.manifest):
+            if "grip_force_n" not in pq.read_schema(path).names:
+                return None
+            table = pq.read_table(path, columns=["trial_id", "pair_index", "grip_force_n"])
+            parts.append(table.column("grip_force_n").to_numpy().astype(np.float64))
+            ids.append(table.column("trial_id").to_numpy(zero_copy_only=False))
+            index.append(table.column("pair_index").to_numpy())
+    except (pa.ArrowException, OSError, DatasetError):
+        return None
+    if not parts:
+        return None
+    force = np.concatenate(parts)
+    aligned = (
+        len(force) == len(data.pairs)
+        and np.array_equal(np.concatenate(ids).astype(object), data.pairs.trial_id)
+        and np.array_equal(np.concatenate(index), data.pairs.pair_index)
+    )
+    return force if aligned and np.isfinite(force).all() else None
+
+
+def reference_features(data: LoadedDataset, mode: str) -> tuple[np.ndarray, list[str]]:
+    """``(N, 27 [+ 1])`` features of every row and their names: the tactile input of ``mode``
+    (the 27 channels in schemas.tactile order, ``manifest.tactile_channels``' names), then the
+    grip force when the dataset has it."""
+    x = _tactile(data, mode)
+    names = list(data.manifest.tactile_channels or []) or [f"c{i}" for i in range(N_CHANNELS)]
+    names = [f"{n}_{mode}" for n in names]
+    force = grip_force(data)
+    if force is not None:
+        x = np.concatenate([x, force[:, None]], axis=1)
+        names.append("grip_force_n")
+    return x, names
+
+
+def run_references(
+    data: LoadedDataset,
+    folds: list[Fold],
+    test_rows: list[np.ndarray],
+    *,
+    mode: str,
+    seed: int = 0,
+    kinds: tuple[str, ...] = REFERENCES,
+) -> dict[str, ReferenceResult]:
+    """Every reference of ``kinds`` on ``data``'s ``mode`` tactile input, cross-validated on
+    ``folds`` and scored on ``test_rows``."""
+    x, names = reference_features(data, mode)
+    return {
+        kind: cross_validate(
+            kind,
+            x,
+            data.pairs.volume_ml,
+            data.pairs.trial_id,
+            folds,
+            test_rows,
+            seed=seed,
+            max_volume_ml=float(data.manifest.max_volume_ml),
+            tactile_mode=mode,
+            features=names,
+        )
+        for kind in kinds
+    }
