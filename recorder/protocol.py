@@ -6,6 +6,13 @@ publishes a ``TrialEvent`` of kind ``PHASE`` on :data:`schemas.topics.EVENTS`; e
 command is published on :data:`schemas.topics.GRIPPER_COMMAND` with its source before it is
 sent; pump commands carry their source to the pump, which publishes its state.
 
+The approach (gripper open, before the close command) lasts ``ProtocolConfig.approach_s`` and
+at least until ``ProtocolConfig.baseline_frames`` tactile frames (:data:`schemas.tactile.
+MIN_BASELINE_FRAMES`) have been published, on any rig: they are the skin's pre-contact baseline
+(:func:`schemas.tactile.pre_contact_baseline`), all logged before the close command in log
+time. A skin that does not deliver them within ``baseline_timeout_s`` fails the trial with a
+:class:`DeviceError` before the gripper closes.
+
 Static trials hold the cup for ``spec.hold_s``. Fill trials run the pump while holding:
 
 - open loop (no controller): the pump runs until the integral of its commanded flow reaches
@@ -38,6 +45,7 @@ from typing import Any, cast
 from recorder.rig import Rig, TrialSpec
 from schemas.errors import ConfigError, DeviceError, VtError
 from schemas.messages import GripperCommand, PumpState, TactileFrame, TrialEvent
+from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES
 from schemas.topics import EVENTS, GRIPPER_COMMAND, GRIPPER_STATE, PUMP_STATE, TACTILE
 
 FillController = Callable[[Rig, int, TactileFrame], bool]
@@ -91,7 +99,15 @@ class ProtocolConfig:
     """Timings and set points of the protocol (seconds of rig time, SI units)."""
 
     approach_s: float = 0.5
-    """Gripper open, moving onto the cup."""
+    """Gripper open, moving onto the cup (the shortest approach; see ``baseline_frames``)."""
+    baseline_frames: int = MIN_BASELINE_FRAMES
+    """Tactile frames the approach phase guarantees (gripper open, before the close command):
+    the skin's pre-contact baseline (:func:`schemas.tactile.pre_contact_baseline`). The approach
+    lasts ``approach_s`` or until this many frames have been published, whichever is longer,
+    and the close command comes after the last of them in log time; 0 turns the wait off."""
+    baseline_timeout_s: float = 3.0
+    """Fewer than ``baseline_frames`` tactile frames this long (rig time, s) after the approach
+    began: the trial fails with a DeviceError (the skin sends nothing, or too slowly)."""
     close_speed_m_s: float = 0.05
     close_timeout_s: float = 3.0
     """No object detected this long after the close command: the trial fails (DeviceError)."""
@@ -159,9 +175,9 @@ def run_trial(
         _validate_fill(rig, spec, result.start_volume_ml, max_volume_ml)
     pump_started = False
     try:
-        _enter(rig, result, "approach")
+        _enter(rig, result, BASELINE_PHASE)
         _open_gripper(rig, cfg)
-        _wait(rig, cfg.approach_s, stop, cfg)
+        _approach(rig, stop, cfg)
 
         _enter(rig, result, "close")
         command_gripper(
@@ -273,6 +289,31 @@ def _open_gripper(rig: Rig, cfg: ProtocolConfig) -> None:
     )
     rig.publish(GRIPPER_COMMAND, now, now, msg)
     rig.gripper.open()
+
+
+def _approach(rig: Rig, stop: StopSignal, cfg: ProtocolConfig) -> None:
+    """Hold the gripper open for ``approach_s`` and until ``baseline_frames`` tactile frames
+    have arrived (counted as ``wait_for`` returns them), then let the clock pass the last one,
+    so that every one of them lies before the close command in log time."""
+    start_ns = rig.clock.now_ns()
+    deadline_ns = start_ns + _ns(cfg.baseline_timeout_s)
+    frames, last_ns = 0, start_ns
+    while frames < cfg.baseline_frames:
+        stop.check()
+        remaining_s = (deadline_ns - rig.clock.now_ns()) / 1e9
+        if remaining_s <= 0:
+            raise DeviceError(
+                f"tactile sensor: {frames} of {cfg.baseline_frames} frames within "
+                f"{cfg.baseline_timeout_s:g} s of opening the gripper, too few for the skin's "
+                f"pre-contact baseline (is it streaming?)"
+            )
+        got = rig.wait_for(TACTILE, timeout_s=min(remaining_s, cfg.step_s))
+        if got is not None:
+            frames += 1
+            last_ns = max(last_ns, got[0])
+    _wait(rig, (start_ns + _ns(cfg.approach_s) - rig.clock.now_ns()) / 1e9, stop, cfg)
+    if frames and rig.clock.now_ns() <= last_ns:
+        _wait(rig, 1e-3, stop, cfg)
 
 
 def _await_contact(rig: Rig, stop: StopSignal, cfg: ProtocolConfig) -> None:

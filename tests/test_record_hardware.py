@@ -23,6 +23,7 @@ from recorder.drivers.emulators import (
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.messages import TrialEvent
+from schemas.tactile import MIN_BASELINE_FRAMES
 from schemas.validate import check_log
 
 
@@ -96,6 +97,18 @@ def test_fill_trial_from_emulated_devices(bench: Bench, tmp_path: Path) -> None:
     assert log.metadata.rig == "hardware" and log.metadata.scenario == "fill"
     assert log.metadata.rig_name == "bench rig (emulated)"
     assert _phases(path) == ["approach", "close", "lift", "fill", "hold", "release", "done"]
+    # The skin's pre-contact baseline: the protocol waited for its frames before closing.
+    starts = {
+        m.message.phase: m.log_time_ns
+        for m in log.messages([T.EVENTS])
+        if m.message.kind == TrialEvent.PHASE
+    }
+    approach = [
+        m
+        for m in log.messages([T.TACTILE])
+        if starts["approach"] <= m.log_time_ns < starts["close"]
+    ]
+    assert len(approach) >= MIN_BASELINE_FRAMES
     pumps = [m.message for m in log.messages([T.PUMP_STATE])]
     assert any(p.on and p.source == "protocol" for p in pumps) and not pumps[-1].on
     assert bench.pump.requests.count("ON") == 1 and bench.pump.requests[-1] == "OFF"

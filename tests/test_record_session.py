@@ -8,17 +8,19 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from google.protobuf.message import Message
 
-from recorder.protocol import ProtocolResult, StopSignal, set_pump
+from recorder.protocol import ProtocolConfig, ProtocolResult, StopSignal, set_pump
 from recorder.rig import Rig, TrialSpec
 from recorder.session import RecordingConfig, record_trial
-from recorder.sim import SimRig
+from recorder.sim import SimConfig, SimRig
 from schemas import topics as T
 from schemas.errors import DeviceError, OutputExistsError
 from schemas.log import open_log
 from schemas.messages import PumpState, TactileFrame, TrialEvent
+from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES, pre_contact_baseline
 
 
 @pytest.fixture
@@ -181,3 +183,93 @@ def test_an_existing_log_is_refused_before_the_trial_starts(rig: SimRig, tmp_pat
     assert not list(tmp_path.glob(".*")), "no partial or reserve file left behind"
     # The rig is left ready for the next trial.
     assert record_trial(rig, _spec(hold_s=0.5), tmp_path / "u.mcap").status == "complete"
+
+
+def _approach_frames(path: Path) -> tuple[int, int, list[tuple[int, list[float]]]]:
+    """(approach time, close time, tactile frames logged from the first before the second)."""
+    log = open_log(path)
+    phases = {
+        m.message.phase: m.log_time_ns
+        for m in log.messages([T.EVENTS])
+        if m.message.kind == TrialEvent.PHASE
+    }
+    start, close = phases[BASELINE_PHASE], phases["close"]
+    frames = [
+        (m.log_time_ns, list(m.message.flux_ut))
+        for m in log.messages([T.TACTILE])
+        if start <= m.log_time_ns < close
+    ]
+    return start, close, frames
+
+
+class _Contact:
+    """A sink noting, at every tactile frame before the close command, whether the jaws touch."""
+
+    def __init__(self, rig: SimRig) -> None:
+        self.rig = rig
+        self.closing = False
+        self.touching: list[bool] = []
+
+    def __call__(self, topic: str, log_time_ns: int, publish_time_ns: int, msg: Message) -> None:
+        if topic == T.EVENTS and msg.kind == TrialEvent.PHASE and msg.phase == "close":
+            self.closing = True
+        elif topic == T.TACTILE and not self.closing:
+            world = self.rig.world
+            assert world is not None
+            loads = (world.force_n, world.creep_normal_n, world.creep_shear_x_n)
+            self.touching.append(any(v != 0.0 for v in loads) or world.gripper.q_mm < 80.0)
+
+
+def test_the_approach_logs_the_skin_baseline_with_the_fingers_apart(
+    rig: SimRig, tmp_path: Path
+) -> None:
+    contact = _Contact(rig)
+    result = record_trial(rig, _spec(hold_s=0.5), tmp_path / "b.mcap", observers=[contact])
+    assert result.status == "complete"
+    start, close, frames = _approach_frames(result.path)
+    assert len(frames) >= MIN_BASELINE_FRAMES == ProtocolConfig().baseline_frames
+    assert (close - start) / 1e9 == pytest.approx(ProtocolConfig().approach_s)
+    assert len(contact.touching) >= MIN_BASELINE_FRAMES and not any(contact.touching)
+    baseline = pre_contact_baseline(np.array([f for _t, f in frames]))
+    assert np.all(np.isfinite(baseline))
+    # Open jaws, nothing touching: the skin reads its rest field, the gripper no force.
+    grip = [m.message for m in open_log(result.path).messages([T.GRIPPER_STATE])]
+    approach = [g for g in grip if g.capture_time_ns < close]
+    assert approach and all(g.force_n == 0.0 and not g.object_detected for g in approach)
+
+
+def test_a_slow_skin_lengthens_the_approach_until_the_baseline_is_in(tmp_path: Path) -> None:
+    rig = SimRig(SimConfig.from_dict({"skin": {"rate_hz": 4.0}}))  # a frame every 250 ms
+    rig.connect()
+    contact = _Contact(rig)
+    result = record_trial(rig, _spec(hold_s=0.5), tmp_path / "s.mcap", observers=[contact])
+    assert result.status == "complete"
+    start, close, frames = _approach_frames(result.path)
+    assert len(frames) == MIN_BASELINE_FRAMES  # frames at 0, 0.25, ..., 1.0 s
+    assert frames[-1][0] < close and (close - start) / 1e9 < 1.0 + 0.01
+    assert not any(contact.touching)
+
+
+class _SilentSkinRig(SimRig):
+    """A simulated rig whose skin publishes nothing (a sensor that never starts streaming)."""
+
+    def _emit(
+        self, name: str, t_ns: int, msg: Message, topic: str | None, hit: tuple[int, Message] | None
+    ) -> tuple[int, Message] | None:
+        return hit if name == T.TACTILE else super()._emit(name, t_ns, msg, topic, hit)
+
+
+def test_a_skin_that_sends_nothing_fails_the_approach_with_a_device_error(tmp_path: Path) -> None:
+    rig = _SilentSkinRig()
+    rig.connect()
+    result = record_trial(rig, _spec(), tmp_path / "q.mcap")
+    assert result.status == "incomplete" and isinstance(result.error, DeviceError)
+    message = result.message()
+    assert "tactile sensor: 0 of 5 frames within 3 s of opening the gripper" in message
+    log = open_log(result.path)
+    assert log.counts().get(T.TACTILE, 0) == 0
+    phases = [
+        m.message.phase for m in log.messages([T.EVENTS]) if m.message.kind == TrialEvent.PHASE
+    ]
+    assert phases == [BASELINE_PHASE], "the gripper never closed"
+    assert (log.end_time_ns - log.start_time_ns) / 1e9 == pytest.approx(3.0, abs=0.01)
