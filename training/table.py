@@ -1,19 +1,43 @@
 """The paper's Table 1 layout: rows classification / regression / multi-task, columns vision /
-tactile / fused; each cell the mean absolute volume error (ml) +/- standard error over folds."""
+tactile / fused; each cell the mean absolute volume error (ml) +/- standard error over folds.
+
+A run that trains a second tactile input (``tared`` and ``raw``) names the second input's
+variants with a suffix (``tactile-multi-raw``) and shows them as extra columns
+(``tactile (raw)``, ``fused (raw)``); vision-only variants do not depend on it. Below the
+learned cells: the reference estimators of :mod:`training.reference` on the same folds and
+frames, and the split-conformal intervals with their leave-one-fold-out coverage.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any, Final
 
-from training.metrics import FoldMetrics, mean_se
+from training.metrics import FoldMetrics, IntervalCheck, mean_se
 from training.model import MODALITIES, TASKS
 
 ROW_NAMES: Final = {"cls": "classification", "reg": "regression", "multi": "multi-task"}
+METRIC: Final = "mean absolute volume error, ml (mean and standard error over folds)"
 
 
-def variant_name(modality: str, task: str) -> str:
-    return f"{modality}-{task}"
+def variant_name(modality: str, task: str, tactile_input: str | None = None) -> str:
+    """``<modality>-<task>``; ``-<input>`` appended for a run's second tactile input."""
+    base = f"{modality}-{task}"
+    return base if tactile_input is None or modality == "vision" else f"{base}-{tactile_input}"
+
+
+def columns(inputs: Sequence[str] = ("raw",)) -> list[tuple[str, str, str | None]]:
+    """``(header, modality, suffix)`` per column: the modalities for the first input, then
+    tactile and fused again for each further input (suffix: the input's name)."""
+    cols: list[tuple[str, str, str | None]] = [(m, m, None) for m in MODALITIES]
+    for extra in inputs[1:]:
+        cols += [(f"{m} ({extra})", m, extra) for m in MODALITIES if m != "vision"]
+    return cols
+
+
+def _json_column(modality: str, suffix: str | None) -> str:
+    return modality if suffix is None else f"{modality}-{suffix}"
 
 
 def _cell(folds: list[FoldMetrics] | None) -> str:
@@ -23,39 +47,120 @@ def _cell(folds: list[FoldMetrics] | None) -> str:
     return f"{mean:.2f} ± {se:.2f}" if math.isfinite(se) else f"{mean:.2f}"
 
 
-def table_markdown(results: dict[str, list[FoldMetrics]], *, caption: str) -> str:
-    """Table 1 as Markdown; variants not trained show as ``-``."""
+def _summary(folds: list[FoldMetrics], variant: str) -> dict[str, Any]:
+    mean, se = mean_se([f.mae_ml for f in folds])
+    return {
+        "variant": variant,
+        "mae_ml_mean": mean,
+        "mae_ml_se": se if math.isfinite(se) else None,
+        "folds": len(folds),
+        "per_fold": [f.to_dict() for f in folds],
+    }
+
+
+def learned_markdown(results: dict[str, list[FoldMetrics]], inputs: Sequence[str]) -> list[str]:
+    cols = columns(inputs)
     lines = [
-        caption,
-        "",
-        "| task \\ input | " + " | ".join(MODALITIES) + " |",
-        "|---|" + "---:|" * len(MODALITIES),
+        "| task \\ input | " + " | ".join(h for h, _, _ in cols) + " |",
+        "|---|" + "---:|" * len(cols),
     ]
     for task in TASKS:
-        cells = [_cell(results.get(variant_name(m, task))) for m in MODALITIES]
+        cells = [_cell(results.get(variant_name(m, task, s))) for _, m, s in cols]
         lines.append(f"| {ROW_NAMES[task]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def references_markdown(references: dict[str, dict[str, list[FoldMetrics]]]) -> list[str]:
+    """``references``: ``{tactile input: {reference: folds}}``."""
+    inputs = list(references)
+    kinds = list(dict.fromkeys(k for by_kind in references.values() for k in by_kind))
+    lines = [
+        "| reference \\ tactile input | " + " | ".join(inputs) + " |",
+        "|---|" + "---:|" * len(inputs),
+    ]
+    for kind in kinds:
+        cells = [_cell(references[i].get(kind)) for i in inputs]
+        lines.append(f"| {kind} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _coverage(check: IntervalCheck) -> str:
+    if not check.coverage_per_fold:
+        return "-"
+    return " / ".join(f"{c:.2f}" for c in check.coverage_per_fold)
+
+
+def intervals_markdown(intervals: dict[str, IntervalCheck | None]) -> list[str]:
+    lines = [
+        "| model | half-width (ml) | coverage per fold | coverage, mean |",
+        "|---|---:|---|---:|",
+    ]
+    for name, check in intervals.items():
+        if check is None:
+            lines.append(f"| {name} | - | no held-out predictions recorded | - |")
+            continue
+        width = f"{check.half_width_ml:.2f}" if math.isfinite(check.half_width_ml) else "inf"
+        mean = check.coverage_mean
+        mean_text = f"{mean:.2f}" if math.isfinite(mean) else "-"
+        lines.append(f"| {name} | {width} | {_coverage(check)} | {mean_text} |")
+    return lines
+
+
+def table_markdown(
+    results: dict[str, list[FoldMetrics]],
+    *,
+    caption: str,
+    inputs: Sequence[str] = ("raw",),
+    references: dict[str, dict[str, list[FoldMetrics]]] | None = None,
+    reference_caption: str = "",
+    intervals: dict[str, IntervalCheck | None] | None = None,
+    interval_caption: str = "",
+) -> str:
+    """Table 1 as Markdown (variants not trained show as ``-``), then the references and the
+    intervals when given."""
+    lines = [caption, "", *learned_markdown(results, inputs)]
+    if references:
+        lines += ["", reference_caption, "", *references_markdown(references)]
+    if intervals:
+        lines += ["", interval_caption, "", *intervals_markdown(intervals)]
     return "\n".join(lines) + "\n"
 
 
-def table_json(results: dict[str, list[FoldMetrics]]) -> dict[str, Any]:
-    """``{"metric", "rows": {row: {column: {mean, se, folds, per_fold}}}}`` for trained variants."""
+def table_json(
+    results: dict[str, list[FoldMetrics]],
+    *,
+    inputs: Sequence[str] = ("raw",),
+    references: dict[str, dict[str, list[FoldMetrics]]] | None = None,
+    reference_details: dict[str, dict[str, dict[str, Any]]] | None = None,
+    intervals: dict[str, IntervalCheck | None] | None = None,
+) -> dict[str, Any]:
+    """``{"metric", "rows": {row: {column: {variant, mae_ml_mean, mae_ml_se, folds,
+    per_fold}}}}`` for trained variants (columns ``vision``, ``tactile``, ``fused``, and
+    ``tactile-raw``, ``fused-raw`` for a second input); with references,
+    ``"references": {reference: {input: {...same, plus reference_details}}}``; with
+    intervals, ``"intervals": {model: IntervalCheck.to_dict() or None}``."""
     rows: dict[str, dict[str, Any]] = {}
     for task in TASKS:
         row: dict[str, Any] = {}
-        for m in MODALITIES:
-            folds = results.get(variant_name(m, task))
-            if not folds:
-                continue
-            mean, se = mean_se([f.mae_ml for f in folds])
-            row[m] = {
-                "variant": variant_name(m, task),
-                "mae_ml_mean": mean,
-                "mae_ml_se": se if math.isfinite(se) else None,
-                "folds": len(folds),
-                "per_fold": [f.to_dict() for f in folds],
-            }
+        for _, m, s in columns(inputs):
+            name = variant_name(m, task, s)
+            folds = results.get(name)
+            if folds:
+                row[_json_column(m, s)] = _summary(folds, name)
         rows[ROW_NAMES[task]] = row
-    return {
-        "metric": "mean absolute volume error, ml (mean and standard error over folds)",
-        "rows": rows,
-    }
+    out: dict[str, Any] = {"metric": METRIC, "rows": rows}
+    if references is not None:
+        refs: dict[str, dict[str, Any]] = {}
+        for mode, by_kind in references.items():
+            for kind, folds in by_kind.items():
+                if not folds:
+                    continue
+                extra = (reference_details or {}).get(mode, {}).get(kind, {})
+                refs.setdefault(kind, {})[mode] = {
+                    **_summary(folds, f"reference-{kind}-{mode}"),
+                    **extra,
+                }
+        out["references"] = refs
+    if intervals is not None:
+        out["intervals"] = {k: None if v is None else v.to_dict() for k, v in intervals.items()}
+    return out
