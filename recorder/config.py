@@ -63,6 +63,10 @@ class CameraConfig:
     fourcc: str = ""
     """Pixel format to ask a live camera for, e.g. "MJPG" (USB webcams need it for 30 fps at
     higher resolutions); empty = the driver's default."""
+    roi_px: tuple[int, int, int, int] | None = None
+    """``(x, y, width, height)``, pixels of the ``width`` x ``height`` frame, where the grasped
+    cup sits (the camera rides on the arm, so it is fixed per rig); written into every trial's
+    ``camera_roi_px``. None: no region (the labeler uses the whole frame)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -280,11 +284,42 @@ def _camera(t: _Table) -> CameraConfig:
         frame_id=t.string("frame_id", default="camera"),
         timeout_s=t.number("timeout_s", default=2.0, low=0.05, high=60.0),
         fourcc=t.string("fourcc", default=""),
+        roi_px=_roi(t, "roi_px"),
     )
     if cfg.fourcc and len(cfg.fourcc) != 4:
         t.fail("fourcc", 'must be four characters (e.g. "MJPG") or empty', cfg.fourcc)
+    if cfg.roi_px is not None:
+        x, y, w, h = cfg.roi_px
+        if x + w > cfg.width or y + h > cfg.height:
+            t.fail(
+                "roi_px",
+                f"must lie inside the {cfg.width} x {cfg.height} frame "
+                f"(x + width <= {cfg.width}, y + height <= {cfg.height})",
+                list(cfg.roi_px),
+            )
     t.finish()
     return cfg
+
+
+_MIN_ROI_PX: Final = 8
+"""Smallest region side the labeler accepts (``labeling.contract.clip_roi``), px."""
+
+
+def _roi(t: _Table, key: str) -> tuple[int, int, int, int] | None:
+    value = t.get(key, default=None)
+    if value is None:
+        return None
+    shape = "must be [x, y, width, height] in pixels (four whole numbers)"
+    if not isinstance(value, list) or len(value) != 4:
+        t.fail(key, shape, value)
+    if any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+        t.fail(key, shape, value)
+    x, y, w, h = (int(v) for v in value)
+    if x < 0 or y < 0:
+        t.fail(key, "must start inside the frame (x >= 0, y >= 0)", value)
+    if w < _MIN_ROI_PX or h < _MIN_ROI_PX:
+        t.fail(key, f"must be at least {_MIN_ROI_PX} x {_MIN_ROI_PX} pixels", value)
+    return x, y, w, h
 
 
 def _tactile(t: _Table) -> TactileConfig:

@@ -248,6 +248,7 @@ _METADATA_KEYS = frozenset(
         "rig_name",
         "scenario",
         "start_time_ns",
+        "camera_roi_px",
     }
 )
 
@@ -260,7 +261,9 @@ def trial_metadata(
     Whatever else the rig reports for the trial (perturbations it drew, the grip force, sensor
     gains, the scale's first reading) is kept under ``rig_config["trial"]``. ``start_time_ns``
     is the rig's trial start (its clock after ``begin_trial``), ``started_at`` the real
-    wall-clock time of recording.
+    wall-clock time of recording. ``camera_roi_px`` comes from the rig's ``camera_roi_px``
+    (the simulated rig derives it from its geometry) or, failing that, from its config's
+    ``[camera] roi_px`` (hardware); None when neither gives one.
     """
     rig_config = dict(info.get("rig_config") or {})
     extra = {k: v for k, v in info.items() if k not in _METADATA_KEYS}
@@ -284,8 +287,17 @@ def trial_metadata(
         started_at=dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds"),
         start_time_ns=int(start) if start is not None else rig.clock.now_ns(),
         rig_config=rig_config,
+        camera_roi_px=_camera_roi(info, rig_config),
         notes=str(spec.extra.get("notes", "")),
     )
+
+
+def _camera_roi(info: Mapping[str, Any], rig_config: Mapping[str, Any]) -> list[int] | None:
+    roi = info.get("camera_roi_px")
+    if roi is None:
+        camera = rig_config.get("camera")
+        roi = camera.get("roi_px") if isinstance(camera, Mapping) else None
+    return None if roi is None else [int(v) for v in roi]
 
 
 def _jsonable(value: Any) -> Any:

@@ -124,10 +124,93 @@ def drive_trial(
     return rec
 
 
+@dataclass
+class CupPixels:
+    """Where the cup, its water and the jet are drawn in one rendered frame (raw BGR, before
+    JPEG), found as the pixels that differ between two renderings of the same trial whose cup
+    and water have opposite colours (same seeds: the same scene, pose, shake and noise)."""
+
+    what: str
+    """The moment of the trial ("approach", "lifting", "fill", ...)."""
+    mask: np.ndarray
+    """(height, width) bool."""
+    frame: np.ndarray
+    """The frame with the default colours (for looking at it)."""
+
+
+def cup_pixels(
+    seed: int,
+    *,
+    volume_ml: float,
+    force_n: float | None = None,
+    fill: bool = False,
+    threshold: int = 25,
+) -> list[CupPixels]:
+    """Render a trial's frames at the moments the protocol holds the cup: standing (jaws
+    open), grasped, lifting (moving: shake x3, motion blur), lifted, filling (the jet, sloshing),
+    lowering. The physics runs on a camera-free rig; two renderers draw the same world."""
+    from recorder.sim.camera import CameraRenderer
+    from recorder.sim.rig import sub_seeds
+
+    rig = SimRig(camera=False)
+    rig.connect()
+    scenario = "fill" if fill else "static"
+    md = rig.begin_trial(
+        TrialSpec(trial_id=f"roi{seed}", scenario=scenario, volume_ml=volume_ml, seed=seed)
+    )
+    world = rig.world
+    assert world is not None
+    seeds = sub_seeds(seed)
+    base = SimConfig()
+    dark = SimConfig.from_dict(
+        {"camera": {"cup_color_bgr": [0, 0, 0]}, "liquid": {"color_bgr": [0, 0, 0]}}
+    )
+    light = SimConfig.from_dict(
+        {
+            "camera": {"cup_color_bgr": [255, 255, 255], "cup_opacity": 0.6},
+            "liquid": {"color_bgr": [255, 255, 255], "opacity": 0.9},
+        }
+    )
+
+    def renderer(cfg: SimConfig) -> CameraRenderer:
+        rngs = np.random.default_rng(seeds["camera"]), np.random.default_rng(seeds["scene"])
+        return CameraRenderer(cfg, world, rngs[0], rngs[1])
+
+    views = renderer(base), renderer(dark), renderer(light)
+    out: list[CupPixels] = []
+
+    def shot(what: str) -> None:
+        frames = [v.render().astype(np.int16) for v in views]
+        mask = np.abs(frames[1] - frames[2]).max(axis=2) > threshold
+        out.append(CupPixels(what, mask, frames[0].astype(np.uint8)))
+
+    shot("approach")
+    force = md["grip_force_n"] if force_n is None else force_n
+    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=force)
+    rig.wait(1.0)
+    shot("grasped")
+    rig.arm.lift(0.05)
+    for _ in range(3):
+        rig.wait(0.1)
+        shot("lifting")
+    rig.wait(0.6)
+    shot("lifted")
+    if fill:
+        rig.pump.set(on=True, flow_ml_s=10.0)
+        for _ in range(4):
+            rig.wait(0.5)
+            shot("fill")
+    rig.arm.lower()
+    rig.wait(0.15)
+    shot("lowering")
+    rig.end_trial()
+    return out
+
+
 def new_rig(config: SimConfig | None = None) -> SimRig:
     rig = SimRig(config)
     rig.connect()
     return rig
 
 
-__all__ = ["BX", "BZ", "Recording", "drive_trial", "new_rig"]
+__all__ = ["BX", "BZ", "CupPixels", "Recording", "cup_pixels", "drive_trial", "new_rig"]

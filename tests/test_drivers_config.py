@@ -59,6 +59,19 @@ def test_per_channel_scale_list_is_kept() -> None:
     assert cfg.tactile is not None and cfg.tactile.scale_ut_per_count == (0.5,) * 27
 
 
+def test_camera_region_is_kept_and_written_into_the_config_dict() -> None:
+    cfg = parse_rig_config(_with("camera", "roi_px = [200, 60, 240, 400]"))
+    assert cfg.camera is not None and cfg.camera.roi_px == (200, 60, 240, 400)
+    assert cfg.to_dict()["camera"]["roi_px"] == [200, 60, 240, 400]
+    assert "roi_px" not in parse_rig_config(MINIMAL).to_dict()["camera"]
+    # The paper's rig shows it as a commented example only (a region is measured per rig).
+    paper = (ROOT / "configs" / "paper_rig.toml").read_text(encoding="utf-8")
+    assert "# roi_px = [" in paper
+    example = paper.replace("# roi_px = [", "roi_px = [")
+    loaded = parse_rig_config(example, source="paper_rig.toml")
+    assert loaded.camera is not None and loaded.camera.roi_px is not None
+
+
 def test_sim_config_needs_no_devices_and_passes_its_table_through() -> None:
     cfg = parse_rig_config('[rig]\nkind = "sim"\n[sim]\nnoise = 0.1\n')
     assert cfg == RigConfig(kind="sim", sim={"noise": 0.1}, source="<rig config>")
@@ -80,6 +93,22 @@ def _with(section: str, line: str) -> str:
         (_with("camera", "width = 640.5"), r"\[camera\] width must be a whole number"),
         (_with("camera", 'exposure = "dark"'), r"\[camera\] exposure must be \"auto\" or a number"),
         (_with("camera", 'fourcc = "MJPEG"'), r"\[camera\] fourcc must be four characters"),
+        (
+            _with("camera", "roi_px = [10, 20, 300]"),
+            r"\[camera\] roi_px must be \[x, y, width, height\] in pixels \(four whole numbers\)",
+        ),
+        (_with("camera", "roi_px = [10, 20, 300.5, 200]"), r"\[camera\] roi_px must be \[x, y,"),
+        (_with("camera", 'roi_px = "all"'), r"\[camera\] roi_px must be \[x, y,"),
+        (_with("camera", "roi_px = [-1, 0, 100, 100]"), r"\[camera\] roi_px must start inside"),
+        (_with("camera", "roi_px = [0, 0, 4, 100]"), r"\[camera\] roi_px must be at least 8 x 8"),
+        (
+            _with("camera", "roi_px = [400, 0, 300, 100]"),
+            r"\[camera\] roi_px must lie inside the 640 x 480 frame .*got \[400, 0, 300, 100\]",
+        ),
+        (
+            _with("camera", "width = 320\nheight = 240\nroi_px = [0, 100, 100, 200]"),
+            r"roi_px must lie inside the 320 x 240 frame",
+        ),
         (
             _with("tactile", 'format = "json"'),
             r"\[tactile\] format must be one of \"ascii\", \"binary\"",

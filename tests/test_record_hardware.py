@@ -55,6 +55,7 @@ source = "{video}"
 width = 320
 height = 240
 fps = 30.0
+roi_px = [80, 20, 160, 200]
 
 [tactile]
 port = "{tactile_port.path}"
@@ -96,6 +97,7 @@ def test_fill_trial_from_emulated_devices(bench: Bench, tmp_path: Path) -> None:
     log = open_log(path)
     assert log.metadata.rig == "hardware" and log.metadata.scenario == "fill"
     assert log.metadata.rig_name == "bench rig (emulated)"
+    assert log.metadata.camera_roi_px == [80, 20, 160, 200]  # the config's [camera] roi_px
     assert _phases(path) == ["approach", "close", "lift", "fill", "hold", "release", "done"]
     # The skin's pre-contact baseline: the protocol waited for its frames before closing.
     starts = {

@@ -14,7 +14,7 @@ from google.protobuf.message import Message
 
 from recorder.protocol import ProtocolConfig, ProtocolResult, StopSignal, set_pump
 from recorder.rig import Rig, TrialSpec
-from recorder.session import RecordingConfig, record_trial
+from recorder.session import RecordingConfig, record_trial, trial_metadata
 from recorder.sim import SimConfig, SimRig
 from schemas import topics as T
 from schemas.errors import DeviceError, OutputExistsError
@@ -273,3 +273,17 @@ def test_a_skin_that_sends_nothing_fails_the_approach_with_a_device_error(tmp_pa
     ]
     assert phases == [BASELINE_PHASE], "the gripper never closed"
     assert (log.end_time_ns - log.start_time_ns) / 1e9 == pytest.approx(3.0, abs=0.01)
+
+
+def test_the_camera_region_goes_into_every_trials_metadata(rig: SimRig, tmp_path: Path) -> None:
+    result = record_trial(rig, _spec(hold_s=0.2), tmp_path / "r.mcap")
+    meta = open_log(result.path).metadata
+    assert meta.camera_roi_px == rig.camera_roi_px and len(meta.camera_roi_px) == 4
+    assert "camera_roi_px" not in meta.rig_config["trial"]
+    # A hardware rig: from its config's [camera] roi_px when there is one, else None.
+    spec = _spec()
+    hw = {"rig_config": {"camera": {"source": 0, "roi_px": [1, 2, 30, 40]}}, "seeds": {}}
+    assert trial_metadata(rig, spec, hw).camera_roi_px == [1, 2, 30, 40]
+    assert (
+        trial_metadata(rig, spec, {"rig_config": {"camera": {"source": 0}}}).camera_roi_px is None
+    )

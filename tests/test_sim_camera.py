@@ -8,10 +8,11 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
-from sim_support import drive_trial, new_rig
+from sim_support import cup_pixels, drive_trial, new_rig
 
 from recorder.rig import TrialSpec
 from recorder.sim import SimConfig, SimRig
+from recorder.sim.roi import camera_roi_px, pinhole
 from schemas import topics
 
 
@@ -136,3 +137,49 @@ def test_nuisances_vary_between_trials() -> None:
     b = _frame_at(new_rig(), 1.5, volume_ml=50.0, seed=2)
     # lighting, white balance and the scene change with the seed
     assert np.abs(a.mean(axis=(0, 1)) - b.mean(axis=(0, 1))).max() > 2.0
+
+
+def test_the_camera_region_holds_the_cup_its_water_and_the_jet_over_many_seeds() -> None:
+    # Rendered frames (raw, before JPEG) of 24 trials: static and fill, empty to full, nominal
+    # grips, 2 N, 20 N and 0.4 N (slipping); the cup standing, grasped, lifting, lifted, filling
+    # and lowering; each trial with its own camera mount error, shake, defocus, motion blur.
+    cfg = SimConfig()
+    roi = camera_roi_px(cfg)
+    assert roi == SimRig().camera_roi_px
+    x, y, w, h = roi
+    assert min(x, y) >= 0 and x + w <= 640 and y + h <= 480 and w < 640 / 2
+    nozzle_x = cfg.pump.nozzle_offset_mm * 1e-3
+    jet = np.array([[nozzle_x, 0.0, 0.05 + 0.09], [nozzle_x, 0.0, 0.05 + 0.09 + 0.02]])
+    rim_px, above_px = pinhole(cfg).project(jet)
+    jet_px = float(rim_px[1] - above_px[1])
+    assert 30.0 < jet_px < 50.0  # 20 mm of jet, in pixels
+    rng = np.random.default_rng(5)
+    closest = 10**6
+    shots = 0
+    for seed in range(24):
+        fill = seed % 2 == 1
+        volume = float(rng.uniform(0.0, 60.0 if fill else 150.0))
+        force = (0.4, 20.0, None, 2.0)[seed % 4]  # 0.4 N: the cup slips and drops
+        for shot in cup_pixels(seed, volume_ml=volume, force_n=force, fill=fill):
+            ys, xs = np.nonzero(shot.mask)
+            rows = np.bincount(ys, minlength=480)
+            top = int(np.nonzero(rows > 20)[0][0])  # the cup's top edge in this frame
+            near = ys >= top - jet_px  # the cup, its water, and the jet's last 20 mm
+            where = f"seed {seed}, {shot.what}"
+            assert near.sum() > 2000, where
+            assert x <= xs[near].min() and xs[near].max() < x + w, where
+            assert y <= ys[near].min() and ys[near].max() < y + h, where
+            # Higher up there is only the jet, leaving the region through its top edge.
+            if shot.what == "fill":
+                assert (~near).any(), where
+            if (~near).any():
+                assert fill and x <= xs[~near].min() and xs[~near].max() < x + w, where
+            closest = min(
+                closest,
+                int(xs[near].min() - x),
+                int(x + w - 1 - xs[near].max()),
+                int(ys[near].min() - y),
+                int(y + h - 1 - ys[near].max()),
+            )
+            shots += 1
+    assert shots >= 24 * 7 and closest >= 5, closest

@@ -25,6 +25,7 @@ from recorder.rig import Rig, TrialSpec
 from recorder.sim.camera import CameraRenderer
 from recorder.sim.config import SimConfig
 from recorder.sim.cup import CupGeometry
+from recorder.sim.roi import camera_roi_px
 from recorder.sim.skin import SkinSensor, SkinTrial
 from recorder.sim.world import Draws, World
 from schemas import vt_liquid_pb2 as pb
@@ -210,6 +211,9 @@ class SimRig(Rig):
         rate = self.config.physics_rate_hz
         self._steps_per_frame = round(rate / self.config.camera.fps)
         self._camera_on = self.config.camera.enabled
+        self.camera_roi_px = camera_roi_px(self.config)
+        """``[x, y, width, height]`` (px) of the frame where the grasped cup, its water and the
+        jet just above it are in every trial of this rig (``recorder.sim.roi``)."""
         self._steps_per_tactile = round(rate / self.config.skin.rate_hz)
         self._base_ns = SIM_EPOCH_NS
         self._n = 0
@@ -330,6 +334,7 @@ class SimRig(Rig):
             "pump_calibration": world.pump.calibration,
             "skin_gain": skin.gain,
             "camera_enabled": self._camera_on,
+            "camera_roi_px": list(self.camera_roi_px),
             "cup_brim_volume_ml": brim,
             "cup_wall_mm": self.geometry.wall_mm,
             "physics_rate_hz": cfg.physics_rate_hz,

@@ -68,7 +68,15 @@ def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def small_rotation(rng: np.random.Generator, sd_rad: float) -> np.ndarray:
+    """A random mount error: rotations about the camera's x, y and z axes, each normal with
+    standard deviation ``sd_rad``."""
     rx, ry, rz = rng.normal(0.0, sd_rad, 3)
+    return rotation_xyz(float(rx), float(ry), float(rz))
+
+
+def rotation_xyz(rx: float, ry: float, rz: float) -> np.ndarray:
+    """``Rz @ Ry @ Rx`` for angles in radians; applied on the left of a camera rotation it turns
+    the camera about its own x (tilt), y (pan) and z (roll) axes."""
     cx, sx, cy, sy, cz, sz = (
         math.cos(rx),
         math.sin(rx),
