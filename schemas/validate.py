@@ -15,7 +15,7 @@ from pathlib import Path
 from schemas.errors import LogError
 from schemas.log import TrialLog, open_log
 from schemas.tactile import N_CHANNELS
-from schemas.topics import REQUIRED_TOPICS, TACTILE, TOPICS
+from schemas.topics import CAMERA, REQUIRED_TOPICS, TACTILE, TOPICS
 
 RATE_TOLERANCE = 0.2
 """A topic's mean rate may differ from nominal by this fraction."""
@@ -92,7 +92,13 @@ def _check_metadata(log: TrialLog, problems: list[str]) -> None:
 
 def _check_topics(log: TrialLog, problems: list[str]) -> None:
     counts = log.counts()
+    camera = log.metadata.rig_config.get("camera", {})
+    camera_free = isinstance(camera, dict) and camera.get("enabled") is False
     for topic in REQUIRED_TOPICS:
+        if topic == CAMERA and camera_free:
+            if counts.get(topic, 0):
+                problems.append(f"{topic}: frames in a log whose rig config says camera-free")
+            continue
         if topic not in log.channels:
             problems.append(f"required topic {topic} missing")
         elif counts.get(topic, 0) == 0:
