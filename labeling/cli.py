@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from labeling.config import EVENT_MODES, LabelConfig
-from labeling.contract import IMAGE_FITS
+from labeling.contract import IMAGE_FITS, IMAGE_ROIS
 from labeling.export import label_dataset
 from schemas.cli import EXIT_OK, EXIT_PROBLEMS, ArgumentParser, run
 
@@ -74,6 +74,13 @@ def _parser() -> ArgumentParser:
         help="resize the whole frame to the square (squash, default) or centre-crop it first (crop)",
     )
     parser.add_argument(
+        "--image-roi",
+        choices=IMAGE_ROIS,
+        default=d.image_roi,
+        help="cut frames to the log's camera region before fitting them (log, default; logs "
+        "without one keep the whole frame) or never (none: the paper's whole-frame dataset)",
+    )
+    parser.add_argument(
         "-q", "--quiet", action="store_true", help="print only problems and the summary"
     )
     return parser
@@ -88,6 +95,7 @@ def _main(argv: Sequence[str] | None) -> int:
         events=args.events,
         max_volume_ml=args.max_volume_ml,
         image_fit=args.image_fit,
+        image_roi=args.image_roi,
         jobs=args.jobs,
     ).validate()
     report = label_dataset(

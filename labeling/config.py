@@ -7,10 +7,10 @@ import json
 from dataclasses import asdict, dataclass
 from typing import Any, Final
 
-from labeling.contract import DATASET_VERSION, IMAGE_FITS, IMAGE_SIZE, JPEG_QUALITY
+from labeling.contract import DATASET_VERSION, IMAGE_FITS, IMAGE_ROIS, IMAGE_SIZE, JPEG_QUALITY
 from schemas.errors import ConfigError
 
-LABELER_VERSION: Final = "1"
+LABELER_VERSION: Final = "2"
 """Bumped whenever the bytes a trial file holds change for the same log and config, so that
 an incremental run relabels instead of keeping files written by older code."""
 
@@ -33,6 +33,9 @@ class LabelConfig:
     """(height, width) of the stored JPEGs."""
     image_fit: str = "squash"
     """"squash" (whole frame resized, aspect ignored) or "crop" (centred square, resized)."""
+    image_roi: str = "log"
+    """"log": cut each frame to the log's ``camera_roi_px`` (where the grasped cup sits) before
+    fitting it, when the log has one; "none": always the whole frame (the paper's dataset)."""
     jpeg_quality: int = JPEG_QUALITY
     jobs: int = 1
     """Worker processes, one log each at a time (does not change the output)."""
@@ -55,6 +58,8 @@ class LabelConfig:
             raise ConfigError(f"--max-volume-ml {self.max_volume_ml}: give a volume in (0, 10000]")
         if self.image_fit not in IMAGE_FITS:
             raise ConfigError(f"--image-fit {self.image_fit!r}: use one of {', '.join(IMAGE_FITS)}")
+        if self.image_roi not in IMAGE_ROIS:
+            raise ConfigError(f"--image-roi {self.image_roi!r}: use one of {', '.join(IMAGE_ROIS)}")
         if not all(16 <= s <= 2048 for s in self.image_size):
             raise ConfigError(f"image size {self.image_size}: each side 16 to 2048 px")
         if not 1 <= self.jpeg_quality <= 100:

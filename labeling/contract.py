@@ -9,6 +9,10 @@ A dataset is a folder::
 Every Parquet file has exactly :data:`ARROW_SCHEMA`. The manifest (see :class:`Manifest`) holds the
 label rule, the class count, per-trial counts and the tactile statistics. The training package
 imports only this module of ``labeling``.
+
+Versions: a reader accepts any minor version of its major. 1.1 added the ``tactile_baseline_ut``
+column (a 1.0 file lacks it: read it as NaN, :data:`OPTIONAL_COLUMNS`), the camera region
+(``image_roi_px``) and the tared-input statistics; fields a reader does not know are ignored.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Final
 
@@ -27,7 +31,7 @@ import pyarrow as pa
 from schemas.errors import DatasetError
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 
-DATASET_VERSION: Final = "1.0"
+DATASET_VERSION: Final = "1.1"
 MANIFEST_NAME: Final = "manifest.json"
 TRIALS_DIR: Final = "trials"
 BIN_WIDTH_ML: Final = 10.0
@@ -36,6 +40,8 @@ IMAGE_SIZE: Final = (256, 256)
 JPEG_QUALITY: Final = 90
 IMAGE_FITS: Final = ("crop", "squash")
 """How a camera frame becomes the stored square: see :func:`fit_image`."""
+IMAGE_ROIS: Final = ("log", "none")
+"""Which camera region frames are cut to before fitting: the log's ``camera_roi_px``, or none."""
 
 ARROW_SCHEMA: Final = pa.schema(
     [
@@ -45,6 +51,8 @@ ARROW_SCHEMA: Final = pa.schema(
         pa.field("image_time_ns", pa.int64(), nullable=False),  # the paired camera frame's
         pa.field("image_jpeg", pa.binary(), nullable=False),  # re-encoded at image_size
         pa.field("tactile_ut", pa.list_(pa.float32(), N_CHANNELS), nullable=False),
+        # the trial's pre-contact baseline (the same on every row of a trial; NaN: none)
+        pa.field("tactile_baseline_ut", pa.list_(pa.float32(), N_CHANNELS), nullable=False),
         pa.field("volume_ml", pa.float64(), nullable=False),
         pa.field("label", pa.int16(), nullable=False),
         # simulator|premeasured|pump_integral|scale
@@ -55,6 +63,8 @@ ARROW_SCHEMA: Final = pa.schema(
         pa.field("scenario", pa.string(), nullable=False),  # static|fill
     ]
 )
+OPTIONAL_COLUMNS: Final = ("tactile_baseline_ut",)
+"""Columns added in a minor version: a file of an older minor lacks them (read as NaN)."""
 
 
 def n_classes(max_volume_ml: float) -> int:
@@ -161,7 +171,11 @@ class TrialEntry:
     max_volume_ml: float = 150.0
     format_version: str = ""
     note: str = ""
-    """Why a value is less certain: truncation, a ground truth that could not be rescaled."""
+    """Why a value is less certain: truncation, a ground truth that could not be rescaled, no
+    pre-contact baseline, duplicated tactile messages."""
+    image_roi_px: list[int] | None = None
+    """``[x, y, width, height]`` the camera frames were cut to before fitting (the log's
+    ``camera_roi_px``), or None: the whole frame."""
 
 
 @dataclass(slots=True)
@@ -188,6 +202,15 @@ class Manifest:
     tactile_channels: list[str] = field(default_factory=lambda: list(CHANNEL_NAMES))
     counts: dict[str, int] = field(default_factory=dict)
     """The per-trial ``counts`` summed over the dataset."""
+    image_roi: str = "none"
+    """``log`` (frames cut to each log's ``camera_roi_px``) or ``none`` (the whole frame)."""
+    image_roi_px: list[int] | None = None
+    """The region every trial's frames were cut to, or None: the whole frame, or trials that
+    disagree (then ``vt-label`` reports it). An estimator cuts raw frames to it, then fits them."""
+    tactile_tared_mean: list[float] = field(default_factory=list)
+    tactile_tared_std: list[float] = field(default_factory=list)
+    """As ``tactile_mean``/``tactile_std`` for the tared input ``tactile_ut -
+    tactile_baseline_ut``, over the pairs of the trials that have a baseline (empty: none)."""
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
@@ -201,13 +224,19 @@ class Manifest:
                     f"{source}: dataset version {raw.get('dataset_version')!r}, "
                     f"this software reads {DATASET_VERSION}"
                 )
-            raw["trials"] = [TrialEntry(**t) for t in raw.get("trials", [])]
+            raw["trials"] = [TrialEntry(**_known(TrialEntry, t)) for t in raw.get("trials", [])]
             raw["image_size"] = tuple(raw.get("image_size", (256, 256)))
-            return cls(**raw)
+            return cls(**_known(cls, raw))
         except DatasetError:
             raise
         except (ValueError, TypeError, KeyError, AttributeError) as exc:
             raise DatasetError(f"{source}: not a vt-liquid manifest ({exc})") from None
+
+
+def _known(cls: type, raw: dict[str, Any]) -> dict[str, Any]:
+    """The fields of ``raw`` that ``cls`` has: a newer minor version's additions are ignored."""
+    names = {f.name for f in fields(cls)}
+    return {k: v for k, v in raw.items() if k in names}
 
 
 def read_manifest(dataset: Path) -> Manifest:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import json
 import os
 import signal
 from collections.abc import Callable, Iterator, Sequence
@@ -180,7 +181,7 @@ def _label_task(index: int, path: Path, out: Path, config: LabelConfig) -> _Labe
         result = label_bytes(data, path=path, sha256=sha, config=config)
     except LogError as exc:
         return _Labeled(index, path, error=str(exc))
-    footer = Footer(result.entry, result.stats, config.output_key())
+    footer = Footer(result.entry, result.stats, config.output_key(), result.tared_stats)
     temp = write_trial_temp(
         result.table, footer, out / result.entry.file, row_group_rows=config.row_group_rows
     )
@@ -394,6 +395,16 @@ def _manifest(
         else (max_volumes[-1] if max_volumes else 150.0)
     )
     stats = merge_all(k.footer.stats for k in chosen)
+    tared = merge_all(k.footer.tared_stats for k in chosen)
+    rois = sorted({json.dumps(e.image_roi_px) for e in entries})
+    if len(rois) > 1:
+        report.problems.append(
+            "trials were cut to different camera regions ("
+            + ", ".join("whole frame" if r == "null" else r for r in rois)
+            + "): a model cannot cut raw frames the same way for all of them; label them into "
+            "separate datasets, or pass --image-roi none"
+        )
+    image_roi_px = json.loads(rois[0]) if len(rois) == 1 else None
     totals: dict[str, int] = {}
     for e in entries:
         for name, value in e.counts.items():
@@ -416,4 +427,8 @@ def _manifest(
         image_fit=config.image_fit,
         jpeg_quality=config.jpeg_quality,
         counts=totals,
+        image_roi=config.image_roi,
+        image_roi_px=image_roi_px,
+        tactile_tared_mean=list(tared.mean) if tared.n else [],
+        tactile_tared_std=list(tared.std) if tared.n else [],
     )

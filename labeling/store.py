@@ -5,8 +5,8 @@ Every file is written under a hidden temporary name (``.<name>.tmp-<pid>-<n>``, 
 leaves either the old file or the new one. Leftover temporary files are removed by the next run.
 
 Each trial file carries, in its Parquet key-value metadata under :data:`FOOTER_KEY`, the
-manifest entry, the tactile statistics of its rows, the source log's sha256 and the config
-digest it was written with: an incremental run decides what to skip from footers alone.
+manifest entry, the tactile statistics of its rows (raw and tared), the source log's sha256
+and the config digest it was written with: an incremental run decides what to skip from footers alone.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import hashlib
 import itertools
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Final
 
@@ -32,26 +32,51 @@ FOOTER_KEY: Final = b"vt_liquid.label"
 _TMP_MARK: Final = ".tmp-"
 _counter = itertools.count()
 _NO_DICTIONARY: Final = ("image_jpeg", "tactile_ut")
-_NO_STATISTICS: Final = ("image_jpeg", "tactile_ut")
+_NO_STATISTICS: Final = ("image_jpeg", "tactile_ut", "tactile_baseline_ut")
+_PLAIN: Final = ("image_jpeg", "tactile_ut")
+"""Stored uncompressed: JPEG does not compress, the tactile values' noise by 4 % only."""
+
+
+def _leaf(field: pa.Field) -> str:
+    """The Parquet column path of a field: a list's values are ``<name>.list.element``."""
+    return (
+        f"{field.name}.list.element"
+        if pa.types.is_list(field.type) or pa.types.is_fixed_size_list(field.type)
+        else field.name
+    )
 
 
 @dataclass(frozen=True, slots=True)
 class Footer:
     entry: TrialEntry
     stats: ChannelStats
+    """Of ``tactile_ut`` over the file's rows."""
     output_key: str
+    tared_stats: ChannelStats = field(default_factory=ChannelStats.empty)
+    """Of ``tactile_ut - tactile_baseline_ut`` over the rows (empty: no baseline)."""
 
     def to_json(self) -> str:
         entry = asdict(self.entry)
         entry.pop("source_log")
-        body = {"entry": entry, "stats": self.stats.to_dict(), "output_key": self.output_key}
+        body = {
+            "entry": entry,
+            "stats": self.stats.to_dict(),
+            "tared_stats": self.tared_stats.to_dict(),
+            "output_key": self.output_key,
+        }
         return json.dumps(body, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str | bytes) -> Footer:
         raw = json.loads(text)
         entry = TrialEntry(source_log="", **raw["entry"])
-        return cls(entry, ChannelStats.from_dict(raw["stats"]), str(raw["output_key"]))
+        tared = raw.get("tared_stats")
+        return cls(
+            entry,
+            ChannelStats.from_dict(raw["stats"]),
+            str(raw["output_key"]),
+            ChannelStats.empty() if tared is None else ChannelStats.from_dict(tared),
+        )
 
 
 def sha256_of(data: bytes) -> str:
@@ -87,12 +112,14 @@ def write_trial_temp(table: pa.Table, footer: Footer, final: Path, *, row_group_
     """Write a trial's table beside ``final`` under a temporary name; returns that name.
 
     JPEG bytes are stored uncompressed, without dictionary or statistics (they do not compress
-    and nothing filters on them); the other columns are zstd-compressed.
+    and nothing filters on them), the tactile values uncompressed without dictionary or
+    statistics; the other columns (the baseline, constant per trial, included) are
+    dictionary-encoded and zstd-compressed.
     """
     if not table.schema.equals(ARROW_SCHEMA):
         raise ValueError(f"trial table does not match the dataset schema:\n{table.schema}")
     table = table.replace_schema_metadata({FOOTER_KEY: footer.to_json().encode()})
-    names = table.schema.names
+    leaves = {f.name: _leaf(f) for f in table.schema}
     tmp = temp_path(final)
     try:
         with open(tmp, "xb") as f:
@@ -100,9 +127,11 @@ def write_trial_temp(table: pa.Table, footer: Footer, final: Path, *, row_group_
                 table,
                 f,
                 row_group_size=row_group_rows,
-                compression={n: ("NONE" if n == "image_jpeg" else "ZSTD") for n in names},
-                use_dictionary=[n for n in names if n not in _NO_DICTIONARY],
-                write_statistics=[n for n in names if n not in _NO_STATISTICS],
+                compression={
+                    leaf: ("NONE" if n in _PLAIN else "ZSTD") for n, leaf in leaves.items()
+                },
+                use_dictionary=[leaf for n, leaf in leaves.items() if n not in _NO_DICTIONARY],
+                write_statistics=[leaf for n, leaf in leaves.items() if n not in _NO_STATISTICS],
             )
             f.flush()
             os.fsync(f.fileno())

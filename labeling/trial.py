@@ -1,4 +1,5 @@
-"""One trial log -> its labeled pairs: alignment, filters, ground truth, labels, images.
+"""One trial log -> its labeled pairs: alignment, filters, ground truth, labels, images, the
+skin's pre-contact baseline.
 
 Memory is bounded by one trial: the log's bytes, its decoded small messages, and the
 re-encoded (256 x 256) images of the exported pairs; camera frames are decoded one at a time.
@@ -23,8 +24,9 @@ from labeling.groundtruth import GroundTruth, PumpTrace, Samples, ground_truth
 from labeling.images import reencode_jpeg
 from labeling.stats import ChannelStats
 from schemas import topics as T
+from schemas.errors import LogError
 from schemas.log import RawMessage, TrialLog, read_log
-from schemas.tactile import N_CHANNELS
+from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES, N_CHANNELS, pre_contact_baseline
 from schemas.vt_liquid_pb2 import TrialEvent, VolumeSample
 
 _EVENT_KINDS = {
@@ -44,6 +46,9 @@ class TrialResult:
     table: pa.Table
     entry: TrialEntry
     stats: ChannelStats
+    """Of ``tactile_ut`` over the rows."""
+    tared_stats: ChannelStats
+    """Of ``tactile_ut - tactile_baseline_ut`` over the rows (empty without a baseline)."""
 
 
 @dataclass(slots=True)
@@ -53,6 +58,8 @@ class _Streams:
     tactile_ns: list[int] = field(default_factory=list)
     tactile: list[list[float]] = field(default_factory=list)
     bad_tactile: int = 0
+    duplicate_tactile: int = 0
+    """Tactile messages with the log time or the sensor sequence number of an earlier one."""
     camera: list[RawMessage] = field(default_factory=list)
     grip_ns: list[int] = field(default_factory=list)
     grip_force_n: list[float] = field(default_factory=list)
@@ -69,19 +76,37 @@ def trial_file_name(trial_id: str) -> str:
     return f"{TRIALS_DIR}/{safe}.parquet"
 
 
+def unique_tactile(messages: list[tuple[int, str, int]]) -> list[int]:
+    """Indices of the tactile messages to keep, given ``(log_time_ns, sensor_id, sequence)`` of
+    each in log order: a message with the log time of an earlier one, or the sequence number of
+    an earlier one of its sensor, is a duplicate (a resent or twice-written frame) and only its
+    first copy is kept. A sensor whose frames all carry sequence 0 does not number them (the
+    protobuf default), so only their log times are compared.
+    """
+    numbered = {sensor for _, sensor, seq in messages if seq != 0}
+    times: set[int] = set()
+    sequences: set[tuple[str, int]] = set()
+    keep = []
+    for i, (time_ns, sensor, seq) in enumerate(messages):
+        key = (sensor, seq)
+        if time_ns in times or (sensor in numbered and key in sequences):
+            continue
+        times.add(time_ns)
+        sequences.add(key)
+        keep.append(i)
+    return keep
+
+
 def _read_streams(log: TrialLog) -> _Streams:
     s = _Streams()
+    tactile: list[tuple[int, str, int, list[float]]] = []
     for raw in log.raw:
         topic = raw.topic
         if topic == T.CAMERA:
             s.camera.append(raw)  # decoded later, only if paired
         elif topic == T.TACTILE:
-            flux = list(log.decode(raw).flux_ut)
-            if len(flux) == N_CHANNELS and all(math.isfinite(v) for v in flux):
-                s.tactile_ns.append(raw.log_time_ns)
-                s.tactile.append(flux)
-            else:
-                s.bad_tactile += 1
+            frame = log.decode(raw)
+            tactile.append((raw.log_time_ns, frame.sensor_id, frame.sequence, list(frame.flux_ut)))
         elif topic == T.GRIPPER_STATE:
             s.grip_ns.append(raw.log_time_ns)
             s.grip_force_n.append(log.decode(raw).force_n)
@@ -101,6 +126,15 @@ def _read_streams(log: TrialLog) -> _Streams:
             s.pump_on.append(state.on)
             flow = state.commanded_flow_ml_s
             s.pump_flow.append(flow if math.isfinite(flow) else 0.0)
+    keep = unique_tactile([(t, sensor, seq) for t, sensor, seq, _ in tactile])
+    s.duplicate_tactile = len(tactile) - len(keep)
+    for i in keep:
+        time_ns, _, _, flux = tactile[i]
+        if len(flux) == N_CHANNELS and all(math.isfinite(v) for v in flux):
+            s.tactile_ns.append(time_ns)
+            s.tactile.append(flux)
+        else:
+            s.bad_tactile += 1
     return s
 
 
@@ -178,19 +212,50 @@ def _select(
     return _Selection(window is not None, stable, camera_index, flagged, keep)
 
 
+def _camera_roi(log: TrialLog, config: LabelConfig) -> list[int] | None:
+    """The region frames are cut to: the log's ``camera_roi_px`` with ``--image-roi log``."""
+    roi = log.metadata.camera_roi_px
+    if config.image_roi == "none" or roi is None:
+        return None
+    ok = (
+        isinstance(roi, list)
+        and len(roi) == 4
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in roi)
+        and roi[2] > 0
+        and roi[3] > 0
+    )
+    if not ok:
+        raise LogError(
+            log.path,
+            f"camera_roi_px {roi!r} in the trial metadata is not [x, y, width, height] in "
+            "pixels; label with --image-roi none to use the whole frame",
+        )
+    return [int(v) for v in roi]
+
+
 def _encode_images(
-    log: TrialLog, camera: list[RawMessage], indices: list[int], config: LabelConfig
+    log: TrialLog,
+    camera: list[RawMessage],
+    indices: list[int],
+    config: LabelConfig,
+    roi_px: list[int] | None,
 ) -> tuple[list[bytes], list[bool]]:
     """The re-encoded JPEGs of the frames that decode, and which did. One frame at a time."""
     images: list[bytes] = []
     good: list[bool] = []
     for cam in indices:
-        jpeg = reencode_jpeg(
-            log.decode(camera[cam]).data,
-            size=config.image_size,
-            fit=config.image_fit,
-            quality=config.jpeg_quality,
-        )
+        try:
+            jpeg = reencode_jpeg(
+                log.decode(camera[cam]).data,
+                size=config.image_size,
+                fit=config.image_fit,
+                quality=config.jpeg_quality,
+                roi_px=roi_px,
+            )
+        except ValueError as exc:  # the region misses the frame
+            raise LogError(
+                log.path, f"{exc}; label with --image-roi none to use the whole frame"
+            ) from None
         good.append(jpeg is not None)
         if jpeg is not None:
             images.append(jpeg)
@@ -217,7 +282,24 @@ def _ground_truth(log: TrialLog, s: _Streams, time_ns: np.ndarray) -> GroundTrut
     )
 
 
-def _notes(log: TrialLog, *, has_window: bool, truth: GroundTruth) -> str:
+def _baseline_frames(s: _Streams, phases: np.ndarray, time_ns: np.ndarray) -> np.ndarray:
+    """Which tactile frames are pre-contact: logged in the baseline phase (``approach``) before
+    the first event of another phase (when the fingers start to close)."""
+    later = [e.log_time_ns for e in s.events if e.kind == "phase" and e.phase != BASELINE_PHASE]
+    mask = phases == BASELINE_PHASE
+    if later:
+        mask &= time_ns < min(later)
+    return np.asarray(mask, dtype=bool)
+
+
+def _notes(
+    log: TrialLog,
+    *,
+    has_window: bool,
+    truth: GroundTruth,
+    baseline_frames: int,
+    duplicates: int,
+) -> str:
     notes = [log.truncation.detail] if log.truncation is not None else []
     if log.recovery is not None:
         notes.append(
@@ -229,15 +311,39 @@ def _notes(log: TrialLog, *, has_window: bool, truth: GroundTruth) -> str:
         notes.append("no hold or fill phase: no stable window")
     if truth.note:
         notes.append(truth.note)
+    if baseline_frames == 0:
+        notes.append(
+            f"no tactile frames in the {BASELINE_PHASE} phase: no pre-contact baseline "
+            "(tactile_baseline_ut is NaN)"
+        )
+    elif baseline_frames < MIN_BASELINE_FRAMES:
+        notes.append(
+            f"pre-contact baseline from {baseline_frames} {BASELINE_PHASE} frames only "
+            f"(the protocol gives at least {MIN_BASELINE_FRAMES})"
+        )
+    if duplicates:
+        notes.append(
+            f"{duplicates} duplicated tactile message{'s' if duplicates > 1 else ''} (the log "
+            "time or sequence number of an earlier one) left out: each frame is paired once"
+        )
     return "; ".join(notes)
 
 
 def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult:
     """Label one opened trial log (see docs/dataset.md for every rule applied)."""
     meta = log.metadata
+    roi_px = _camera_roi(log, config)
     s = _read_streams(log)
     frames = _frame_table(s)
     time_ns = frames["log_time_ns"].to_numpy()
+    all_tactile = np.asarray(s.tactile, dtype=np.float32).reshape(-1, N_CHANNELS)
+    pre_contact = _baseline_frames(s, frames["phase"].to_numpy(), time_ns)
+    n_baseline = int(pre_contact.sum())
+    baseline = (
+        pre_contact_baseline(all_tactile[pre_contact])
+        if n_baseline
+        else np.full(N_CHANNELS, np.nan, dtype=np.float32)
+    )
     camera_ns = np.array([m.log_time_ns for m in s.camera], dtype=np.int64)
     phase_ok = frames["phase"].is_in(list(STABLE_PHASES)).to_numpy()
     sel = _select(time_ns, phase_ok, camera_ns, s, config)
@@ -246,14 +352,14 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
     kept = frames.with_columns(
         pl.Series("camera_index", sel.camera_index), pl.Series("flags", flags, dtype=pl.String)
     ).filter(pl.Series(sel.keep))
-    images, good = _encode_images(log, s.camera, kept["camera_index"].to_list(), config)
+    images, good = _encode_images(log, s.camera, kept["camera_index"].to_list(), config, roi_px)
     kept = kept.filter(pl.Series(good, dtype=pl.Boolean))
     truth = _ground_truth(log, s, kept["log_time_ns"].to_numpy())
 
     max_volume_ml = config.max_volume_ml if config.max_volume_ml is not None else meta.max_volume_ml
-    tactile = np.asarray(s.tactile, dtype=np.float32).reshape(-1, N_CHANNELS)
-    tactile = tactile[kept["frame"].to_numpy()]
+    tactile = all_tactile[kept["frame"].to_numpy()]
     n = kept.height
+    baselines = np.broadcast_to(baseline, (n, N_CHANNELS))
     table = (
         kept.select(
             pl.lit(meta.trial_id).alias("trial_id"),
@@ -262,6 +368,11 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
             pl.Series("image_time_ns", camera_ns[kept["camera_index"].to_numpy()]),
             pl.Series("image_jpeg", images, dtype=pl.Binary),
             pl.Series("tactile_ut", tactile, dtype=pl.Array(pl.Float32, N_CHANNELS)),
+            pl.Series(
+                "tactile_baseline_ut",
+                np.ascontiguousarray(baselines),
+                dtype=pl.Array(pl.Float32, N_CHANNELS),
+            ),
             pl.Series("volume_ml", truth.volume_ml, dtype=pl.Float64),
             pl.Series(
                 "label",
@@ -282,8 +393,10 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
     n_paired = int(sel.paired.sum())
     excluded = int((sel.paired & ~sel.keep).sum())
     bad_image = good.count(False)
+    has_baseline = n_baseline > 0
     counts = {
-        "tactile": len(s.tactile_ns) + s.bad_tactile,
+        "tactile": len(s.tactile_ns) + s.bad_tactile + s.duplicate_tactile,
+        "duplicate_tactile": s.duplicate_tactile,
         "bad_tactile": s.bad_tactile,
         "outside_stable": len(s.tactile_ns) - n_stable,
         "unpaired": n_stable - n_paired,
@@ -292,6 +405,8 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
         "excluded_events": excluded,
         "bad_image": bad_image,
         "pairs": n,
+        "baseline_frames": n_baseline,
+        "no_baseline": 0 if has_baseline else n,
     }
     entry = TrialEntry(
         trial_id=meta.trial_id,
@@ -303,7 +418,11 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
         n_pairs=n,
         n_tactile=counts["tactile"],
         n_unpaired=counts["unpaired"],
-        n_filtered=s.bad_tactile + counts["outside_stable"] + excluded + bad_image,
+        n_filtered=s.duplicate_tactile
+        + s.bad_tactile
+        + counts["outside_stable"]
+        + excluded
+        + bad_image,
         pairing_rate=n_paired / n_stable if n_stable else 0.0,
         volume_source=truth.source,
         counts=counts,
@@ -312,9 +431,17 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
         batch_index=meta.batch_index,
         max_volume_ml=float(max_volume_ml),
         format_version=meta.format_version,
-        note=_notes(log, has_window=sel.has_window, truth=truth),
+        note=_notes(
+            log,
+            has_window=sel.has_window,
+            truth=truth,
+            baseline_frames=n_baseline,
+            duplicates=s.duplicate_tactile,
+        ),
+        image_roi_px=roi_px,
     )
-    return TrialResult(table, entry, ChannelStats.of(tactile))
+    tared = ChannelStats.of(tactile - baseline) if has_baseline else ChannelStats.empty()
+    return TrialResult(table, entry, ChannelStats.of(tactile), tared)
 
 
 def label_bytes(data: bytes, *, path: Path, sha256: str, config: LabelConfig) -> TrialResult:

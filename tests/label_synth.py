@@ -1,8 +1,8 @@
 """Synthetic trial logs for the labeling tests and benchmark, written with the real writer.
 
 Not a simulator: a scripted trial (approach, close, lift, hold[, fill, hold], release, done) at
-the nominal rates, with camera jitter, an optional camera gap, a slip event, and the ground
-truth each rig kind records. Everything is seeded; the returned :class:`Synth` says what was
+the nominal rates, with camera jitter, an optional camera gap, a slip event, duplicated tactile
+messages, a camera region in the metadata, and the ground truth each rig kind records. Everything is seeded; the returned :class:`Synth` says what was
 written, so tests compute their expectations from it independently of the labeler.
 """
 
@@ -45,6 +45,22 @@ class Synth:
     slip_ns: list[int] = field(default_factory=list)
     pump: list[tuple[int, bool, float]] = field(default_factory=list)
     final_ml: float | None = None
+    duplicates: int = 0
+    """Tactile messages written a second time (not in ``tactile_ns``/``tactile``)."""
+    frames: list[bytes] = field(default_factory=list)
+    """The camera frames' JPEG bytes, in ``camera_ns`` order."""
+
+    def baseline(self) -> np.ndarray:
+        """The expected pre-contact baseline: the median of the approach phase's frames."""
+        approach = [
+            self.tactile[i]
+            for i, t in enumerate(self.tactile_ns)
+            if any(ph == "approach" and pt <= t for pt, ph in self.phases)
+            and t < next(pt for pt, ph in self.phases if ph != "approach")
+        ]
+        if not approach:
+            return np.full(27, np.nan, np.float32)
+        return np.median(np.array(approach, np.float64), axis=0).astype(np.float32)
 
 
 def cup_image(volume_ml: float, *, size: tuple[int, int], seed: int, i: int) -> np.ndarray:
@@ -89,6 +105,10 @@ def write_trial(
     frames: Sequence[bytes] | None = None,
     camera_drop: frozenset[int] = frozenset(),
     camera_jitter_ms: int = 3,
+    approach_s: float | None = 0.6,
+    camera_roi_px: list[int] | None = None,
+    duplicate_tactile: dict[int, str] | None = None,
+    keep_frames: bool = False,
 ) -> Synth:
     """Write one trial. Times in seconds are relative to the start of the hold phase.
 
@@ -98,10 +118,17 @@ def write_trial(
     as the crash-safe writer leaves it when the process dies (renamed to ``path``).
     ``frames``: JPEGs to cycle through instead of drawing each frame (fast, for benchmarks).
     ``camera_drop``: indices of camera frames not written (dropped frames).
+    ``approach_s``: the approach phase's length (6 tactile frames by default); None: the log
+    has no approach phase (as an old log), so no pre-contact baseline.
+    ``duplicate_tactile``: tactile frame index -> ``"time"`` (written twice at the same log
+    time) or ``"sequence"`` (written again 1 ms later with the same sequence number).
+    ``keep_frames``: record every camera frame's bytes in :attr:`Synth.frames`.
     """
     rng = np.random.default_rng(seed)
     gt = (rig == "sim") if ground_truth_stream is None else ground_truth_stream
-    plan: list[tuple[str, float]] = [("approach", 0.4), ("close", 0.3), ("lift", 0.5)]
+    plan: list[tuple[str, float]] = [("close", 0.3), ("lift", 0.5)]
+    if approach_s is not None:
+        plan.insert(0, ("approach", approach_s))
     if scenario == "fill":
         plan += [("hold", 0.6), ("fill", fill_s), ("hold", max(hold_s - 0.6, 0.2))]
     else:
@@ -132,6 +159,7 @@ def write_trial(
         seed=seed,
         start_time_ns=START_NS,
         container="cup_a",
+        camera_roi_px=camera_roi_px,
     )
     writer = TrialWriter(path, meta, flush_interval_s=0.25, fsync=False)
     messages: list[tuple[int, int, str, object]] = []  # (time, order, topic, msg)
@@ -158,18 +186,24 @@ def write_trial(
             data = jpeg(cup_image(volume_at(tn), size=image_size, seed=seed, i=i))
         put(tn, T.CAMERA, CompressedImage(frame_id="camera", format="jpeg", data=data))
         synth.camera_ns.append(tn)
+        if keep_frames:
+            synth.frames.append(data)
     n_tac = (end_ns - START_NS) * 10 // S
     for k in range(n_tac):
         tn = START_NS + k * S // 10 + tactile_offset_ns
-        grip = 0.0 if tn < synth.phases[1][0] else 12.0
+        closing = next(pt for pt, ph in synth.phases if ph == "close")
+        grip = 0.0 if tn < closing else 12.0
         flux = (10.0 * np.arange(27) + 0.05 * k + grip + rng.normal(0, 0.5, 27)).astype(np.float32)
         synth.tactile_ns.append(tn)
         synth.tactile.append([float(v) for v in flux])
-        put(
-            tn,
-            T.TACTILE,
-            TactileFrame(capture_time_ns=tn, sensor_id="skin0", sequence=k, flux_ut=flux.tolist()),
+        frame = TactileFrame(
+            capture_time_ns=tn, sensor_id="skin0", sequence=k, flux_ut=flux.tolist()
         )
+        put(tn, T.TACTILE, frame)
+        again = (duplicate_tactile or {}).get(k)
+        if again is not None:
+            put(tn if again == "time" else tn + MS, T.TACTILE, frame)
+            synth.duplicates += 1
         put(
             tn + 2 * MS,
             T.GRIPPER_STATE,

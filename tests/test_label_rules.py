@@ -291,6 +291,7 @@ def test_fit_image_crop_keeps_centre_and_squash_keeps_all() -> None:
         ("jobs", 0, "--jobs"),
         ("settle_s", -1.0, "--settle-s"),
         ("max_volume_ml", -3.0, "--max-volume-ml"),
+        ("image_roi", "cup", "--image-roi"),
     ],
 )
 def test_config_errors_say_how_to_fix(field: str, value: object, message: str) -> None:

@@ -68,15 +68,38 @@ def test_sim_dataset_matches_the_simulator(raw: Path, tmp_path: Path, settle_s: 
     _check_against_log(out, settle_s)
 
 
+def _approach_baseline(path: Path) -> tuple[int, np.ndarray]:
+    """From the log alone: the tactile frames before the first phase after ``approach``, and
+    their per-channel median."""
+    log = open_log(path)
+    phases = [
+        (m.log_time_ns, m.message.phase)
+        for m in log.messages([T.EVENTS])
+        if m.message.kind == TrialEvent.PHASE
+    ]
+    start = next(t for t, p in phases if p == "approach")
+    end = next(t for t, p in phases if p != "approach")
+    frames = [
+        list(m.message.flux_ut) for m in log.messages([T.TACTILE]) if start <= m.log_time_ns < end
+    ]
+    return len(frames), np.median(np.array(frames, np.float64), axis=0).astype(np.float32)
+
+
 def _check_against_log(out: Path, settle_s: float) -> None:
     manifest = read_manifest(out)
     for entry in manifest.trials:
         log_path = (out / entry.source_log).resolve()
+        n_approach, baseline = _approach_baseline(log_path)
+        assert entry.counts["baseline_frames"] == n_approach >= 5
         stable, truth_ns, truth_ml = _stable_tactile(log_path, round(settle_s * 1e9))
         # Pairs = tactile frames of the hold/fill phases (after the settle time) - unpaired.
         assert entry.n_pairs == len(stable) - entry.n_unpaired
         assert entry.n_pairs + entry.n_unpaired + entry.n_filtered == entry.n_tactile
         table = pq.read_table(out / entry.file).to_pydict()
+        assert np.array_equal(
+            np.array(table["tactile_baseline_ut"], np.float32),
+            np.broadcast_to(baseline, (entry.n_pairs, 27)),
+        )
         times = np.array(table["log_time_ns"])
         assert set(times.tolist()) <= set(stable)
         assert len(set(times.tolist())) == len(times)

@@ -1,7 +1,8 @@
 """Tiny labeled datasets that follow labeling/contract.py exactly, for the training tests and
 benchmark: each trial is a static grasp of one volume; its camera frames show a container whose
 liquid column's height is proportional to the volume (with a little jitter and noise) and its
-tactile frames respond linearly to the volume (with sensor noise)."""
+tactile frames respond linearly to the volume (with sensor noise); each trial carries a
+pre-contact baseline near the skin's offset (or none)."""
 
 from __future__ import annotations
 
@@ -58,9 +59,14 @@ def write_dataset(
     max_volume_ml: float = 150.0,
     seed: int = 0,
     volumes_ml: list[float] | None = None,
+    without_baseline: frozenset[int] = frozenset(),
 ) -> Path:
-    """Write DATASET at ``root`` (manifest.json + trials/*.parquet); returns ``root``."""
+    """Write DATASET at ``root`` (manifest.json + trials/*.parquet); returns ``root``.
+
+    ``without_baseline``: indices of trials with no pre-contact baseline (NaN, 0 frames).
+    """
     rng = np.random.default_rng(seed)
+    baseline_rng = np.random.default_rng([seed, 1])  # its own stream: the pairs stay the same
     root = Path(root)
     (root / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
     gain = np.linspace(0.2, 1.0, N_CHANNELS)
@@ -70,6 +76,9 @@ def write_dataset(
     entries, all_tactile = [], []
     for t, volume in enumerate(volumes_ml):
         trial_id = f"trial-{t:03d}"
+        baseline = (base + baseline_rng.normal(0, 2.0, N_CHANNELS)).astype(np.float32)
+        if t in without_baseline:
+            baseline = np.full(N_CHANNELS, np.nan, np.float32)
         rows: dict[str, list] = {f.name: [] for f in ARROW_SCHEMA}
         for i in range(pairs_per_trial):
             ok, jpeg = cv2.imencode(".jpg", draw_frame(volume, max_volume_ml, image_size, rng))
@@ -84,6 +93,7 @@ def write_dataset(
                 ("image_time_ns", t_ns - 5_000_000),
                 ("image_jpeg", jpeg.tobytes()),
                 ("tactile_ut", tactile.tolist()),
+                ("tactile_baseline_ut", baseline.tolist()),
                 ("volume_ml", volume),
                 ("label", volume_to_label(volume, max_volume_ml)),
                 ("volume_source", "simulator"),
@@ -109,6 +119,7 @@ def write_dataset(
                 n_filtered=0,
                 pairing_rate=1.0,
                 volume_source="simulator",
+                counts={"baseline_frames": 0 if t in without_baseline else 6},
             )
         )
     values = np.stack(all_tactile)
