@@ -5,7 +5,10 @@ from __future__ import annotations
 import json
 import pickle
 import struct
+from dataclasses import fields
 from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -13,6 +16,7 @@ import pytest
 import torch
 from training_factory import draw_frame, one_thread, write_dataset  # noqa: F401 (autouse fixture)
 
+from labeling.contract import fit_image
 from schemas.errors import CheckpointError
 from training.checkpoint import (
     CHECKPOINT_FORMAT_VERSION,
@@ -197,3 +201,125 @@ def _header(path: Path) -> bytes:
     raw = path.read_bytes()
     (n,) = struct.unpack("<Q", raw[:8])
     return raw[8 : 8 + n]
+
+
+def test_a_header_length_whose_first_byte_is_a_pickle_mark_still_loads(
+    data: LoadedDataset, tmp_path: Path
+) -> None:
+    model, info = _info(data, "tactile", "reg")
+    good = tmp_path / "model.ckpt"
+    save_checkpoint(good, model, info)  # type: ignore[arg-type]
+    # pad the info until the 8-byte header length starts with 0x80, a pickle's protocol mark
+    for pad in range(0, 256, 8):
+        odd = _rewrite_metadata(good, tmp_path / "odd.ckpt", padding=" " * pad)
+        if odd.read_bytes()[0] == 0x80:
+            break
+    assert odd.read_bytes()[:1] == b"\x80"
+    _, got = load_checkpoint(odd)
+    assert got.model_id == info.model_id
+    assert set(read_tensor_file(odd)) == set(model.state_dict())
+
+
+# -- the tactile input and the camera region in the checkpoint --------------------------------
+
+
+def _spec_with(spec: FitSpec, **changes: object) -> Any:
+    """``spec`` with ``changes``, whether or not FitSpec has those fields yet."""
+    return SimpleNamespace(**{**{f.name: getattr(spec, f.name) for f in fields(spec)}, **changes})
+
+
+def _tared_info(data: LoadedDataset, modality: str = "tactile") -> tuple[Any, ModelInfo, Any]:
+    from dataclasses import replace
+
+    spec = FitSpec(
+        variant=f"{modality}-reg",
+        config=ModelConfig(modality, "reg", data.manifest.n_classes),  # type: ignore[arg-type]
+        preset=replace(cpu(), input_size=16),
+        seed=0,
+        device=torch.device("cpu"),
+        autocast=False,
+    )
+    torch.manual_seed(1)
+    model = build_model(spec.config).eval()
+    rows = np.arange(len(data.pairs))
+    return model, make_info(data, rows, _spec_with(spec, tactile_input="tared")), spec
+
+
+def test_a_tared_model_records_its_input_and_the_statistics_of_that_input(
+    data: LoadedDataset, tmp_path: Path
+) -> None:
+    model, info, _ = _tared_info(data)
+    p = data.pairs
+    tared = (p.tactile_ut - p.tactile_baseline_ut).astype(np.float64)
+    assert info.tactile_input == "tared"
+    assert info.tactile_mean == pytest.approx(tared.mean(0).tolist(), abs=1e-4)
+    assert info.tactile_std == pytest.approx(tared.std(0).tolist(), abs=1e-4)
+    assert not np.allclose(info.tactile_mean, p.tactile_ut.mean(0), atol=1.0)
+    save_checkpoint(tmp_path / "m.ckpt", model, info)
+    _, got = load_checkpoint(tmp_path / "m.ckpt")
+    assert got.tactile_input == "tared" and got.image_roi_px is None
+    # a vision-only model reads no tactile input, whatever the run's choice
+    _, vision, _ = _tared_info(data, "vision")
+    assert vision.tactile_input == "raw"
+
+
+def test_predict_takes_the_baseline_once_for_all_or_once_per_observation(
+    data: LoadedDataset,
+) -> None:
+    model, info, _ = _tared_info(data)
+    p = data.pairs
+    per_row, _ = predict_batch(
+        model, info, None, p.tactile_ut[:3], baseline_ut=p.tactile_baseline_ut[:3]
+    )
+    one, _ = predict_batch(
+        model, info, None, p.tactile_ut[:3], baseline_ut=p.tactile_baseline_ut[0]
+    )
+    assert np.array_equal(per_row, one)  # the first three rows are one trial's
+    single, _ = predict(model, info, None, p.tactile_ut[1], baseline_ut=p.tactile_baseline_ut[1])
+    assert single == pytest.approx(per_row[1], abs=1e-4)  # a batch of one: other kernels
+    # the model sees the z-scored tared input, nothing else
+    z = (p.tactile_ut[:3] - p.tactile_baseline_ut[:3] - np.array(info.tactile_mean, np.float32)) / (
+        np.array(info.tactile_std, np.float32)
+    )
+    with torch.inference_mode():
+        direct = (model(None, torch.from_numpy(z))["volume"].float() * 150.0).clamp(0, 150)
+    assert np.allclose(per_row, direct.numpy(), atol=1e-4)
+    with pytest.raises(ValueError, match="pre-contact baseline"):
+        predict(model, info, None, p.tactile_ut[0])
+    with pytest.raises(ValueError, match="baseline of shape"):
+        predict_batch(model, info, None, p.tactile_ut[:3], baseline_ut=p.tactile_baseline_ut[:2])
+
+
+def test_predict_cuts_a_raw_frame_to_the_checkpoints_camera_region(data: LoadedDataset) -> None:
+    from dataclasses import replace
+
+    model, info = _info(data, "vision", "multi")
+    roi = [100, 60, 120, 200]
+    info = replace(info, image_roi_px=roi)
+    raw = np.random.default_rng(4).integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    raw[60:260, 100:220] //= 4  # a darker region, so that the cut shows in the outputs
+    stored = fit_image(raw, size=info.stored_size, fit=info.image_fit, roi_px=roi)
+    whole = fit_image(raw, size=info.stored_size, fit=info.image_fit)
+    live = predict_batch(model, info, [raw], None)
+    cut = predict_batch(model, info, [stored], None)
+    uncut = predict_batch(model, info, [whole], None)
+    assert live[1] is not None and cut[1] is not None and uncut[1] is not None
+    assert np.array_equal(live[0], cut[0]) and np.array_equal(live[1], cut[1])
+    assert not np.array_equal(live[1], uncut[1])
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [("tactile_input", "zeroed", "tactile input 'zeroed'"), ("image_roi_px", [1, 2], "region")],
+)
+def test_a_checkpoint_with_an_unknown_input_is_refused(
+    data: LoadedDataset, tmp_path: Path, field: str, value: object, message: str
+) -> None:
+    model, info = _info(data, "tactile", "reg")
+    good = tmp_path / "model.ckpt"
+    save_checkpoint(good, model, info)  # type: ignore[arg-type]
+    raw = json.loads(json.loads(_header(good))["__metadata__"]["info"])
+    raw[field] = value
+    bad = _rewrite_metadata(good, tmp_path / "bad.ckpt", info=json.dumps(raw))
+    with pytest.raises(CheckpointError, match=message):
+        load_checkpoint(bad)

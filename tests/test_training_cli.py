@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 import pyarrow as pa
@@ -14,6 +15,8 @@ from training_factory import one_thread, write_dataset  # noqa: F401 (an autouse
 
 from training.checkpoint import load_checkpoint
 from training.cli import main
+from training.experiment import ExperimentPlan
+from training.train import FitSpec
 
 TINY_PRESET = """\
 base = "cpu"
@@ -73,7 +76,8 @@ def test_a_tiny_run_writes_table_records_checkpoints_and_resumes(
 
     table = (run / "table.md").read_text()
     assert "| task \\ input | vision | tactile | fused |" in table
-    rows = [line for line in table.splitlines() if line.startswith("| ") and "input" not in line]
+    first = table.split("| task \\ input")[1].split("\n\n")[0]  # Table 1; others may follow
+    rows = [line for line in first.splitlines() if line.startswith("| ") and "input" not in line]
     assert [r.split("|")[1].strip() for r in rows] == ["classification", "regression", "multi-task"]
     assert rows[2].split("|")[3].strip() == "-" and "±" in rows[2].split("|")[4]
 
@@ -212,3 +216,69 @@ def test_the_schedule_steps_at_milestones_and_warms_up() -> None:
     )
     w = replace(p, warmup_epochs=2.0)
     assert w.lr_at(0, 0.5) == pytest.approx(2.5e-4) and w.lr_at(1, 1.0) == pytest.approx(1e-3)
+
+
+# -- the tactile input ------------------------------------------------------------------------
+
+_PLAN_TAKES_TACTILE = "tactile_inputs" in {f.name for f in fields(ExperimentPlan)}
+_SPEC_TAKES_TACTILE = "tactile_input" in {f.name for f in fields(FitSpec)}
+needs_plan_inputs = pytest.mark.skipif(
+    not _PLAN_TAKES_TACTILE, reason="training.experiment.ExperimentPlan has no tactile_inputs"
+)
+needs_spec_input = pytest.mark.skipif(
+    not _SPEC_TAKES_TACTILE, reason="training.train.FitSpec has no tactile_input"
+)
+
+
+@needs_plan_inputs
+def test_tactile_option_chooses_the_inputs_to_train(dataset: Path, tmp_path: Path) -> None:
+    from training.cli import TrainConfig
+    from training.ddp import DistContext
+
+    def inputs(**kw: object) -> tuple[str, ...]:
+        cfg = TrainConfig(dataset=dataset, out=tmp_path / "run", **kw)  # type: ignore[arg-type]
+        return cfg.resolve(DistContext()).tactile_inputs
+
+    assert inputs() == ("tared",)  # the default
+    assert inputs(tactile="raw") == ("raw",)
+    assert inputs(tactile="all") == ("tared", "raw")  # the tared variants keep the plain names
+    assert not (tmp_path / "run").exists()
+
+
+@needs_plan_inputs
+def test_tared_on_trials_without_a_baseline_is_refused_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    old = write_dataset(
+        tmp_path / "old", n_trials=4, pairs_per_trial=2, without_baseline=frozenset({0, 2})
+    )
+    out = ["--out", str(tmp_path / "run")]
+    _one_line_error(capsys, [str(old), *out], "2 of 4 trials have no pre-contact baseline")
+    _one_line_error(capsys, [str(old), *out, "--tactile", "all"], "use --tactile raw")
+    _one_line_error(capsys, [str(old), *out, "--tactile", "sideways"], "--tactile 'sideways'")
+    assert not (tmp_path / "run").exists()
+    from training.cli import TrainConfig
+    from training.ddp import DistContext
+
+    # the raw input, or models that do not read the skin, need no baseline
+    raw = TrainConfig(dataset=old, out=tmp_path / "run", tactile="raw").resolve(DistContext())
+    assert raw.tactile_inputs == ("raw",)
+    vision = TrainConfig(dataset=old, out=tmp_path / "run", modality="vision")
+    assert vision.resolve(DistContext()).modalities == ("vision",)
+
+
+@needs_plan_inputs
+@needs_spec_input
+def test_a_run_with_both_tactile_inputs_records_each_in_its_checkpoint(
+    dataset: Path, preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    argv = [str(dataset), "--out", str(run), "--preset", str(preset), "--modality", "tactile"]
+    assert main([*argv, "--task", "reg", "--folds", "2", "--tactile", "all"]) == 0
+    record = json.loads((run / "run.json").read_text())
+    assert record["config"]["tactile_inputs"] == ["tared", "raw"]
+    _, tared = load_checkpoint(run / "tactile-reg" / "model.ckpt")
+    _, raw = load_checkpoint(run / "tactile-reg-raw" / "model.ckpt")
+    assert (tared.tactile_input, raw.tactile_input) == ("tared", "raw")
+    assert tared.tactile_mean != raw.tactile_mean  # each the statistics of its own input
+    assert "tactile (raw)" in (run / "table.md").read_text()

@@ -29,6 +29,7 @@ from torch import Tensor
 
 from schemas.errors import CheckpointError
 from training.model import ModelConfig, VisuoTactileNet, build_model
+from training.preprocess import TACTILE_INPUTS
 
 CHECKPOINT_FORMAT: Final = "vt-liquid-model"
 CHECKPOINT_FORMAT_VERSION: Final = 1
@@ -126,6 +127,14 @@ class ModelInfo:
         if unknown:
             raise ValueError(f"unknown fields {unknown}")
         raw = dict(raw)
+        mode = raw.get("tactile_input", "raw")
+        if mode not in TACTILE_INPUTS:
+            raise ValueError(f"tactile input {mode!r}, this software knows {list(TACTILE_INPUTS)}")
+        roi = raw.get("image_roi_px")
+        if roi is not None and not (
+            isinstance(roi, list) and len(roi) == 4 and all(isinstance(v, int) for v in roi)
+        ):
+            raise ValueError(f"camera region {roi!r} is not [x, y, width, height]")
         raw["config"] = ModelConfig.from_dict(raw["config"])
         raw["stored_size"] = tuple(raw["stored_size"])
         raw["image_mean"] = tuple(raw["image_mean"])
@@ -173,13 +182,22 @@ def write_tensor_file(path: Path, tensors: dict[str, Tensor], metadata: dict[str
     _atomic_write(Path(path), [struct.pack("<Q", len(head)), head, *blobs])
 
 
+def _is_pickle(prefix: bytes) -> bool:
+    """A ``torch.save`` zip or a raw pickle, from a file's first 9 bytes. A tensor file starts
+    with its 8-byte header length and then the JSON header's ``{``; its first byte alone can be
+    0x80 (a header of 128 + 256k bytes), as a pickle's protocol mark is."""
+    if prefix.startswith(b"PK\x03\x04"):
+        return True
+    return prefix[:1] == b"\x80" and prefix[8:9] != b"{"
+
+
 def _refuse_foreign(path: Path, prefix: bytes) -> None:
     if prefix.startswith(b"PK\x03\x04"):
         raise CheckpointError(
             f"{path}: is a torch.save (zip/pickle) file; refusing to unpickle it "
             "(vt-liquid checkpoints are plain tensor files)"
         )
-    if prefix[:1] == b"\x80":
+    if _is_pickle(prefix):
         raise CheckpointError(f"{path}: is a pickle; refusing to unpickle it")
 
 
@@ -194,7 +212,7 @@ def read_tensor_file_with_metadata(path: Path) -> tuple[dict[str, Tensor], dict[
         raise CheckpointError(f"{path}: cannot read ({exc.strerror})") from None
     if len(data) < 8:
         raise CheckpointError(f"{path}: {len(data)} bytes, too short to be a checkpoint")
-    _refuse_foreign(path, data[:8])
+    _refuse_foreign(path, data[:9])
     (n,) = struct.unpack("<Q", data[:8])
     if n > min(_MAX_HEADER_BYTES, len(data) - 8):
         raise CheckpointError(f"{path}: header length {n} exceeds the file; not a checkpoint")
@@ -238,8 +256,8 @@ def read_tensor_file(path: Path) -> dict[str, Tensor]:
     if not path.is_file():
         raise CheckpointError(f"{path}: no such file")
     with open(path, "rb") as f:
-        prefix = f.read(8)
-    if prefix.startswith(b"PK\x03\x04") or prefix[:1] == b"\x80":
+        prefix = f.read(9)
+    if _is_pickle(prefix):
         state = _torch_load_weights_only(path)
         if not isinstance(state, dict) or not all(isinstance(v, Tensor) for v in state.values()):
             raise CheckpointError(f"{path}: not a state dict of tensors")

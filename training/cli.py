@@ -10,20 +10,28 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import torch
 
-from schemas.errors import ConfigError, VtError
+from labeling.contract import MANIFEST_NAME, read_manifest
+from schemas.errors import ConfigError, DatasetError, VtError
 from training import ddp
+from training.data import baseline_refusal, manifest_trials_without_baseline
 from training.experiment import ExperimentPlan, run_experiment
 from training.folds import SPLITS
 from training.model import MODALITIES, TASKS
+from training.preprocess import TACTILE_INPUTS
 from training.presets import get_preset
 
 PROG = "vt-train"
+TACTILE_CHOICES = (*TACTILE_INPUTS, "all")
+"""``--tactile``: ``tared`` (the default), ``raw`` (the paper's input), or ``all`` (both, as
+separate variants: ``tactile-multi`` tared, ``tactile-multi-raw`` raw)."""
+_PLAN_TAKES_TACTILE = "tactile_inputs" in {f.name for f in fields(ExperimentPlan)}
+"""Whether the experiment trains the tactile input it is given (else only the raw input)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,6 +66,26 @@ class TrainConfig:
     threads: int | None = None
     """torch intra-op threads; default: the cores the load average leaves idle, chosen once
     and recorded (results depend on it; see ``training.experiment._choose_threads``)."""
+    tactile: str | None = None
+    """The tactile input of the models that use the skin: ``tared`` (minus each trial's
+    pre-contact baseline; the default), ``raw`` (as logged, the paper) or ``all`` (both)."""
+
+    def tactile_inputs(self, modalities: tuple[str, ...]) -> tuple[str, ...]:
+        """The tactile inputs to train, checked against the dataset's baselines (tared first)."""
+        value = "tared" if self.tactile is None else self.tactile
+        if value not in TACTILE_CHOICES:
+            raise ConfigError(f"--tactile {value!r}: choose one of {', '.join(TACTILE_CHOICES)}")
+        modes = ("tared", "raw") if value == "all" else (value,)
+        if not _PLAN_TAKES_TACTILE:
+            if self.tactile is not None and modes != ("raw",):
+                raise ConfigError(
+                    f"--tactile {value}: this vt-train trains the raw tactile input only; "
+                    "use --tactile raw"
+                )
+            return ("raw",)
+        if "tared" in modes and any(m != "vision" for m in modalities):
+            _check_baselines(self.dataset)
+        return modes
 
     def resolve(self, ctx: ddp.DistContext) -> ExperimentPlan:
         def pick(value: str, choices: tuple[str, ...], flag: str) -> tuple[str, ...]:
@@ -83,11 +111,14 @@ class TrainConfig:
             )
         if self.pretrained is not None and not self.pretrained.is_file():
             raise ConfigError(f"--pretrained {self.pretrained}: no such file")
+        modalities = pick(self.modality, MODALITIES, "--modality")
+        tactile = self.tactile_inputs(modalities)
+        extra: dict[str, Any] = {"tactile_inputs": tactile} if _PLAN_TAKES_TACTILE else {}
         return ExperimentPlan(
             dataset=self.dataset,
             out=self.out,
             preset=preset,
-            modalities=pick(self.modality, MODALITIES, "--modality"),  # type: ignore[arg-type]
+            modalities=modalities,  # type: ignore[arg-type]
             tasks=pick(self.task, TASKS, "--task"),  # type: ignore[arg-type]
             folds=self.folds,
             split=self.split,
@@ -97,7 +128,21 @@ class TrainConfig:
             num_workers=preset.num_workers if self.workers is None else self.workers,
             final_models=self.final,
             threads=self.threads,
+            **extra,
         )
+
+
+def _check_baselines(dataset: Path) -> None:
+    """Refuse the tared input, before anything is loaded or written, on a dataset whose
+    trials lack a pre-contact baseline (one line naming how many). A dataset folder without a
+    manifest is left to the loader's own message."""
+    if not (Path(dataset) / MANIFEST_NAME).is_file():
+        return
+    manifest = read_manifest(dataset)
+    missing = manifest_trials_without_baseline(manifest)
+    if missing:
+        n_trials = sum(1 for e in manifest.trials if e.n_pairs > 0)
+        raise DatasetError(f"{dataset}: {baseline_refusal(len(missing), n_trials, missing[0])}")
 
 
 def _device(name: str, ctx: ddp.DistContext) -> torch.device:
@@ -143,6 +188,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, metavar="N", help="DataLoader workers")
     p.add_argument(
         "--no-final", dest="final", action="store_false", help="skip the all-data models"
+    )
+    p.add_argument(
+        "--tactile",
+        default=None,
+        metavar="raw|tared|all",
+        help="tactile input: tared (minus the grasp's pre-contact baseline; default), raw (as "
+        "logged, the paper) or all (both, as separate variants: tactile-multi, tactile-multi-raw)",
     )
     p.add_argument(
         "--threads",

@@ -1,9 +1,10 @@
 """Reading a labeled dataset (``labeling/contract.py``) and feeding it to the model.
 
 :func:`load_dataset` reads every trial's Parquet file into memory (JPEG bytes stay encoded) and
-checks it against the contract. :class:`PairSet` yields uint8 image crops and raw tactile values;
-normalisation happens in the training step on the compute device, since moving float32 batches
-between loader processes costs more than the decoding itself (MEASURED.md).
+checks it against the contract. :class:`PairSet` yields uint8 image crops and the model's tactile
+input before z-scoring (:func:`tactile_inputs`: the raw values, or minus each trial's pre-contact
+baseline); normalisation happens in the training step on the compute device, since moving
+float32 batches between loader processes costs more than the decoding itself (MEASURED.md).
 
 Consecutive frames of a static trial are near-duplicates (same volume, same scene), so an epoch
 may draw only ``frames_per_trial`` frames from each trial (:func:`epoch_rows`); evaluation may
@@ -29,16 +30,18 @@ from torch.utils.data import Dataset as TorchDataset
 from labeling.contract import (
     ARROW_SCHEMA,
     MANIFEST_NAME,
+    OPTIONAL_COLUMNS,
     Manifest,
     n_classes,
     read_manifest,
     trial_files,
 )
-from schemas.errors import DatasetError
+from schemas.errors import ConfigError, DatasetError
 from schemas.tactile import N_CHANNELS
-from training.preprocess import prepare_image, random_crop_image
+from training.preprocess import TACTILE_INPUTS, prepare_image, random_crop_image, tactile_input
 
 _COLUMNS = ("trial_id", "pair_index", "image_jpeg", "tactile_ut", "volume_ml", "label")
+_BASELINE = "tactile_baseline_ut"
 
 
 @dataclass(slots=True)
@@ -51,6 +54,9 @@ class Pairs:
     image_jpeg: list[bytes]
     tactile_ut: np.ndarray
     """(N, 27) float32, microtesla, schemas.tactile order."""
+    tactile_baseline_ut: np.ndarray
+    """(N, 27) float32: each row's trial's pre-contact baseline; NaN rows where the trial has
+    none (a log without approach frames, or a dataset older than 1.1)."""
     volume_ml: np.ndarray
     """(N,) float64 ground-truth volume."""
     label: np.ndarray
@@ -81,13 +87,15 @@ class LoadedDataset:
         return [np.asarray(v, dtype=np.int64) for v in groups.values()]
 
 
-def _check_schema(path: Path) -> None:
+def _check_schema(path: Path) -> pa.Schema:
     try:
         schema = pq.read_schema(path)
     except (pa.ArrowInvalid, OSError) as exc:
         raise DatasetError(f"{path}: not a Parquet file ({exc})") from None
     for want in ARROW_SCHEMA:
         idx = schema.get_field_index(want.name)
+        if idx < 0 and want.name in OPTIONAL_COLUMNS:
+            continue  # an older minor version: read as NaN
         if idx < 0:
             raise DatasetError(f"{path}: column {want.name!r} missing (see labeling/contract.py)")
         got = schema.field(idx)
@@ -95,12 +103,19 @@ def _check_schema(path: Path) -> None:
             raise DatasetError(
                 f"{path}: column {want.name!r} is {got.type}, the contract says {want.type}"
             )
+    return schema
+
+
+def _floats(column: pa.ChunkedArray) -> np.ndarray:
+    """A fixed-size list column of 27 float32 as ``(N, 27)`` float32."""
+    flat = column.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    return flat.astype(np.float32).reshape(-1, N_CHANNELS)
 
 
 def _read_trial(path: Path, trial_id: str) -> dict[str, np.ndarray | list[bytes]]:
-    _check_schema(path)
+    has_baseline = _BASELINE in _check_schema(path).names
     try:
-        table = pq.read_table(path, columns=list(_COLUMNS))
+        table = pq.read_table(path, columns=[*_COLUMNS, *([_BASELINE] if has_baseline else [])])
     except (pa.ArrowInvalid, OSError) as exc:
         raise DatasetError(f"{path}: unreadable ({exc})") from None
     ids = table.column("trial_id").to_numpy(zero_copy_only=False)
@@ -108,12 +123,17 @@ def _read_trial(path: Path, trial_id: str) -> dict[str, np.ndarray | list[bytes]
         raise DatasetError(
             f"{path}: holds rows of trial {ids[ids != trial_id][0]!r}, manifest says {trial_id!r}"
         )
-    tactile = table.column("tactile_ut").combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    tactile = _floats(table.column("tactile_ut"))
+    if has_baseline:
+        baseline = _floats(table.column(_BASELINE))
+    else:
+        baseline = np.full(tactile.shape, np.nan, dtype=np.float32)
     return {
         "trial_id": ids.astype(object),
         "pair_index": table.column("pair_index").to_numpy().astype(np.int32),
         "image_jpeg": table.column("image_jpeg").to_pylist(),
-        "tactile_ut": tactile.astype(np.float32).reshape(-1, N_CHANNELS),
+        "tactile_ut": tactile,
+        _BASELINE: baseline,
         "volume_ml": table.column("volume_ml").to_numpy().astype(np.float64),
         "label": table.column("label").to_numpy().astype(np.int64),
     }
@@ -149,6 +169,7 @@ def load_dataset(root: Path) -> LoadedDataset:
         pair_index=np.concatenate([p["pair_index"] for p in parts]),
         image_jpeg=[b for p in parts for b in p["image_jpeg"]],
         tactile_ut=np.concatenate([p["tactile_ut"] for p in parts]),
+        tactile_baseline_ut=np.concatenate([p[_BASELINE] for p in parts]),
         volume_ml=np.concatenate([p["volume_ml"] for p in parts]),
         label=np.concatenate([p["label"] for p in parts]),
     )
@@ -161,6 +182,20 @@ def _check_values(root: Path, pairs: Pairs, manifest: Manifest) -> None:
         raise DatasetError(f"{root}: the dataset holds no pairs")
     if not np.isfinite(pairs.tactile_ut).all():
         raise DatasetError(f"{root}: non-finite tactile values")
+    baseline = np.asarray(pairs.tactile_baseline_ut)
+    if baseline.shape != (len(pairs), N_CHANNELS):
+        raise DatasetError(
+            f"{root}: tactile baselines of shape {baseline.shape}, expected "
+            f"({len(pairs)}, {N_CHANNELS}): one baseline of {N_CHANNELS} values per pair"
+        )
+    finite = np.isfinite(baseline)
+    partial = finite.any(axis=1) & ~finite.all(axis=1)
+    if partial.any():
+        row = int(np.flatnonzero(partial)[0])
+        raise DatasetError(
+            f"{root}: trial {pairs.trial_id[row]} pair {pairs.pair_index[row]}: the tactile "
+            "baseline is finite on some channels only (a baseline is 27 values, or NaN: none)"
+        )
     if not np.isfinite(pairs.volume_ml).all():
         raise DatasetError(f"{root}: non-finite volumes")
     bad = (pairs.label < 0) | (pairs.label >= manifest.n_classes)
@@ -168,6 +203,56 @@ def _check_values(root: Path, pairs: Pairs, manifest: Manifest) -> None:
         raise DatasetError(
             f"{root}: label {int(pairs.label[bad][0])} outside 0..{manifest.n_classes - 1}"
         )
+
+
+# -- the tactile input -------------------------------------------------------------------------
+
+
+def trials_without_baseline(pairs: Pairs, rows: np.ndarray | None = None) -> list[str]:
+    """Trial ids (sorted) among ``rows`` (default: all) whose pairs have no pre-contact baseline."""
+    rows = np.arange(len(pairs)) if rows is None else np.asarray(rows, dtype=np.int64)
+    missing = ~np.isfinite(pairs.tactile_baseline_ut[rows]).all(axis=1)
+    return sorted(set(pairs.trial_id[rows][missing].tolist()))
+
+
+def baseline_refusal(n_missing: int, n_trials: int, example: str) -> str:
+    """The one line that refuses the tared input on trials without a baseline."""
+    return (
+        f"{n_missing} of {n_trials} trials have no pre-contact baseline for the tared tactile "
+        f"input (first: {example}; their logs have no approach-phase tactile frames, or the "
+        "dataset predates dataset version 1.1: relabel with vt-label); use --tactile raw"
+    )
+
+
+def tactile_inputs(pairs: Pairs, rows: np.ndarray | None, mode: str) -> np.ndarray:
+    """The model's tactile input of ``rows`` (default: all) before z-scoring, float32 ``(n, 27)``:
+    :func:`training.preprocess.tactile_input` of each row's values and its trial's baseline.
+
+    The training loop, its statistics and the reference estimators all take the input from
+    here; the serving path applies the same :func:`~training.preprocess.tactile_input`. Raises
+    :class:`DatasetError` (one line naming how many trials) for ``tared`` when some trials of
+    ``rows`` have no baseline, :class:`ConfigError` for an unknown mode.
+    """
+    if mode not in TACTILE_INPUTS:
+        raise ConfigError(f"tactile input {mode!r}: choose one of {', '.join(TACTILE_INPUTS)}")
+    rows = np.arange(len(pairs)) if rows is None else np.asarray(rows, dtype=np.int64)
+    if mode == "raw":
+        return tactile_input(pairs.tactile_ut[rows], None, mode)
+    missing = trials_without_baseline(pairs, rows)
+    if missing:
+        n_trials = len(set(pairs.trial_id[rows].tolist()))
+        raise DatasetError(baseline_refusal(len(missing), n_trials, missing[0]))
+    return tactile_input(pairs.tactile_ut[rows], pairs.tactile_baseline_ut[rows], mode)
+
+
+def manifest_trials_without_baseline(manifest: Manifest) -> list[str]:
+    """Trial ids of the manifest with pairs but no pre-contact baseline (``counts``'
+    ``baseline_frames`` is 0 or, before dataset 1.1, absent): checked before loading pairs."""
+    return [
+        e.trial_id
+        for e in manifest.trials
+        if e.n_pairs > 0 and int(e.counts.get("baseline_frames", 0)) == 0
+    ]
 
 
 # -- sampling ----------------------------------------------------------------------------------
@@ -200,11 +285,14 @@ def spaced_rows(groups: Iterable[np.ndarray], *, frames_per_trial: int | None) -
 
 
 class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
-    """``(image uint8 (3, S, S) or empty, tactile_ut (27,), volume_ml, label)`` per row.
+    """``(image uint8 (3, S, S) or empty, tactile (27,), volume_ml, label)`` per row.
 
-    With ``offsets`` (one ``(top, left)`` per row) images are random crops for training;
-    without, the evaluation crop of :func:`training.preprocess.prepare_image`. With
-    ``with_images=False`` (tactile-only models) nothing is decoded.
+    ``tactile`` is the model's tactile input of ``tactile_input`` before z-scoring
+    (:func:`tactile_inputs`; ``raw``: the values as logged). With ``offsets`` (one
+    ``(top, left)`` per row) images are random crops for training; without, the evaluation
+    crop of :func:`training.preprocess.prepare_image`. With ``with_images=False``
+    (tactile-only models) nothing is decoded. :attr:`baseline_ut` holds each item's baseline,
+    for an evaluation that feeds raw values and baselines to the serving path.
     """
 
     def __init__(
@@ -217,9 +305,13 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         with_images: bool,
         offsets: np.ndarray | None = None,
         image_fit: str = "squash",
+        tactile_input: str = "raw",
     ) -> None:
         self.pairs = pairs
         self.rows = np.asarray(rows, dtype=np.int64)
+        self.tactile = tactile_inputs(pairs, self.rows, tactile_input)
+        self.baseline_ut = pairs.tactile_baseline_ut[self.rows]
+        """(len(rows), 27) float32: the baseline of each item's trial (NaN: none)."""
         self.input_size = input_size
         self.stored_size = stored_size
         self.with_images = with_images
@@ -260,7 +352,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         image = self._image(i, row) if self.with_images else torch.zeros(0, dtype=torch.uint8)
         return (
             image,
-            torch.from_numpy(self.pairs.tactile_ut[row]),
+            torch.from_numpy(self.tactile[i]),
             torch.tensor(self.pairs.volume_ml[row], dtype=torch.float32),
             torch.tensor(self.pairs.label[row], dtype=torch.int64),
         )

@@ -24,7 +24,10 @@ from torch import Tensor
 
 from training.checkpoint import ModelInfo
 from training.model import ModelConfig, VisuoTactileNet
-from training.preprocess import normalise_images, normalise_tactile, prepare_image
+from training.preprocess import normalise_images, prepare_image, prepare_tactile
+
+Baseline = Tensor | np.ndarray | Sequence[float] | Sequence[Sequence[float]]
+"""A pre-contact baseline: ``(27,)`` for every observation or ``(N, 27)``, one per observation."""
 
 
 def volumes_from_outputs(
@@ -49,8 +52,15 @@ def forward_batch(
     info: ModelInfo,
     images_u8: Tensor | None,
     tactile_ut: Tensor | None,
+    *,
+    baseline_ut: Baseline | None = None,
 ) -> dict[str, Tensor]:
-    """Normalise a uint8 image batch and raw tactile batch and run the model (no grad)."""
+    """Normalise a uint8 image batch and a raw tactile batch and run the model (no grad).
+
+    The tactile values are as logged; ``baseline_ut`` is their trial's pre-contact baseline
+    (:func:`schemas.tactile.pre_contact_baseline`), needed by a model whose
+    ``info.tactile_input`` is ``tared`` (:func:`training.preprocess.prepare_tactile`).
+    """
     device = next(model.parameters()).device
     cfg = info.config
     image = None
@@ -62,7 +72,14 @@ def forward_batch(
     if cfg.uses_tactile:
         if tactile_ut is None:
             raise ValueError(f"{info.variant} needs tactile values")
-        tactile = normalise_tactile(tactile_ut.to(device), info.tactile_mean, info.tactile_std)
+        tactile = prepare_tactile(
+            tactile_ut,
+            baseline_ut,
+            mode=info.tactile_input,
+            mean=info.tactile_mean,
+            std=info.tactile_std,
+            device=device,
+        )
     with torch.inference_mode(), autocast_context(device, enabled=info.autocast_bf16):
         return model(image, tactile)
 
@@ -72,12 +89,17 @@ def predict_batch(
     info: ModelInfo,
     images: Sequence[bytes | np.ndarray] | None,
     tactile_ut: np.ndarray | Sequence[Sequence[float]] | None,
+    *,
+    baseline_ut: Baseline | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Volumes (N,) in ml and class probabilities (N, n_classes) or None, for N observations.
 
     ``images`` are JPEG bytes or BGR uint8 arrays (ignored, may be None, for tactile-only
-    models); ``tactile_ut`` is ``(N, 27)`` microtesla in schemas.tactile order (ignored, may be
-    None, for vision-only models).
+    models): a stored pair's image, or a raw camera frame, which is cut to
+    ``info.image_roi_px`` and fitted as the labeler does (:func:`prepare_image`).
+    ``tactile_ut`` is ``(N, 27)`` microtesla in schemas.tactile order (ignored, may be None,
+    for vision-only models); ``baseline_ut`` the grasp's pre-contact baseline, ``(27,)`` for
+    all or ``(N, 27)``, required when ``info.tactile_input`` is ``tared`` (ValueError without).
     """
     cfg = info.config
     images_u8 = None
@@ -89,6 +111,7 @@ def predict_batch(
                     input_size=info.input_size,
                     stored_size=info.stored_size,
                     image_fit=info.image_fit,
+                    roi_px=info.image_roi_px,
                 )
                 for im in images
             ]
@@ -97,7 +120,7 @@ def predict_batch(
     if cfg.uses_tactile and tactile_ut is not None:
         tactile = torch.as_tensor(np.asarray(tactile_ut, dtype=np.float32)).reshape(-1, 27)
     model.eval()
-    out = forward_batch(model, info, images_u8, tactile)
+    out = forward_batch(model, info, images_u8, tactile, baseline_ut=baseline_ut)
     volumes = volumes_from_outputs(
         out, config=cfg, max_volume_ml=info.max_volume_ml, bin_width_ml=info.bin_width_ml
     )
@@ -110,12 +133,16 @@ def predict(
     info: ModelInfo,
     image: bytes | np.ndarray | None,
     tactile_ut: np.ndarray | Sequence[float] | None,
+    *,
+    baseline_ut: np.ndarray | Sequence[float] | None = None,
 ) -> tuple[float, np.ndarray | None]:
-    """One observation: ``(volume_ml, class_probs or None)``; see :func:`predict_batch`."""
+    """One observation: ``(volume_ml, class_probs or None)``; see :func:`predict_batch`
+    (``baseline_ut``: the grasp's ``(27,)`` pre-contact baseline, for a tared model)."""
     volumes, probs = predict_batch(
         model,
         info,
         None if image is None else [image],
         None if tactile_ut is None else np.asarray(tactile_ut, dtype=np.float32).reshape(1, -1),
+        baseline_ut=baseline_ut,
     )
     return float(volumes[0]), None if probs is None else probs[0]

@@ -1,8 +1,13 @@
 """Preprocessing of one (image, tactile) observation, defined once for training and serving.
 
 The evaluation path is :func:`prepare_image` followed, on a batch, by :func:`normalise_images`,
-and :func:`normalise_tactile`. The training loop and the estimator in ``replay/`` call exactly
-these functions, so what a replay sees is what the model was evaluated on.
+and :func:`prepare_tactile` (:func:`tactile_input`, then :func:`normalise_tactile`). The training
+loop and the estimator in ``replay/`` call exactly these functions, so what a replay sees is what
+the model was evaluated on.
+
+A dataset's stored JPEGs were cut to the log's camera region (``roi_px``) and fitted to the stored
+size by the labeler; a raw camera frame (any other size) goes through the same
+:func:`labeling.contract.fit_image` with the same region first.
 
 The paper's pipeline: resize to 256x256, random 224x224 crops when training, the centre crop when
 evaluating. With a smaller ``input_size`` the resize keeps the paper's ratio
@@ -69,13 +74,21 @@ def _resize(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
 
 
 def _resized(
-    image: bytes | np.ndarray, *, input_size: int, stored_size: tuple[int, int], image_fit: str
+    image: bytes | np.ndarray,
+    *,
+    input_size: int,
+    stored_size: tuple[int, int],
+    image_fit: str,
+    roi_px: Sequence[int] | None = None,
 ) -> np.ndarray:
     """Decode, bring to the dataset's stored size exactly as ``vt-label`` does
-    (:func:`labeling.contract.fit_image`), then to the resize side."""
+    (:func:`labeling.contract.fit_image`: cut to ``roi_px``, then fitted), then to the resize
+    side. A frame already of the stored size is a stored pair's image: not cut again."""
     rgb = decode_image(image)
     if rgb.shape[:2] != tuple(stored_size):
-        rgb = fit_image(rgb, size=(int(stored_size[0]), int(stored_size[1])), fit=image_fit)
+        rgb = fit_image(
+            rgb, size=(int(stored_size[0]), int(stored_size[1])), fit=image_fit, roi_px=roi_px
+        )
     side = resize_size_for(input_size)
     return _resize(rgb, side, side)
 
@@ -91,17 +104,22 @@ def prepare_image(
     input_size: int,
     stored_size: tuple[int, int] = IMAGE_SIZE,
     image_fit: str = "squash",
+    roi_px: Sequence[int] | None = None,
 ) -> Tensor:
     """The evaluation preprocessing: uint8 ``(3, input_size, input_size)`` RGB tensor.
 
     ``image`` is JPEG bytes (a dataset row, a logged ``CompressedImage``'s data) or a BGR uint8
     array. A frame of another size than ``stored_size`` (height, width; the dataset's JPEG
-    size) is first fitted to it as the labeler does (``image_fit``: the manifest's ``squash``
-    or ``crop``), so a raw camera frame goes through the same geometry as a labeled one. Then
-    it is resized to ``resize_size_for(input_size)`` square and the centre ``input_size``
-    square is cropped.
+    size) is first cut to ``roi_px`` (``[x, y, width, height]``, the manifest's
+    ``image_roi_px``; None: the whole frame) and fitted to the stored size as the labeler does
+    (``image_fit``: the manifest's ``squash`` or ``crop``), so a raw camera frame goes through
+    the same geometry as a labeled one. Then it is resized to ``resize_size_for(input_size)``
+    square and the centre ``input_size`` square is cropped. Raises ValueError for bytes that
+    do not decode or a region that leaves less than 8 x 8 px of the frame.
     """
-    rgb = _resized(image, input_size=input_size, stored_size=stored_size, image_fit=image_fit)
+    rgb = _resized(
+        image, input_size=input_size, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px
+    )
     offset = (rgb.shape[0] - input_size) // 2
     return _crop(rgb, offset, offset, input_size)
 
@@ -114,13 +132,16 @@ def random_crop_image(
     image_fit: str = "squash",
     top: int,
     left: int,
+    roi_px: Sequence[int] | None = None,
 ) -> Tensor:
     """The training augmentation: as :func:`prepare_image` but crops at ``(top, left)``.
 
     Offsets lie in ``[0, resize_size_for(input_size) - input_size]``; the caller draws them
     (from a seeded generator, so an epoch's crops do not depend on loader workers).
     """
-    rgb = _resized(image, input_size=input_size, stored_size=stored_size, image_fit=image_fit)
+    rgb = _resized(
+        image, input_size=input_size, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px
+    )
     limit = rgb.shape[0] - input_size
     if not (0 <= top <= limit and 0 <= left <= limit):
         raise ValueError(f"crop offset ({top}, {left}) outside [0, {limit}]")
@@ -156,9 +177,7 @@ def tactile_stats(values_ut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 TACTILE_INPUTS: Final = ("raw", "tared")
 
 
-def tactile_input(
-    values_ut: np.ndarray, baseline_ut: np.ndarray | None, mode: str
-) -> np.ndarray:
+def tactile_input(values_ut: np.ndarray, baseline_ut: np.ndarray | None, mode: str) -> np.ndarray:
     """The model's tactile input before z-scoring, float32 ``(..., 27)`` microtesla.
 
     ``raw``: the values as logged (the paper). ``tared``: minus the trial's pre-contact baseline
@@ -193,3 +212,42 @@ def normalise_tactile(
     m = torch.as_tensor(mean, dtype=torch.float32, device=values.device)
     s = torch.as_tensor(std, dtype=torch.float32, device=values.device)
     return (values - m) / s
+
+
+def _array(values: Tensor | np.ndarray | Sequence[float] | Sequence[Sequence[float]]) -> np.ndarray:
+    if isinstance(values, Tensor):
+        return values.detach().to("cpu", torch.float32).numpy()
+    return np.asarray(values, dtype=np.float32)
+
+
+def prepare_tactile(
+    values_ut: Tensor | np.ndarray | Sequence[Sequence[float]],
+    baseline_ut: Tensor | np.ndarray | Sequence[float] | Sequence[Sequence[float]] | None,
+    *,
+    mode: str,
+    mean: Tensor | np.ndarray | Sequence[float],
+    std: Tensor | np.ndarray | Sequence[float],
+    device: torch.device | str | None = None,
+) -> Tensor:
+    """The tactile branch's input: :func:`tactile_input` (``mode``: the checkpoint's
+    ``tactile_input``), then :func:`normalise_tactile` with the training data's statistics.
+
+    ``values_ut`` is ``(B, 27)`` microtesla as logged; ``baseline_ut`` the pre-contact baseline,
+    ``(27,)`` for every row or ``(B, 27)`` one per row (ignored for ``raw``). float32 on
+    ``device`` (default: the device of a tensor ``values_ut``, else the CPU). Raises ValueError
+    for a ``tared`` mode without a finite baseline or a baseline of another shape.
+    """
+    if device is None:
+        device = values_ut.device if isinstance(values_ut, Tensor) else "cpu"
+    values = _array(values_ut)
+    baseline = None
+    if mode != "raw" and baseline_ut is not None:
+        baseline = _array(baseline_ut)
+        rows = values.shape[0] if values.ndim == 2 else 1
+        if baseline.shape not in ((N_CHANNELS,), (1, N_CHANNELS), (rows, N_CHANNELS)):
+            raise ValueError(
+                f"baseline of shape {baseline.shape}: give ({N_CHANNELS},) for every "
+                f"observation or ({rows}, {N_CHANNELS}), one per observation"
+            )
+    x = tactile_input(values, baseline, mode)
+    return normalise_tactile(torch.from_numpy(np.ascontiguousarray(x)).to(device), mean, std)

@@ -24,7 +24,14 @@ from torch.utils.data import DataLoader
 
 from schemas.errors import CheckpointError
 from training.checkpoint import ModelInfo, load_train_state, save_train_state
-from training.data import LoadedDataset, PairSet, epoch_rows, make_loader, spaced_rows
+from training.data import (
+    LoadedDataset,
+    PairSet,
+    epoch_rows,
+    make_loader,
+    spaced_rows,
+    tactile_inputs,
+)
 from training.ddp import DistContext, check_in_sync, wrap
 from training.inference import autocast_context, forward_batch, volumes_from_outputs
 from training.losses import task_loss
@@ -69,7 +76,9 @@ def stable_seed(*parts: object) -> int:
 
 def make_info(data: LoadedDataset, train_rows: np.ndarray, spec: FitSpec) -> ModelInfo:
     """The checkpoint description of a model trained on ``train_rows``."""
-    mean, std = tactile_stats(data.pairs.tactile_ut[train_rows])
+    # FitSpec.tactile_input; a vision-only model takes no tactile input
+    tactile = getattr(spec, "tactile_input", "raw") if spec.config.uses_tactile else "raw"
+    mean, std = tactile_stats(tactile_inputs(data.pairs, train_rows, tactile))
     m = data.manifest
     return ModelInfo(
         config=spec.config,
@@ -80,6 +89,8 @@ def make_info(data: LoadedDataset, train_rows: np.ndarray, spec: FitSpec) -> Mod
         image_fit=m.image_fit,
         tactile_mean=[float(v) for v in mean],
         tactile_std=[float(v) for v in std],
+        tactile_input=tactile,
+        image_roi_px=None if m.image_roi_px is None else [int(v) for v in m.image_roi_px],
         bin_width_ml=float(m.bin_width_ml),
         max_volume_ml=float(m.max_volume_ml),
         label_rule=m.label_rule,
