@@ -40,7 +40,15 @@ from schemas.errors import ConfigError, DatasetError
 from schemas.tactile import N_CHANNELS
 from training.preprocess import TACTILE_INPUTS, prepare_image, random_crop_image, tactile_input
 
-_COLUMNS = ("trial_id", "pair_index", "image_jpeg", "tactile_ut", "volume_ml", "label")
+_COLUMNS = (
+    "trial_id",
+    "pair_index",
+    "image_jpeg",
+    "tactile_ut",
+    "volume_ml",
+    "label",
+    "grip_force_n",
+)
 _BASELINE = "tactile_baseline_ut"
 
 
@@ -61,6 +69,8 @@ class Pairs:
     """(N,) float64 ground-truth volume."""
     label: np.ndarray
     """(N,) int64 10 ml class."""
+    grip_force_n: np.ndarray | None = None
+    """(N,) float32: the gripper's measured force at each pair (N), as labeled."""
 
     def __len__(self) -> int:
         return len(self.volume_ml)
@@ -136,6 +146,7 @@ def _read_trial(path: Path, trial_id: str) -> dict[str, np.ndarray | list[bytes]
         _BASELINE: baseline,
         "volume_ml": table.column("volume_ml").to_numpy().astype(np.float64),
         "label": table.column("label").to_numpy().astype(np.int64),
+        "grip_force_n": table.column("grip_force_n").to_numpy().astype(np.float32),
     }
 
 
@@ -172,6 +183,7 @@ def load_dataset(root: Path) -> LoadedDataset:
         tactile_baseline_ut=np.concatenate([p[_BASELINE] for p in parts]),
         volume_ml=np.concatenate([p["volume_ml"] for p in parts]),
         label=np.concatenate([p["label"] for p in parts]),
+        grip_force_n=np.concatenate([p["grip_force_n"] for p in parts]),
     )
     _check_values(root, pairs, manifest)
     return LoadedDataset(root=root, manifest=manifest, manifest_sha256=sha, pairs=pairs)
@@ -224,8 +236,11 @@ def baseline_refusal(n_missing: int, n_trials: int, example: str) -> str:
     )
 
 
-def tactile_inputs(pairs: Pairs, rows: np.ndarray | None, mode: str) -> np.ndarray:
-    """The model's tactile input of ``rows`` (default: all) before z-scoring, float32 ``(n, 27)``:
+def tactile_inputs(
+    pairs: Pairs, rows: np.ndarray | None, mode: str, *, grip: bool = False
+) -> np.ndarray:
+    """The model's tactile input of ``rows`` (default: all) before z-scoring, float32 ``(n, 27)``
+    (``(n, 28)`` with ``grip``: the gripper's measured force appended):
     :func:`training.preprocess.tactile_input` of each row's values and its trial's baseline.
 
     The training loop, its statistics and the reference estimators all take the input from
@@ -236,13 +251,20 @@ def tactile_inputs(pairs: Pairs, rows: np.ndarray | None, mode: str) -> np.ndarr
     if mode not in TACTILE_INPUTS:
         raise ConfigError(f"tactile input {mode!r}: choose one of {', '.join(TACTILE_INPUTS)}")
     rows = np.arange(len(pairs)) if rows is None else np.asarray(rows, dtype=np.int64)
+    grip_n = None
+    if grip:
+        if pairs.grip_force_n is None:
+            raise DatasetError("the dataset has no grip_force_n column for a grip-force model")
+        grip_n = pairs.grip_force_n[rows]
     if mode == "raw":
-        return tactile_input(pairs.tactile_ut[rows], None, mode)
+        return tactile_input(pairs.tactile_ut[rows], None, mode, grip_force_n=grip_n)
     missing = trials_without_baseline(pairs, rows)
     if missing:
         n_trials = len(set(pairs.trial_id[rows].tolist()))
         raise DatasetError(baseline_refusal(len(missing), n_trials, missing[0]))
-    return tactile_input(pairs.tactile_ut[rows], pairs.tactile_baseline_ut[rows], mode)
+    return tactile_input(
+        pairs.tactile_ut[rows], pairs.tactile_baseline_ut[rows], mode, grip_force_n=grip_n
+    )
 
 
 def manifest_trials_without_baseline(manifest: Manifest) -> list[str]:
@@ -306,10 +328,11 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         offsets: np.ndarray | None = None,
         image_fit: str = "squash",
         tactile_input: str = "raw",
+        grip: bool = False,
     ) -> None:
         self.pairs = pairs
         self.rows = np.asarray(rows, dtype=np.int64)
-        self.tactile = tactile_inputs(pairs, self.rows, tactile_input)
+        self.tactile = tactile_inputs(pairs, self.rows, tactile_input, grip=grip)
         self.baseline_ut = pairs.tactile_baseline_ut[self.rows]
         """(len(rows), 27) float32: the baseline of each item's trial (NaN: none)."""
         self.input_size = input_size

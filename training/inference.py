@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo
 from training.model import ModelConfig, VisuoTactileNet
 from training.preprocess import normalise_images, prepare_image, prepare_tactile
@@ -47,6 +48,18 @@ def autocast_context(device: torch.device, *, enabled: bool) -> Any:
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
 
+GripForce = Tensor | np.ndarray | Sequence[float] | float
+
+
+def _grip(info: ModelInfo, grip_force_n: GripForce | None) -> GripForce | None:
+    """The grip force a model reads (None for one that does not); ValueError when it is missing."""
+    if info.config.tactile_inputs == N_CHANNELS:
+        return None
+    if grip_force_n is None:
+        raise ValueError(f"{info.variant} reads the gripper's measured force; none was given")
+    return grip_force_n
+
+
 def forward_batch(
     model: VisuoTactileNet,
     info: ModelInfo,
@@ -54,12 +67,15 @@ def forward_batch(
     tactile_ut: Tensor | None,
     *,
     baseline_ut: Baseline | None = None,
+    grip_force_n: Tensor | np.ndarray | Sequence[float] | float | None = None,
 ) -> dict[str, Tensor]:
     """Normalise a uint8 image batch and a raw tactile batch and run the model (no grad).
 
     The tactile values are as logged; ``baseline_ut`` is their trial's pre-contact baseline
     (:func:`schemas.tactile.pre_contact_baseline`), needed by a model whose
-    ``info.tactile_input`` is ``tared`` (:func:`training.preprocess.prepare_tactile`).
+    ``info.tactile_input`` is ``tared`` (:func:`training.preprocess.prepare_tactile`);
+    ``grip_force_n`` the gripper's measured force (N) per observation, read by a model whose
+    ``config.tactile_inputs`` is 28 (ignored otherwise).
     """
     device = next(model.parameters()).device
     cfg = info.config
@@ -79,6 +95,7 @@ def forward_batch(
             mean=info.tactile_mean,
             std=info.tactile_std,
             device=device,
+            grip_force_n=_grip(info, grip_force_n),
         )
     with torch.inference_mode(), autocast_context(device, enabled=info.autocast_bf16):
         return model(image, tactile)
@@ -91,6 +108,7 @@ def predict_batch(
     tactile_ut: np.ndarray | Sequence[Sequence[float]] | None,
     *,
     baseline_ut: Baseline | None = None,
+    grip_force_n: np.ndarray | Sequence[float] | float | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Volumes (N,) in ml and class probabilities (N, n_classes) or None, for N observations.
 
@@ -120,7 +138,9 @@ def predict_batch(
     if cfg.uses_tactile and tactile_ut is not None:
         tactile = torch.as_tensor(np.asarray(tactile_ut, dtype=np.float32)).reshape(-1, 27)
     model.eval()
-    out = forward_batch(model, info, images_u8, tactile, baseline_ut=baseline_ut)
+    out = forward_batch(
+        model, info, images_u8, tactile, baseline_ut=baseline_ut, grip_force_n=grip_force_n
+    )
     volumes = volumes_from_outputs(
         out, config=cfg, max_volume_ml=info.max_volume_ml, bin_width_ml=info.bin_width_ml
     )
@@ -135,14 +155,17 @@ def predict(
     tactile_ut: np.ndarray | Sequence[float] | None,
     *,
     baseline_ut: np.ndarray | Sequence[float] | None = None,
+    grip_force_n: float | None = None,
 ) -> tuple[float, np.ndarray | None]:
     """One observation: ``(volume_ml, class_probs or None)``; see :func:`predict_batch`
-    (``baseline_ut``: the grasp's ``(27,)`` pre-contact baseline, for a tared model)."""
+    (``baseline_ut``: the grasp's ``(27,)`` pre-contact baseline, for a tared model;
+    ``grip_force_n``: the gripper's measured force, for a model that reads it)."""
     volumes, probs = predict_batch(
         model,
         info,
         None if image is None else [image],
         None if tactile_ut is None else np.asarray(tactile_ut, dtype=np.float32).reshape(1, -1),
         baseline_ut=baseline_ut,
+        grip_force_n=None if grip_force_n is None else [grip_force_n],
     )
     return float(volumes[0]), None if probs is None else probs[0]

@@ -29,6 +29,8 @@ Modality = Literal["vision", "tactile", "fused"]
 Task = Literal["cls", "reg", "multi"]
 MODALITIES: Final[tuple[Modality, ...]] = ("vision", "tactile", "fused")
 TASKS: Final[tuple[Task, ...]] = ("cls", "reg", "multi")
+TactileBranch = Literal["fc", "poly2"]
+TACTILE_BRANCHES: Final[tuple[TactileBranch, ...]] = ("fc", "poly2")
 
 RESNET34_LAYERS: Final = (3, 4, 6, 3)
 RESNET_FEATURES: Final = 512
@@ -130,8 +132,16 @@ class ModelConfig:
     image_features: int = RESNET_FEATURES
     """Units of the fully-connected layer after the ResNet pool (the paper: 512)."""
     tactile_features: int = N_CHANNELS
-    """Units of the tactile fully-connected layer (the paper: 27)."""
+    """Units of the tactile fully-connected layer (the paper: 27); ``fc`` branch only."""
     backbone: str = "resnet34"
+    tactile_branch: TactileBranch = "fc"
+    """``fc``: the paper's fully-connected layer + ReLU. ``poly2``: the standardised inputs, their
+    squares and pairwise products (a second-order expansion, no learned layer of its own); the
+    heads are linear in it, and their tactile weights start at the least-squares solution
+    (see :meth:`VisuoTactileNet.warm_start`)."""
+    tactile_inputs: int = N_CHANNELS
+    """Values the tactile branch reads: the 27 skin channels, plus the gripper's measured force
+    when 28."""
 
     def __post_init__(self) -> None:
         if self.modality not in MODALITIES:
@@ -142,6 +152,12 @@ class ModelConfig:
             raise ValueError(f"n_classes must be >= 1, got {self.n_classes}")
         if self.backbone != "resnet34":
             raise ValueError(f"backbone {self.backbone!r}: only resnet34 is implemented")
+        if self.tactile_branch not in TACTILE_BRANCHES:
+            raise ValueError(
+                f"tactile branch {self.tactile_branch!r} not one of {TACTILE_BRANCHES}"
+            )
+        if self.tactile_inputs not in (N_CHANNELS, N_CHANNELS + 1):
+            raise ValueError(f"tactile inputs {self.tactile_inputs}: expected 27 or 28")
 
     @property
     def uses_image(self) -> bool:
@@ -167,6 +183,42 @@ class ModelConfig:
         return cls(**raw)
 
 
+class Poly2(nn.Module):
+    """The second-order expansion ``[z, z_i z_j for i <= j]`` of ``(B, d)`` inputs, each output
+    column standardised with statistics of the training rows (buffers, set by :meth:`fit`).
+
+    The skin's volume signal sits in small-variance, second-order directions of its channels
+    (the shear of the liquid's weight under a grip that varies per grasp): a linear law in this
+    expansion fits it, a small ReLU layer trained from scratch on a few dozen grasps does not
+    (docs/training.md, "The tactile branch")."""
+
+    index_i: Tensor
+    index_j: Tensor
+    mean: Tensor
+    std: Tensor
+
+    def __init__(self, n_in: int) -> None:
+        super().__init__()
+        i, j = torch.triu_indices(n_in, n_in)
+        self.register_buffer("index_i", i, persistent=False)
+        self.register_buffer("index_j", j, persistent=False)
+        self.n_out = n_in + len(i)
+        self.register_buffer("mean", torch.zeros(self.n_out))
+        self.register_buffer("std", torch.ones(self.n_out))
+
+    def expand(self, z: Tensor) -> Tensor:
+        return torch.cat([z, z[:, self.index_i] * z[:, self.index_j]], dim=1)
+
+    @torch.no_grad()
+    def fit(self, z: Tensor) -> None:
+        cols = self.expand(z.float())
+        self.mean.copy_(cols.mean(dim=0))
+        self.std.copy_(cols.std(dim=0, unbiased=False).clamp_min(1e-6))
+
+    def forward(self, z: Tensor) -> Tensor:
+        return (self.expand(z) - self.mean) / self.std
+
+
 class VisuoTactileNet(nn.Module):
     """The paper's network; ``forward`` returns ``{"logits": (B, n_classes), "volume": (B,)}``.
 
@@ -188,31 +240,82 @@ class VisuoTactileNet(nn.Module):
             self.backbone = resnet34(num_classes=None)
             self.image_fc = nn.Linear(RESNET_FEATURES, config.image_features)
             width += config.image_features
-        if config.uses_tactile:
-            self.tactile_fc = nn.Linear(N_CHANNELS, config.tactile_features)
+        self.tactile_poly: Poly2 | None = None
+        self.tactile_reg: nn.Linear | None = None
+        learned = width  # features from learned layers (the regression head reads these)
+        if config.uses_tactile and config.tactile_branch == "poly2":
+            self.tactile_poly = Poly2(config.tactile_inputs)
+            width += self.tactile_poly.n_out
+            if config.has_reg:
+                # the touch law: linear in the expansion, started at the ridge solution
+                self.tactile_reg = nn.Linear(self.tactile_poly.n_out, 1)
+        elif config.uses_tactile:
+            self.tactile_fc = nn.Linear(config.tactile_inputs, config.tactile_features)
             width += config.tactile_features
+            learned = width
         self.relu = nn.ReLU(inplace=True)
         self.cls_head = nn.Linear(width, config.n_classes) if config.has_cls else None
-        self.reg_head = nn.Linear(width, 1) if config.has_reg else None
+        self.reg_head = nn.Linear(learned, 1) if config.has_reg and learned else None
+        if self.reg_head is not None and self.tactile_reg is not None:
+            # a fused model starts from the touch law; the image branch learns what it adds
+            nn.init.zeros_(self.reg_head.weight)
+            nn.init.zeros_(self.reg_head.bias)
 
     def forward(self, image: Tensor | None, tactile: Tensor | None) -> dict[str, Tensor]:
         parts: list[Tensor] = []
+        poly: Tensor | None = None
         if self.backbone is not None and self.image_fc is not None:
             if image is None:
                 raise ValueError(f"a {self.config.modality} model needs an image")
             parts.append(self.relu(self.image_fc(self.backbone(image))))
-        if self.tactile_fc is not None:
+        if self.config.uses_tactile:
             if tactile is None:
                 raise ValueError(f"a {self.config.modality} model needs tactile values")
-            parts.append(self.relu(self.tactile_fc(tactile)))
+            if self.tactile_poly is not None:
+                poly = self.tactile_poly(tactile)
+                parts.append(poly)
+            elif self.tactile_fc is not None:
+                parts.append(self.relu(self.tactile_fc(tactile)))
         # concatenation fusion; a single-branch model passes its features through
         features = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
         out: dict[str, Tensor] = {}
         if self.cls_head is not None:
             out["logits"] = self.cls_head(features)
-        if self.reg_head is not None:
-            out["volume"] = self.reg_head(features).squeeze(1)
+        if self.config.has_reg:
+            volume: Tensor | None = None
+            if self.reg_head is not None:
+                learned = features if poly is None else features[:, : self.reg_head.in_features]
+                volume = self.reg_head(learned).squeeze(1)
+            if self.tactile_reg is not None and poly is not None:
+                law = self.tactile_reg(poly).squeeze(1)
+                volume = law if volume is None else volume + law
+            assert volume is not None
+            out["volume"] = volume
         return out
+
+    @torch.no_grad()
+    def warm_start(self, tactile: Tensor, target: Tensor, *, alpha: float) -> None:
+        """Fit a ``poly2`` branch's statistics on the training rows' normalised tactile inputs
+        ``(N, d)`` and start the regression head at the ridge solution for ``target`` (the
+        normalised volume, ``(N,)``), with the image weights of a fused model at zero: training
+        starts from the touch-only law, and the image branch learns what it adds. The law's
+        weights train on with the preset's ``warm_lr_scale`` times the learning rate.
+
+        ``alpha`` is the ridge penalty on the standardised columns (chosen by the caller on the
+        training rows only). Does nothing for an ``fc`` branch.
+        """
+        if self.tactile_poly is None:
+            return
+        self.tactile_poly.fit(tactile)
+        if self.tactile_reg is None:
+            return
+        cols = self.tactile_poly(tactile.float()).double()
+        y = target.double()
+        y_mean = y.mean()
+        gram = cols.T @ cols + alpha * torch.eye(cols.shape[1], dtype=torch.float64)
+        w = torch.linalg.solve(gram, cols.T @ (y - y_mean))  # columns are centred: no intercept
+        self.tactile_reg.weight.copy_(w.to(self.tactile_reg.weight.dtype)[None])
+        self.tactile_reg.bias.fill_(float(y_mean))
 
 
 def build_model(config: ModelConfig) -> VisuoTactileNet:

@@ -161,13 +161,14 @@ def normalise_images(
 
 
 def tactile_stats(values_ut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel mean and standard deviation (microtesla) of ``(N, 27)`` training values.
+    """Per-channel mean and standard deviation (microtesla; N for a grip force column) of
+    ``(N, 27)`` or ``(N, 28)`` training values.
 
     Computed on the training fold only; a channel's std is floored at
     :data:`MIN_TACTILE_STD_UT`.
     """
     values = np.asarray(values_ut, dtype=np.float64)
-    if values.ndim != 2 or values.shape[1] != N_CHANNELS or len(values) == 0:
+    if values.ndim != 2 or values.shape[1] not in (N_CHANNELS, N_CHANNELS + 1) or not len(values):
         raise ValueError(f"expected (N>0, {N_CHANNELS}) tactile values, got {values.shape}")
     mean = values.mean(axis=0)
     std = np.maximum(values.std(axis=0), MIN_TACTILE_STD_UT)
@@ -177,14 +178,29 @@ def tactile_stats(values_ut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 TACTILE_INPUTS: Final = ("raw", "tared")
 
 
-def tactile_input(values_ut: np.ndarray, baseline_ut: np.ndarray | None, mode: str) -> np.ndarray:
-    """The model's tactile input before z-scoring, float32 ``(..., 27)`` microtesla.
+def tactile_input(
+    values_ut: np.ndarray,
+    baseline_ut: np.ndarray | None,
+    mode: str,
+    *,
+    grip_force_n: np.ndarray | float | None = None,
+) -> np.ndarray:
+    """The model's tactile input before z-scoring, float32 ``(..., 27)`` microtesla, or
+    ``(..., 28)`` with the gripper's measured force (N) appended when ``grip_force_n`` is given.
 
     ``raw``: the values as logged (the paper). ``tared``: minus the trial's pre-contact baseline
     (``(..., 27)``, broadcast), which removes the per-grasp offset of the skin. Raises
-    ValueError for ``tared`` without a baseline or with a non-finite one.
+    ValueError for ``tared`` without a baseline or with a non-finite one, or a non-finite grip
+    force.
     """
     values = np.asarray(values_ut, dtype=np.float32)
+    if grip_force_n is not None:
+        grip = np.asarray(grip_force_n, dtype=np.float32)
+        if not np.isfinite(grip).all():
+            raise ValueError("the gripper's measured force is not finite (no gripper state yet?)")
+        base = tactile_input(values, baseline_ut, mode)
+        grip = np.broadcast_to(grip.reshape(*grip.shape, 1), (*base.shape[:-1], 1))
+        return np.concatenate([base, grip], axis=-1)
     if mode == "raw":
         return values
     if mode != "tared":
@@ -202,12 +218,13 @@ def normalise_tactile(
     mean: Tensor | np.ndarray | Sequence[float],
     std: Tensor | np.ndarray | Sequence[float],
 ) -> Tensor:
-    """z-score ``(..., 27)`` flux values (microtesla) with the training data's statistics.
+    """z-score ``(..., 27)`` flux values (microtesla), or ``(..., 28)`` with the grip force, with
+    the training data's statistics.
 
     Returns float32 on the device of ``values_ut`` (a CPU tensor for arrays).
     """
     values = torch.as_tensor(values_ut, dtype=torch.float32)
-    if values.shape[-1] != N_CHANNELS:
+    if values.shape[-1] not in (N_CHANNELS, N_CHANNELS + 1):
         raise ValueError(f"expected {N_CHANNELS} tactile values, got {values.shape[-1]}")
     m = torch.as_tensor(mean, dtype=torch.float32, device=values.device)
     s = torch.as_tensor(std, dtype=torch.float32, device=values.device)
@@ -228,9 +245,11 @@ def prepare_tactile(
     mean: Tensor | np.ndarray | Sequence[float],
     std: Tensor | np.ndarray | Sequence[float],
     device: torch.device | str | None = None,
+    grip_force_n: Tensor | np.ndarray | Sequence[float] | float | None = None,
 ) -> Tensor:
     """The tactile branch's input: :func:`tactile_input` (``mode``: the checkpoint's
-    ``tactile_input``), then :func:`normalise_tactile` with the training data's statistics.
+    ``tactile_input``; ``grip_force_n`` appended for models that read it), then
+    :func:`normalise_tactile` with the training data's statistics.
 
     ``values_ut`` is ``(B, 27)`` microtesla as logged; ``baseline_ut`` the pre-contact baseline,
     ``(27,)`` for every row or ``(B, 27)`` one per row (ignored for ``raw``). float32 on
@@ -249,5 +268,11 @@ def prepare_tactile(
                 f"baseline of shape {baseline.shape}: give ({N_CHANNELS},) for every "
                 f"observation or ({rows}, {N_CHANNELS}), one per observation"
             )
-    x = tactile_input(values, baseline, mode)
+    grip = None
+    if grip_force_n is not None:
+        grip = np.asarray(
+            grip_force_n.detach().cpu() if isinstance(grip_force_n, Tensor) else grip_force_n,
+            dtype=np.float32,
+        ).reshape(-1)
+    x = tactile_input(values, baseline, mode, grip_force_n=grip)
     return normalise_tactile(torch.from_numpy(np.ascontiguousarray(x)).to(device), mean, std)

@@ -50,6 +50,14 @@ class Preset:
     lambda_reg: float = 100.0
     warmup_epochs: float = 0.0
     """Linear learning-rate warm-up from 0 over this many epochs (per step); 0: none."""
+    tactile_branch: str = "fc"
+    """``fc``: the paper's FC 27 + ReLU; ``poly2``: the second-order expansion with its
+    regression weights started at the training rows' ridge law (training/model.py)."""
+    grip_force_input: bool = False
+    """The tactile branch also reads the gripper's measured force (28 inputs)."""
+    warm_lr_scale: float = 0.1
+    """Learning-rate factor of a ``poly2`` branch's regression weights, which start at the ridge
+    solution: at the full rate Adam's steps walk them away from it (docs/training.md)."""
 
     def lr_at(self, epoch: int, progress: float = 0.0) -> float:
         """The MultiStepLR schedule as a function, lr * gamma ** (milestones passed), times the
@@ -114,6 +122,10 @@ def cpu() -> Preset:
       trial; the mean error over near-duplicate frames barely changes.
     - ``bf16_cpu`` on: bf16 autocast on the CPU's AMX units trains ~1.5x faster than fp32 and
       infers ~2x faster; held-out errors matched fp32 within noise (docs/training.md).
+    - ``tactile_branch`` ``poly2`` instead of the paper's FC 27, and ``grip_force_input``: the
+      skin's volume signal is second-order in its channels and depends on the grip; an FC 27
+      branch trained from scratch on a few dozen grasps fits the training grasps and misses new
+      ones (docs/training.md, "The tactile branch", measured side by side).
     - ``num_workers`` 0 instead of 4: on two cores a decoding worker process preempts the
       training threads, which then wait on each other; decoding in the training process
       (~1 ms an image) is cheaper (bench_training.py: 101 img/s with 0 workers, 51 with 1).
@@ -130,6 +142,8 @@ def cpu() -> Preset:
         eval_frames_per_trial=8,
         bf16_cpu=True,
         num_workers=0,
+        tactile_branch="poly2",
+        grip_force_input=True,
     )
 
 
@@ -180,6 +194,8 @@ def _validate(preset: Preset, source: str) -> None:
         problems.append(f"input_size {preset.input_size} < 16")
     if preset.optimizer not in ("sgd", "adamw"):
         problems.append(f"optimizer {preset.optimizer!r} not sgd or adamw")
+    if preset.tactile_branch not in ("fc", "poly2"):
+        problems.append(f"tactile_branch {preset.tactile_branch!r} not fc or poly2")
     for name in ("frames_per_trial", "eval_frames_per_trial"):
         v = getattr(preset, name)
         if v is not None and v < 1:

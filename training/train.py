@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from schemas.errors import CheckpointError
+from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo, load_train_state, save_train_state
 from training.data import (
     LoadedDataset,
@@ -61,6 +62,8 @@ class FitSpec:
     autocast: bool
     """bf16 autocast in the step (and at inference, recorded in the checkpoint)."""
     pretrained: Path | None = None
+    tactile_input: str = "raw"
+    """``raw`` or ``tared`` (:func:`training.preprocess.tactile_input`); vision-only: ignored."""
     num_workers: int = 0
     show_progress: bool = True
     state_every_s: float = 30.0
@@ -76,9 +79,10 @@ def stable_seed(*parts: object) -> int:
 
 def make_info(data: LoadedDataset, train_rows: np.ndarray, spec: FitSpec) -> ModelInfo:
     """The checkpoint description of a model trained on ``train_rows``."""
-    # FitSpec.tactile_input; a vision-only model takes no tactile input
-    tactile = getattr(spec, "tactile_input", "raw") if spec.config.uses_tactile else "raw"
-    mean, std = tactile_stats(tactile_inputs(data.pairs, train_rows, tactile))
+    # a vision-only model takes no tactile input
+    tactile = spec.tactile_input if spec.config.uses_tactile else "raw"
+    grip = spec.config.tactile_inputs > N_CHANNELS
+    mean, std = tactile_stats(tactile_inputs(data.pairs, train_rows, tactile, grip=grip))
     m = data.manifest
     return ModelInfo(
         config=spec.config,
@@ -107,13 +111,47 @@ def make_info(data: LoadedDataset, train_rows: np.ndarray, spec: FitSpec) -> Mod
     )
 
 
+def _warm_start(
+    model: VisuoTactileNet,
+    data: LoadedDataset,
+    train_rows: np.ndarray,
+    *,
+    info: ModelInfo,
+    spec: FitSpec,
+) -> None:
+    """Start a ``poly2`` tactile branch at the ridge law of the training rows: the penalty is
+    chosen by the reference estimators' inner grouped split of ``train_rows`` only."""
+    from training.reference import choose_alpha  # numpy only; kept out of the import path
+
+    grip = info.config.tactile_inputs > N_CHANNELS
+    values = tactile_inputs(data.pairs, train_rows, info.tactile_input, grip=grip)
+    volume = data.pairs.volume_ml[train_rows]
+    alpha, _ = choose_alpha(
+        "poly2-ridge",
+        values,
+        volume,
+        data.pairs.trial_id[train_rows],
+        seed=stable_seed(spec.seed, spec.variant, "alpha"),
+        max_volume_ml=info.max_volume_ml,
+    )
+    z = normalise_tactile(values, info.tactile_mean, info.tactile_std)
+    target = torch.as_tensor(volume / info.max_volume_ml, dtype=torch.float64)
+    model.warm_start(z, target, alpha=alpha)
+
+
 def _optimizer(
     model: VisuoTactileNet, preset: Preset, device: torch.device
 ) -> torch.optim.Optimizer:
     # the fused kernels update all 21M parameters in one pass: on 2 CPU cores AdamW's step
     # takes ~36 ms fused against ~180 ms per-tensor
     fused = device.type in ("cpu", "cuda")
-    params = list(model.parameters())
+    law = [] if model.tactile_reg is None else list(model.tactile_reg.parameters())
+    law_ids = {id(p) for p in law}
+    params: list[dict[str, Any]] = [
+        {"params": [p for p in model.parameters() if id(p) not in law_ids], "lr_scale": 1.0}
+    ]
+    if law:
+        params.append({"params": law, "lr_scale": preset.warm_lr_scale})
     if preset.optimizer == "sgd":
         return torch.optim.SGD(
             params,
@@ -134,6 +172,64 @@ def _shard(rows: np.ndarray, *, local_batch: int, ctx: DistContext) -> np.ndarra
     return rows[: per_rank * ctx.world_size][ctx.rank :: ctx.world_size]
 
 
+def predict_rows(
+    model: VisuoTactileNet,
+    info: ModelInfo,
+    data: LoadedDataset,
+    rows: np.ndarray,
+    *,
+    ctx: DistContext,
+    batch_size: int,
+    num_workers: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted volumes (ml) of ``rows`` and whether each frame's 10 ml class is right (False
+    for models without a class head), through the serving path
+    (:func:`training.inference.forward_batch`: raw values, each trial's baseline and the grip
+    force, as a replay feeds them). Under DDP each process predicts every ``world_size``-th row
+    and all processes return every row's value."""
+    cfg = info.config
+    rows = np.asarray(rows, dtype=np.int64)
+    mine = np.arange(len(rows))[ctx.rank :: ctx.world_size]
+    dataset = PairSet(
+        data.pairs,
+        rows[mine],
+        input_size=info.input_size,
+        stored_size=info.stored_size,
+        with_images=cfg.uses_image,
+        image_fit=info.image_fit,
+    )
+    grip = data.pairs.grip_force_n
+    loader = make_loader(dataset, batch_size=batch_size, num_workers=num_workers)
+    pred = np.zeros(len(rows))
+    correct = np.zeros(len(rows))
+    was_training = model.training
+    model.eval()
+    done = 0
+    for images, tactile, _, label in loader:
+        n = len(label)
+        at = mine[done : done + n]
+        out = forward_batch(
+            model,
+            info,
+            images if cfg.uses_image else None,
+            tactile,
+            baseline_ut=dataset.baseline_ut[done : done + n],
+            grip_force_n=None if grip is None else grip[rows[at]],
+        )
+        volumes = volumes_from_outputs(
+            out, config=cfg, max_volume_ml=info.max_volume_ml, bin_width_ml=info.bin_width_ml
+        )
+        pred[at] = volumes.float().cpu().numpy()
+        if cfg.has_cls:
+            correct[at] = (out["logits"].argmax(1).cpu() == label).numpy()
+        done += n
+    model.train(was_training)
+    if ctx.world_size > 1:
+        pred = np.asarray(ctx.all_sum(pred.tolist()))
+        correct = np.asarray(ctx.all_sum(correct.tolist()))
+    return pred, correct.astype(bool)
+
+
 def evaluate(
     model: VisuoTactileNet,
     info: ModelInfo,
@@ -144,33 +240,13 @@ def evaluate(
     batch_size: int,
     num_workers: int,
 ) -> ErrorSums:
-    """Errors on ``rows`` through the serving path (:func:`training.inference.forward_batch`)."""
-    cfg = info.config
-    mine = rows[ctx.rank :: ctx.world_size]
-    loader = make_loader(
-        PairSet(
-            data.pairs,
-            mine,
-            input_size=info.input_size,
-            stored_size=info.stored_size,
-            with_images=cfg.uses_image,
-            image_fit=info.image_fit,
-        ),
-        batch_size=batch_size,
-        num_workers=num_workers,
+    """Errors on ``rows`` through the serving path (:func:`predict_rows`)."""
+    pred, correct = predict_rows(
+        model, info, data, rows, ctx=ctx, batch_size=batch_size, num_workers=num_workers
     )
     sums = ErrorSums()
-    was_training = model.training
-    model.eval()
-    for images, tactile, volume, label in loader:
-        out = forward_batch(model, info, images if cfg.uses_image else None, tactile)
-        pred = volumes_from_outputs(
-            out, config=cfg, max_volume_ml=info.max_volume_ml, bin_width_ml=info.bin_width_ml
-        ).cpu()
-        correct = int((out["logits"].argmax(1).cpu() == label).sum()) if cfg.has_cls else 0
-        sums.add(pred.numpy(), volume.numpy(), correct)
-    model.train(was_training)
-    return ErrorSums.from_list(ctx.all_sum(sums.as_list()))
+    sums.add(pred, data.pairs.volume_ml[rows], int(correct.sum()))
+    return sums
 
 
 def _resume(
@@ -202,7 +278,7 @@ def _train_step(
     cfg, preset, device = spec.config, spec.preset, spec.device
     images, tactile, volume, target = batch
     for group in optimizer.param_groups:
-        group["lr"] = lr
+        group["lr"] = lr * group.get("lr_scale", 1.0)
     image = None
     if cfg.uses_image:
         image = normalise_images(
@@ -257,6 +333,8 @@ def _epoch_loader(
             with_images=spec.config.uses_image,
             offsets=offsets[mine],
             image_fit=info.image_fit,
+            tactile_input=info.tactile_input,
+            grip=spec.config.tactile_inputs > N_CHANNELS,
         ),
         batch_size=local_batch,
         num_workers=spec.num_workers,
@@ -287,6 +365,8 @@ def fit(
     model = build_model(cfg)
     if spec.pretrained is not None and cfg.uses_image:
         load_pretrained(model, spec.pretrained)
+    if cfg.uses_tactile and cfg.tactile_branch == "poly2":
+        _warm_start(model, data, train_rows, info=info, spec=spec)
     model.to(device)
     if info.channels_last:
         model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
