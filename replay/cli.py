@@ -54,6 +54,28 @@ def _fmt(value: float | None, unit: str = "", digits: int = 1) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}{unit}"
 
 
+STOP_RULE_HELP = (
+    "pump law: 'estimate' stops when the estimate reaches the target (the paper), 'interval' "
+    "when the lower end of the checkpoint's interval does"
+)
+
+
+def _stop_rule(rule: str) -> None:
+    from replay.controllers import STOP_RULES
+
+    if rule not in STOP_RULES:
+        raise ConfigError(f"--stop-rule {rule!r}: choose one of {', '.join(STOP_RULES)}")
+
+
+def _check_stop_rule(rule: str, estimator: Any) -> None:
+    """Refuse the interval rule for a checkpoint without an interval (one line)."""
+    if rule == "interval" and estimator.interval_ml is None:
+        raise ConfigError(
+            f"--stop-rule interval needs a checkpoint with an interval; {estimator.model_id} "
+            "has none (interval_ml; vt-train records one from its cross-validation folds)"
+        )
+
+
 # -- vt-replay -----------------------------------------------------------------------------------
 
 
@@ -79,6 +101,8 @@ class ReplayConfig:
     """Write a PNG of the replay into this folder."""
     filter: bool = False
     """Run the causal volume filter; the controllers act on its output."""
+    stop_rule: str = "estimate"
+    """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
     realtime: bool = False
     """Pace the replay to the log's clock instead of running as fast as possible."""
     threads: int | None = None
@@ -88,6 +112,7 @@ class ReplayConfig:
 
     def validate(self) -> ReplayConfig:
         _finite(self.target_ml, "--target")
+        _stop_rule(self.stop_rule)
         if sum((self.rerun is not None, self.spawn, self.serve)) > 1:
             raise ConfigError("give at most one of --rerun, --spawn, --serve")
         if self.threads is not None and self.threads < 1:
@@ -131,6 +156,9 @@ def _replay_parser() -> ArgumentParser:
         action="store_true",
         help="causal Kalman filter on the estimates (off: the paper's single step)",
     )
+    p.add_argument(
+        "--stop-rule", choices=("estimate", "interval"), default="estimate", help=STOP_RULE_HELP
+    )
     p.add_argument("--realtime", action="store_true", help="pace the replay to the log's clock")
     p.add_argument("--threads", type=int, metavar="N", help="torch threads")
     p.add_argument("--strict-view", action="store_true", help="raise on Rerun errors (testing)")
@@ -142,6 +170,7 @@ def _replay(argv: Sequence[str] | None) -> int:
     cfg = ReplayConfig(**args).validate()
     # Imported here so that --help and usage errors stay fast (torch, rerun).
     from recorder.writer import TrialWriter
+    from replay.baseline import require_baseline
     from replay.controllers import grasp_plans_from_config
     from replay.estimator import Estimator
     from replay.filters import FilterConfig
@@ -155,13 +184,22 @@ def _replay(argv: Sequence[str] | None) -> int:
 
     log = open_log(cfg.log)
     estimator = Estimator.load(cfg.model, threads=cfg.threads)
-    require_topics(log, image=estimator.uses_image, tactile=estimator.uses_tactile)
+    _check_stop_rule(cfg.stop_rule, estimator)
+    require_topics(
+        log,
+        image=estimator.uses_image,
+        tactile=estimator.uses_tactile,
+        gripper=estimator.reads_grip_force,
+    )
+    if estimator.needs_baseline:
+        require_baseline(log, model_id=estimator.model_id)
     target = cfg.target_ml if cfg.target_ml is not None else log.metadata.target_volume_ml
     pipeline = Pipeline(
         estimator,
         target_ml=target,
         plans=grasp_plans_from_config(log.metadata.rig_config, nominal_force_n=grasp_force_n(log)),
         filter_config=FilterConfig() if cfg.filter else None,
+        stop_rule=cfg.stop_rule,
     )
     target_view = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve)
     view = ReplayView(
@@ -212,20 +250,40 @@ def _replay_lines(s: dict[str, Any]) -> str:
     lat = s["latency_ms"]
     lines = [
         f"{s['trial_id']}: {s['steps']} tactile steps, model {s['model_id']}"
-        + (", filter on" if s["filter"] else ""),
+        + (", filter on" if s["filter"] else "")
+        + (", stop rule interval" if s["stop_rule"] == "interval" else ""),
         f"  MAE over the stable part ({s['stable_steps']} steps): {_fmt(s['mae_ml'], ' ml')}"
         + (f", filtered {_fmt(s['filtered_mae_ml'], ' ml')}" if s["filter"] else ""),
     ]
+    if s["interval_ml"] is not None:
+        cover = s["interval_coverage"]
+        lines.append(
+            f"  interval: +/- {s['interval_ml']:.1f} ml at level {s['interval_level']:g}; "
+            "ground truth inside it on "
+            + ("n/a" if cover is None else f"{100 * cover:.0f} %")
+            + " of the stable steps"
+        )
+    if s["tactile_input"] == "tared":
+        lines.append(
+            f"  tactile input tared: pre-contact baseline from {s['baseline_frames']} approach "
+            "frames"
+            + (f" (fewer than the protocol's {_min_baseline()})" if s["baseline_short"] else "")
+        )
     if s["target_ml"] is None:
         lines.append("  pump: no target (pass --target ML)")
     elif s["stop_time_s"] is None:
-        lines.append(f"  pump: the estimate never reached the target {s['target_ml']:g} ml")
+        what = "the interval's lower end" if s["stop_rule"] == "interval" else "the estimate"
+        lines.append(f"  pump: {what} never reached the target {s['target_ml']:g} ml")
     else:
+        interval = ""
+        if s["stop_low_ml"] is not None and s["stop_high_ml"] is not None:
+            interval = f" [{s['stop_low_ml']:.1f}, {s['stop_high_ml']:.1f}]"
         lines.append(
             f"  pump: would stop at {s['stop_time_s']:.1f} s, estimate "
-            f"{_fmt(s['stop_estimate_ml'], ' ml')}, ground truth "
+            f"{_fmt(s['stop_estimate_ml'], ' ml')}{interval}, ground truth "
             f"{_fmt(s['stop_ground_truth_ml'], ' ml')} against the target {s['target_ml']:g} ml"
-            f" (error {_fmt(s['stop_error_ml'], ' ml')})"
+            f" (estimate error {_fmt(s['estimate_error_at_stop_ml'], ' ml')}, ground truth - "
+            f"target {_fmt(s['stop_ground_truth_minus_target_ml'], ' ml')})"
         )
     changes = ", ".join(f"{c['plan']} at {c['time_s']:.1f} s" for c in s["plan_changes"])
     lines.append(f"  grasp plans: {changes or 'none (the cup was never held)'}")
@@ -237,6 +295,12 @@ def _replay_lines(s: dict[str, Any]) -> str:
     if s.get("rrd"):
         lines.append(f"  recording: {s['rrd']} (open with: rerun {s['rrd']})")
     return "\n".join(lines)
+
+
+def _min_baseline() -> int:
+    from schemas.tactile import MIN_BASELINE_FRAMES
+
+    return MIN_BASELINE_FRAMES
 
 
 def replay_main(argv: Sequence[str] | None = None) -> int:
@@ -279,12 +343,23 @@ class FillConfig:
     json: Path | None = None
     threads: int | None = None
     realtime: bool = False
+    stop_rule: str = "estimate"
+    """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
+    camera: bool | None = None
+    """The simulated rig's camera: None: off for a model that reads no image (nothing it uses
+    is lost, and fills run several times faster), on otherwise; ``--camera`` / ``--no-camera``
+    force it."""
 
     def validate(self) -> FillConfig:
         if self.rig not in ("sim", "hardware"):
             raise ConfigError(f"--rig must be 'sim' or 'hardware', got {self.rig!r}")
         if self.rig == "hardware" and self.config is None:
             raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
+        if self.rig == "hardware" and self.camera is False:
+            raise ConfigError(
+                "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
+            )
+        _stop_rule(self.stop_rule)
         _finite(self.target_ml, "--target")
         _finite(self.start_ml, "--start-ml")
         if not self.start_ml < self.target_ml <= MAX_VOLUME_ML:
@@ -344,6 +419,23 @@ def _fill_parser() -> ArgumentParser:
     p.add_argument(
         "--grip-force-n", type=float, metavar="F", help="nominal grip force (default: the rig's)"
     )
+    p.add_argument(
+        "--stop-rule", choices=("estimate", "interval"), default="estimate", help=STOP_RULE_HELP
+    )
+    camera = p.add_mutually_exclusive_group()
+    camera.add_argument(
+        "--camera",
+        dest="camera",
+        action="store_true",
+        default=None,
+        help="simulated rig: record camera frames even for a model that reads none",
+    )
+    camera.add_argument(
+        "--no-camera",
+        dest="camera",
+        action="store_false",
+        help="simulated rig: no camera frames (the default for a model that reads no image)",
+    )
     p.add_argument("--json", type=Path, metavar="SUMMARY.json")
     p.add_argument("--threads", type=int, metavar="N", help="torch threads")
     p.add_argument("--realtime", action="store_true", help="pace the simulated rig to the clock")
@@ -363,8 +455,23 @@ def _fill(argv: Sequence[str] | None) -> int:
 
         grasp_table = load_rig_config(cfg.config).grasp or None
     estimator = Estimator.load(cfg.model, threads=cfg.threads)
+    _check_stop_rule(cfg.stop_rule, estimator)
+    camera = cfg.camera
+    if cfg.rig == "sim" and camera is None:
+        camera = estimator.uses_image
+    if camera is False and estimator.uses_image:
+        raise ConfigError(
+            f"--no-camera: {estimator.model_id} reads camera frames; drop --no-camera or use a "
+            "tactile-only model"
+        )
     rig = make_rig(
-        RecordConfig(out=cfg.out, rig=cfg.rig, config_path=cfg.config, realtime=cfg.realtime)  # type: ignore[arg-type]
+        RecordConfig(
+            out=cfg.out,
+            rig=cfg.rig,  # type: ignore[arg-type]
+            config_path=cfg.config,
+            realtime=cfg.realtime,
+            camera=camera if cfg.rig == "sim" else None,
+        )
     )
     with rig:
         summary = run_fill_batch(
@@ -384,6 +491,7 @@ def _fill(argv: Sequence[str] | None) -> int:
             grip_force_n=cfg.grip_force_n,
             grasp_table=grasp_table,
             report=lambda line: print(line, flush=True),
+            stop_rule=cfg.stop_rule,
         )
     if cfg.json is not None:
         write_json_new(cfg.json, summary)
@@ -400,17 +508,39 @@ def _fill(argv: Sequence[str] | None) -> int:
 
 
 def _variant_line(name: str, v: dict[str, Any]) -> str:
-    e, o = v["error_ml"], v["overshoot_ml"]
+    e, o, a = v["error_ml"], v["overshoot_ml"], v["estimate_error_at_stop_ml"]
+    ways = ", ".join(f"{n} {how.replace('_', ' ')}" for how, n in v["stopped_by"].items())
+    inside = v["truth_in_interval_at_stop"]
     return (
-        f"{name}: {v['complete']}/{v['runs']} complete; E = |Ve - Vg| {_fmt(e['mean'], ' ml')} "
-        f"(sd {_fmt(e['sd'], ' ml')}); Vg - target {_fmt(o['mean'], ' ml')} "
-        f"(sd {_fmt(o['sd'], ' ml')}); slips in {v['runs_with_slip']}, excessive deformation "
+        f"{name}: {v['complete']}/{v['runs']} complete (stopped by: {ways or 'n/a'})\n"
+        f"    E = |Ve - Vg| (target against the volume after the stop) {_fmt(e['mean'], ' ml')}"
+        f" (sd {_fmt(e['sd'], ' ml')}, n {e['n']}); Vg - target {_fmt(o['mean'], ' ml')} "
+        f"(sd {_fmt(o['sd'], ' ml')})\n"
+        f"    estimate error at the stop {_fmt(a['mean'], ' ml')} (sd {_fmt(a['sd'], ' ml')}, "
+        f"n {a['n']})"
+        + (
+            ""
+            if inside is None
+            else f"; ground truth in the interval at {100 * inside:.0f} % of the stops"
+        )
+        + f"\n    slips in {v['runs_with_slip']}, excessive deformation "
         f"in {v['runs_with_deformation']}; grasp success {100 * v['grasp_success_rate']:.0f}%"
     )
 
 
 def _fill_lines(s: dict[str, Any]) -> str:
-    lines = [f"closed-loop fills to {s['target_ml']:g} ml ({s['model_id']}):"]
+    rule = "estimate" if s["stop_rule"] == "estimate" else "interval's lower end"
+    lines = [
+        f"closed-loop fills to {s['target_ml']:g} ml ({s['model_id']}), the pump stops when the "
+        f"{rule} reaches the target" + (", filter on" if s["filter"] else "") + ":"
+    ]
+    if s["interval_ml"] is not None:
+        lines.append(f"  interval: +/- {s['interval_ml']:.1f} ml at level {s['interval_level']:g}")
+    if not s["camera"]:
+        lines.append(
+            "  camera off: the model reads no image, and the rig's tactile, gripper, pump and "
+            "ground-truth streams are those it records with a camera"
+        )
     for name, variant in s["variants"].items():
         lines.append("  " + _variant_line(name, variant))
     return "\n".join(lines)

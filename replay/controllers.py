@@ -4,6 +4,10 @@ Pump (Zhu et al., eq. 4.1): the pump runs while ``target - estimate > 0`` and is
 so it is off exactly when the estimate reaches or passes the target. :class:`PumpController`
 applies the law once per tactile step; with ``latch=True`` (the closed-loop fill) the first
 "off" ends the fill, so a later estimate that dips below the target cannot start the pump again.
+Its ``rule`` says which volume the law compares with the target: ``estimate`` (the paper) the
+volume itself, ``interval`` the lower end of the checkpoint's interval around it, so the pump
+stops once the interval says the target has been reached (a later stop, by up to the interval's
+half-width; see docs/replay.md for what it changes).
 
 Grasp plan (eq. 4.2): with thresholds ``theta1 = 50 ml`` and ``theta2 = 100 ml``, a volume below
 theta1 asks for less grip force (a light cup deforms under the nominal force), above theta2 for
@@ -28,6 +32,10 @@ THETA2_ML: Final = 100.0
 """Above this estimate the grip is tightened (paper, eq. 4.2)."""
 
 
+STOP_RULES: Final = ("estimate", "interval")
+"""What the pump law compares with the target: the volume (eq. 4.1), or its interval's lower end."""
+
+
 def pump_on(target_ml: float, estimate_ml: float) -> bool:
     """Eq. 4.1: True while ``target_ml - estimate_ml > 0``; a NaN estimate stops the pump."""
     return target_ml - estimate_ml > 0.0
@@ -37,13 +45,19 @@ def pump_on(target_ml: float, estimate_ml: float) -> bool:
 class PumpController:
     """Eq. 4.1 applied step by step.
 
-    ``latch``: once the law has said "off" after the fill started, stay off (the fill is over).
-    ``stopped_at_ml`` holds the estimate at the step that first switched the pump off.
+    ``rule``: ``estimate`` compares the volume with the target, ``interval`` the lower end of
+    its interval (a NaN bound stops the pump, as a NaN estimate does). ``latch``: once the law
+    has said "off" after the fill started, stay off (the fill is over). ``stopped_at_ml`` holds
+    the volume at the step that first switched the pump off, ``stopped_at_low_ml`` /
+    ``stopped_at_high_ml`` its interval then.
     """
 
     target_ml: float
     latch: bool = True
+    rule: str = "estimate"
     stopped_at_ml: float | None = None
+    stopped_at_low_ml: float | None = None
+    stopped_at_high_ml: float | None = None
     stop_time_ns: int | None = None
 
     def __post_init__(self) -> None:
@@ -51,18 +65,30 @@ class PumpController:
             raise ConfigError(
                 f"target volume must be a finite number >= 0 ml, got {self.target_ml}"
             )
+        if self.rule not in STOP_RULES:
+            raise ConfigError(f"stop rule {self.rule!r}: choose one of {', '.join(STOP_RULES)}")
 
     @property
     def stopped(self) -> bool:
         return self.stopped_at_ml is not None
 
-    def step(self, estimate_ml: float, *, time_ns: int) -> bool:
-        """The pump command for this step: True = run."""
+    def step(
+        self,
+        estimate_ml: float,
+        *,
+        time_ns: int,
+        low_ml: float = math.nan,
+        high_ml: float = math.nan,
+    ) -> bool:
+        """The pump command for this step: True = run. ``low_ml`` / ``high_ml``: the interval
+        around ``estimate_ml`` (the ``interval`` rule acts on ``low_ml``)."""
         if self.latch and self.stopped:
             return False
-        on = pump_on(self.target_ml, estimate_ml)
+        on = pump_on(self.target_ml, low_ml if self.rule == "interval" else estimate_ml)
         if not on and not self.stopped:
             self.stopped_at_ml = estimate_ml
+            self.stopped_at_low_ml = None if math.isnan(low_ml) else low_ml
+            self.stopped_at_high_ml = None if math.isnan(high_ml) else high_ml
             self.stop_time_ns = time_ns
         return on
 

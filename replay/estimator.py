@@ -7,11 +7,18 @@ or a closed-loop fill sees is what the model was evaluated on.
 
 Causality is the caller's side of the contract: the player (:mod:`replay.player`) and the
 closed-loop fill (:mod:`replay.fill`) hand over only the newest camera frame logged before the
-tactile step being estimated.
+tactile step being estimated, the grasp's pre-contact baseline collected from the approach
+(:class:`replay.baseline.BaselineTracker`, for a model on the ``tared`` tactile input) and the
+newest measured grip force (for a model whose tactile branch reads it as a 28th value).
+
+Each estimate carries the checkpoint's split-conformal interval (``ModelInfo.interval_ml`` at
+``interval_level``): ``[volume - interval_ml, volume + interval_ml]`` within the labelled range
+``[0, max_volume_ml]``, NaN bounds for a checkpoint without one.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import time
@@ -29,6 +36,9 @@ from training.inference import predict
 from training.model import VisuoTactileNet
 from training.preprocess import resize_size_for
 
+GRIP_FORCE_KEYWORD = "grip_force_n"
+"""The keyword :func:`training.inference.predict` takes the measured grip force by."""
+
 
 @dataclass(frozen=True, slots=True)
 class Estimate:
@@ -39,6 +49,11 @@ class Estimate:
     """Wall-clock time of preprocessing + inference, ns."""
     input_time_ns: int
     """Log time of the newest input used, ns."""
+    low_ml: float = math.nan
+    """Lower end of the checkpoint's interval around ``volume_ml`` (NaN: the checkpoint has
+    none, or no volume)."""
+    high_ml: float = math.nan
+    """Upper end of the interval."""
 
 
 def _check_info(path: Path, info: ModelInfo) -> None:
@@ -62,8 +77,9 @@ def _check_info(path: Path, info: ModelInfo) -> None:
             f"{path}: image fit {info.image_fit!r} is not one the labeler writes "
             f"({', '.join(IMAGE_FITS)})"
         )
+    lengths = {N_CHANNELS, info.config.tactile_inputs}
     if info.config.uses_tactile and (
-        len(info.tactile_mean) != N_CHANNELS or len(info.tactile_std) != N_CHANNELS
+        len(info.tactile_mean) not in lengths or len(info.tactile_std) != len(info.tactile_mean)
     ):
         raise CheckpointError(
             f"{path}: tactile statistics have {len(info.tactile_mean)}/{len(info.tactile_std)} "
@@ -71,6 +87,25 @@ def _check_info(path: Path, info: ModelInfo) -> None:
         )
     if not (math.isfinite(info.max_volume_ml) and info.max_volume_ml > 0):
         raise CheckpointError(f"{path}: max volume {info.max_volume_ml} ml is not usable")
+    if info.interval_ml is not None and not (
+        isinstance(info.interval_ml, int | float) and info.interval_ml >= 0
+    ):
+        raise CheckpointError(
+            f"{path}: interval half-width {info.interval_ml!r} ml is not a number >= 0"
+        )
+    if _reads_grip_force(info) and GRIP_FORCE_KEYWORD not in _predict_keywords():
+        raise CheckpointError(
+            f"{path}: {info.variant} reads the grip force as a 28th tactile value, which this "
+            "version's training.inference.predict cannot pass on; update vt-liquid"
+        )
+
+
+def _reads_grip_force(info: ModelInfo) -> bool:
+    return info.config.uses_tactile and info.config.tactile_inputs == N_CHANNELS + 1
+
+
+def _predict_keywords() -> set[str]:
+    return set(inspect.signature(predict).parameters)
 
 
 class Estimator:
@@ -111,12 +146,46 @@ class Estimator:
     def uses_tactile(self) -> bool:
         return self.info.config.uses_tactile
 
+    @property
+    def needs_baseline(self) -> bool:
+        """The model reads the tared tactile input: it needs the grasp's pre-contact baseline."""
+        return self.uses_tactile and self.info.tactile_input == "tared"
+
+    @property
+    def reads_grip_force(self) -> bool:
+        """The tactile branch reads the gripper's measured force as a 28th value."""
+        return _reads_grip_force(self.info)
+
+    @property
+    def interval_ml(self) -> float | None:
+        """Half-width of the checkpoint's interval, ml (None: it has none)."""
+        h = self.info.interval_ml
+        return float(h) if h is not None and math.isfinite(h) else None
+
+    @property
+    def interval_level(self) -> float | None:
+        return None if self.interval_ml is None else float(self.info.interval_level)
+
+    def interval(self, volume_ml: float) -> tuple[float, float]:
+        """``volume_ml`` +/- the checkpoint's half-width, within ``[0, max_volume_ml]``; NaN
+        bounds without an interval or a volume."""
+        h = self.interval_ml
+        if h is None or not math.isfinite(volume_ml):
+            return math.nan, math.nan
+        top = self.info.max_volume_ml
+        return min(max(volume_ml - h, 0.0), top), min(max(volume_ml + h, 0.0), top)
+
     def _warm_up(self) -> None:
         side = self.info.stored_size
         image = np.zeros((side[0], side[1], 3), np.uint8) if self.uses_image else None
-        tactile = np.asarray(self.info.tactile_mean, np.float32) if self.uses_tactile else None
+        tactile = (
+            np.asarray(self.info.tactile_mean[:N_CHANNELS], np.float32)
+            if self.uses_tactile
+            else None
+        )
+        baseline = np.zeros(N_CHANNELS, np.float32) if self.needs_baseline else None
         try:
-            self.estimate(image, tactile, input_time_ns=0)
+            self.estimate(image, tactile, input_time_ns=0, baseline_ut=baseline, grip_force_n=1.0)
         except (RuntimeError, ValueError) as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise CheckpointError(
@@ -130,10 +199,27 @@ class Estimator:
         tactile_ut: np.ndarray | None,
         *,
         input_time_ns: int,
+        baseline_ut: np.ndarray | None = None,
+        grip_force_n: float = math.nan,
     ) -> Estimate:
         """Volume for one observation: ``image`` JPEG bytes or BGR uint8 (None for tactile-only
-        models), ``tactile_ut`` 27 values in microtesla (None for vision-only models)."""
+        models), ``tactile_ut`` 27 values in microtesla as logged (None for vision-only models),
+        ``baseline_ut`` the grasp's ``(27,)`` pre-contact baseline (used by a tared model, which
+        raises ValueError without one), ``grip_force_n`` the measured grip force (used by a
+        model that reads it). The preprocessing, the baseline's subtraction included, is
+        :func:`training.inference.predict`'s."""
+        extra: dict[str, float] = {}
+        if self.reads_grip_force:
+            extra[GRIP_FORCE_KEYWORD] = float(grip_force_n)
         t0 = time.perf_counter_ns()
-        volume_ml, probs = predict(self.model, self.info, image, tactile_ut)
+        volume_ml, probs = predict(
+            self.model,
+            self.info,
+            image,
+            tactile_ut,
+            baseline_ut=baseline_ut if self.needs_baseline else None,
+            **extra,
+        )
         latency = time.perf_counter_ns() - t0
-        return Estimate(volume_ml, probs, latency, input_time_ns)
+        low, high = self.interval(volume_ml)
+        return Estimate(volume_ml, probs, latency, input_time_ns, low, high)

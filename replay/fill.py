@@ -3,12 +3,16 @@
 :class:`ClosedLoop` is the protocol's fill hook (:data:`recorder.protocol.FillController`): the
 protocol calls it on every tactile frame of the fill phase, on its own thread, as soon as the
 frame is published. It builds the same :class:`replay.player.Step` the player builds from a log
-(the frame, the newest camera frame and pump state published before it), runs the same
-:class:`replay.pipeline.Pipeline`, publishes the estimate on ``/estimate/volume``, switches the
+(the frame, the newest camera frame, pump state and measured grip force published before it),
+runs the same :class:`replay.pipeline.Pipeline`, publishes the estimate on ``/estimate/volume``, switches the
 pump off through ``set_pump(..., source="pump_controller")`` when eq. 4.1 says so, and sends a
 grasp plan change as a ``GripperCommand`` with source ``grasp_controller`` and the plan's name.
 The command leaves within the call that received the frame, so it reaches the pump before the
 next tactile frame (one period, 100 ms at 10 Hz) whenever the estimator's latency is below that.
+Before the fill, the loop also listens to what the rig publishes (:meth:`ClosedLoop.sink`, a
+subscribed sink): the tactile frames of the approach, in the phase their log time falls in, go
+to :meth:`Pipeline.observe`, which collects the grasp's pre-contact baseline from them as a
+replay of the log would.
 
 Every fill is recorded through :func:`recorder.session.record_trial`: an ordinary trial log,
 which ``vt-check``, ``vt-label`` and ``vt-replay`` read like any other.
@@ -21,14 +25,17 @@ slipped nor deformed excessively from the start of the fill to the release.
 
 from __future__ import annotations
 
+import bisect
 import math
 import statistics
+import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from google.protobuf.message import Message
 
 from recorder.protocol import (
     Manipulation,
@@ -42,13 +49,19 @@ from recorder.session import RecordingConfig, TrialResult, record_trial
 from replay.controllers import GraspPlans, grasp_plans_from_config
 from replay.estimator import Estimator
 from replay.filters import FilterConfig
-from replay.pipeline import Decision, Pipeline
-from replay.player import Step
+from replay.pipeline import FILL_PHASE, Decision, Pipeline
+from replay.player import Step, ground_truth_at, ground_truth_series
 from replay.replayer import estimate_message
 from schemas import topics as T
-from schemas.errors import ConfigError
+from schemas.errors import ConfigError, LogError
 from schemas.log import open_log
-from schemas.messages import CompressedImage, PumpState, TactileFrame, TrialEvent
+from schemas.messages import (
+    CompressedImage,
+    GripperState,
+    PumpState,
+    TactileFrame,
+    TrialEvent,
+)
 
 PUMP_SOURCE = "pump_controller"
 GRASP_SOURCE = "grasp_controller"
@@ -64,18 +77,67 @@ class ClosedLoop:
         self.grasp = grasp
         self.decisions: list[Decision] = []
         self.index = 0
+        self.observed = 0
+        """Tactile frames before the fill handed to :meth:`Pipeline.observe`."""
         self.stop_command_ns: int | None = None
         """Rig time at which the stop command was sent."""
+        self._phase_times: list[int] = []
+        self._phases: list[str] = []
+        self._lock = threading.Lock()
+
+    def phase_at(self, log_time_ns: int) -> tuple[str, int | None]:
+        """The phase in force at ``log_time_ns`` and the log time of its event (the newest
+        phase event published so far at or before it), ``("", None)`` before any."""
+        with self._lock:
+            i = bisect.bisect_right(self._phase_times, log_time_ns)
+            return (self._phases[i - 1], self._phase_times[i - 1]) if i else ("", None)
+
+    def sink(self, topic: str, log_time_ns: int, publish_time_ns: int, message: Message) -> None:
+        """A rig sink (:data:`recorder.rig.Sink`): phase events, and each tactile frame before
+        the fill as a step for :meth:`Pipeline.observe` (the fill's frames reach the hook)."""
+        if topic == T.EVENTS and isinstance(message, TrialEvent):
+            if message.kind == TrialEvent.PHASE:
+                with self._lock:
+                    i = bisect.bisect_right(self._phase_times, log_time_ns)
+                    self._phase_times.insert(i, log_time_ns)
+                    self._phases.insert(i, message.phase)
+            return
+        if topic != T.TACTILE or not isinstance(message, TactileFrame):
+            return
+        phase, since = self.phase_at(log_time_ns)
+        if phase == FILL_PHASE or self.decisions or self.pipeline.baseline.final:
+            return
+        flux = np.asarray(message.flux_ut, dtype=np.float32)
+        if flux.shape != (27,):
+            return
+        self.pipeline.observe(
+            Step(
+                index=-1,
+                time_ns=log_time_ns,
+                tactile_ut=flux,
+                image=None,
+                image_time_ns=None,
+                pump_on=False,
+                flow_ml_s=0.0,
+                phase=phase,
+                phase_since_ns=since,
+            )
+        )
+        self.observed += 1
 
     def __call__(self, rig: Rig, log_time_ns: int, frame: TactileFrame) -> bool:
         camera = rig.latest(T.CAMERA)
         pump = rig.latest(T.PUMP_STATE)
+        grip = rig.latest(T.GRIPPER_STATE)
         pump_on, flow = False, 0.0
         if pump is not None and isinstance(pump[1], PumpState):
             pump_on, flow = pump[1].on, pump[1].commanded_flow_ml_s
         image, image_time = None, None
         if camera is not None and isinstance(camera[1], CompressedImage):
             image, image_time = bytes(camera[1].data), camera[0]
+        grip_force = math.nan
+        if grip is not None and isinstance(grip[1], GripperState):
+            grip_force = float(grip[1].force_n)
         step = Step(
             index=self.index,
             time_ns=log_time_ns,
@@ -84,7 +146,9 @@ class ClosedLoop:
             image_time_ns=image_time,
             pump_on=pump_on,
             flow_ml_s=flow,
-            phase="fill",
+            phase=FILL_PHASE,
+            grip_force_n=grip_force,
+            phase_since_ns=self.phase_at(log_time_ns)[1],
         )
         self.index += 1
         decision = self.pipeline.step(step)
@@ -114,6 +178,11 @@ class ClosedLoop:
     @property
     def stop_estimate_ml(self) -> float | None:
         return None if self.pipeline.pump is None else self.pipeline.pump.stopped_at_ml
+
+    @property
+    def stop_step_ns(self) -> int | None:
+        """Log time of the tactile frame whose estimate stopped the pump."""
+        return None if self.pipeline.pump is None else self.pipeline.pump.stop_time_ns
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,15 +223,22 @@ def carry(move: CarryMove) -> Manipulation:
 
 @dataclass(slots=True)
 class FillRun:
-    """One closed-loop fill: what the controller did and what the rig measured."""
+    """One closed-loop fill: what the controller did and what the rig measured.
+
+    The paper's error is ``E = |Ve - Vg|``: ``Ve`` the expected volume (the target), ``Vg`` the
+    volume in the cup after the pump stopped (:attr:`error_ml`). The estimate's own error at
+    the stop is separate (:attr:`estimate_error_at_stop_ml`): the volume the controller acted
+    on against the log's ground truth at the frame that stopped the pump.
+    """
 
     path: Path
     status: str
     target_ml: float
+    """Ve: the expected volume."""
     stop_estimate_ml: float | None
-    """Ve: the volume the controller acted on when it stopped the pump."""
+    """The volume the controller acted on when it stopped the pump (None: it never did)."""
     final_ml: float | None
-    """Vg: the measured (simulator: exact) volume after the trial."""
+    """Vg: the volume in the cup after the pump stopped, at the end of the trial."""
     slips: int
     deformations: int
     fill_stop: str
@@ -172,18 +248,45 @@ class FillRun:
     plan_changes: list[str] = field(default_factory=list)
     reason: str = ""
     """Why a trial that did not complete ended (the device or write error, the interrupt)."""
+    final_source: str = ""
+    """Where Vg comes from: ``rig`` (the trial outcome's measured volume: the simulator's exact
+    one), ``log`` (the log's last ground-truth sample), "" (none)."""
+    stop_ground_truth_ml: float | None = None
+    """The log's ground truth at the frame whose estimate stopped the pump."""
+    stop_low_ml: float | None = None
+    """The checkpoint's interval around the stop volume (None: no interval, or no stop)."""
+    stop_high_ml: float | None = None
+    stop_rule: str = "estimate"
+    baseline_frames: int = 0
+    """Approach-phase tactile frames of the grasp's pre-contact baseline."""
+    camera: bool = True
+    """The rig recorded camera frames."""
 
     @property
     def error_ml(self) -> float | None:
-        """The paper's E = |Ve - Vg|."""
-        if self.stop_estimate_ml is None or self.final_ml is None:
-            return None
-        return abs(self.stop_estimate_ml - self.final_ml)
+        """The paper's E = |Ve - Vg|: the target against the volume in the cup at the end."""
+        return None if self.final_ml is None else abs(self.target_ml - self.final_ml)
 
     @property
     def overshoot_ml(self) -> float | None:
-        """Vg - target: how far the fill ended from what was asked."""
+        """Vg - target: how far the fill ended from what was asked, with its sign."""
         return None if self.final_ml is None else self.final_ml - self.target_ml
+
+    @property
+    def estimate_error_at_stop_ml(self) -> float | None:
+        """|stop volume - ground truth then|: how wrong the estimate was when it stopped the
+        pump (what flows after the stop is not its error)."""
+        if self.stop_estimate_ml is None or self.stop_ground_truth_ml is None:
+            return None
+        return abs(self.stop_estimate_ml - self.stop_ground_truth_ml)
+
+    @property
+    def truth_in_interval_at_stop(self) -> bool | None:
+        if self.stop_low_ml is None or self.stop_high_ml is None:
+            return None
+        if self.stop_ground_truth_ml is None:
+            return None
+        return self.stop_low_ml <= self.stop_ground_truth_ml <= self.stop_high_ml
 
     @property
     def grasp_ok(self) -> bool:
@@ -194,10 +297,17 @@ class FillRun:
             "log": str(self.path),
             "status": self.status,
             "target_ml": self.target_ml,
-            "stop_estimate_ml": self.stop_estimate_ml,
             "final_ml": self.final_ml,
+            "final_source": self.final_source,
             "error_ml": self.error_ml,
             "overshoot_ml": self.overshoot_ml,
+            "stop_rule": self.stop_rule,
+            "stop_estimate_ml": self.stop_estimate_ml,
+            "stop_ground_truth_ml": self.stop_ground_truth_ml,
+            "estimate_error_at_stop_ml": self.estimate_error_at_stop_ml,
+            "stop_low_ml": self.stop_low_ml,
+            "stop_high_ml": self.stop_high_ml,
+            "truth_in_interval_at_stop": self.truth_in_interval_at_stop,
             "slips": self.slips,
             "deformations": self.deformations,
             "fill_stop": self.fill_stop,
@@ -205,6 +315,8 @@ class FillRun:
             "filter": self.filtered,
             "flow_ml_s": self.flow_ml_s,
             "plan_changes": self.plan_changes,
+            "baseline_frames": self.baseline_frames,
+            "camera": self.camera,
             "reason": self.reason,
         }
 
@@ -222,6 +334,23 @@ def _event_counts(path: Path, *, since_ns: int | None) -> tuple[int, int]:
     return slips, deformations
 
 
+def _log_ground_truth(path: Path, stop_ns: int | None) -> tuple[float | None, float | None]:
+    """(ground truth at ``stop_ns``, the last finite ground-truth sample) from a fill's log."""
+    try:
+        times, volumes = ground_truth_series(open_log(path, allow_truncated=True))
+    except LogError:
+        return None, None
+    ok = np.isfinite(volumes)
+    times, volumes = times[ok], volumes[ok]
+    if not times.size:
+        return None, None
+    at_stop = None
+    if stop_ns is not None:
+        value = float(ground_truth_at(np.asarray([stop_ns]), times, volumes)[0])
+        at_stop = None if math.isnan(value) else value
+    return at_stop, float(volumes[-1])
+
+
 def run_fill(
     rig: Rig,
     estimator: Estimator,
@@ -233,11 +362,13 @@ def run_fill(
     grasp_controller: bool,
     move: CarryMove | None = None,
     recording: RecordingConfig | None = None,
+    stop_rule: str = "estimate",
 ) -> FillRun:
     """Record one closed-loop fill of ``spec`` (scenario ``fill``) into ``path``.
 
     ``plans_for(trial_info)``: the grasp plans for this trial (from the rig config and the
     trial's nominal grip force). ``move``: append the manipulation move after the fill.
+    ``stop_rule``: the pump law's ``estimate`` or ``interval`` rule.
     """
     assert spec.target_ml is not None
     loop: ClosedLoop | None = None
@@ -249,12 +380,17 @@ def run_fill(
             target_ml=spec_.target_ml,
             plans=plans_for(kwargs.get("trial_info") or {}),
             filter_config=filter_config,
+            stop_rule=stop_rule,
         )
         loop = ClosedLoop(pipeline, grasp=grasp_controller)
         kwargs["fill_controller"] = loop
         if move is not None:
             kwargs["manipulation"] = carry(move)
-        return run_trial(rig_, spec_, **kwargs)
+        rig_.subscribe(loop.sink)
+        try:
+            return run_trial(rig_, spec_, **kwargs)
+        finally:
+            rig_.unsubscribe(loop.sink)
 
     result: TrialResult = record_trial(rig, spec, path, config=recording, protocol=protocol)
     fill_start = next(
@@ -264,12 +400,17 @@ def run_fill(
     slips, deformations = _event_counts(result.path, since_ns=fill_start)
     assert loop is not None
     changes = [p.name for _, p in loop.pipeline.grasp.changes] if grasp_controller else []
+    pump = loop.pipeline.pump
+    at_stop, last_truth = _log_ground_truth(result.path, loop.stop_step_ns)
+    final, source = result.outcome.final_measured_volume_ml, "rig"
+    if final is None or not math.isfinite(final):
+        final, source = (last_truth, "log") if last_truth is not None else (None, "")
     return FillRun(
         path=result.path,
         status=result.status,
         target_ml=spec.target_ml,
         stop_estimate_ml=loop.stop_estimate_ml,
-        final_ml=result.outcome.final_measured_volume_ml,
+        final_ml=final,
         slips=slips,
         deformations=deformations,
         fill_stop=result.protocol.fill_stop if result.protocol else "",
@@ -278,6 +419,13 @@ def run_fill(
         flow_ml_s=spec.flow_ml_s,
         plan_changes=changes,
         reason="" if result.ok else (str(result.error) if result.error else result.outcome.reason),
+        final_source=source,
+        stop_ground_truth_ml=at_stop,
+        stop_low_ml=None if pump is None else pump.stopped_at_low_ml,
+        stop_high_ml=None if pump is None else pump.stopped_at_high_ml,
+        stop_rule=stop_rule,
+        baseline_frames=loop.pipeline.baseline.frames,
+        camera=bool(getattr(rig, "camera_enabled", True)),
     )
 
 
@@ -294,17 +442,23 @@ def _stats(values: list[float]) -> dict[str, float | None]:
 
 
 def summarise(runs: list[FillRun]) -> dict[str, Any]:
-    """Over a list of runs of one variant: E = |Ve - Vg| and the overshoot (mean, sd, range),
+    """Over a list of runs of one variant: the paper's E = |Ve - Vg| (``error_ml``, over every
+    run whose final volume is known, however its fill ended), the signed ``overshoot_ml``
+    (Vg - target), the estimate's error at the stop (``estimate_error_at_stop_ml``, over the
+    runs the controller stopped), how often the ground truth lay in the interval at the stop,
     slips, deformations and the grasp success rate."""
     errors = [r.error_ml for r in runs if r.error_ml is not None]
     overshoot = [r.overshoot_ml for r in runs if r.overshoot_ml is not None]
+    at_stop = [r.estimate_error_at_stop_ml for r in runs]
+    inside = [r.truth_in_interval_at_stop for r in runs if r.truth_in_interval_at_stop is not None]
     ok = [r.grasp_ok for r in runs]
     return {
         "runs": len(runs),
         "complete": sum(r.status == "complete" for r in runs),
         "error_ml": _stats(errors),
         "overshoot_ml": _stats(overshoot),
-        "abs_overshoot_ml": _stats([abs(v) for v in overshoot]),
+        "estimate_error_at_stop_ml": _stats([v for v in at_stop if v is not None]),
+        "truth_in_interval_at_stop": (sum(inside) / len(inside)) if inside else None,
         "slips": sum(r.slips for r in runs),
         "deformations": sum(r.deformations for r in runs),
         "runs_with_slip": sum(r.slips > 0 for r in runs),
@@ -335,6 +489,7 @@ def run_fill_batch(
     grasp_table: Mapping[str, Any] | None = None,
     recording: RecordingConfig | None = None,
     report: Callable[[str], None] | None = None,
+    stop_rule: str = "estimate",
 ) -> dict[str, Any]:
     """``runs`` closed-loop fills of a connected ``rig`` into ``out/fill_NNNN[_variant].mcap``.
 
@@ -342,12 +497,18 @@ def run_fill_batch(
     perturbations, flow error, friction) is the same in every variant. ``grasp_eval``: each run
     twice, with and without the grasp controller, both with the carry move. ``grip_force_n``:
     the nominal grip force of every trial (default: the rig's). ``grasp_table``: the rig
-    config's ``[grasp]`` table (default: the plans around the nominal force). Returns the summary
-    (``variants`` maps a variant name to :func:`summarise` of its runs; ``runs_detail`` lists
-    every run).
+    config's ``[grasp]`` table (default: the plans around the nominal force). ``stop_rule``:
+    ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end reaches the target; needs
+    a checkpoint with an interval). Returns the summary (``variants`` maps a variant name to
+    :func:`summarise` of its runs; ``runs_detail`` lists every run).
     """
     from recorder.batch import trial_seed
 
+    if stop_rule == "interval" and estimator.interval_ml is None:
+        raise ConfigError(
+            f"--stop-rule interval needs a checkpoint with an interval; {estimator.model_id} "
+            "has none (interval_ml; vt-train records one from its cross-validation folds)"
+        )
     out.mkdir(parents=True, exist_ok=True)
     if grasp_eval:
         variants = {"grasp controller": True, "no grasp controller": False}
@@ -398,6 +559,7 @@ def run_fill_batch(
                 grasp_controller=with_grasp,
                 move=move,
                 recording=recording,
+                stop_rule=stop_rule,
             )
             results[name].append(run)
             if report is not None:
@@ -415,6 +577,11 @@ def run_fill_batch(
         "flow_ml_s": flow_ml_s,
         "start_ml": start_ml,
         "filter": filter_config is not None,
+        "stop_rule": stop_rule,
+        "interval_ml": estimator.interval_ml,
+        "interval_level": estimator.interval_level,
+        "tactile_input": estimator.info.tactile_input if estimator.uses_tactile else None,
+        "camera": bool(getattr(rig, "camera_enabled", True)),
         "manipulation": move is not None,
         "grip_force_n": grip_force_n,
         "runs": runs,
@@ -422,6 +589,7 @@ def run_fill_batch(
         if stopped is None
         else {"log": str(stopped.path), "status": stopped.status, "reason": stopped.reason},
         "error_ml": first["error_ml"],
+        "estimate_error_at_stop_ml": first["estimate_error_at_stop_ml"],
         "variants": summaries,
         "runs_detail": [r.to_dict() for rs in results.values() for r in rs],
     }
@@ -431,8 +599,13 @@ def _run_line(trial_id: str, run: FillRun) -> str:
     def f(v: float | None) -> str:
         return "n/a" if v is None else f"{v:.1f}"
 
+    interval = ""
+    if run.stop_low_ml is not None and run.stop_high_ml is not None:
+        interval = f" [{run.stop_low_ml:.1f}, {run.stop_high_ml:.1f}]"
     return (
-        f"{trial_id}: {run.status}, stopped by {run.fill_stop or 'n/a'} at Ve {f(run.stop_estimate_ml)}"
-        f" ml, Vg {f(run.final_ml)} ml (E {f(run.error_ml)} ml); slips {run.slips}, "
+        f"{trial_id}: {run.status}, stopped by {run.fill_stop or 'n/a'}; target {f(run.target_ml)}"
+        f" ml, Vg {f(run.final_ml)} ml (E {f(run.error_ml)} ml); estimate at the stop "
+        f"{f(run.stop_estimate_ml)}{interval} ml against {f(run.stop_ground_truth_ml)} ml "
+        f"(error {f(run.estimate_error_at_stop_ml)} ml); slips {run.slips}, "
         f"deformation {run.deformations}"
     )

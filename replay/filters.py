@@ -36,12 +36,19 @@ class FilterConfig:
     """Drift of the fill rate while the pump runs, ml/s per sqrt(s)."""
     flow_prior_sd_fraction: float = 0.5
     """How far the real flow may be from the commanded one when the pump starts (fraction)."""
+    start_after_s: float = 1.0
+    """The pipeline (:class:`replay.pipeline.Pipeline`) starts the filter at the first estimate
+    this long after the cup began to be held (the fill's start), so that the estimates of a cup
+    still settling from the lift do not become its initial state; until then the controllers
+    act on the single-step estimate."""
 
     def __post_init__(self) -> None:
         for name in ("measurement_sd_ml", "volume_process_sd_ml", "rate_process_sd_ml_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value}")
+        if not (math.isfinite(self.start_after_s) and self.start_after_s >= 0):
+            raise ValueError(f"start_after_s must be >= 0, got {self.start_after_s}")
         if not (math.isfinite(self.flow_prior_sd_fraction) and self.flow_prior_sd_fraction >= 0):
             raise ValueError(
                 f"flow_prior_sd_fraction must be >= 0, got {self.flow_prior_sd_fraction}"

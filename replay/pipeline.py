@@ -5,10 +5,14 @@ from a rig's newest samples by the closed-loop fill) and returns a :class:`Decis
 closed loop differ only in where steps come from and where decisions go, so what ``vt-replay``
 shows is what ``vt-fill`` does.
 
-The pump controller acts only during the ``fill`` phase (outside it the protocol owns the pump);
-the grasp controller and the filter act while the cup is held (``hold`` and ``fill``; the filter
-restarts when a fill begins). With the filter on, both controllers act on the filtered volume;
-otherwise on the single-step estimate (the paper).
+Every step feeds the grasp's pre-contact baseline (:class:`replay.baseline.BaselineTracker`: the
+frames of the approach). The estimator runs only once the lift has succeeded, while the cup is
+held (``hold`` and ``fill``), as in the paper: before that a step's estimate is NaN and costs
+nothing. The pump controller acts only during the ``fill`` phase (outside it the protocol owns
+the pump); the grasp controller and the filter act while the cup is held (the filter restarts
+when a fill begins and takes its first estimate ``FilterConfig.start_after_s`` after the held
+phase began; until then the controllers act on the single-step estimate). With the filter on,
+both controllers act on the filtered volume; otherwise on the single-step estimate (the paper).
 """
 
 from __future__ import annotations
@@ -16,10 +20,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from replay.baseline import BaselineTracker, NoBaselineError
 from replay.controllers import GraspController, GraspPlan, GraspPlans, PumpController
 from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman
 from replay.player import Step
+from schemas.tactile import BASELINE_PHASE
 
 FILL_PHASE = "fill"
 HELD_PHASES = ("hold", "fill")
@@ -29,8 +35,9 @@ HELD_PHASES = ("hold", "fill")
 class Decision:
     step: Step
     estimate: Estimate
+    """The single-step estimate (NaN volume before the cup is held: the model did not run)."""
     filtered_ml: float
-    """The filter's output, NaN when the filter is off."""
+    """The filter's output, NaN when the filter is off or has not started."""
     control_ml: float
     """The volume the controllers acted on."""
     pump_command: bool | None
@@ -39,6 +46,14 @@ class Decision:
     """The new grasp plan when it changed at this step."""
     plan: GraspPlan | None
     """The current grasp plan (None before the cup is held)."""
+    control_low_ml: float = math.nan
+    """The checkpoint's interval around ``control_ml`` (NaN without one)."""
+    control_high_ml: float = math.nan
+
+    @property
+    def estimated(self) -> bool:
+        """The estimator ran at this step (the cup was held)."""
+        return self.step.phase in HELD_PHASES
 
 
 class Pipeline:
@@ -52,50 +67,99 @@ class Pipeline:
         plans: GraspPlans,
         filter_config: FilterConfig | None = None,
         latch: bool = True,
+        stop_rule: str = "estimate",
     ) -> None:
         self.estimator = estimator
-        self.pump = None if target_ml is None else PumpController(target_ml, latch=latch)
+        self.pump = (
+            None if target_ml is None else PumpController(target_ml, latch=latch, rule=stop_rule)
+        )
         self.grasp = GraspController(plans)
         self.filter_config = filter_config
         self.filter: VolumeKalman | None = None
+        self.baseline = BaselineTracker()
         self._last_phase: str | None = None
+        self._held_since_ns: int | None = None
 
     @property
     def target_ml(self) -> float | None:
         return None if self.pump is None else self.pump.target_ml
 
+    @property
+    def stop_rule(self) -> str:
+        return "estimate" if self.pump is None else self.pump.rule
+
+    def observe(self, step: Step) -> None:
+        """What a step tells the pipeline without an estimate: the approach's frames for the
+        pre-contact baseline. :meth:`step` calls it; the closed-loop fill calls it for the
+        frames the rig publishes before the fill."""
+        self.baseline.observe(step)
+
     def step(self, step: Step) -> Decision:
-        image = step.image if self.estimator.uses_image else None
-        if self.estimator.uses_image and image is None:
-            estimate = Estimate(math.nan, None, 0, step.time_ns)
-        else:
-            estimate = self.estimator.estimate(
-                image,
-                step.tactile_ut if self.estimator.uses_tactile else None,
-                input_time_ns=step.time_ns,
-            )
+        self.observe(step)
+        held = step.phase in HELD_PHASES
+        estimate = self._estimate(step) if held else Estimate(math.nan, None, 0, step.time_ns)
         filtered = self._filter(step, estimate.volume_ml)
-        control = filtered if self.filter_config is not None else estimate.volume_ml
+        control = filtered if math.isfinite(filtered) else estimate.volume_ml
+        low, high = self.estimator.interval(control)
         pump_command = None
         if self.pump is not None and step.phase == FILL_PHASE:
-            pump_command = self.pump.step(control, time_ns=step.time_ns)
+            pump_command = self.pump.step(control, time_ns=step.time_ns, low_ml=low, high_ml=high)
         change = None
-        if step.phase in HELD_PHASES and math.isfinite(control):
+        if held and math.isfinite(control):
             change = self.grasp.step(control, time_ns=step.time_ns)
-        return Decision(step, estimate, filtered, control, pump_command, change, self.grasp.current)
+        return Decision(
+            step, estimate, filtered, control, pump_command, change, self.grasp.current, low, high
+        )
+
+    def _estimate(self, step: Step) -> Estimate:
+        est = self.estimator
+        nothing = Estimate(math.nan, None, 0, step.time_ns)
+        image = step.image if est.uses_image else None
+        if est.uses_image and image is None:
+            return nothing
+        if est.reads_grip_force and not math.isfinite(step.grip_force_n):
+            return nothing
+        baseline = None
+        if est.needs_baseline:
+            baseline = self.baseline.baseline_ut()
+            if baseline is None:
+                raise NoBaselineError(
+                    f"{est.model_id} reads the tared tactile input, but this grasp has no "
+                    f"tactile frame in the {BASELINE_PHASE} phase before the gripper closed: no "
+                    "pre-contact baseline to subtract (use a model on the raw tactile input)"
+                )
+        return est.estimate(
+            image,
+            step.tactile_ut if est.uses_tactile else None,
+            input_time_ns=step.time_ns,
+            baseline_ut=baseline,
+            grip_force_n=step.grip_force_n,
+        )
 
     def _filter(self, step: Step, volume_ml: float) -> float:
-        """The filtered volume while the cup is held; NaN otherwise or with the filter off.
+        """The filtered volume while the cup is held; NaN otherwise, with the filter off, or
+        before its start.
 
         The filter starts afresh when a fill begins, so a replayed fill log and the live fill
-        that recorded it (whose hook sees the fill's steps only) filter the same series.
+        that recorded it (whose hook sees the fill's steps only) filter the same series. Its
+        first estimate is the first one ``start_after_s`` after the held phase began: the
+        estimates of the cup still settling from the lift do not become its initial state.
         """
         entering_fill = step.phase == FILL_PHASE and self._last_phase != FILL_PHASE
         self._last_phase = step.phase
-        if self.filter_config is None or step.phase not in HELD_PHASES:
+        if step.phase not in HELD_PHASES:
+            self._held_since_ns = None
             return math.nan
-        if self.filter is None or entering_fill:
-            self.filter = VolumeKalman(self.filter_config)
+        if self._held_since_ns is None or entering_fill:
+            self._held_since_ns = step.time_ns
+            self.filter = None
+        cfg = self.filter_config
+        if cfg is None:
+            return math.nan
+        if self.filter is None:
+            if step.time_ns - self._held_since_ns < round(cfg.start_after_s * 1e9):
+                return math.nan
+            self.filter = VolumeKalman(cfg)
         return self.filter.update(
             volume_ml, time_ns=step.time_ns, pump_on=step.pump_on, flow_ml_s=step.flow_ml_s
         )

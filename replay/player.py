@@ -3,8 +3,8 @@
 :func:`play` walks a :class:`schemas.log.TrialLog`'s messages in log-time order (the reader's
 stable sort: file order on equal times) and keeps the newest sample of each stream. Every
 message is yielded (views show all of them); a tactile frame also yields a :class:`Step` built
-from what was logged *before* it: the newest camera frame, pump state and phase that precede the
-frame in log order. Nothing logged later can reach a step, so an estimate made from a step is
+from what was logged *before* it: the newest camera frame, pump state, measured grip force and
+phase that precede the frame in log order. Nothing logged later can reach a step, so an estimate made from a step is
 what the robot could have computed at that moment.
 
 Ground truth is not part of a step: it is for scoring only (:func:`ground_truth_at`), never an
@@ -13,8 +13,9 @@ input.
 
 from __future__ import annotations
 
+import math
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,17 +44,26 @@ class Step:
     flow_ml_s: float
     phase: str
     """The protocol phase the step falls in ("" before the first phase event)."""
+    grip_force_n: float = math.nan
+    """The gripper's newest measured force logged before this step, N (NaN: none yet)."""
+    phase_since_ns: int | None = None
+    """Log time of the event that began ``phase`` (None before the first phase event)."""
 
 
-def require_topics(log: TrialLog, *, image: bool, tactile: bool = True) -> None:
-    """Refuse a log that cannot drive the estimator: no tactile frames, or no camera frames
-    for a model that uses images. Raises :class:`LogError` naming what is missing."""
+def require_topics(
+    log: TrialLog, *, image: bool, tactile: bool = True, gripper: bool = False
+) -> None:
+    """Refuse a log that cannot drive the estimator: no tactile frames, no camera frames for a
+    model that uses images, or no gripper states for a model that reads the grip force. Raises
+    :class:`LogError` naming what is missing."""
     counts = log.counts()
     missing = []
     if tactile and not counts.get(T.TACTILE):
         missing.append(T.TACTILE)
     if image and not counts.get(T.CAMERA):
         missing.append(T.CAMERA)
+    if gripper and not counts.get(T.GRIPPER_STATE):
+        missing.append(T.GRIPPER_STATE)
     if missing:
         present = ", ".join(sorted(counts)) or "none"
         raise LogError(
@@ -63,20 +73,25 @@ def require_topics(log: TrialLog, *, image: bool, tactile: bool = True) -> None:
         )
 
 
-def play(log: TrialLog, *, realtime: bool = False) -> Iterator[tuple[LogMessage, Step | None]]:
+def play(
+    log: TrialLog, *, realtime: bool = False, topics: Iterable[str] | None = None
+) -> Iterator[tuple[LogMessage, Step | None]]:
     """Every message in log-time order, with a :class:`Step` for each tactile frame.
 
     ``realtime``: pace the messages to their log times (wall clock), as the rig produced them.
-    Raises :class:`LogError` for a tactile frame without 27 values.
+    ``topics``: read only these (the tactile topic among them for any step; a step's context
+    from a topic left out stays empty). Raises :class:`LogError` for a tactile frame without 27
+    values.
     """
     image: bytes | None = None
     image_time: int | None = None
     pump_on, flow = False, 0.0
-    phase = ""
+    grip_force = math.nan
+    phase, phase_since = "", None
     index = 0
     wall0 = time.monotonic_ns()
     log0: int | None = None
-    for item in log.messages():
+    for item in log.messages(topics):
         if realtime:
             if log0 is None:
                 log0 = item.log_time_ns
@@ -93,14 +108,27 @@ def play(log: TrialLog, *, realtime: bool = False) -> Iterator[tuple[LogMessage,
                     f"tactile frame at {item.log_time_ns} ns has {flux.size} values, "
                     f"expected {N_CHANNELS}",
                 )
-            step = Step(index, item.log_time_ns, flux, image, image_time, pump_on, flow, phase)
+            step = Step(
+                index,
+                item.log_time_ns,
+                flux,
+                image,
+                image_time,
+                pump_on,
+                flow,
+                phase,
+                grip_force,
+                phase_since,
+            )
             index += 1
         elif item.topic == T.CAMERA:
             image, image_time = bytes(msg.data), item.log_time_ns
         elif item.topic == T.PUMP_STATE:
             pump_on, flow = bool(msg.on), float(msg.commanded_flow_ml_s)
+        elif item.topic == T.GRIPPER_STATE:
+            grip_force = float(msg.force_n)
         elif item.topic == T.EVENTS and msg.kind == msg.PHASE:
-            phase = msg.phase
+            phase, phase_since = msg.phase, item.log_time_ns
         yield item, step
 
 

@@ -12,7 +12,8 @@ from schemas.errors import OutputExistsError
 
 
 def plot_replay(result: ReplayResult, folder: Path) -> Path:
-    """Estimate, filtered volume, ground truth, target and pump command over time, as a PNG.
+    """Estimate (with the checkpoint's interval as a band), filtered volume, ground truth,
+    target and pump command over time, as a PNG.
 
     Written as ``<folder>/replay_<trial_id>.png``; refuses to overwrite.
     """
@@ -31,6 +32,18 @@ def plot_replay(result: ReplayResult, folder: Path) -> Path:
     )
     ax.plot(t, result.ground_truth_ml, color="black", lw=1.5, label="ground truth")
     ax.plot(t, result.estimate_ml, color="tab:blue", lw=1.0, label="estimate")
+    if result.low_ml.shape == t.shape and np.isfinite(result.low_ml).any():
+        level = f" ({100 * result.interval_level:.0f} %)" if result.interval_level else ""
+        ax.fill_between(
+            t,
+            result.low_ml,
+            result.high_ml,
+            where=np.isfinite(result.low_ml),
+            color="tab:blue",
+            alpha=0.15,
+            lw=0,
+            label=f"interval{level}",
+        )
     if result.filtered:
         ax.plot(t, result.filtered_ml, color="tab:green", lw=1.5, label="filtered")
     if result.target_ml is not None:

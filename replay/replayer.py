@@ -8,8 +8,8 @@ is what ``vt-replay`` prints:
 - MAE of the estimate (and of the filtered volume) against ground truth over the stable part of
   the grasp, as the dataset defines it (:func:`labeling.filters.stable_window`: from 0.5 s after
   the first hold/fill phase to release);
-- when the pump controller would have stopped the pump, the estimate then and the ground-truth
-  volume then, against the target;
+- when the pump controller would have stopped the pump, the volume it acted on then (and the
+  checkpoint's interval around it), the ground-truth volume then, against the target;
 - the grasp-plan changes;
 - estimator latency p50 / p99 and the real-time factor (log seconds per wall second).
 """
@@ -89,6 +89,17 @@ class ReplayResult:
     plan_changes: list[dict[str, Any]] = field(default_factory=list)
     log_span_s: float = 0.0
     wall_s: float = 0.0
+    low_ml: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """The checkpoint's interval around each step's estimate (NaN without one)."""
+    high_ml: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    stop_low_ml: float | None = None
+    stop_high_ml: float | None = None
+    stop_rule: str = "estimate"
+    interval_ml: float | None = None
+    interval_level: float | None = None
+    tactile_input: str | None = None
+    baseline_frames: int = 0
+    baseline_short: bool = False
 
     @property
     def stop_ground_truth_ml(self) -> float | None:
@@ -104,9 +115,20 @@ class ReplayResult:
             return None
         return float(np.mean(np.abs(values[mask] - self.ground_truth_ml[mask])))
 
+    def coverage(self) -> float | None:
+        """Share of the stable steps whose ground truth lies in the estimate's interval."""
+        if self.low_ml.shape != self.estimate_ml.shape:
+            return None
+        mask = self.stable & np.isfinite(self.low_ml) & np.isfinite(self.ground_truth_ml)
+        if not mask.any():
+            return None
+        gt = self.ground_truth_ml[mask]
+        return float(np.mean((self.low_ml[mask] <= gt) & (gt <= self.high_ml[mask])))
+
     def summary(self) -> dict[str, Any]:
         lat_ms = self.latency_ns[self.latency_ns > 0] / 1e6
         gt_stop = self.stop_ground_truth_ml
+        stop_est = self.stop_estimate_ml
         return {
             "trial_id": self.trial_id,
             "model_id": self.model_id,
@@ -119,11 +141,23 @@ class ReplayResult:
             "stop_time_s": None
             if self.stop_time_ns is None
             else (self.stop_time_ns - int(self.times_ns[0])) / 1e9,
-            "stop_estimate_ml": self.stop_estimate_ml,
+            "stop_rule": self.stop_rule,
+            "stop_estimate_ml": stop_est,
+            "stop_low_ml": self.stop_low_ml,
+            "stop_high_ml": self.stop_high_ml,
             "stop_ground_truth_ml": gt_stop,
-            "stop_error_ml": None
+            "stop_ground_truth_minus_target_ml": None
             if gt_stop is None or self.target_ml is None
             else gt_stop - self.target_ml,
+            "estimate_error_at_stop_ml": None
+            if gt_stop is None or stop_est is None
+            else abs(stop_est - gt_stop),
+            "interval_ml": self.interval_ml,
+            "interval_level": self.interval_level,
+            "interval_coverage": self.coverage(),
+            "tactile_input": self.tactile_input,
+            "baseline_frames": self.baseline_frames,
+            "baseline_short": self.baseline_short,
             "plan_changes": self.plan_changes,
             "latency_ms": {
                 "p50": float(np.percentile(lat_ms, 50)) if lat_ms.size else None,
@@ -164,7 +198,12 @@ def _show_message(view: ReplayView, item: LogMessage, volume_now_ml: float) -> N
 def show_decision(view: ReplayView, decision: Decision, *, target_ml: float | None) -> None:
     """The estimator's and controllers' part of one step in the view."""
     t = decision.step.time_ns
-    view.scalar("/volume/estimate", t, decision.estimate.volume_ml)
+    est = decision.estimate
+    if decision.estimated:
+        view.scalar("/volume/estimate", t, est.volume_ml)
+    if math.isfinite(est.low_ml) and math.isfinite(est.high_ml):
+        view.scalar("/volume/interval_low", t, est.low_ml)
+        view.scalar("/volume/interval_high", t, est.high_ml)
     if math.isfinite(decision.filtered_ml):
         view.scalar("/volume/filtered", t, decision.filtered_ml)
     if target_ml is not None:
@@ -203,7 +242,7 @@ def replay_log(
             last_ml = decision.control_ml
         if view is not None:
             show_decision(view, decision, target_ml=pipeline.target_ml)
-        if writer is not None:
+        if writer is not None and decision.estimated:
             writer.write(
                 T.ESTIMATE,
                 estimate_message(decision, model_id=model_id),
@@ -220,6 +259,7 @@ def replay_log(
     phases = np.asarray([s.phase for s in steps])
     stable &= np.isin(phases, ("hold", "fill")) if phases.size else stable
     pump = pipeline.pump
+    est = pipeline.estimator
     changes = [
         {
             "time_s": (t - int(times[0])) / 1e9 if times.size else 0.0,
@@ -245,4 +285,14 @@ def replay_log(
         plan_changes=changes,
         log_span_s=(log.end_time_ns - log.start_time_ns) / 1e9,
         wall_s=wall_s,
+        low_ml=np.asarray([d.estimate.low_ml for d in decisions], dtype=np.float64),
+        high_ml=np.asarray([d.estimate.high_ml for d in decisions], dtype=np.float64),
+        stop_low_ml=None if pump is None else pump.stopped_at_low_ml,
+        stop_high_ml=None if pump is None else pump.stopped_at_high_ml,
+        stop_rule=pipeline.stop_rule,
+        interval_ml=est.interval_ml,
+        interval_level=est.interval_level,
+        tactile_input=est.info.tactile_input if est.uses_tactile else None,
+        baseline_frames=pipeline.baseline.frames,
+        baseline_short=pipeline.baseline.short,
     )

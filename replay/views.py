@@ -5,7 +5,9 @@ Entities, all on the ``log_time`` timeline (the log's integer-nanosecond times):
 =================================  ============================================================
 ``/camera/image``                  the camera frames (JPEG, ``EncodedImage``)
 ``/tactile/bx``, ``/tactile/bz``   Bx and Bz of the nine taxels, one trace per taxel (uT)
-``/volume/estimate``               the single-step estimate (ml)
+``/volume/estimate``               the single-step estimate (ml), while the cup is held
+``/volume/interval_low``           the lower end of the checkpoint's interval around it (ml)
+``/volume/interval_high``          its upper end (neither when the checkpoint has no interval)
 ``/volume/filtered``               the causal filter's output, when it runs (ml)
 ``/volume/ground_truth``           the log's ground truth (ml)
 ``/volume/target``                 the pump controller's target (ml)
@@ -21,7 +23,8 @@ Entities, all on the ``log_time`` timeline (the log's integer-nanosecond times):
 
 Each stream has its own small ``_send_*`` method; the traces go out as columns
 (``rr.send_columns``), buffered and flushed every ``flush_every_ns`` of log time, not one call per
-sample. The default blueprint is built up front and sent with the sink.
+sample. The default blueprint is built up front and sent with the sink. The colours are chosen
+for the viewer's dark background: light ground truth, saturated but bright series.
 
 Visualisation must never take the host program down: every Rerun call goes through
 :meth:`ReplayView._guard`, which turns an exception into a :class:`ViewWarning` (and stops
@@ -51,7 +54,10 @@ from schemas.tactile import BX, BZ, N_TAXELS
 TIMELINE = "trial_time"
 APPLICATION_ID = "vt-liquid"
 TAXEL_NAMES = tuple(f"taxel {k}" for k in range(N_TAXELS))
-_EVENT_COLOR = (230, 160, 30)
+_EVENT_COLOR = (240, 180, 40)
+_ESTIMATE_COLOR = (80, 160, 255)
+_INTERVAL_COLOR = (150, 200, 255)
+"""A lighter tint of the estimate's blue: the interval reads as belonging to it."""
 
 
 class ViewWarning(UserWarning):
@@ -205,15 +211,17 @@ class ReplayView:
         rec.log("/tactile/bx", rr.SeriesLines(names=list(TAXEL_NAMES)), static=True, strict=strict)
         rec.log("/tactile/bz", rr.SeriesLines(names=list(TAXEL_NAMES)), static=True, strict=strict)
         styles = {
-            "/volume/estimate": ("estimate", (60, 120, 220), 2.0),
-            "/volume/filtered": ("filtered", (30, 170, 90), 2.5),
-            "/volume/ground_truth": ("ground truth", (20, 20, 20), 1.5),
-            "/volume/target": ("target", (200, 40, 40), 1.0),
-            "/volume/estimate_logged": ("logged estimate", (240, 150, 40), 1.0),
-            "/commands/pump": ("pump command", (200, 40, 40), 2.0),
-            "/commands/pump_logged": ("logged pump", (120, 120, 120), 1.0),
-            "/commands/grip_force": ("grasp controller", (130, 60, 180), 2.0),
-            "/estimator/latency_ms": ("latency", (90, 90, 90), 1.0),
+            "/volume/estimate": ("estimate", _ESTIMATE_COLOR, 2.0),
+            "/volume/interval_low": ("interval, low", _INTERVAL_COLOR, 1.0),
+            "/volume/interval_high": ("interval, high", _INTERVAL_COLOR, 1.0),
+            "/volume/filtered": ("filtered", (80, 220, 130), 2.5),
+            "/volume/ground_truth": ("ground truth", (235, 235, 235), 1.5),
+            "/volume/target": ("target", (250, 90, 90), 1.0),
+            "/volume/estimate_logged": ("logged estimate", (250, 170, 60), 1.0),
+            "/commands/pump": ("pump command", (250, 90, 90), 2.0),
+            "/commands/pump_logged": ("logged pump", (175, 175, 175), 1.0),
+            "/commands/grip_force": ("grasp controller", (200, 140, 250), 2.0),
+            "/estimator/latency_ms": ("latency", (175, 175, 175), 1.0),
         }
         for path, (name, color, width) in styles.items():
             rec.log(
@@ -224,7 +232,9 @@ class ReplayView:
             )
         rec.log(
             "/commands/grip_force_logged",
-            rr.SeriesPoints(names="logged command", markers="diamond", marker_sizes=4),
+            rr.SeriesPoints(
+                names="logged command", colors=[(230, 230, 120)], markers="diamond", marker_sizes=4
+            ),
             static=True,
             strict=strict,
         )

@@ -159,3 +159,25 @@ def sim_tactile_checkpoint(root: Path) -> Path:
     save_checkpoint(path, model, info)
     _CACHE[key] = path
     return path
+
+
+def tared_checkpoint(src: Path, dataset: Path, dst: Path) -> Path:
+    """A copy of a raw-input tactile checkpoint that declares the ``tared`` input, with the
+    statistics of the tared values of ``dataset`` (its training data): the weights see
+    ``(x - baseline - mean_tared) / std_tared``, close to the raw model's ``(x - mean) / std``
+    where the baselines are alike, so it estimates about as the raw model does. What it tests
+    is the plumbing (the baseline the estimator captures and passes to the preprocessing), not
+    a tared model's accuracy."""
+    pairs = load_dataset(dataset).pairs
+    tared = pairs.tactile_ut - pairs.tactile_baseline_ut
+    assert np.isfinite(tared).all()
+    mean, std = tared.mean(0), np.maximum(tared.std(0), 1e-3)
+    info = {"tactile_input": "tared", "tactile_mean": mean.tolist(), "tactile_std": std.tolist()}
+    return rewrite_checkpoint(src, dst, info=info)
+
+
+def with_interval(src: Path, dst: Path, half_width_ml: float, level: float = 0.9) -> Path:
+    """A copy of a checkpoint that carries a split-conformal half-width."""
+    return rewrite_checkpoint(
+        src, dst, info={"interval_ml": half_width_ml, "interval_level": level}
+    )

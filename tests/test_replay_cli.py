@@ -7,11 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from replay_support import rewrite_checkpoint, rrd_entities, run_cli, tiny_checkpoint
+from replay_support import (
+    rewrite_checkpoint,
+    rrd_entities,
+    run_cli,
+    tiny_checkpoint,
+    with_interval,
+)
 
 from recorder.batch import RecordConfig, run_batch
 from recorder.writer import TrialWriter
 from replay.cli import replay_main
+from replay.filters import FilterConfig
 from replay.pipeline import HELD_PHASES
 from replay.player import play
 from schemas import topics as T
@@ -89,11 +96,18 @@ def test_replay_writes_a_verified_rrd_with_every_view(
     counts = open_log(fill_log).counts()
     n_tactile = counts[T.TACTILE]
     assert rows["/camera/image"]["EncodedImage:blob"] == counts[T.CAMERA]
-    for entity in ("/tactile/bx", "/tactile/bz", "/volume/estimate"):
+    for entity in ("/tactile/bx", "/tactile/bz"):
         assert rows[entity]["Scalars:scalars"] == n_tactile, entity
-    held = sum(1 for _, step in play(open_log(fill_log)) if step and step.phase in HELD_PHASES)
-    assert 0 < held < n_tactile
-    assert rows["/volume/filtered"]["Scalars:scalars"] == held
+    steps = [step for _, step in play(open_log(fill_log)) if step]
+    held = [s for s in steps if s.phase in HELD_PHASES]
+    assert 0 < len(held) < n_tactile
+    # the estimator runs once the cup is held, as in the paper
+    assert rows["/volume/estimate"]["Scalars:scalars"] == len(held)
+    # the filter starts FilterConfig.start_after_s after the fill began
+    start = held[0].time_ns + round(FilterConfig().start_after_s * 1e9)
+    assert rows["/volume/filtered"]["Scalars:scalars"] == sum(s.time_ns >= start for s in held)
+    # the tiny checkpoint has no interval: its series stay empty
+    assert "Scalars:scalars" not in rows.get("/volume/interval_low", {})
     assert rows["/volume/ground_truth"]["Scalars:scalars"] == counts[T.GROUND_TRUTH]
     assert rows["/tactile/bx"]["SeriesLines:names"] == 1
     for entity in ("/commands/pump", "/commands/grip_force", "/volume/target"):
@@ -118,8 +132,9 @@ def test_replaying_twice_gives_identical_estimates(
     argv = [str(fill_log), "--model", str(ckpt), "--out", str(again), "--filter", "--threads", "1"]
     assert replay_main(argv) == 0
     first, second = _estimates(replayed["est"]), _estimates(again)
-    assert len(first) == open_log(fill_log).counts()[T.TACTILE]
-    # NaN (no filtered value outside the held phases) must match NaN too
+    held = sum(1 for _, step in play(open_log(fill_log)) if step and step.phase in HELD_PHASES)
+    assert len(first) == held  # estimates of the held steps only
+    # NaN (no filtered value before the filter starts) must match NaN too
     for a, b in zip(first, second, strict=True):
         np.testing.assert_array_equal(np.asarray(a[:3]), np.asarray(b[:3]))
         assert a[3] == b[3]
@@ -227,3 +242,34 @@ def test_usage_errors_are_one_line(fill_log: Path, capsys: pytest.CaptureFixture
         replay_main([str(fill_log)])
     assert exc.value.code == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_the_interval_is_shown_and_summarised(fill_log: Path, ckpt: Path, work: Path) -> None:
+    ckpt12 = with_interval(ckpt, work / "interval.ckpt", 12.0)
+    rrd, summary = work / "interval.rrd", work / "interval.json"
+    res = run_cli(
+        "vt-replay", fill_log, "--model", ckpt12, "--rerun", rrd, "--json", summary,
+        "--target", "20", "--strict-view", "--threads", "1",
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert "interval: +/- 12.0 ml at level 0.9" in res.stdout
+    rows = rrd_entities(rrd)
+    n_est = rows["/volume/estimate"]["Scalars:scalars"]
+    assert rows["/volume/interval_low"]["Scalars:scalars"] == n_est
+    assert rows["/volume/interval_high"]["Scalars:scalars"] == n_est
+    s = json.loads(summary.read_text())
+    assert s["interval_ml"] == 12.0 and s["interval_level"] == 0.9
+    assert 0.0 <= s["interval_coverage"] <= 1.0
+    if s["stop_estimate_ml"] is not None:
+        assert s["stop_low_ml"] == pytest.approx(max(s["stop_estimate_ml"] - 12.0, 0.0))
+        assert s["stop_high_ml"] == pytest.approx(min(s["stop_estimate_ml"] + 12.0, 150.0))
+        assert s["estimate_error_at_stop_ml"] == pytest.approx(
+            abs(s["stop_estimate_ml"] - s["stop_ground_truth_ml"])
+        )
+
+
+def test_the_interval_stop_rule_needs_an_interval(
+    fill_log: Path, ckpt: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [str(fill_log), "--model", str(ckpt), "--stop-rule", "interval"]
+    _fails(argv, capsys, "--stop-rule interval needs a checkpoint with an interval")

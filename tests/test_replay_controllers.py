@@ -50,6 +50,35 @@ def test_latched_pump_controller_stays_off_after_the_first_stop(
         assert ctl.stop_time_ns == first_off
 
 
+@given(
+    st.lists(volumes, min_size=1, max_size=40),
+    st.floats(min_value=0, max_value=300),
+    st.floats(min_value=0, max_value=30),
+)
+def test_the_interval_rule_stops_when_the_lower_end_reaches_the_target(
+    estimates: list[float], target: float, half_width: float
+) -> None:
+    ctl = PumpController(target, rule="interval")
+    commands = [
+        ctl.step(v, time_ns=i, low_ml=v - half_width, high_ml=v + half_width)
+        for i, v in enumerate(estimates)
+    ]
+    first_off = next((i for i, v in enumerate(estimates) if v - half_width >= target), None)
+    if first_off is None:
+        assert all(commands) and not ctl.stopped
+    else:
+        assert all(commands[:first_off]) and not any(commands[first_off:])
+        assert ctl.stopped_at_ml == estimates[first_off]
+        assert ctl.stopped_at_low_ml == estimates[first_off] - half_width
+        assert ctl.stopped_at_high_ml == estimates[first_off] + half_width
+
+
+def test_the_interval_rule_stops_on_a_missing_bound_and_unknown_rules_are_refused() -> None:
+    assert PumpController(50.0, rule="interval").step(80.0, time_ns=0) is False
+    with pytest.raises(ConfigError, match="stop rule 'upper'"):
+        PumpController(50.0, rule="upper")
+
+
 def test_unlatched_pump_controller_follows_the_law_every_step() -> None:
     ctl = PumpController(50.0, latch=False)
     assert [ctl.step(v, time_ns=0) for v in (10, 60, 40, 50)] == [True, False, True, False]

@@ -10,12 +10,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from replay_support import BIN, run_cli, sim_tactile_checkpoint, tiny_checkpoint
+from replay_support import BIN, run_cli, sim_tactile_checkpoint, tiny_checkpoint, with_interval
 
 from replay.cli import fill_main, replay_main
+from replay.player import ground_truth_at, ground_truth_series
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.messages import TrialEvent
+from schemas.tactile import MIN_BASELINE_FRAMES
 
 PERIOD_NS = 100_000_000  # the skin's 10 Hz
 TARGET_ML = 40.0
@@ -114,17 +116,70 @@ def test_grasp_plans_reach_the_gripper_as_named_commands(fills: tuple[Path, dict
         assert forces["heavy"] > nominal
 
 
-def test_summary_gives_the_papers_error_and_the_grasp_outcome(fills: tuple[Path, dict]) -> None:
+def test_summary_gives_the_papers_error_and_the_estimates_error_at_the_stop(
+    fills: tuple[Path, dict],
+) -> None:
     _, summary = fills
     variant = summary["variants"]["grasp controller"]
     assert variant["runs"] == 2
     detail = summary["runs_detail"]
     for run in detail:
         assert run["fill_stop"] == "controller"
-        assert run["error_ml"] == pytest.approx(abs(run["stop_estimate_ml"] - run["final_ml"]))
+        # the paper's E = |Ve - Vg|: the expected (target) volume against the volume in the
+        # cup after the pump stopped (the simulator's exact final volume)
+        assert run["final_source"] == "rig"
+        assert run["error_ml"] == pytest.approx(abs(TARGET_ML - run["final_ml"]))
+        assert run["overshoot_ml"] == pytest.approx(run["final_ml"] - TARGET_ML)
+        # the estimate's own error at the stop: against the log's ground truth at that frame
+        log = open_log(Path(run["log"]))
+        stop_frame = next(
+            m.message.input_time_ns for m in reversed(list(log.messages([T.ESTIMATE])))
+        )
+        gt_t, gt = ground_truth_series(log)
+        truth = float(ground_truth_at(np.asarray([stop_frame]), gt_t, gt)[0])
+        assert run["stop_ground_truth_ml"] == pytest.approx(truth)
+        assert run["estimate_error_at_stop_ml"] == pytest.approx(
+            abs(run["stop_estimate_ml"] - truth)
+        )
+        assert run["stop_low_ml"] is None and run["truth_in_interval_at_stop"] is None
+        assert run["baseline_frames"] >= MIN_BASELINE_FRAMES
     errors = [r["error_ml"] for r in detail]
     assert variant["error_ml"]["mean"] == pytest.approx(sum(errors) / 2)
-    assert {"slips", "deformations", "grasp_success_rate"} <= set(variant)
+    assert summary["error_ml"] == variant["error_ml"]
+    at_stop = [r["estimate_error_at_stop_ml"] for r in detail]
+    assert variant["estimate_error_at_stop_ml"]["mean"] == pytest.approx(sum(at_stop) / 2)
+    assert summary["stop_rule"] == "estimate" and summary["interval_ml"] is None
+    assert {"slips", "deformations", "grasp_success_rate", "overshoot_ml"} <= set(variant)
+    assert "abs_overshoot_ml" not in variant  # that is E now
+
+
+def test_a_tactile_only_model_fills_without_the_camera(fills: tuple[Path, dict]) -> None:
+    out, summary = fills
+    assert summary["camera"] is False
+    assert all(r["camera"] is False for r in summary["runs_detail"])
+    for path in sorted(out.glob("fill_*.mcap")):
+        log = open_log(path)
+        assert log.counts().get(T.CAMERA, 0) == 0
+        assert log.metadata.rig_config["camera"]["enabled"] is False
+
+
+def test_camera_options_override_the_choice(work: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ckpt = sim_tactile_checkpoint(work)
+    out, summary = work / "with_camera", work / "with_camera.json"
+    argv = [
+        "--model", str(ckpt), "--target", "20", "--flow-ml-s", "15", "--hold-s", "0",
+        "--out", str(out), "--threads", "1", "--camera", "--json", str(summary),
+    ]  # fmt: skip
+    assert fill_main(argv) == 0
+    assert "camera off" not in capsys.readouterr().out
+    assert json.loads(summary.read_text())["camera"] is True
+    assert open_log(out / "fill_0000.mcap").counts()[T.CAMERA] > 10
+    image_model = tiny_checkpoint(work)
+    argv = ["--model", str(image_model), "--target", "20", "--out", str(work / "nocam")]
+    assert fill_main([*argv, "--no-camera"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "reads camera frames" in err, err
+    assert not (work / "nocam").exists()
 
 
 def test_fill_with_an_image_model_logs_estimates(work: Path) -> None:
@@ -136,6 +191,7 @@ def test_fill_with_an_image_model_logs_estimates(work: Path) -> None:
     ]  # fmt: skip
     assert fill_main(argv) == 0
     log = open_log(out / "fill_0000.mcap")
+    assert log.counts()[T.CAMERA] > 10  # a model that reads images gets the camera
     estimates = list(log.messages([T.ESTIMATE]))
     assert estimates
     assert all(e.message.model_id.startswith("fused-multi-") for e in estimates)
@@ -151,6 +207,7 @@ def test_fill_with_an_image_model_logs_estimates(work: Path) -> None:
         (["--target", "30", "--runs", "0"], "--runs 0"),
         (["--target", "30", "--rig", "hardware"], "needs --config"),
         (["--target", "30", "--flow-ml-s", "-1"], "positive flow"),
+        (["--target", "30", "--rig", "hardware", "--config", "x.toml", "--no-camera"], "sim"),
     ],
 )
 def test_bad_fill_options_are_one_line_errors(
@@ -158,6 +215,24 @@ def test_bad_fill_options_are_one_line_errors(
 ) -> None:
     argv = ["--model", str(work / "none.ckpt"), "--out", str(work / "bad"), *extra]
     assert fill_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and match in err, err
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        (["--camera", "--no-camera"], "not allowed with"),
+        (["--stop-rule", "bound"], "invalid choice"),
+    ],
+)
+def test_fill_usage_errors_are_one_line(
+    work: Path, extra: list[str], match: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--model", str(work / "none.ckpt"), "--target", "30", "--out", str(work / "bad")]
+    with pytest.raises(SystemExit) as exc:
+        fill_main([*argv, *extra])
+    assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and match in err, err
 
@@ -221,8 +296,15 @@ def test_replaying_a_fill_log_reproduces_the_live_estimates_and_stop(work: Path)
 
     live, again = series(live_log), series(replayed)
     assert live
-    assert all(np.isfinite(v).all() for v in live.values())  # live steps are all fill steps
-    assert {t: again[t] for t in live} == live
+    # live steps are all fill steps: every one has an estimate, and the filter's output from
+    # FilterConfig.start_after_s (1 s) after the fill's first frame on
+    first = min(live)
+    assert all(np.isfinite(v[0]) for v in live.values())
+    assert all(np.isfinite(v[1]) == (t - first >= 1_000_000_000) for t, v in live.items())
+    times = sorted(live)
+    np.testing.assert_array_equal(  # NaN (filter not started) matches NaN
+        np.asarray([again[t] for t in times]), np.asarray([live[t] for t in times])
+    )
     stop = next(
         m.log_time_ns
         for m in open_log(live_log).messages([T.PUMP_STATE])
@@ -232,3 +314,52 @@ def test_replaying_a_fill_log_reproduces_the_live_estimates_and_stop(work: Path)
     first_tactile = next(open_log(live_log).messages([T.TACTILE])).log_time_ns
     assert s["stop_time_s"] == pytest.approx((stop - first_tactile) / 1e9)
     assert s["stop_estimate_ml"] == pytest.approx(live[max(live)][1])  # filtered, at the stop
+
+
+def test_the_interval_stop_rule_stops_once_the_lower_end_reaches_the_target(
+    work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ckpt = with_interval(sim_tactile_checkpoint(work), work / "interval.ckpt", 6.0)
+    base = [
+        "--model", str(ckpt), "--target", "30", "--flow-ml-s", "10", "--hold-s", "0.3",
+        "--threads", "1", "--seed", "4",
+    ]  # fmt: skip
+    runs = {}
+    for rule in ("estimate", "interval"):
+        summary = work / f"rule_{rule}.json"
+        argv = [*base, "--out", str(work / f"rule_{rule}"), "--json", str(summary)]
+        assert fill_main([*argv, "--stop-rule", rule]) == 0
+        s = json.loads(summary.read_text())
+        assert s["stop_rule"] == rule and s["interval_ml"] == 6.0 and s["interval_level"] == 0.9
+        (runs[rule],) = s["runs_detail"]
+    assert "interval: +/- 6.0 ml" in capsys.readouterr().out
+    est, itv = runs["estimate"], runs["interval"]
+    for run in (est, itv):
+        assert run["fill_stop"] == "controller"
+        assert run["stop_low_ml"] == pytest.approx(run["stop_estimate_ml"] - 6.0)
+        assert run["stop_high_ml"] == pytest.approx(run["stop_estimate_ml"] + 6.0)
+        assert isinstance(run["truth_in_interval_at_stop"], bool)
+    assert est["stop_estimate_ml"] >= 30.0
+    assert itv["stop_low_ml"] >= 30.0  # the lower end reached the target
+    assert itv["final_ml"] > est["final_ml"]  # the same world, a later stop
+
+    # A replay of the interval-rule fill, with the same rule, stops at the same frame.
+    replayed = work / "rule_replayed.json"
+    argv = [itv["log"], "--model", str(ckpt), "--stop-rule", "interval", "--json", str(replayed)]
+    assert replay_main([*argv, "--threads", "1"]) == 0
+    again = json.loads(replayed.read_text())
+    assert again["stop_estimate_ml"] == pytest.approx(itv["stop_estimate_ml"])
+    assert again["stop_ground_truth_ml"] == pytest.approx(itv["stop_ground_truth_ml"])
+
+
+def test_the_interval_stop_rule_needs_an_interval(
+    work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [
+        "--model", str(sim_tactile_checkpoint(work)), "--target", "30", "--stop-rule",
+        "interval", "--out", str(work / "no_interval"),
+    ]  # fmt: skip
+    assert fill_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "needs a checkpoint with an interval" in err, err
+    assert not list((work / "no_interval").glob("*.mcap"))
