@@ -3,15 +3,35 @@ half-widths and their leave-one-fold-out coverage."""
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
+from training_factory import one_thread, write_dataset  # noqa: F401 (an autouse fixture)
 
+from schemas.errors import ConfigError
 from training import reference
-from training.folds import Fold, grouped_folds
-from training.metrics import conformal_quantile, interval_check
-from training.reference import Design, choose_alpha, cross_validate, fit_reference
+from training.checkpoint import load_checkpoint
+from training.data import load_dataset
+from training.ddp import DistContext
+from training.experiment import ExperimentPlan, held_out_rows, run_experiment
+from training.folds import Fold, grouped_folds, make_folds
+from training.metrics import FoldMetrics, conformal_quantile, interval_check
+from training.model import MODALITIES
+from training.presets import cpu
+from training.reference import (
+    Design,
+    choose_alpha,
+    cross_validate,
+    fit_reference,
+    image_features,
+    run_image_reference,
+)
+from training.table import table_json, table_markdown
 
 
 def _trials(
@@ -166,3 +186,168 @@ def test_exchangeable_errors_are_covered_at_the_level() -> None:
     check = interval_check(errors, level=0.9)
     assert all(0.85 <= c <= 0.95 for c in check.coverage_per_fold), check.coverage_per_fold
     assert check.n_trials == 0
+
+
+# -- in a vt-train run ---------------------------------------------------------------------------
+
+
+def _plan(dataset: Path, out: Path, **changes: object) -> ExperimentPlan:
+    preset = replace(
+        cpu(),
+        epochs=3,
+        batch_size=8,
+        input_size=16,
+        frames_per_trial=None,
+        eval_frames_per_trial=4,
+        bf16_cpu=False,
+        num_workers=0,
+        milestones=(),
+        tactile_branch="fc",  # the paper's branch: no ridge warm start, a quicker test
+        grip_force_input=False,
+    )
+    plan = ExperimentPlan(
+        dataset=dataset,
+        out=out,
+        preset=preset,
+        modalities=("tactile",),
+        tasks=("reg",),
+        folds=3,
+        split="grouped",
+        seed=3,
+        device=torch.device("cpu"),
+        pretrained=None,
+        num_workers=0,
+        show_progress=False,
+        threads=1,
+        tactile_inputs=("raw",),
+    )
+    return replace(plan, **changes)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_dataset(
+        tmp_path_factory.mktemp("ref") / "ds", n_trials=9, pairs_per_trial=6, image_size=24
+    )
+
+
+def _errors(vdir: Path, k: int) -> np.ndarray:
+    with np.load(vdir / f"fold{k}" / "predictions.npz") as z:
+        return np.abs(z["pred_ml"] - z["true_ml"])
+
+
+def test_a_run_scores_references_and_intervals_on_the_learned_models_frames(
+    tiny: Path, tmp_path: Path
+) -> None:
+    plan = _plan(tiny, tmp_path / "run")
+    run_experiment(plan, DistContext())
+    data = load_dataset(tiny)
+    folds = make_folds("grouped", data.pairs.trial_id, data.pairs.volume_ml, k=3, seed=3)
+    vdir = plan.out / "tactile-reg"
+    metrics = json.loads((plan.out / "metrics.json").read_text())
+    learned = metrics["rows"]["regression"]["tactile"]
+    assert metrics["tactile_inputs"] == ["raw"] and learned["variant"] == "tactile-reg"
+    for name in ("ridge", "poly2-ridge"):
+        ref = metrics["references"][name]["raw"]
+        assert ref["folds"] == 3 and ref["features"][-1] == "grip_force_n"
+        assert len(ref["alpha_per_fold"]) == 3
+        for k, fold in enumerate(folds):
+            # the same held-out frames as the learned model: 4 spaced frames of each trial
+            with np.load(vdir / f"fold{k}" / "predictions.npz") as z:
+                rows = z["rows"]
+                assert np.array_equal(rows, held_out_rows(data, fold, 4))
+                assert len(rows) == 4 * len(set(data.pairs.trial_id[fold.test]))
+                assert learned["per_fold"][k]["mae_ml"] == pytest.approx(
+                    float(np.abs(z["pred_ml"] - z["true_ml"]).mean())
+                )
+            assert ref["per_fold"][k]["n_test"] == len(rows)
+    # the factory's skin responds linearly to the volume: the linear reference nails it
+    assert metrics["references"]["ridge"]["raw"]["mae_ml_mean"] < 3.0
+    # the all-data model carries the half-width of every fold's held-out errors
+    errors = [_errors(vdir, k) for k in range(3)]
+    _, info = load_checkpoint(vdir / "model.ckpt")
+    assert info.interval_ml == pytest.approx(conformal_quantile(np.concatenate(errors), 0.9))
+    assert info.interval_level == 0.9
+    check = metrics["intervals"]["tactile-reg"]
+    assert check["coverage_per_fold"] == interval_check(errors).coverage_per_fold
+    assert check["half_width_ml"] == pytest.approx(info.interval_ml)
+    table = (plan.out / "table.md").read_text()
+    assert "Tactile input `raw`" in table and "+ the grip force" in table
+    assert "| ridge | " in table and "| poly2-ridge | " in table
+    assert "| tactile-reg | " in table and "| reference ridge (raw) | " in table
+
+    # a rerun reads the folds' predictions back and computes the same interval
+    (plan.out / "metrics.json").unlink()
+    before = (vdir / "fold0" / "predictions.npz").stat().st_mtime_ns
+    run_experiment(plan, DistContext())
+    again = json.loads((plan.out / "metrics.json").read_text())
+    assert again["intervals"]["tactile-reg"] == check
+    assert (vdir / "fold0" / "predictions.npz").stat().st_mtime_ns == before
+    # a fold finished without recorded predictions: no interval, said so in the table
+    (vdir / "fold1" / "predictions.npz").unlink()
+    run_experiment(plan, DistContext())
+    assert json.loads((plan.out / "metrics.json").read_text())["intervals"]["tactile-reg"] is None
+    assert "no held-out predictions recorded" in (plan.out / "table.md").read_text()
+
+
+def test_an_unknown_or_repeated_tactile_input_is_refused(tiny: Path, tmp_path: Path) -> None:
+    for inputs in (("wet",), ("raw", "raw"), ()):
+        with pytest.raises(ConfigError, match="tactile inputs"):
+            run_experiment(_plan(tiny, tmp_path / "x", tactile_inputs=inputs), DistContext())
+    assert not (tmp_path / "x").exists()
+
+
+def test_a_second_tactile_input_gets_its_own_columns_and_variant_names() -> None:
+    plan = _plan(Path("ds"), Path("run"), modalities=MODALITIES, tactile_inputs=("tared", "raw"))
+    names = [v.name for v in plan.variants()]
+    assert names[:3] == ["vision-reg", "tactile-reg", "fused-reg"]
+    assert names[3:] == ["tactile-reg-raw", "fused-reg-raw"]  # vision reads no skin: once
+    assert [v.tactile_input for v in plan.variants()] == ["tared"] * 3 + ["raw"] * 2
+    assert plan.config_record()["tactile_inputs"] == ["tared", "raw"]
+    assert "tactile_inputs" not in replace(plan, tactile_inputs=("raw",)).config_record()
+
+    def folds(mae: float) -> list[FoldMetrics]:
+        return [FoldMetrics(k, mae + k, mae + k, None, 8, 2) for k in range(3)]
+
+    results = {n: folds(float(i + 1)) for i, n in enumerate(names)}
+    refs = {"tared": {"ridge": folds(20.0)}, "raw": {"ridge": folds(30.0)}}
+    text = table_markdown(
+        results, caption="c", inputs=("tared", "raw"), references=refs, reference_caption="r"
+    )
+    lines = text.splitlines()
+    assert lines[2] == "| task \\ input | vision | tactile | fused | tactile (raw) | fused (raw) |"
+    assert (
+        lines[5]
+        == "| regression | 2.00 ± 0.58 | 3.00 ± 0.58 | 4.00 ± 0.58 | 5.00 ± 0.58 | 6.00 ± 0.58 |"
+    )
+    assert "| reference | input | MAE (ml) |" in lines
+    assert "| ridge | tared | 21.00 ± 0.58 |" in lines and "| ridge | raw | 31.00 ± 0.58 |" in lines
+    record = table_json(results, inputs=("tared", "raw"), references=refs)
+    row = record["rows"]["regression"]
+    assert list(row) == ["vision", "tactile", "fused", "tactile-raw", "fused-raw"]
+    assert row["fused-raw"]["variant"] == "fused-reg-raw"
+    assert record["references"]["ridge"]["raw"]["variant"] == "reference-ridge-raw"
+    # a run of one input keeps the layout of before: three columns, plain names
+    plain = table_json({"tactile-reg": folds(1.0)})
+    assert set(plain) == {"metric", "rows"}
+    assert set(plain["rows"]["regression"]["tactile"]) == {
+        "variant",
+        "mae_ml_mean",
+        "mae_ml_se",
+        "folds",
+        "per_fold",
+    }
+
+
+def test_the_image_reference_reads_the_liquid_column_from_a_thumbnail(tmp_path: Path) -> None:
+    data = load_dataset(
+        write_dataset(tmp_path / "ds", n_trials=12, pairs_per_trial=3, image_size=64, seed=2)
+    )
+    x = image_features(data)
+    assert x.shape == (36, 192) and x.min() >= 0 and x.max() <= 255
+    folds = make_folds("grouped", data.pairs.trial_id, data.pairs.volume_ml, k=3, seed=0)
+    result = run_image_reference(data, folds, [f.test for f in folds])
+    mae = np.mean([f.mae_ml for f in result.folds])
+    spread = np.abs(data.pairs.volume_ml - data.pairs.volume_ml.mean()).mean()
+    assert result.name == "image-ridge" and result.tactile_input == "image"
+    assert mae < 0.3 * spread, (mae, spread)  # far better than predicting the mean

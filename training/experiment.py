@@ -6,6 +6,8 @@ Layout of RUN/::
                               manifest sha256, software versions, seed, devices
     table.md, metrics.json    Table 1 analog (mean +/- standard error over folds)
     <variant>/fold<k>/metrics.json   one held-out fold (and its per-epoch history)
+    <variant>/fold<k>/predictions.npz   its held-out frames: rows, trial ids, predicted and
+                              true volumes (what the interval of the all-data model is made of)
     <variant>/fold<k>/last.pt        while a fold trains: the resumable state
     <variant>/final/metrics.json     the all-data model's history
     <variant>/model.ckpt      the all-data model (training.checkpoint)
@@ -13,36 +15,62 @@ Layout of RUN/::
 
 A rerun of the same command on the same RUN resumes: finished folds are read back, an
 unfinished one continues from its ``last.pt``. A RUN made with another configuration is refused.
+
+Every run also cross-validates the closed-form reference estimators of
+:mod:`training.reference` on the same folds and held-out frames, and turns each variant's
+held-out errors into a split-conformal interval (:func:`training.metrics.interval_check`).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import cv2
 import numpy as np
 import torch
 
-from schemas.errors import OutputExistsError
+from schemas.errors import ConfigError, OutputExistsError
+from schemas.tactile import N_CHANNELS
 from training.checkpoint import read_info, save_checkpoint, software_version
 from training.curves import plot_curves
 from training.data import LoadedDataset, load_dataset, spaced_rows
 from training.ddp import DistContext
 from training.folds import Fold, Split, make_folds
-from training.metrics import FoldMetrics
+from training.metrics import INTERVAL_LEVEL, FoldMetrics, IntervalCheck, interval_check
 from training.model import Modality, ModelConfig, Task
+from training.preprocess import TACTILE_INPUTS
 from training.presets import Preset, differences_from_paper
+from training.reference import (
+    IMAGE_GRID,
+    IMAGE_REFERENCE,
+    INNER_FOLDS,
+    ReferenceResult,
+    run_image_reference,
+    run_references,
+)
 from training.table import table_json, table_markdown, variant_name
-from training.train import FitSpec, evaluate, fit
+from training.train import FitSpec, fit, predict_rows
 
 RUN_RECORD = "run.json"
+PREDICTIONS = "predictions.npz"
+
+
+@dataclass(frozen=True, slots=True)
+class Variant:
+    """One model of the table: what it reads, how it is trained, its name in RUN/."""
+
+    modality: Modality
+    task: Task
+    tactile_input: str
+    name: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,13 +92,37 @@ class ExperimentPlan:
     show_progress: bool = True
     threads: int | None = None
     """torch intra-op threads; None keeps torch's default."""
+    tactile_inputs: tuple[str, ...] = ("raw",)
+    """The tactile inputs to train (``raw``, ``tared``; :func:`training.data.tactile_inputs`).
+    The first names the plain variants (``tactile-multi``); a second one trains the tactile and
+    fused variants again, named with its suffix (``tactile-multi-raw``). Vision-only variants
+    do not read the skin and are trained once."""
 
     @property
     def autocast(self) -> bool:
         return self.device.type == "cuda" or (self.device.type == "cpu" and self.preset.bf16_cpu)
 
-    def variants(self) -> list[tuple[Modality, Task]]:
-        return [(m, t) for t in self.tasks for m in self.modalities]
+    @property
+    def tactile_input(self) -> str:
+        """The input of the plain variants."""
+        return self.tactile_inputs[0]
+
+    def variants(self) -> list[Variant]:
+        """Every model to cross-validate, in training order (the first input's, then the
+        others')."""
+        out = [
+            Variant(m, t, self.tactile_input, variant_name(m, t))
+            for t in self.tasks
+            for m in self.modalities
+        ]
+        for extra in self.tactile_inputs[1:]:
+            out += [
+                Variant(m, t, extra, variant_name(m, t, extra))
+                for t in self.tasks
+                for m in self.modalities
+                if m != "vision"
+            ]
+        return out
 
     def config_record(self) -> dict[str, Any]:
         """The part of the record a resumed run must match exactly (as JSON reads it back)."""
@@ -85,6 +137,8 @@ class ExperimentPlan:
             "autocast_bf16": self.autocast,
             "final_models": self.final_models,
         }
+        if self.tactile_inputs != ("raw",):  # a run from before the option reads back equal
+            record["tactile_inputs"] = list(self.tactile_inputs)
         return json.loads(json.dumps(record))
 
 
@@ -103,9 +157,9 @@ def _write_text(path: Path, text: str) -> None:
 
 
 def _clean(obj: Any) -> Any:
-    """NaN -> None, recursively, so records stay valid JSON."""
+    """NaN and infinities -> None, recursively, so records stay valid JSON."""
     if isinstance(obj, float):
-        return None if obj != obj else obj
+        return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
         return {k: _clean(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
@@ -177,6 +231,62 @@ def _prepare_run_dir(plan: ExperimentPlan, data: LoadedDataset, ctx: DistContext
     return record
 
 
+@dataclass(slots=True)
+class HeldOut:
+    """One fold's held-out frames and what the model predicted for them."""
+
+    rows: np.ndarray
+    """Dataset rows (int64), in evaluation order."""
+    trial_id: np.ndarray
+    pred_ml: np.ndarray
+    true_ml: np.ndarray
+
+    @property
+    def abs_error_ml(self) -> np.ndarray:
+        return np.abs(self.pred_ml - self.true_ml)
+
+    def save(self, path: Path) -> None:
+        """``foldK/predictions.npz`` (written atomically; plain arrays, no pickles)."""
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        with tmp.open("wb") as f:
+            np.savez(
+                f,
+                rows=self.rows.astype(np.int64),
+                trial_id=self.trial_id.astype(str),
+                pred_ml=self.pred_ml.astype(np.float64),
+                true_ml=self.true_ml.astype(np.float64),
+            )
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path) -> HeldOut | None:
+        """None when the file is missing (a fold finished by an older version) or unreadable."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out = cls(z["rows"], z["trial_id"].astype(object), z["pred_ml"], z["true_ml"])
+        except (OSError, ValueError, KeyError):
+            return None
+        n = len(out.rows)
+        return out if len(out.trial_id) == len(out.pred_ml) == len(out.true_ml) == n else None
+
+
+@dataclass(slots=True)
+class FoldResult:
+    metrics: FoldMetrics
+    history: list[dict[str, Any]]
+    held_out: HeldOut | None = None
+
+
+@dataclass(slots=True)
+class VariantResult:
+    folds: list[FoldResult] = field(default_factory=list)
+    interval: IntervalCheck | None = None
+
+    @property
+    def metrics(self) -> list[FoldMetrics]:
+        return [f.metrics for f in self.folds]
+
+
 def _fold_metrics(path: Path) -> tuple[FoldMetrics, list[dict[str, Any]]] | None:
     if not path.exists():
         return None
@@ -184,19 +294,56 @@ def _fold_metrics(path: Path) -> tuple[FoldMetrics, list[dict[str, Any]]] | None
     return FoldMetrics(**raw["metrics"]), raw["history"]
 
 
+def held_out_rows(data: LoadedDataset, fold: Fold, frames_per_trial: int | None) -> np.ndarray:
+    """The held-out rows a fold is scored on, learned models and references alike: every
+    frame of each held-out trial, or ``frames_per_trial`` evenly spaced ones."""
+    return spaced_rows(data.rows_by_trial(fold.test), frames_per_trial=frames_per_trial)
+
+
+def _fold_record(held: HeldOut, has_cls: bool, correct: np.ndarray, fold: int) -> FoldMetrics:
+    err = held.pred_ml - held.true_ml
+    n = len(err)
+    return FoldMetrics(
+        fold=fold,
+        mae_ml=float(np.abs(err).mean()) if n else float("nan"),
+        rmse_ml=float(np.sqrt((err**2).mean())) if n else float("nan"),
+        accuracy=float(correct.mean()) if has_cls and n else None,
+        n_test=n,
+        n_test_trials=len(set(held.trial_id.tolist())),
+    )
+
+
+def _interval(result: VariantResult) -> IntervalCheck | None:
+    """The split-conformal half-width over every fold's held-out frames and its
+    leave-one-fold-out coverage; None when a fold's predictions are not recorded."""
+    held = [f.held_out for f in result.folds]
+    if not held or any(h is None or len(h.rows) == 0 for h in held):
+        return None
+    return interval_check(
+        [h.abs_error_ml for h in held if h is not None],
+        [h.trial_id for h in held if h is not None],
+        level=INTERVAL_LEVEL,
+    )
+
+
 def _run_variant(
     plan: ExperimentPlan,
     data: LoadedDataset,
     ctx: DistContext,
-    modality: Modality,
-    task: Task,
+    variant: Variant,
+    folds: list[Fold],
     signature_base: dict[str, Any],
-) -> list[FoldMetrics]:
-    name = variant_name(modality, task)
-    vdir = plan.out / name
+) -> VariantResult:
+    vdir = plan.out / variant.name
     spec = FitSpec(
-        variant=name,
-        config=ModelConfig(modality=modality, task=task, n_classes=data.manifest.n_classes),
+        variant=variant.name,
+        config=ModelConfig(
+            modality=variant.modality,
+            task=variant.task,
+            n_classes=data.manifest.n_classes,
+            tactile_branch=plan.preset.tactile_branch,  # type: ignore[arg-type]
+            tactile_inputs=N_CHANNELS + 1 if plan.preset.grip_force_input else N_CHANNELS,
+        ),
         preset=plan.preset,
         seed=plan.seed,
         device=plan.device,
@@ -204,21 +351,22 @@ def _run_variant(
         pretrained=plan.pretrained,
         num_workers=plan.num_workers,
         show_progress=plan.show_progress,
+        tactile_input=variant.tactile_input,
     )
-    folds = make_folds(
-        plan.split, data.pairs.trial_id, data.pairs.volume_ml, k=plan.folds, seed=plan.seed
-    )
-    results: list[FoldMetrics] = []
+    result = VariantResult()
     histories: dict[str, list[dict[str, Any]]] = {}
     for fold in folds:
-        metrics, history = _run_fold(plan, data, ctx, spec, fold, vdir, signature_base)
-        results.append(metrics)
-        histories[f"fold {fold.index}"] = history
+        done = _run_fold(plan, data, ctx, spec, fold, vdir, signature_base)
+        result.folds.append(done)
+        histories[f"fold {fold.index}"] = done.history
+    result.interval = _interval(result)
     if plan.final_models:
-        histories["final"] = _final_model(plan, data, ctx, spec, vdir, signature_base)
+        histories["final"] = _final_model(
+            plan, data, ctx, spec, vdir, signature_base, result.interval
+        )
     if ctx.is_main:
-        plot_curves(vdir / "curves.png", name, histories)
-    return results
+        plot_curves(vdir / "curves.png", variant.name, histories)
+    return result
 
 
 def _run_fold(
@@ -229,12 +377,12 @@ def _run_fold(
     fold: Fold,
     vdir: Path,
     signature_base: dict[str, Any],
-) -> tuple[FoldMetrics, list[dict[str, Any]]]:
+) -> FoldResult:
     """One cross-validation fold: read back if finished, else train (resuming) and evaluate."""
     fdir = vdir / f"fold{fold.index}"
     done = _fold_metrics(fdir / "metrics.json")
     if done is not None:
-        return done
+        return FoldResult(*done, held_out=HeldOut.load(fdir / PREDICTIONS))
     if ctx.is_main:
         fdir.mkdir(parents=True, exist_ok=True)
     ctx.barrier()
@@ -251,33 +399,26 @@ def _run_fold(
         state_path=fdir / "last.pt",
         signature=signature,
     )
-    test_rows = spaced_rows(
-        data.rows_by_trial(fold.test), frames_per_trial=plan.preset.eval_frames_per_trial
-    )
-    sums = evaluate(
+    rows = held_out_rows(data, fold, plan.preset.eval_frames_per_trial)
+    pred, correct = predict_rows(
         model,
         info,
         data,
-        test_rows,
+        rows,
         ctx=ctx,
         batch_size=plan.preset.batch_size,
         num_workers=plan.num_workers,
     )
+    held = HeldOut(rows, data.pairs.trial_id[rows], pred, data.pairs.volume_ml[rows])
+    metrics = _fold_record(held, spec.config.has_cls, correct, fold.index)
     test_trials = sorted(set(data.pairs.trial_id[fold.test].tolist()))
-    metrics = FoldMetrics(
-        fold=fold.index,
-        mae_ml=sums.mae,
-        rmse_ml=sums.rmse,
-        accuracy=sums.accuracy if spec.config.has_cls else None,
-        n_test=int(sums.n),
-        n_test_trials=len(test_trials),
-    )
     if ctx.is_main:
+        held.save(fdir / PREDICTIONS)  # before metrics.json, which marks the fold done
         record = {"metrics": metrics.to_dict(), "history": history, "test_trials": test_trials}
         _write_json(fdir / "metrics.json", _clean(record))
         (fdir / "last.pt").unlink(missing_ok=True)
     ctx.barrier()
-    return metrics, history
+    return FoldResult(metrics, history, held)
 
 
 def _final_model(
@@ -287,8 +428,11 @@ def _final_model(
     spec: FitSpec,
     vdir: Path,
     signature_base: dict[str, Any],
+    interval: IntervalCheck | None = None,
 ) -> list[dict[str, Any]]:
-    """The variant trained on all data, saved as ``<variant>/model.ckpt``."""
+    """The variant trained on all data, saved as ``<variant>/model.ckpt`` with the
+    cross-validated interval's half-width (``interval_ml``, None when it is not finite or
+    not known)."""
     fdir = vdir / "final"
     ckpt = vdir / "model.ckpt"
     done = _fold_metrics(fdir / "metrics.json")
@@ -312,6 +456,9 @@ def _final_model(
         state_path=fdir / "last.pt",
         signature=signature,
     )
+    if interval is not None and math.isfinite(interval.half_width_ml):
+        info.interval_ml = float(interval.half_width_ml)
+        info.interval_level = float(interval.level)
     if ctx.is_main:
         save_checkpoint(ckpt, model, info)
         last = history[-1] if history else {}
@@ -323,10 +470,14 @@ def _final_model(
             n_test=0,
             n_test_trials=0,
         )
-        _write_json(
-            fdir / "metrics.json",
-            _clean({"metrics": metrics.to_dict(), "history": history, "model_id": info.model_id}),
-        )
+        record = {
+            "metrics": metrics.to_dict(),
+            "history": history,
+            "model_id": info.model_id,
+            "interval_ml": info.interval_ml,
+            "interval_level": info.interval_level,
+        }
+        _write_json(fdir / "metrics.json", _clean(record))
         (fdir / "last.pt").unlink(missing_ok=True)
     ctx.barrier()
     return history
@@ -377,41 +528,188 @@ def _choose_threads(plan: ExperimentPlan) -> int:
     return max(1, torch.get_num_threads() - round(busy_cores()))
 
 
+_INPUT_WORDS: Final = {
+    "raw": "the 27 values as logged",
+    "tared": "the 27 values minus the trial's pre-contact baseline",
+}
+
+
+def _check_inputs(plan: ExperimentPlan) -> None:
+    inputs = plan.tactile_inputs
+    bad = [i for i in inputs if i not in TACTILE_INPUTS]
+    if not inputs or bad or len(set(inputs)) != len(inputs):
+        raise ConfigError(
+            f"tactile inputs {list(inputs)}: give one or more different ones of "
+            f"{', '.join(TACTILE_INPUTS)}"
+        )
+
+
+def _references(
+    plan: ExperimentPlan, data: LoadedDataset, folds: list[Fold]
+) -> dict[str, dict[str, ReferenceResult]]:
+    """Every reference on every tactile input of the run, on the folds and held-out frames the
+    learned models use (a second or so for a whole run)."""
+    rows = [held_out_rows(data, f, plan.preset.eval_frames_per_trial) for f in folds]
+    out = {
+        mode: run_references(data, folds, rows, mode=mode, seed=plan.seed)
+        for mode in plan.tactile_inputs
+    }
+    if any(m != "tactile" for m in plan.modalities):  # a model sees the camera
+        out["image"] = {IMAGE_REFERENCE: run_image_reference(data, folds, rows, seed=plan.seed)}
+    return out
+
+
+def _print_references(refs: dict[str, dict[str, ReferenceResult]]) -> None:
+    for mode, by_kind in refs.items():
+        for kind, ref in by_kind.items():
+            maes = [f.mae_ml for f in ref.folds]
+            print(
+                f"reference {kind} ({mode} input): held-out mae {np.mean(maes):.2f} ml "
+                f"over {len(maes)} folds ({ref.seconds:.1f} s)",
+                file=sys.stderr,
+            )
+
+
+def _reference_interval(ref: ReferenceResult) -> IntervalCheck | None:
+    if not ref.predictions_ml or any(len(p) == 0 for p in ref.predictions_ml):
+        return None
+    errors = [np.abs(p - t) for p, t in zip(ref.predictions_ml, ref.truths_ml, strict=True)]
+    return interval_check(errors, [np.asarray(r) for r in ref.trial_ids], level=INTERVAL_LEVEL)
+
+
+def _captions(
+    plan: ExperimentPlan, data: LoadedDataset, refs: dict[str, dict[str, ReferenceResult]]
+) -> tuple[str, str, str]:
+    first, *others = plan.tactile_inputs
+    caption = (
+        f"Mean absolute volume error (ml), mean ± standard error over {plan.folds} "
+        f"{plan.split} folds; preset `{plan.preset.name}`, seed {plan.seed}, "
+        f"{data.n_trials} trials, {len(data.pairs)} pairs. Tactile input `{first}` "
+        f"({_INPUT_WORDS[first]})"
+    )
+    caption += "".join(
+        f"; columns marked ({o}): tactile input `{o}` ({_INPUT_WORDS[o]})" for o in others
+    )
+    caption += "."
+    grip = any("grip_force_n" in r.features for by in refs.values() for r in by.values())
+    ref_caption = (
+        "Reference estimators, closed form (numpy), on the same folds and held-out frames: "
+        "`ridge` (ridge regression) and `poly2-ridge` (ridge on the standardised features, "
+        "their pairwise products and squares) on the 27 tactile values of each input"
+        + (" + the grip force" if grip else "")
+        + (
+            f"; `{IMAGE_REFERENCE}`: ridge on the stored image shrunk to "
+            f"{IMAGE_GRID} x {IMAGE_GRID} RGB"
+            if "image" in refs
+            else ""
+        )
+        + f". Penalties chosen by an inner {INNER_FOLDS}-fold split, grouped by trial, of each "
+        "training fold only. A learned model that does not beat them has learned no more than "
+        "a linear (or quadratic) law of its input."
+    )
+    interval_caption = (
+        f"{INTERVAL_LEVEL:.0%} split-conformal intervals: half-width = the "
+        f"ceil((n + 1) · {INTERVAL_LEVEL}) / n quantile of the absolute errors over all n "
+        "held-out frames of every fold (written into the all-data model's checkpoint); "
+        "coverage of fold k = the share of its held-out frames within the half-width computed "
+        "from the other folds' frames only (frames of a trial are correlated: this is the "
+        "coverage for new trials)."
+    )
+    return caption, ref_caption, interval_caption
+
+
+def _write_tables(
+    plan: ExperimentPlan,
+    data: LoadedDataset,
+    results: dict[str, VariantResult],
+    refs: dict[str, dict[str, ReferenceResult]],
+) -> None:
+    caption, ref_caption, interval_caption = _captions(plan, data, refs)
+    labels = {
+        mode: f"image, {IMAGE_GRID} x {IMAGE_GRID} RGB"
+        if mode == "image"
+        else f"tactile, {mode}"
+        + (" + grip force" if any("grip_force_n" in r.features for r in by.values()) else "")
+        for mode, by in refs.items()
+    }
+    learned = {name: r.metrics for name, r in results.items()}
+    ref_folds = {mode: {k: r.folds for k, r in by.items()} for mode, by in refs.items()}
+    details = {
+        mode: {
+            k: {
+                "alpha_per_fold": r.alphas,
+                "features": r.features,
+                "inner_folds": INNER_FOLDS,
+                "seconds": r.seconds,
+            }
+            for k, r in by.items()
+        }
+        for mode, by in refs.items()
+    }
+    intervals: dict[str, IntervalCheck | None] = {n: r.interval for n, r in results.items()}
+    for mode, by in refs.items():
+        for kind, ref in by.items():
+            intervals[f"reference {kind} ({mode})"] = _reference_interval(ref)
+    _write_text(
+        plan.out / "table.md",
+        table_markdown(
+            learned,
+            caption=caption,
+            inputs=plan.tactile_inputs,
+            references=ref_folds,
+            reference_caption=ref_caption,
+            reference_labels=labels,
+            intervals=intervals,
+            interval_caption=interval_caption,
+        ),
+    )
+    _write_json(
+        plan.out / "metrics.json",
+        _clean(
+            {
+                **table_json(
+                    learned,
+                    inputs=plan.tactile_inputs,
+                    references=ref_folds,
+                    reference_details=details,
+                    intervals=intervals,
+                ),
+                "preset": plan.preset.name,
+                "split": plan.split,
+                "folds": plan.folds,
+                "tactile_input": plan.tactile_input,
+                "tactile_inputs": list(plan.tactile_inputs),
+                "interval_level": INTERVAL_LEVEL,
+            }
+        ),
+    )
+
+
 def run_experiment(plan: ExperimentPlan, ctx: DistContext) -> dict[str, list[FoldMetrics]]:
     """Run every variant of ``plan``; returns per-variant fold metrics and writes RUN/."""
     t0 = time.perf_counter()
+    _check_inputs(plan)
     data = load_dataset(plan.dataset)  # bad input fails before anything else happens
+    folds = make_folds(
+        plan.split, data.pairs.trial_id, data.pairs.volume_ml, k=plan.folds, seed=plan.seed
+    )
+    # the references cost a second and fail early on a dataset their input cannot be made of
+    refs = _references(plan, data, folds)
     torch.set_num_threads(_choose_threads(plan))
     # OpenCV's own thread pool would fight torch's threads for the cores while this process
     # decodes (0 loader workers) or shares them with workers; measured in bench_training.py
     cv2.setNumThreads(1)
     record = _prepare_run_dir(plan, data, ctx)
+    if plan.show_progress and ctx.is_main:
+        _print_references(refs)
     signature_base = {"config": record["config"], "dataset": data.manifest_sha256}
-    results: dict[str, list[FoldMetrics]] = {}
-    for modality, task in plan.variants():
-        results[variant_name(modality, task)] = _run_variant(
-            plan, data, ctx, modality, task, signature_base
-        )
+    results: dict[str, VariantResult] = {}
+    for variant in plan.variants():
+        results[variant.name] = _run_variant(plan, data, ctx, variant, folds, signature_base)
     if ctx.is_main:
-        caption = (
-            f"Mean absolute volume error (ml), mean ± standard error over {plan.folds} "
-            f"{plan.split} folds; preset `{plan.preset.name}`, seed {plan.seed}, "
-            f"{data.n_trials} trials, {len(data.pairs)} pairs."
-        )
-        _write_text(plan.out / "table.md", table_markdown(results, caption=caption))
-        _write_json(
-            plan.out / "metrics.json",
-            _clean(
-                {
-                    **table_json(results),
-                    "preset": plan.preset.name,
-                    "split": plan.split,
-                    "folds": plan.folds,
-                }
-            ),
-        )
+        _write_tables(plan, data, results, refs)
         record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         record["seconds_this_invocation"] = time.perf_counter() - t0
         _write_json(plan.out / RUN_RECORD, _clean(record))
     ctx.barrier()
-    return results
+    return {name: r.metrics for name, r in results.items()}

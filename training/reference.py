@@ -6,10 +6,14 @@ every run, in numpy and in closed form (seconds for a whole run):
 
 - ``ridge``: ridge regression on the standardised features;
 - ``poly2-ridge``: ridge on the standardised features, all their pairwise products and their
-  squares (the products of the standardised features, each column standardised again).
+  squares (the products of the standardised features, each column standardised again);
 
-The features are the run's tactile input (:func:`training.preprocess.tactile_input`: ``raw``
-or ``tared``) plus the grip force when the dataset has it. Each reference is fitted on exactly
+and, when the run trains a model that sees the camera, ``image-ridge``: ridge on the stored image
+shrunk to 8 x 8 RGB (192 values; decoded at 1/8 scale in the JPEG's DCT domain, about a second
+for 5000 images).
+
+The tactile features are the run's tactile input (:func:`training.data.tactile_inputs`: ``raw`` or
+``tared``) plus the grip force when the dataset has it. Each reference is fitted on exactly
 the training rows of each fold and scored on the held-out rows the learned models are scored
 on (the same frames of each held-out trial), with predictions clipped to ``[0, max_volume]``
 as the learned models' are. The ridge penalty is chosen by an inner split, grouped by trial,
@@ -24,19 +28,19 @@ import time
 from dataclasses import dataclass, field
 from typing import Final
 
+import cv2
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
-from labeling.contract import trial_files
 from schemas.errors import DatasetError
 from schemas.tactile import N_CHANNELS
-from training.data import LoadedDataset
+from training.data import LoadedDataset, tactile_inputs
 from training.folds import Fold, grouped_folds
 from training.metrics import FoldMetrics
-from training.preprocess import tactile_input
 
 REFERENCES: Final = ("ridge", "poly2-ridge")
+IMAGE_REFERENCE: Final = "image-ridge"
+#: Side of the image reference's thumbnail, pixels.
+IMAGE_GRID: Final = 8
 #: Ridge penalties searched (the design's columns are standardised, so these are on the scale of
 #: the number of training rows: 1e-6 is least squares, 1e5 almost the mean).
 ALPHAS: Final = tuple(float(a) for a in np.logspace(-6, 5, 23))
@@ -204,6 +208,7 @@ class ReferenceResult:
     alphas: list[float] = field(default_factory=list)
     """The penalty chosen in each fold (on that fold's training rows)."""
     test_rows: list[np.ndarray] = field(default_factory=list)
+    trial_ids: list[np.ndarray] = field(default_factory=list)
     predictions_ml: list[np.ndarray] = field(default_factory=list)
     truths_ml: list[np.ndarray] = field(default_factory=list)
     models: list[RidgeModel] = field(default_factory=list)
@@ -223,15 +228,17 @@ def cross_validate(
     alphas: tuple[float, ...] = ALPHAS,
     tactile_mode: str = "raw",
     features: list[str] | None = None,
+    name: str | None = None,
 ) -> ReferenceResult:
     """Fit ``kind`` on each fold's training rows, score it on ``test_rows[k]`` (the rows the
-    learned models are scored on, a subset of ``folds[k].test``)."""
+    learned models are scored on, a subset of ``folds[k].test``); ``name`` (default ``kind``)
+    names the result."""
     if len(folds) != len(test_rows):
         raise ValueError(f"{len(folds)} folds but {len(test_rows)} sets of test rows")
     t0 = time.perf_counter()
     y = np.asarray(y, dtype=np.float64)
     ids = np.asarray(trial_ids)
-    out = ReferenceResult(kind, tactile_mode, list(features or []))
+    out = ReferenceResult(name or kind, tactile_mode, list(features or []))
     for fold, rows in zip(folds, test_rows, strict=True):
         tr = fold.train
         model, _ = fit_reference(
@@ -258,6 +265,7 @@ def cross_validate(
         )
         out.alphas.append(model.alpha)
         out.test_rows.append(np.asarray(rows))
+        out.trial_ids.append(ids[rows])
         out.predictions_ml.append(pred)
         out.truths_ml.append(truth)
         out.models.append(model)
@@ -269,43 +277,23 @@ def cross_validate(
 
 
 def _tactile(data: LoadedDataset, mode: str) -> np.ndarray:
-    """The run's tactile input for every row (before z-scoring), float64 ``(N, 27)``."""
-    pairs = data.pairs
-    baseline = getattr(pairs, "tactile_baseline_ut", None)
+    """The run's tactile input for every row (before z-scoring), float64 ``(N, 27)``, as the
+    learned models get it (:func:`training.data.tactile_inputs`)."""
     try:
-        values = tactile_input(pairs.tactile_ut, baseline, mode)
-    except ValueError as exc:
+        values = tactile_inputs(data.pairs, None, mode)
+    except DatasetError as exc:
         raise DatasetError(f"{data.root}: {exc}") from None
     return np.asarray(values, dtype=np.float64)
 
 
 def grip_force(data: LoadedDataset) -> np.ndarray | None:
-    """Each row's grip force (N) from the dataset's ``grip_force_n`` column, or None when the
-    dataset has none (or it is not finite)."""
-    loaded = getattr(data.pairs, "grip_force_n", None)
-    if loaded is not None:
-        force = np.asarray(loaded, dtype=np.float64)
-        return force if force.shape == (len(data.pairs),) and np.isfinite(force).all() else None
-    parts, ids, index = [], [], []
-    try:
-        for path in trial_files(data.root, data.manifest):
-            if "grip_force_n" not in pq.read_schema(path).names:
-                return None
-            table = pq.read_table(path, columns=["trial_id", "pair_index", "grip_force_n"])
-            parts.append(table.column("grip_force_n").to_numpy().astype(np.float64))
-            ids.append(table.column("trial_id").to_numpy(zero_copy_only=False))
-            index.append(table.column("pair_index").to_numpy())
-    except (pa.ArrowException, OSError, DatasetError):
+    """Each row's grip force (N), the dataset's ``grip_force_n`` column, as float64; None when
+    the dataset has none or it is not finite."""
+    force = data.pairs.grip_force_n
+    if force is None:
         return None
-    if not parts:
-        return None
-    force = np.concatenate(parts)
-    aligned = (
-        len(force) == len(data.pairs)
-        and np.array_equal(np.concatenate(ids).astype(object), data.pairs.trial_id)
-        and np.array_equal(np.concatenate(index), data.pairs.pair_index)
-    )
-    return force if aligned and np.isfinite(force).all() else None
+    force = np.asarray(force, dtype=np.float64)
+    return force if force.shape == (len(data.pairs),) and np.isfinite(force).all() else None
 
 
 def reference_features(data: LoadedDataset, mode: str) -> tuple[np.ndarray, list[str]]:
@@ -349,3 +337,41 @@ def run_references(
         )
         for kind in kinds
     }
+
+
+def image_features(data: LoadedDataset, side: int = IMAGE_GRID) -> np.ndarray:
+    """Every stored image shrunk to ``side`` x ``side`` RGB, float64 ``(N, 3 * side**2)``
+    (0-255): decoded at 1/8 scale, then area-averaged."""
+    out = np.empty((len(data.pairs), 3 * side * side), dtype=np.float64)
+    for i, jpeg in enumerate(data.pairs.image_jpeg):
+        small = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
+        if small is None:
+            raise DatasetError(
+                f"{data.root}: trial {data.pairs.trial_id[i]} pair {data.pairs.pair_index[i]}: "
+                "the image does not decode"
+            )
+        thumb = cv2.resize(small, (side, side), interpolation=cv2.INTER_AREA)
+        out[i] = cv2.cvtColor(thumb, cv2.COLOR_BGR2RGB).reshape(-1)
+    return out
+
+
+def run_image_reference(
+    data: LoadedDataset, folds: list[Fold], test_rows: list[np.ndarray], *, seed: int = 0
+) -> ReferenceResult:
+    """``image-ridge``: ridge on :func:`image_features`, cross-validated like the others."""
+    x = image_features(data)
+    side = IMAGE_GRID
+    names = [f"px{r}_{c}_{ch}" for r in range(side) for c in range(side) for ch in "rgb"]
+    return cross_validate(
+        "ridge",
+        x,
+        data.pairs.volume_ml,
+        data.pairs.trial_id,
+        folds,
+        test_rows,
+        seed=seed,
+        max_volume_ml=float(data.manifest.max_volume_ml),
+        tactile_mode="image",
+        features=names,
+        name=IMAGE_REFERENCE,
+    )

@@ -70,17 +70,14 @@ def learned_markdown(results: dict[str, list[FoldMetrics]], inputs: Sequence[str
     return lines
 
 
-def references_markdown(references: dict[str, dict[str, list[FoldMetrics]]]) -> list[str]:
-    """``references``: ``{tactile input: {reference: folds}}``."""
-    inputs = list(references)
-    kinds = list(dict.fromkeys(k for by_kind in references.values() for k in by_kind))
-    lines = [
-        "| reference \\ tactile input | " + " | ".join(inputs) + " |",
-        "|---|" + "---:|" * len(inputs),
-    ]
-    for kind in kinds:
-        cells = [_cell(references[i].get(kind)) for i in inputs]
-        lines.append(f"| {kind} | " + " | ".join(cells) + " |")
+def references_markdown(
+    references: dict[str, dict[str, list[FoldMetrics]]], labels: dict[str, str] | None = None
+) -> list[str]:
+    """``references``: ``{input: {reference: folds}}``; ``labels``: how each input reads."""
+    lines = ["| reference | input | MAE (ml) |", "|---|---|---:|"]
+    for mode, by_kind in references.items():
+        for kind, folds in by_kind.items():
+            lines.append(f"| {kind} | {(labels or {}).get(mode, mode)} | {_cell(folds)} |")
     return lines
 
 
@@ -113,6 +110,7 @@ def table_markdown(
     inputs: Sequence[str] = ("raw",),
     references: dict[str, dict[str, list[FoldMetrics]]] | None = None,
     reference_caption: str = "",
+    reference_labels: dict[str, str] | None = None,
     intervals: dict[str, IntervalCheck | None] | None = None,
     interval_caption: str = "",
 ) -> str:
@@ -120,7 +118,7 @@ def table_markdown(
     intervals when given."""
     lines = [caption, "", *learned_markdown(results, inputs)]
     if references:
-        lines += ["", reference_caption, "", *references_markdown(references)]
+        lines += ["", reference_caption, "", *references_markdown(references, reference_labels)]
     if intervals:
         lines += ["", interval_caption, "", *intervals_markdown(intervals)]
     return "\n".join(lines) + "\n"
@@ -137,7 +135,8 @@ def table_json(
     """``{"metric", "rows": {row: {column: {variant, mae_ml_mean, mae_ml_se, folds,
     per_fold}}}}`` for trained variants (columns ``vision``, ``tactile``, ``fused``, and
     ``tactile-raw``, ``fused-raw`` for a second input); with references,
-    ``"references": {reference: {input: {...same, plus reference_details}}}``; with
+    ``"references": {reference: {input: {...same, plus reference_details}}}`` (input: a
+    tactile input, or ``image`` for the image reference); with
     intervals, ``"intervals": {model: IntervalCheck.to_dict() or None}``."""
     rows: dict[str, dict[str, Any]] = {}
     for task in TASKS:
@@ -156,8 +155,9 @@ def table_json(
                 if not folds:
                     continue
                 extra = (reference_details or {}).get(mode, {}).get(kind, {})
+                name = f"reference-{kind}" if mode == "image" else f"reference-{kind}-{mode}"
                 refs.setdefault(kind, {})[mode] = {
-                    **_summary(folds, f"reference-{kind}-{mode}"),
+                    **_summary(folds, name),
                     **extra,
                 }
         out["references"] = refs
