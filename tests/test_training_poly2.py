@@ -3,16 +3,17 @@ the grip-force input through the serving path."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
+from training_factory import one_thread  # noqa: F401
 
 from training.checkpoint import ModelInfo
 from training.inference import predict, predict_batch
 from training.model import ModelConfig, Poly2, build_model
 from training.preprocess import IMAGE_MEAN, IMAGE_STD, tactile_input
-
-from training_factory import one_thread  # noqa: F401
 
 
 def _law_data(n: int = 400, d: int = 28, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -112,3 +113,24 @@ def test_a_grip_model_without_the_force_is_refused() -> None:
     model, info = _grip_model()
     with pytest.raises(ValueError, match="measured force"):
         predict(model, info, None, np.zeros(27, np.float32), baseline_ut=np.zeros(27))
+
+
+def test_photometric_jitter_scales_each_channel_and_clips() -> None:
+    from training.preprocess import jitter_image
+
+    image = torch.full((3, 4, 4), 200, dtype=torch.uint8)
+    out = jitter_image(image, np.array([0.5, 1.0, 1.5]))
+    assert out.dtype == torch.uint8
+    assert out[0].unique().tolist() == [100]
+    assert out[1].unique().tolist() == [200]
+    assert out[2].unique().tolist() == [255]  # clipped
+
+
+def test_a_preset_file_with_an_impossible_jitter_is_refused(tmp_path: Path) -> None:
+    from schemas.errors import ConfigError
+    from training.presets import preset_from_toml
+
+    path = tmp_path / "bad.toml"
+    path.write_text('base = "cpu"\nphotometric_jitter = 1.5\n')
+    with pytest.raises(ConfigError, match="photometric_jitter"):
+        preset_from_toml(path)

@@ -38,7 +38,13 @@ from labeling.contract import (
 )
 from schemas.errors import ConfigError, DatasetError
 from schemas.tactile import N_CHANNELS
-from training.preprocess import TACTILE_INPUTS, prepare_image, random_crop_image, tactile_input
+from training.preprocess import (
+    TACTILE_INPUTS,
+    jitter_image,
+    prepare_image,
+    random_crop_image,
+    tactile_input,
+)
 
 _COLUMNS = (
     "trial_id",
@@ -329,6 +335,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         image_fit: str = "squash",
         tactile_input: str = "raw",
         grip: bool = False,
+        gains: np.ndarray | None = None,
     ) -> None:
         self.pairs = pairs
         self.rows = np.asarray(rows, dtype=np.int64)
@@ -339,6 +346,8 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         self.stored_size = stored_size
         self.with_images = with_images
         self.offsets = offsets
+        self.gains = gains
+        """``(len(rows), 3)`` per-channel photometric gains of training crops, or None."""
         self.image_fit = image_fit
         if offsets is not None and offsets.shape != (len(self.rows), 2):
             raise ValueError(f"offsets {offsets.shape} do not match {len(self.rows)} rows")
@@ -357,7 +366,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
                     image_fit=self.image_fit,
                 )
             top, left = (int(v) for v in self.offsets[i])
-            return random_crop_image(
+            crop = random_crop_image(
                 jpeg,
                 input_size=self.input_size,
                 stored_size=self.stored_size,
@@ -365,6 +374,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
                 top=top,
                 left=left,
             )
+            return crop if self.gains is None else jitter_image(crop, self.gains[i])
         except ValueError as exc:
             raise DatasetError(
                 f"trial {self.pairs.trial_id[row]} pair {self.pairs.pair_index[row]}: {exc}"

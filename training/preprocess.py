@@ -148,6 +148,14 @@ def random_crop_image(
     return _crop(rgb, top, left, input_size)
 
 
+def jitter_image(image: Tensor, gains: np.ndarray) -> Tensor:
+    """Photometric training augmentation of a uint8 ``(3, S, S)`` RGB crop: each channel times its
+    gain (``(3,)``: exposure times white balance), rounded and clipped to uint8. Gains are drawn
+    by the caller from the seeded epoch plan, like the crop offsets."""
+    g = torch.as_tensor(np.asarray(gains, dtype=np.float32)).view(3, 1, 1)
+    return (image.float() * g).round_().clamp_(0, 255).to(torch.uint8)
+
+
 def normalise_images(
     images: Tensor, *, channels_last: bool = False, dtype: torch.dtype = torch.float32
 ) -> Tensor:

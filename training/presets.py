@@ -55,6 +55,10 @@ class Preset:
     regression weights started at the training rows' ridge law (training/model.py)."""
     grip_force_input: bool = False
     """The tactile branch also reads the gripper's measured force (28 inputs)."""
+    photometric_jitter: float = 0.0
+    """Training crops of image models get an exposure gain drawn from ``1 +- jitter`` and a
+    white-balance gain per channel from ``1 +- jitter / 2`` (uniform; 0: none): the simulated
+    (and a real) camera's lighting and white balance vary per trial."""
     warm_lr_scale: float = 0.1
     """Learning-rate factor of a ``poly2`` branch's regression weights, which start at the ridge
     solution: at the full rate Adam's steps walk them away from it (docs/training.md)."""
@@ -194,6 +198,10 @@ def _validate(preset: Preset, source: str) -> None:
         problems.append(f"input_size {preset.input_size} < 16")
     if preset.optimizer not in ("sgd", "adamw"):
         problems.append(f"optimizer {preset.optimizer!r} not sgd or adamw")
+    if not 0.0 <= preset.photometric_jitter < 1.0:
+        problems.append(f"photometric_jitter {preset.photometric_jitter} outside [0, 1)")
+    if not 0.0 < preset.warm_lr_scale <= 1.0:
+        problems.append(f"warm_lr_scale {preset.warm_lr_scale} outside (0, 1]")
     if preset.tactile_branch not in ("fc", "poly2"):
         problems.append(f"tactile_branch {preset.tactile_branch!r} not fc or poly2")
     for name in ("frames_per_trial", "eval_frames_per_trial"):

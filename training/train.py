@@ -322,6 +322,11 @@ def _epoch_loader(
     rows = epoch_rows(groups, frames_per_trial=frames, rng=rng)
     margin = info.resize_size - info.input_size
     offsets = rng.integers(0, margin + 1, size=(len(rows), 2))
+    jitter = spec.preset.photometric_jitter
+    gains = None
+    if jitter > 0 and spec.config.uses_image:
+        exposure = rng.uniform(1 - jitter, 1 + jitter, size=(len(rows), 1))
+        gains = exposure * rng.uniform(1 - jitter / 2, 1 + jitter / 2, size=(len(rows), 3))
     local_batch = spec.preset.batch_size // ctx.world_size
     mine = _shard(np.arange(len(rows)), local_batch=local_batch, ctx=ctx)
     return make_loader(
@@ -335,6 +340,7 @@ def _epoch_loader(
             image_fit=info.image_fit,
             tactile_input=info.tactile_input,
             grip=spec.config.tactile_inputs > N_CHANNELS,
+            gains=None if gains is None else gains[mine],
         ),
         batch_size=local_batch,
         num_workers=spec.num_workers,
