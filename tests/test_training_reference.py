@@ -351,3 +351,28 @@ def test_the_image_reference_reads_the_liquid_column_from_a_thumbnail(tmp_path: 
     spread = np.abs(data.pairs.volume_ml - data.pairs.volume_ml.mean()).mean()
     assert result.name == "image-ridge" and result.tactile_input == "image"
     assert mae < 0.3 * spread, (mae, spread)  # far better than predicting the mean
+
+
+def test_the_references_run_numpys_blas_on_one_thread_and_restore_it() -> None:
+    blas = reference._numpy_openblas()
+    if blas is None:
+        pytest.skip("numpy's BLAS here is not its bundled OpenBLAS")
+    blas.set(2)
+    with reference.one_blas_thread():
+        assert blas.get() == 1
+        with reference.one_blas_thread():  # nested: still one, and the outer level survives
+            assert blas.get() == 1
+        assert blas.get() == 1
+    assert blas.get() == 2
+    seen: list[int] = []
+    real = reference._Solution.of
+
+    def spy(design_x: np.ndarray, y: np.ndarray) -> object:
+        seen.append(int(blas.get()))
+        return real(design_x, y)
+
+    x, ids, noise = _trials(9, 3, 2, seed=8)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(reference._Solution, "of", staticmethod(spy))
+        fit_reference("ridge", x, x[:, 0] + noise, ids)
+    assert seen and set(seen) == {1} and blas.get() == 2

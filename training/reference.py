@@ -23,10 +23,14 @@ the choice, nor the standardisation.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Any, Final, TypeVar
 
 import cv2
 import numpy as np
@@ -47,6 +51,70 @@ ALPHAS: Final = tuple(float(a) for a in np.logspace(-6, 5, 23))
 INNER_FOLDS: Final = 3
 #: The standard deviation below which a feature counts as constant (it is then only centred).
 _MIN_STD: Final = 1e-9
+
+
+@dataclass(frozen=True, slots=True)
+class _BlasThreads:
+    get: Any
+    set: Any
+
+
+@functools.cache
+def _numpy_openblas() -> _BlasThreads | None:
+    """The thread controls of the OpenBLAS numpy bundles (``numpy.libs``), if loaded."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as maps:
+            paths = sorted(
+                {p for p in (line.split()[-1] for line in maps) if "openblas" in p and "numpy" in p}
+            )
+    except OSError:
+        return None
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for prefix in ("scipy_openblas", "openblas"):
+            for suffix in ("64_", ""):
+                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                set_ = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                if get is not None and set_ is not None:
+                    get.restype = ctypes.c_int
+                    set_.argtypes = [ctypes.c_int]
+                    set_.restype = None
+                    return _BlasThreads(get, set_)
+    return None
+
+
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """numpy's BLAS on one thread inside the block (restored after; a no-op where numpy's BLAS
+    is not its bundled OpenBLAS). The references' matrices (a few hundred columns) gain little
+    from a second thread, and on cores that other processes keep busy two BLAS threads wait on
+    each other: measured on 2 shared cores, ``poly2-ridge`` for 3 folds over 4950 pairs took
+    1.1 s on one thread against 12-15 s on two."""
+    blas = _numpy_openblas()
+    if blas is None:
+        yield
+        return
+    before = int(blas.get())
+    blas.set(1)
+    try:
+        yield
+    finally:
+        blas.set(max(before, 1))
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _on_one_blas_thread(fn: _F) -> _F:
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        with one_blas_thread():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
 
 
 def _expand(kind: str, z: np.ndarray) -> np.ndarray:
@@ -133,6 +201,7 @@ class RidgeModel:
         return _clip(pred, self.max_volume_ml)
 
 
+@_on_one_blas_thread
 def choose_alpha(
     kind: str,
     x: np.ndarray,
@@ -164,6 +233,7 @@ def choose_alpha(
     return float(grid[int(np.argmin(mae))]), [float(v) for v in mae]
 
 
+@_on_one_blas_thread
 def fit_reference(
     kind: str,
     x: np.ndarray,
@@ -215,6 +285,7 @@ class ReferenceResult:
     seconds: float = 0.0
 
 
+@_on_one_blas_thread
 def cross_validate(
     kind: str,
     x: np.ndarray,
