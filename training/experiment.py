@@ -564,7 +564,7 @@ def _print_references(refs: dict[str, dict[str, ReferenceResult]]) -> None:
         for kind, ref in by_kind.items():
             maes = [f.mae_ml for f in ref.folds]
             print(
-                f"reference {kind} ({mode} input): held-out mae {np.mean(maes):.2f} ml "
+                f"reference {kind} ({mode} input): mean absolute error {np.mean(maes):.2f} ml "
                 f"over {len(maes)} folds ({ref.seconds:.1f} s)",
                 file=sys.stderr,
             )
