@@ -69,8 +69,29 @@ GRIP_SPEED_M_S = 0.02
 """Speed of a grasp-plan change (the gripper's slowest: a force change, not a motion)."""
 
 
+@dataclass(frozen=True, slots=True)
+class _Context:
+    """What had been published before one tactile frame."""
+
+    camera: tuple[int, CompressedImage] | None
+    pump: tuple[bool, float]
+    """(on, commanded flow ml/s)."""
+    grip_force_n: float
+
+
 class ClosedLoop:
-    """The fill hook for one trial. ``grasp``: send grasp-plan changes to the gripper."""
+    """The fill hook for one trial. ``grasp``: send grasp-plan changes to the gripper.
+
+    Subscribe :meth:`sink` to the rig for the trial: it follows what the rig publishes, in the
+    order it publishes it (the order the log records), so that each fill step gets the camera
+    frame, pump state and grip force published *before* its tactile frame, as the player gives
+    them when the log is replayed (the simulator publishes a step's gripper state just after
+    its tactile frame: the newest state when the hook runs is one the player's step never
+    sees), and the approach's frames reach :meth:`Pipeline.observe`.
+    """
+
+    _CONTEXTS_KEPT = 64
+    """Tactile frames whose context is kept for the hook (it takes each frame's soon)."""
 
     def __init__(self, pipeline: Pipeline, *, grasp: bool = True) -> None:
         self.pipeline = pipeline
@@ -83,6 +104,10 @@ class ClosedLoop:
         """Rig time at which the stop command was sent."""
         self._phase_times: list[int] = []
         self._phases: list[str] = []
+        self._camera: tuple[int, CompressedImage] | None = None
+        self._pump = (False, 0.0)
+        self._grip_force = math.nan
+        self._contexts: dict[int, _Context] = {}
         self._lock = threading.Lock()
 
     def phase_at(self, log_time_ns: int) -> tuple[str, int | None]:
@@ -93,8 +118,9 @@ class ClosedLoop:
             return (self._phases[i - 1], self._phase_times[i - 1]) if i else ("", None)
 
     def sink(self, topic: str, log_time_ns: int, publish_time_ns: int, message: Message) -> None:
-        """A rig sink (:data:`recorder.rig.Sink`): phase events, and each tactile frame before
-        the fill as a step for :meth:`Pipeline.observe` (the fill's frames reach the hook)."""
+        """A rig sink (:data:`recorder.rig.Sink`): phase events, the newest camera frame, pump
+        state and grip force, and each tactile frame's context; a tactile frame before the fill
+        also becomes a step for :meth:`Pipeline.observe` (the fill's frames reach the hook)."""
         if topic == T.EVENTS and isinstance(message, TrialEvent):
             if message.kind == TrialEvent.PHASE:
                 with self._lock:
@@ -102,8 +128,24 @@ class ClosedLoop:
                     self._phase_times.insert(i, log_time_ns)
                     self._phases.insert(i, message.phase)
             return
+        if topic == T.CAMERA and isinstance(message, CompressedImage):
+            with self._lock:
+                self._camera = (log_time_ns, message)
+            return
+        if topic == T.PUMP_STATE and isinstance(message, PumpState):
+            with self._lock:
+                self._pump = (bool(message.on), float(message.commanded_flow_ml_s))
+            return
+        if topic == T.GRIPPER_STATE and isinstance(message, GripperState):
+            with self._lock:
+                self._grip_force = float(message.force_n)
+            return
         if topic != T.TACTILE or not isinstance(message, TactileFrame):
             return
+        with self._lock:
+            self._contexts[log_time_ns] = _Context(self._camera, self._pump, self._grip_force)
+            while len(self._contexts) > self._CONTEXTS_KEPT:
+                del self._contexts[next(iter(self._contexts))]
         phase, since = self.phase_at(log_time_ns)
         if phase == FILL_PHASE or self.decisions or self.pipeline.baseline.final:
             return
@@ -125,29 +167,43 @@ class ClosedLoop:
         )
         self.observed += 1
 
-    def __call__(self, rig: Rig, log_time_ns: int, frame: TactileFrame) -> bool:
+    def _context(self, rig: Rig, log_time_ns: int) -> _Context:
+        """What was published before the tactile frame at ``log_time_ns``: from :meth:`sink`,
+        or (not subscribed) the rig's newest samples."""
+        with self._lock:
+            ctx = self._contexts.pop(log_time_ns, None)
+        if ctx is not None:
+            return ctx
         camera = rig.latest(T.CAMERA)
         pump = rig.latest(T.PUMP_STATE)
         grip = rig.latest(T.GRIPPER_STATE)
-        pump_on, flow = False, 0.0
-        if pump is not None and isinstance(pump[1], PumpState):
-            pump_on, flow = pump[1].on, pump[1].commanded_flow_ml_s
+        return _Context(
+            (camera[0], camera[1])
+            if camera is not None and isinstance(camera[1], CompressedImage)
+            else None,
+            (pump[1].on, pump[1].commanded_flow_ml_s)
+            if pump is not None and isinstance(pump[1], PumpState)
+            else (False, 0.0),
+            float(grip[1].force_n)
+            if grip is not None and isinstance(grip[1], GripperState)
+            else math.nan,
+        )
+
+    def __call__(self, rig: Rig, log_time_ns: int, frame: TactileFrame) -> bool:
+        ctx = self._context(rig, log_time_ns)
         image, image_time = None, None
-        if camera is not None and isinstance(camera[1], CompressedImage):
-            image, image_time = bytes(camera[1].data), camera[0]
-        grip_force = math.nan
-        if grip is not None and isinstance(grip[1], GripperState):
-            grip_force = float(grip[1].force_n)
+        if ctx.camera is not None:
+            image, image_time = bytes(ctx.camera[1].data), ctx.camera[0]
         step = Step(
             index=self.index,
             time_ns=log_time_ns,
             tactile_ut=np.asarray(frame.flux_ut, dtype=np.float32),
             image=image,
             image_time_ns=image_time,
-            pump_on=pump_on,
-            flow_ml_s=flow,
+            pump_on=ctx.pump[0],
+            flow_ml_s=ctx.pump[1],
             phase=FILL_PHASE,
-            grip_force_n=grip_force,
+            grip_force_n=ctx.grip_force_n,
             phase_since_ns=self.phase_at(log_time_ns)[1],
         )
         self.index += 1

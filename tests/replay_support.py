@@ -181,3 +181,43 @@ def with_interval(src: Path, dst: Path, half_width_ml: float, level: float = 0.9
     return rewrite_checkpoint(
         src, dst, info={"interval_ml": half_width_ml, "interval_level": level}
     )
+
+
+def sim_grip_checkpoint(root: Path) -> Path:
+    """A tactile-only regression model on the simulated fills of :func:`sim_tactile_checkpoint`
+    whose tactile branch also reads the gripper's measured force (28 inputs), a few epochs of
+    :func:`training.train.fit` (once per session)."""
+    key = ("sim-grip", "reg", 28)
+    if key in _CACHE:
+        return _CACHE[key]
+    dataset = sim_tactile_checkpoint(root).parent / "dataset"
+    data = load_dataset(dataset)
+    preset = replace(
+        cpu(),
+        epochs=10,
+        batch_size=16,
+        lr=0.01,
+        milestones=(),
+        frames_per_trial=None,
+        eval_frames_per_trial=None,
+        bf16_cpu=False,
+        channels_last=False,
+        num_workers=0,
+    )
+    n = n_classes(data.manifest.max_volume_ml)
+    spec = FitSpec(
+        variant="tactile-reg",
+        config=ModelConfig("tactile", "reg", n, tactile_inputs=28),
+        preset=preset,
+        seed=5,
+        device=torch.device("cpu"),
+        autocast=False,
+        show_progress=False,
+    )
+    rows = np.arange(len(data.pairs))
+    model, info, _ = fit(data, rows, None, spec=spec, label="replay-grip", ctx=DistContext())
+    path = root / "sim-grip" / "model.ckpt"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(path, model, info)
+    _CACHE[key] = path
+    return path

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from replay_support import sim_tactile_checkpoint, tared_checkpoint
+from replay_support import sim_grip_checkpoint, sim_tactile_checkpoint, tared_checkpoint
 from training_factory import one_thread  # noqa: F401  (one torch thread in this module)
 
 from labeling.cli import main as label_main
@@ -194,6 +194,47 @@ def test_a_step_carries_the_newest_measured_grip_force(fill_log: Path) -> None:
     assert checked > 10
 
 
+def _without(src: Path, dst: Path, topic: str) -> Path:
+    log = open_log(src)
+    writer = TrialWriter(dst, log.metadata, topics=[t for t in log.channels if t != topic])
+    for raw in log.raw:
+        if raw.topic != topic:
+            writer.write(raw.topic, log.decode(raw), log_time_ns=raw.log_time_ns)
+    writer.close(TrialOutcome(status="complete"))
+    return dst
+
+
+def test_a_grip_force_model_reads_the_newest_measured_force(
+    fill_log: Path, work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ckpt = sim_grip_checkpoint(work)
+    est = Estimator.load(ckpt, threads=1)
+    assert est.reads_grip_force and est.info.config.tactile_inputs == 28
+    pipe = Pipeline(est, target_ml=None, plans=GraspPlans.around(4.0))
+    held = differs = 0
+    for _, step in play(open_log(fill_log)):
+        if step is None:
+            continue
+        d = pipe.step(step)
+        if step.phase not in HELD_PHASES:
+            continue
+        held += 1
+        assert math.isfinite(step.grip_force_n)
+        expected, _ = predict(
+            est.model, est.info, None, step.tactile_ut, grip_force_n=step.grip_force_n
+        )
+        assert d.estimate.volume_ml == expected
+        other, _ = predict(
+            est.model, est.info, None, step.tactile_ut, grip_force_n=step.grip_force_n + 2
+        )
+        differs += other != expected
+    assert held > 10 and differs > held // 2
+    bare = _without(fill_log, work / "no_gripper.mcap", T.GRIPPER_STATE)
+    assert replay_main([str(bare), "--model", str(ckpt), "--threads", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"no messages on {T.GRIPPER_STATE}" in err, err
+
+
 class _Recorder:
     def __init__(self) -> None:
         self.kwargs: list[dict] = []
@@ -226,3 +267,28 @@ def test_a_grip_force_model_is_refused_where_predict_cannot_take_the_force(
     monkeypatch.setattr(estimator_module, "_predict_keywords", lambda: {"baseline_ut"})
     with pytest.raises(CheckpointError, match="reads the grip force"):
         estimator_module._check_info(tared, info)
+
+
+def test_a_closed_loop_fill_feeds_the_grip_force_a_replay_would(work: Path) -> None:
+    # The simulator publishes a step's gripper state just after its tactile frame: the live
+    # step must take the state published before the frame, as the player does.
+    ckpt = sim_grip_checkpoint(work)
+    out = work / "grip_fills"
+    argv = [
+        "--model", str(ckpt), "--target", "40", "--flow-ml-s", "10", "--hold-s", "0.3",
+        "--out", str(out), "--threads", "1", "--seed", "5",
+    ]  # fmt: skip
+    assert fill_main(argv) == 0
+    live_log = out / "fill_0000.mcap"
+    replayed = work / "grip_replayed.mcap"
+    argv = [str(live_log), "--model", str(ckpt), "--out", str(replayed), "--threads", "1"]
+    assert replay_main(argv) == 0
+    live = {
+        m.message.input_time_ns: m.message.volume_ml
+        for m in open_log(live_log).messages([T.ESTIMATE])
+    }
+    again = {
+        m.message.input_time_ns: m.message.volume_ml
+        for m in open_log(replayed).messages([T.ESTIMATE])
+    }
+    assert len(live) > 10 and {t: again[t] for t in live} == live
