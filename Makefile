@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
 PACKAGES := schemas recorder labeling training replay
 
-.PHONY: venv test demo lint bench schemas clean-demo
+.PHONY: venv test demo lint bench schemas clean-demo results
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,6 +34,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	@set -e; for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done
+
+# Regenerate docs/results.md on the simulated rig (hours on 2 cores; resumable; see docs/results.md).
+results: $(STAMP)
+	$(PY) bench/results.py $(RESULTS_ARGS)
 
 # Regenerate schemas/vt_liquid_pb2.py(i) from schemas/proto/ (grpcio-tools is pinned in [dev]).
 schemas: $(STAMP)

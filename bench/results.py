@@ -1,0 +1,678 @@
+"""``make results``: regenerate docs/results.md on the simulated rig, from scratch.
+
+Stages, each one command a user can run (printed as it starts, and written into the page):
+
+1. record 110 static trials (seed 11) and label them: the Table 1 dataset;
+2. Table 1: ``vt-train`` with the ``cpu`` preset, all 9 cells, ``--tactile all`` (tared and
+   raw), 3 grouped folds; and the paper's FC 27 tactile branch on the raw input, for
+   comparison (a preset file: ``cpu`` with ``tactile_branch = "fc"``, no grip force input);
+3. record open-loop fill trials to 150 ml at 5 and at 15 ml/s, label them with the static
+   trials into one dataset, and train the closed-loop models on it (tactile-only, tared and
+   raw; fused, tared), with all-data models and their split-conformal intervals;
+4. Table 2 and the grasp-adjustment rates: ``bench/table2.py`` on those models;
+5. docs/results.md: the blocks between ``<!-- NAME -->`` and ``<!-- /NAME -->`` are replaced
+   by what was measured (commands, tables, wall times, the machine); the prose outside them is
+   kept as it is.
+
+It resumes: a stage whose output exists and was made by the same command is skipped, and an
+interrupted stage continues where its command stopped (vt-record --resume, vt-train and
+table2.py --resume pick up their own partial output). Wall times are summed over every
+invocation. Output under ``runs/results/`` (``--out``). ``--estimate`` prints the plan and its
+estimated wall time and exits; ``--size tiny`` runs every stage as small as still works (a
+check of the chain, a few minutes; it writes its page to OUT/results.md, not to docs/).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import re
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DOC = ROOT / "docs" / "results.md"
+
+
+def load_bench(name: str) -> ModuleType:
+    """A script of bench/ as a module (bench/ is not a package), loaded once."""
+    key = f"vt_bench_{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, Path(__file__).with_name(f"{name}.py"))
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[key] = module  # before running it: dataclasses look their module up
+        spec.loader.exec_module(module)
+    return sys.modules[key]
+
+
+table2 = load_bench("table2")
+
+
+@dataclass(frozen=True, slots=True)
+class Size:
+    static_trials: int
+    static_seed: int
+    fill_trials: int
+    fill_to_ml: float
+    fill_flows: tuple[float, ...]
+    fill_seeds: tuple[int, ...]
+    hold_s: float | None
+    """vt-record's hold (None: its default, 5 s)."""
+    folds: int
+    epochs: int | None
+    tasks: str
+    """vt-train --task of Table 1."""
+    runs: int
+    runs_tactile: int
+    grasp_runs: int
+    targets: tuple[float, ...]
+    flows: tuple[float, ...]
+    grasp_targets: tuple[float, ...]
+
+
+SIZES = {
+    "full": Size(
+        static_trials=110,
+        static_seed=11,
+        fill_trials=12,
+        fill_to_ml=150.0,
+        fill_flows=(5.0, 15.0),
+        fill_seeds=(12, 13),
+        hold_s=None,
+        folds=3,
+        epochs=None,
+        tasks="all",
+        runs=20,
+        runs_tactile=50,
+        grasp_runs=50,
+        targets=table2.TARGETS_ML,
+        flows=table2.FLOWS_ML_S,
+        grasp_targets=table2.TARGETS_ML,
+    ),
+    # Every stage, as small as still runs: a check of the chain, not a result.
+    "tiny": Size(
+        static_trials=6,
+        static_seed=11,
+        fill_trials=1,
+        fill_to_ml=100.0,
+        fill_flows=(5.0, 15.0),
+        fill_seeds=(12, 13),
+        hold_s=1.5,
+        folds=2,
+        epochs=1,
+        tasks="multi",
+        runs=1,
+        runs_tactile=1,
+        grasp_runs=1,
+        targets=(40.0,),
+        flows=(15.0,),
+        grasp_targets=(40.0,),
+    ),
+}
+
+FC27_PRESET = """# The paper's tactile branch (FC 27 + ReLU on the skin's 27 values, no grip force) with the
+# rest of the cpu preset, for Table 1's comparison column (written by bench/results.py).
+base = "cpu"
+tactile_branch = "fc"
+grip_force_input = false
+"""
+CLOSED_LOOP = ("tactile-multi", "tactile-multi-raw", "fused-multi")
+INTERVAL_VARIANTS = ("tactile-multi",)
+SEED = 1
+"""vt-train's seed (folds and initialisation)."""
+
+# Cost model for the printed estimate, from the 2-core machine: recording and labelling from
+# `make demo` (README: 40 static trials 27 s, label 10 s), training from its training stage and
+# the Table 1 run of docs/results.md's earlier version (about 48 images/s through a model with
+# an image branch at 64 px, folds and all-data models together), fills from table2.py's model.
+RECORD_STATIC_S = 0.7
+"""Wall seconds per static trial (5 s hold, camera)."""
+RECORD_FILL_SIM_PER_WALL = 15.0
+LABEL_S_PER_SIM_S = 0.025
+IMAGES_PER_S = 48.0
+TACTILE_FOLD_S = 10.0
+"""A tactile-only model's fold or all-data model (every frame, seconds)."""
+MODEL_OVERHEAD_S = 4.0
+"""Per fold or all-data model of an image model: building it, evaluating, writing."""
+PROCESS_S = 8.0
+"""Per command: starting Python, importing torch, loading the dataset or the checkpoints."""
+TRIAL_SIM_S = 5.5
+"""Simulated seconds of a trial besides its hold or fill (approach, close, lift, release)."""
+FRAMES_PER_TRIAL = 8
+EPOCHS = 8
+
+
+PYTHON = ".venv/bin/python"
+
+
+def _executable(argv: list[str]) -> list[str]:
+    """A stage's command as it runs: console scripts and the interpreter of this venv."""
+    head = argv[0]
+    if head == PYTHON:
+        return [sys.executable, *argv[1:]]
+    if head.startswith("vt-"):
+        return [str(Path(sys.executable).parent / head), *argv[1:]]
+    return argv
+
+
+class Stages:
+    """Run commands once: a stamp (OUT/.stage-NAME.json) records the command and its output;
+    wall times accumulate over invocations in OUT/times.json."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.times_path = out / "times.json"
+        self.times: dict[str, Any] = (
+            json.loads(self.times_path.read_text("utf-8")) if self.times_path.is_file() else {}
+        )
+
+    def done(self, name: str, argv: list[str], produces: Path) -> bool:
+        stamp = self.out / f".stage-{name}.json"
+        if not (stamp.is_file() and produces.exists()):
+            return False
+        return bool(json.loads(stamp.read_text("utf-8")).get("command") == shlex.join(argv))
+
+    def _add_time(self, name: str, seconds: float, command: str) -> None:
+        entry = self.times.setdefault(name, {"seconds": 0.0, "invocations": 0})
+        entry["seconds"] += seconds
+        entry["invocations"] += 1
+        entry["command"] = command
+        self.times_path.write_text(json.dumps(self.times, indent=1) + "\n", "utf-8")
+
+    def run(self, name: str, argv: list[str], *, produces: Path) -> None:
+        command = shlex.join(argv)
+        if self.done(name, argv, produces):
+            print(f"[results] {name}: reusing {produces}", flush=True)
+            return
+        print(f"[results] {name}: {command}", flush=True)
+        t0 = time.monotonic()
+        try:
+            res = subprocess.run(_executable(argv), check=False, cwd=ROOT)
+        finally:
+            self._add_time(name, time.monotonic() - t0, command)
+        if res.returncode != 0:
+            raise SystemExit(f"[results] {name} failed with exit code {res.returncode}: {command}")
+        if not produces.exists():
+            raise SystemExit(f"[results] {name} finished without writing {produces}")
+        stamp = self.out / f".stage-{name}.json"
+        stamp.write_text(json.dumps({"command": command}) + "\n", "utf-8")
+        print(f"[results] {name}: done in {time.monotonic() - t0:.0f} s", flush=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Paths:
+    out: Path
+
+    @property
+    def static_raw(self) -> Path:
+        return self.out / "t1" / "raw"
+
+    @property
+    def static_dataset(self) -> Path:
+        return self.out / "t1" / "dataset"
+
+    @property
+    def table1(self) -> Path:
+        return self.out / "t1" / "train"
+
+    @property
+    def fc27(self) -> Path:
+        return self.out / "t1" / "train-fc27"
+
+    @property
+    def fc27_preset(self) -> Path:
+        return self.out / "presets" / "cpu-fc27.toml"
+
+    def fill_raw(self, flow: float) -> Path:
+        return self.out / "cl" / f"raw_fill{flow:g}"
+
+    @property
+    def cl_dataset(self) -> Path:
+        return self.out / "cl" / "dataset"
+
+    @property
+    def cl_tactile(self) -> Path:
+        return self.out / "cl" / "train-tactile"
+
+    @property
+    def cl_fused(self) -> Path:
+        return self.out / "cl" / "train-fused"
+
+    @property
+    def table2(self) -> Path:
+        return self.out / "table2"
+
+
+def _rel(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
+    """``(stage, argv, what it produces)`` in order; paths relative to the repository."""
+    hold = [] if size.hold_s is None else ["--hold", f"{size.hold_s:g}"]
+    epochs = [] if size.epochs is None else ["--epochs", str(size.epochs)]
+    folds = ["--folds", str(size.folds), "--seed", str(SEED), *epochs]
+    train = ["--preset", "cpu", *folds]
+    out: list[tuple[str, list[str], Path]] = [
+        (
+            "record-static",
+            ["vt-record", "--rig", "sim", "--trials", str(size.static_trials), "--seed",
+             str(size.static_seed), "--out", _rel(p.static_raw), *hold, "--resume", "-q"],
+            p.static_raw,
+        ),
+        (
+            "label-static",
+            ["vt-label", _rel(p.static_raw), "--out", _rel(p.static_dataset), "--jobs",
+             "2", "-q"],
+            p.static_dataset / "manifest.json",
+        ),
+        (
+            "train-table1",
+            ["vt-train", _rel(p.static_dataset), "--out", _rel(p.table1), *train,
+             "--task", size.tasks, "--tactile", "all", "--no-final"],
+            p.table1 / "metrics.json",
+        ),
+        (
+            "train-fc27",
+            ["vt-train", _rel(p.static_dataset), "--out", _rel(p.fc27),
+             "--preset", _rel(p.fc27_preset), *folds, "--modality", "tactile", "--task",
+             size.tasks, "--tactile", "raw", "--no-final"],
+            p.fc27 / "metrics.json",
+        ),
+    ]  # fmt: skip
+    for flow, seed in zip(size.fill_flows, size.fill_seeds, strict=True):
+        # fmt: off
+        argv = ["vt-record", "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to",
+                f"{size.fill_to_ml:g}", "--flow", f"{flow:g}", "--seed", str(seed), "--out",
+                _rel(p.fill_raw(flow)), *hold, "--resume", "-q"]
+        # fmt: on
+        out.append((f"record-fill{flow:g}", argv, p.fill_raw(flow)))
+    out += [
+        (
+            "label-closed-loop",
+            ["vt-label", _rel(p.static_raw), *(_rel(p.fill_raw(f)) for f in size.fill_flows),
+             "--out", _rel(p.cl_dataset), "--jobs", "2", "-q"],
+            p.cl_dataset / "manifest.json",
+        ),
+        (
+            "train-closed-loop-tactile",
+            ["vt-train", _rel(p.cl_dataset), "--out", _rel(p.cl_tactile), *train,
+             "--modality", "tactile", "--task", "multi", "--tactile", "all"],
+            p.cl_tactile / "metrics.json",
+        ),
+        (
+            "train-closed-loop-fused",
+            ["vt-train", _rel(p.cl_dataset), "--out", _rel(p.cl_fused), *train,
+             "--modality", "fused", "--task", "multi", "--tactile", "tared"],
+            p.cl_fused / "metrics.json",
+        ),
+        (
+            "table2",
+            [PYTHON, "bench/table2.py", "--run", _rel(p.cl_tactile), "--run",
+             _rel(p.cl_fused), "--out", _rel(p.table2), "--variants", ",".join(CLOSED_LOOP),
+             "--interval", ",".join(INTERVAL_VARIANTS), "--runs", str(size.runs),
+             "--runs-tactile", str(size.runs_tactile), "--grasp-runs", str(size.grasp_runs),
+             "--targets", ",".join(f"{t:g}" for t in size.targets),
+             "--flows", ",".join(f"{f:g}" for f in size.flows),
+             "--grasp-targets", ",".join(f"{t:g}" for t in size.grasp_targets),
+             "--grasp-variant", "tactile-multi", "--resume"],
+            p.table2 / "table2.json",
+        ),
+    ]  # fmt: skip
+    return out
+
+
+# -- the estimate --------------------------------------------------------------------------------
+
+
+def estimate(size: Size) -> dict[str, float]:
+    """Expected wall seconds per stage on the 2-core machine (the cost model above)."""
+    hold = 5.0 if size.hold_s is None else size.hold_s
+    n_static = size.static_trials
+    n_fill = size.fill_trials * len(size.fill_flows)
+    fill_sim = [TRIAL_SIM_S + size.fill_to_ml / f + hold for f in size.fill_flows]
+    static_sim = n_static * (TRIAL_SIM_S + hold)
+    all_fill_sim = size.fill_trials * sum(fill_sim)
+    epochs = EPOCHS if size.epochs is None else size.epochs
+    k = size.folds
+    tasks = 3 if size.tasks == "all" else 1
+
+    def image_variant(trials: int, final: bool) -> float:
+        per_fold = epochs * FRAMES_PER_TRIAL * trials * (k - 1) / k
+        images = k * per_fold + (epochs * FRAMES_PER_TRIAL * trials if final else 0)
+        return images / IMAGES_PER_S + (k + final) * MODEL_OVERHEAD_S
+
+    n_cl = n_static + n_fill
+    out = {
+        "record-static": RECORD_STATIC_S * n_static * (TRIAL_SIM_S + hold) / (TRIAL_SIM_S + 5),
+        "label-static": LABEL_S_PER_SIM_S * static_sim,
+        # vision once, fused tared and raw (image models); tactile tared and raw
+        "train-table1": tasks * (3 * image_variant(n_static, False) + 2 * k * TACTILE_FOLD_S),
+        "train-fc27": tasks * k * TACTILE_FOLD_S,
+    }
+    for flow, sim in zip(size.fill_flows, fill_sim, strict=True):
+        out[f"record-fill{flow:g}"] = size.fill_trials * sim / RECORD_FILL_SIM_PER_WALL
+    out["label-closed-loop"] = LABEL_S_PER_SIM_S * (static_sim + all_fill_sim)
+    out["train-closed-loop-tactile"] = 2 * (k + 1) * TACTILE_FOLD_S
+    out["train-closed-loop-fused"] = image_variant(n_cl, True)
+    cells = table2.plan_cells(
+        CLOSED_LOOP,
+        runs=size.runs,
+        runs_tactile=size.runs_tactile,
+        targets=size.targets,
+        flows=size.flows,
+        interval=INTERVAL_VARIANTS,
+        grasp_runs=size.grasp_runs,
+        grasp_targets=size.grasp_targets,
+        grasp_flow_ml_s=size.flows[0],
+    )
+    out["table2"] = table2.estimate_wall_s(cells, 1.0)
+    return {name: seconds + PROCESS_S for name, seconds in out.items()}
+
+
+def _hms(seconds: float) -> str:
+    s = round(seconds)
+    h, rest = divmod(s, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h} h {m:02d} min" if h else f"{m} min {s:02d} s" if m else f"{s} s"
+
+
+# -- the page ------------------------------------------------------------------------------------
+
+
+def _read_json(path: Path) -> Any:
+    return json.loads(path.read_text("utf-8"))
+
+
+def _mae(entry: dict[str, Any] | None) -> str:
+    if not entry:
+        return "-"
+    se = entry.get("mae_ml_se")
+    return f"{entry['mae_ml_mean']:.2f}" + ("" if se is None else f" ± {se:.2f}")
+
+
+TABLE1_COLUMNS = (
+    ("vision", "vision"),
+    ("tactile", "tactile (tared)"),
+    ("fused", "fused (tared)"),
+    ("tactile-raw", "tactile (raw)"),
+    ("fused-raw", "fused (raw)"),
+)
+ROWS = ("classification", "regression", "multi-task")
+
+
+def table1_block(metrics: dict[str, Any], fc27: dict[str, Any] | None) -> list[str]:
+    """Table 1 (learned cells, the FC 27 column), the references and the intervals, from the
+    runs' metrics.json."""
+    heads = [h for _, h in TABLE1_COLUMNS] + (["tactile, FC 27 (raw)"] if fc27 else [])
+    caption = (
+        f"Mean absolute volume error (ml), mean ± standard error over {metrics['folds']} "
+        f"{metrics['split']} folds, preset `{metrics['preset']}`"
+        + (f" (the FC 27 column: preset `{fc27['preset']}`)" if fc27 else "")
+        + "."
+    )
+    lines = [
+        caption,
+        "",
+        "| task \\ input | " + " | ".join(heads) + " |",
+        "|---|" + "---:|" * len(heads),
+    ]
+    for row in ROWS:
+        cells = [_mae(metrics["rows"].get(row, {}).get(key)) for key, _ in TABLE1_COLUMNS]
+        if fc27:
+            cells.append(_mae(fc27["rows"].get(row, {}).get("tactile")))
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    refs = metrics.get("references") or {}
+    if refs:
+        lines += [
+            "",
+            "Closed-form reference estimators on the same folds and held-out frames (penalty "
+            "chosen inside each training fold):",
+            "",
+            "| reference | input | MAE (ml) |",
+            "|---|---|---:|",
+        ]
+        for kind, by_mode in refs.items():
+            for mode, entry in by_mode.items():
+                grip = " + grip force" if "grip_force_n" in (entry.get("features") or []) else ""
+                label = "image (small RGB grid)" if mode == "image" else f"tactile, {mode}{grip}"
+                lines.append(f"| {kind} | {label} | {_mae(entry)} |")
+    lines += interval_lines(metrics)
+    return lines
+
+
+def interval_lines(metrics: dict[str, Any]) -> list[str]:
+    intervals = metrics.get("intervals") or {}
+    if not intervals:
+        return []
+    level = metrics.get("interval_level")
+    lines = [
+        "",
+        f"Split-conformal intervals at level {level:g}: half-width from every fold's held-out "
+        "errors; coverage of each fold by the half-width of the other folds (new trials).",
+        "",
+        "| model | half-width (ml) | coverage per fold | coverage, mean |",
+        "|---|---:|---|---:|",
+    ]
+    for name, check in intervals.items():
+        if check is None:
+            lines.append(f"| {name} | - | - | - |")
+            continue
+        per = " / ".join(f"{c:.2f}" for c in check.get("coverage_per_fold") or [])
+        width, mean = check.get("half_width_ml"), check.get("coverage_mean")
+        lines.append(
+            f"| {name} | {'-' if width is None else f'{width:.2f}'} | {per or '-'} | "
+            f"{'-' if mean is None else f'{mean:.2f}'} |"
+        )
+    return lines
+
+
+def closed_loop_block(runs: list[dict[str, Any]], manifest: dict[str, Any]) -> list[str]:
+    """The closed-loop models' cross-validation on static + fill trials."""
+    lines = [
+        f"Closed-loop models: {len(manifest['trials'])} trials ({manifest['n_pairs']} pairs, "
+        "static and open-loop fills), multi-task, mean absolute error (ml) ± standard error over "
+        f"{runs[0]['folds']} grouped folds, and the interval each all-data checkpoint carries.",
+        "",
+        "| model | tactile input | MAE (ml) | interval half-width (ml) | coverage, mean |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for m in runs:
+        for key, entry in m["rows"].get("multi-task", {}).items():
+            name = entry["variant"]
+            check = (m.get("intervals") or {}).get(name) or {}
+            width, cover = check.get("half_width_ml"), check.get("coverage_mean")
+            mode = "raw" if key.endswith("-raw") else m["tactile_inputs"][0]
+            lines.append(
+                f"| {name} | {mode} | {_mae(entry)} | "
+                f"{'-' if width is None else f'{width:.2f}'} | "
+                f"{'-' if cover is None else f'{cover:.2f}'} |"
+            )
+    return lines
+
+
+def machine() -> list[str]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        kb = int(Path("/proc/meminfo").read_text().split()[1])
+        mem = f", {kb / 2**20:.0f} GiB memory"
+    except (OSError, ValueError, IndexError):
+        pass
+    import torch
+
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return [
+        f"{os.cpu_count()} cores ({cpu}){mem}, {gpu}; {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}, torch {torch.__version__}"
+    ]
+
+
+def _git() -> str:
+    def git(*a: str) -> str:
+        r = subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, check=False)
+        return r.stdout.strip()
+
+    head = git("rev-parse", "--short", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return (head or "unknown") + (" with uncommitted changes" if dirty else "")
+
+
+def times_block(times: dict[str, Any], expected: dict[str, float], loads: list[str]) -> list[str]:
+    lines = [
+        "| stage | wall time | invocations | estimated beforehand |",
+        "|---|---:|---:|---:|",
+    ]
+    total = 0.0
+    for name, est in expected.items():
+        t = times.get(name)
+        if t is None:
+            lines.append(f"| {name} | - | - | {_hms(est)} |")
+            continue
+        total += t["seconds"]
+        lines.append(f"| {name} | {_hms(t['seconds'])} | {t['invocations']} | {_hms(est)} |")
+    lines.append(f"| **all** | **{_hms(total)}** | | {_hms(sum(expected.values()))} |")
+    lines += ["", *loads]
+    return lines
+
+
+def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dict[str, str]:
+    """The generated blocks of the page, by marker name."""
+    metrics = _read_json(p.table1 / "metrics.json")
+    fc27 = _read_json(p.fc27 / "metrics.json")
+    manifest = _read_json(p.static_dataset / "manifest.json")
+    cl_manifest = _read_json(p.cl_dataset / "manifest.json")
+    cl_runs = [_read_json(p.cl_tactile / "metrics.json"), _read_json(p.cl_fused / "metrics.json")]
+    record = _read_json(p.table2 / "table2.json")
+    cmds = "\n".join(shlex.join(a) for _, a, _ in commands(size, p))
+    now = os.getloadavg()
+    load_now = " / ".join(f"{v:.1f}" for v in now)
+    busy = max(now[2], started["load_15"]) > (os.cpu_count() or 1)
+    loads = [
+        f"Load average (1 / 5 / 15 min) when this invocation started: {started['load']}; when "
+        f"the page was written: {load_now}"
+        + (" (above the core count: other work shared the machine)." if busy else ".")
+    ]
+    return {
+        "setup": "\n".join(
+            [
+                f"Generated by `make results` (bench/results.py, size `{started['size']}`) on "
+                f"{time.strftime('%Y-%m-%d')}, code at commit {_git()}.",
+                "",
+                "Machine: " + machine()[0] + ".",
+            ]
+        ),
+        "commands": "```bash\n" + cmds + "\n```",
+        "table1": "\n".join(
+            [
+                f"{len(manifest['trials'])} static trials, {manifest['n_pairs']} image/tactile "
+                f"pairs, {manifest['n_classes']} classes of 10 ml.",
+                "",
+                *table1_block(metrics, fc27),
+            ]
+        ),
+        "closed-loop-models": "\n".join(closed_loop_block(cl_runs, cl_manifest)),
+        "table2": "\n".join(table2.render_fills(record)),
+        "grasp": "\n".join(table2.render_grasp(record)),
+        "times": "\n".join(times_block(stages.times, estimate(size), loads)),
+    }
+
+
+MARKER = re.compile(r"<!-- (?P<name>[a-z0-9-]+) -->\n(?P<body>.*?)<!-- /(?P=name) -->", re.S)
+
+
+def fill_page(text: str, generated: dict[str, str]) -> str:
+    """Replace the body of every ``<!-- NAME -->`` ... ``<!-- /NAME -->`` block of ``text``
+    with ``generated[NAME]``; everything else is kept. Every generated block must have its
+    markers in the page (none is dropped silently)."""
+    found = {m.group("name") for m in MARKER.finditer(text)}
+    missing = sorted(set(generated) - found)
+    if missing:
+        raise SystemExit(
+            "[results] the page lacks the markers of "
+            + ", ".join(f"<!-- {n} --> ... <!-- /{n} -->" for n in missing)
+        )
+
+    def sub(m: re.Match[str]) -> str:
+        name = m.group("name")
+        if name not in generated:
+            return m.group(0)
+        return f"<!-- {name} -->\n{generated[name].rstrip()}\n<!-- /{name} -->"
+
+    return MARKER.sub(sub, text)
+
+
+# -- main ----------------------------------------------------------------------------------------
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("--out", type=Path, default=None, help="default runs/results[-SIZE]")
+    ap.add_argument(
+        "--size", choices=sorted(SIZES), default="full", help="full (default) or tiny (a check)"
+    )
+    ap.add_argument("--doc", type=Path, default=None, help="page to fill (default docs/results.md)")
+    ap.add_argument("--estimate", action="store_true", help="print the plan and time, and exit")
+    args = ap.parse_args(argv)
+    size = SIZES[args.size]
+    out = args.out or ROOT / "runs" / ("results" if args.size == "full" else f"results-{args.size}")
+    doc = args.doc or (DOC if args.size == "full" else out / "results.md")
+    p = Paths(out)
+    expected = estimate(size)
+    plan = commands(size, p)
+    print(f"[results] plan ({args.size}), output under {_rel(out)}:", flush=True)
+    for name, argv_, _ in plan:
+        print(f"  {name:<26} ~{_hms(expected[name]):>12}  {shlex.join(argv_)}", flush=True)
+    print(f"[results] estimated wall time on 2 cores: {_hms(sum(expected.values()))}", flush=True)
+    if args.estimate:
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    p.fc27_preset.parent.mkdir(parents=True, exist_ok=True)
+    if not p.fc27_preset.is_file() or p.fc27_preset.read_text("utf-8") != FC27_PRESET:
+        p.fc27_preset.write_text(FC27_PRESET, "utf-8")
+    load = os.getloadavg()
+    started = {
+        "size": args.size,
+        "load": " / ".join(f"{v:.1f}" for v in load),
+        "load_15": load[2],
+    }
+    stages = Stages(out)
+    try:
+        for name, argv_, produces in plan:
+            stages.run(name, argv_, produces=produces)
+    except KeyboardInterrupt:
+        print("[results] interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    if not doc.is_file():
+        doc.parent.mkdir(parents=True, exist_ok=True)
+        doc.write_text(DOC.read_text("utf-8"), "utf-8")
+    doc.write_text(fill_page(doc.read_text("utf-8"), blocks(size, p, stages, started)), "utf-8")
+    print(f"[results] wrote {doc}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
