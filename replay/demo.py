@@ -1,6 +1,6 @@
 """``make demo``: the whole chain on the simulated rig, through the same commands a user runs.
 
-record static trials -> record fill trials -> label -> train (``cpu`` preset) -> closed-loop fills
+record static trials -> record open-loop fill trials -> label both -> train (``cpu`` preset) -> closed-loop fills
 -> replay one fill into an .rrd -> pictures and a summary. Each stage runs only if its output is
 missing or was made by a different command line, so re-running reuses what is there;
 ``--fresh`` starts over (the old output folder is moved aside, never deleted).
@@ -38,7 +38,7 @@ class DemoSize:
 
 SIZES = {
     "full": DemoSize(
-        static_trials=40, fill_trials=3, hold_s=5.0, fills=4, modalities="all", epochs=None, folds=3
+        static_trials=40, fill_trials=6, hold_s=5.0, fills=4, modalities="all", epochs=None, folds=3
     ),
     # The end-to-end test: every stage, as small as still means something.
     "tiny": DemoSize(
@@ -92,11 +92,14 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
     stages.run("record-static", [
         _bin("vt-record"), "--rig", "sim", "--trials", str(size.static_trials), "--out", str(raw),
         "--seed", str(seed), "--hold", str(size.hold_s), "--resume"], produces=raw)
+    # open-loop fills from empty to the top of the range: training data for what a fill shows
+    # (the pouring stream, a moving level), every volume on the way with the exact ground truth
     stages.run("record-fill", [
-        _bin("vt-record"), "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to", "120",
+        _bin("vt-record"), "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to", "150",
         "--out", str(fills_raw), "--seed", str(seed + 1), "--resume"], produces=fills_raw)
     stages.run("label", [
-        _bin("vt-label"), str(raw), "--out", str(dataset)], produces=dataset / "manifest.json")
+        _bin("vt-label"), str(raw), str(fills_raw), "--out", str(dataset)],
+        produces=dataset / "manifest.json")
     train_argv = [
         _bin("vt-train"), str(dataset), "--out", str(train), "--preset", "cpu",
         "--modality", size.modalities, "--task", "multi", "--folds", str(size.folds),
@@ -125,9 +128,11 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
 def _summary(out: Path) -> str:
     lines = ["", "== vt-liquid demo summary =="]
     manifest = json.loads((out / "dataset" / "manifest.json").read_text())
+    scenarios = [t.get("scenario", "static") for t in manifest["trials"]]
     lines.append(
-        f"dataset: {manifest['n_pairs']} image/tactile pairs from {len(manifest['trials'])} "
-        f"simulated static trials, {manifest['n_classes']} classes of 10 ml"
+        f"dataset: {manifest['n_pairs']} image/tactile pairs from {scenarios.count('static')} "
+        f"static and {scenarios.count('fill')} fill trials (simulated), "
+        f"{manifest['n_classes']} classes of 10 ml"
     )
     table = out / "train" / "table.md"
     if table.is_file():
@@ -143,11 +148,20 @@ def _summary(out: Path) -> str:
         for how, n in variant.get("stopped_by", {}).items():
             stopped_by[how] = stopped_by.get(how, 0) + n
     ways = ", ".join(f"{n} by {how.replace('_', ' ')}" for how, n in sorted(stopped_by.items()))
+    runs = fills.get("runs_detail", [])
+    within = sum(1 for r in runs if r.get("error_ml") is not None and r["error_ml"] <= 3.0)
     lines.append(
         f"closed-loop fills to {fills.get('target_ml')} ml, {fills.get('runs')} runs, stopped: "
-        f"{ways or 'n/a'}; E = |Ve - Vg| over the {err.get('n', 0)} the controller stopped: "
-        f"mean {err.get('mean', float('nan')):.1f} ml, sd {err.get('sd', float('nan')):.1f} ml"
+        f"{ways or 'n/a'}; the paper's E = |Ve - Vg| (Ve the target, Vg the volume after the "
+        f"stop): mean {err.get('mean', float('nan')):.1f} ml, sd {err.get('sd', float('nan')):.1f}"
+        f" ml; {within} of {len(runs)} fills ended within 3 ml of the target"
     )
+    for r in runs:
+        if r.get("final_ml") is not None:
+            lines.append(
+                f"  {Path(r['log']).name}: stopped at {r['final_ml']:.1f} ml "
+                f"(E {r['error_ml']:.1f} ml, {r.get('fill_stop') or r.get('status')})"
+            )
     variants: dict[str, Any] = fills.get("variants", {})
     first: dict[str, Any] = next(iter(variants.values()), {})
     overshoot = first.get("overshoot_ml", {})

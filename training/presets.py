@@ -130,6 +130,9 @@ def cpu() -> Preset:
       skin's volume signal is second-order in its channels and depends on the grip; an FC 27
       branch trained from scratch on a few dozen grasps fits the training grasps and misses new
       ones (docs/training.md, "The tactile branch", measured side by side).
+    - ``photometric_jitter`` 0.2: exposure and white-balance gains on training crops; the
+      camera's lighting varies per trial, and a from-scratch image branch on a few dozen trials
+      otherwise keys on it (held-out vision-only fold 1: 9.7 -> 8.1 ml, docs/training.md).
     - ``num_workers`` 0 instead of 4: on two cores a decoding worker process preempts the
       training threads, which then wait on each other; decoding in the training process
       (~1 ms an image) is cheaper (bench_training.py: 101 img/s with 0 workers, 51 with 1).
@@ -148,6 +151,7 @@ def cpu() -> Preset:
         num_workers=0,
         tactile_branch="poly2",
         grip_force_input=True,
+        photometric_jitter=0.2,
     )
 
 
