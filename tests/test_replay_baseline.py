@@ -292,3 +292,29 @@ def test_a_closed_loop_fill_feeds_the_grip_force_a_replay_would(work: Path) -> N
         for m in open_log(replayed).messages([T.ESTIMATE])
     }
     assert len(live) > 10 and {t: again[t] for t in live} == live
+
+
+def test_a_fill_without_a_baseline_for_a_tared_model_ends_in_one_line(
+    tared: Path, work: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # As if the rig's approach had given no tactile frame: the loop observes none.
+    from replay import fill
+
+    original = fill.ClosedLoop.sink
+
+    def deaf(self, topic, log_time_ns, publish_time_ns, message):
+        if topic != T.TACTILE:
+            original(self, topic, log_time_ns, publish_time_ns, message)
+
+    monkeypatch.setattr(fill.ClosedLoop, "sink", deaf)
+    out = work / "no_baseline_fills"
+    argv = ["--model", str(tared), "--target", "40", "--runs", "2", "--out", str(out)]
+    assert fill_main([*argv, "--threads", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no pre-contact baseline" in err, err
+    log = open_log(out / "fill_0000.mcap")  # kept, closed as incomplete, the pump off
+    assert log.status == "incomplete"
+    assert not list(log.messages([T.ESTIMATE]))
+    pump = [m.message.on for m in log.messages([T.PUMP_STATE])]
+    assert pump and pump[-1] is False
+    assert not (out / "fill_0001.mcap").exists()
