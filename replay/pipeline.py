@@ -18,14 +18,16 @@ both controllers act on the filtered volume; otherwise on the single-step estima
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from replay.baseline import BaselineTracker, NoBaselineError
 from replay.controllers import GraspController, GraspPlan, GraspPlans, PumpController
 from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman
 from replay.player import Step
-from schemas.tactile import BASELINE_PHASE
+from schemas.tactile import BASELINE_PHASE, GLITCH_JUMP_UT, despike
 
 FILL_PHASE = "fill"
 HELD_PHASES = ("hold", "fill")
@@ -77,6 +79,10 @@ class Pipeline:
         self.filter_config = filter_config
         self.filter: VolumeKalman | None = None
         self.baseline = BaselineTracker()
+        self._last_frame: np.ndarray | None = None
+        self._last_raw: np.ndarray | None = None
+        self.glitches = 0
+        """Tactile frames with a channel's read glitch replaced (see :meth:`_despike`)."""
         self._last_phase: str | None = None
         self._held_since_ns: int | None = None
 
@@ -94,7 +100,30 @@ class Pipeline:
         frames the rig publishes before the fill."""
         self.baseline.observe(step)
 
+    def _despike(self, step: Step) -> Step:
+        """The step with the skin's read glitches replaced by the previous frame's values
+        (:func:`schemas.tactile.despike`); every step feeds the history."""
+        frame = np.asarray(step.tactile_ut, dtype=np.float32)
+        previous, previous_raw = self._last_frame, self._last_raw
+        self._last_raw = frame
+        if previous is None or previous_raw is None:
+            self._last_frame = frame
+            return step
+        clean, replaced = despike(previous, frame)
+        # a jump that persists from the previous raw frame is a new level, not a glitch: taken
+        # one frame late
+        kept = replaced & (np.abs(frame - previous_raw) <= GLITCH_JUMP_UT)
+        if kept.any():
+            clean[kept] = frame[kept]
+            replaced &= ~kept
+        self._last_frame = clean
+        if not replaced.any():
+            return step
+        self.glitches += 1
+        return replace(step, tactile_ut=clean)
+
     def step(self, step: Step) -> Decision:
+        step = self._despike(step)
         self.observe(step)
         held = step.phase in HELD_PHASES
         estimate = self._estimate(step) if held else Estimate(math.nan, None, 0, step.time_ns)

@@ -65,3 +65,35 @@ def pre_contact_baseline(frames_ut: np.ndarray) -> np.ndarray:
     if len(frames) == 0:
         raise ValueError("no finite pre-contact tactile frame to take a baseline from")
     return np.median(frames, axis=0).astype(np.float32)
+
+
+# -- read glitches -----------------------------------------------------------------------------
+
+#: A channel that moves this far between consecutive frames (10 Hz) while the frame's other
+#: channels stay within a quarter of it is a read glitch of that channel, not a change of load:
+#: a load moves many channels together (the nine magnets share the pad). Measured on simulated
+#: trials, the pouring jet's impact and the slosh move one or two channels by up to ~50 uT per
+#: frame; read glitches are 45-300 uT (docs/simulation.md), so 80 uT catches most of them and
+#: none of the dynamics.
+GLITCH_JUMP_UT: Final = 80.0
+
+
+def despike(
+    previous_ut: np.ndarray, frame_ut: np.ndarray, *, jump_ut: float = GLITCH_JUMP_UT
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(frame, replaced)``: ``frame_ut`` with its glitched channels set to the previous frame's
+    values, and a ``(27,)`` bool mask of those channels (none replaced when one or two channels
+    jump together with the rest of the frame, or when three or more jump at once: a real
+    change). Causal: it needs only the previous (cleaned) frame."""
+    prev = np.asarray(previous_ut, dtype=np.float32).reshape(N_CHANNELS)
+    cur = np.asarray(frame_ut, dtype=np.float32).reshape(N_CHANNELS)
+    step = np.abs(cur - prev)
+    jumped = step > jump_ut
+    n = int(jumped.sum())
+    if n == 0 or n > 2 or not np.isfinite(step).all():
+        return cur, np.zeros(N_CHANNELS, dtype=bool)
+    if float(np.median(step[~jumped])) > jump_ut / 4:
+        return cur, np.zeros(N_CHANNELS, dtype=bool)
+    out = cur.copy()
+    out[jumped] = prev[jumped]
+    return out, jumped

@@ -118,10 +118,12 @@ def test_a_tared_model_estimates_with_the_captured_baseline_through_trainings_pa
             assert math.isnan(d.estimate.volume_ml) and d.estimate.latency_ns == 0
             continue
         held += 1
-        expected, _ = predict(est.model, est.info, None, step.tactile_ut, baseline_ut=baseline)
+        # the frame the estimator saw: the step's, read glitches replaced (Pipeline._despike)
+        frame = d.step.tactile_ut
+        expected, _ = predict(est.model, est.info, None, frame, baseline_ut=baseline)
         assert d.estimate.volume_ml == expected
         # the baseline matters: without it the raw values would give another volume
-        shifted, _ = predict(est.model, est.info, None, step.tactile_ut, baseline_ut=baseline + 5)
+        shifted, _ = predict(est.model, est.info, None, frame, baseline_ut=baseline + 5)
         differs += shifted != expected
     assert held > 10 and differs > held // 2
 
@@ -221,11 +223,11 @@ def test_a_grip_force_model_reads_the_newest_measured_force(
         held += 1
         assert math.isfinite(step.grip_force_n)
         expected, _ = predict(
-            est.model, est.info, None, step.tactile_ut, grip_force_n=step.grip_force_n
+            est.model, est.info, None, d.step.tactile_ut, grip_force_n=step.grip_force_n
         )
         assert d.estimate.volume_ml == expected
         other, _ = predict(
-            est.model, est.info, None, step.tactile_ut, grip_force_n=step.grip_force_n + 2
+            est.model, est.info, None, d.step.tactile_ut, grip_force_n=step.grip_force_n + 2
         )
         differs += other != expected
     assert held > 10 and differs > held // 2
