@@ -8,6 +8,7 @@ ground truth, and the Bx/Bz traces of a trial. PNGs via matplotlib's object API
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -97,7 +98,40 @@ def plot_fill(log_path: Path, out: Path) -> Path:
     ax.set_xlabel("time since trial start (s)")
     ax.set_ylabel("volume (ml)")
     ax.legend(fontsize=8, loc="upper left")
-    ax.set_title(f"{log.metadata.trial_id}: estimate vs ground truth (green: pump on)")
+    title = f"{log.metadata.trial_id}: estimate vs ground truth (green: pump on)"
+    final = log.outcome.final_measured_volume_ml if log.outcome is not None else None
+    if final is None and gt:
+        final = gt[-1][1]
+    if target is not None and final is not None and math.isfinite(final):
+        title += f"\nended at {final:.1f} ml: E = |target - final| = {abs(target - final):.1f} ml"
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    return out
+
+
+def plot_fills(summary_path: Path, out: Path) -> Path:
+    """Every closed-loop fill of a vt-fill summary: the volume it ended at against its target,
+    with the +-3 ml band."""
+    summary = json.loads(summary_path.read_text())
+    runs = [r for r in summary.get("runs_detail", []) if r.get("final_ml") is not None]
+    fig = Figure(figsize=(7, 3.6))
+    ax = fig.subplots()
+    for i, r in enumerate(runs):
+        target, final = float(r["target_ml"]), float(r["final_ml"])
+        ok = abs(final - target) <= 3.0
+        ax.plot([i], [final], "o", color="tab:green" if ok else "tab:red", ms=8)
+        ax.annotate(f"{final - target:+.1f}", (i, final), textcoords="offset points",
+                    xytext=(8, -4), fontsize=8)  # fmt: skip
+        ax.fill_between([i - 0.4, i + 0.4], target - 3, target + 3, color="tab:grey", alpha=0.25)
+        ax.plot([i - 0.4, i + 0.4], [target, target], color="tab:red", ls="--", lw=1)
+    within = sum(abs(float(r["final_ml"]) - float(r["target_ml"])) <= 3.0 for r in runs)
+    ax.set_xticks(range(len(runs)), [f"fill {i + 1}" for i in range(len(runs))])
+    ax.set_ylabel("volume after the stop (ml)")
+    ax.set_title(
+        f"closed-loop fills: {within} of {len(runs)} within 3 ml of the target "
+        "(dashed: target, grey: +-3 ml)"
+    )
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     return out
@@ -138,6 +172,8 @@ def _main(argv: Sequence[str] | None) -> int:
     args = parser.parse_args(argv)
     demo: Path = args.demo
     plot_table1(demo / "train" / "metrics.json", demo / "table1.png")
+    if (demo / "fills.json").is_file():
+        plot_fills(demo / "fills.json", demo / "fills.png")
     fills = sorted((demo / "fills").glob("*.mcap"))
     if fills:
         plot_fill(fills[0], demo / "fill_estimate.png")
