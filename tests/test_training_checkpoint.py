@@ -20,12 +20,14 @@ from labeling.contract import fit_image
 from schemas.errors import CheckpointError
 from training.checkpoint import (
     CHECKPOINT_FORMAT_VERSION,
+    DIGEST_KEY,
     ModelInfo,
     load_checkpoint,
     load_train_state,
     read_tensor_file,
     save_checkpoint,
     save_train_state,
+    tensors_digest,
 )
 from training.data import LoadedDataset, load_dataset
 from training.inference import predict, predict_batch
@@ -203,7 +205,7 @@ def _header(path: Path) -> bytes:
     return raw[8 : 8 + n]
 
 
-def test_a_header_length_whose_first_byte_is_a_pickle_mark_still_loads(
+def test_a_valid_checkpoint_whose_header_length_starts_with_0x80_is_not_refused_as_a_pickle(
     data: LoadedDataset, tmp_path: Path
 ) -> None:
     model, info = _info(data, "tactile", "reg")
@@ -218,6 +220,73 @@ def test_a_header_length_whose_first_byte_is_a_pickle_mark_still_loads(
     _, got = load_checkpoint(odd)
     assert got.model_id == info.model_id
     assert set(read_tensor_file(odd)) == set(model.state_dict())
+
+
+def test_a_checkpoint_is_a_plain_safetensors_file_other_tools_open(
+    data: LoadedDataset, tmp_path: Path
+) -> None:
+    from safetensors import safe_open
+
+    model, info = _info(data, "tactile", "multi")
+    path = tmp_path / "model.ckpt"
+    saved = save_checkpoint(path, model, info)  # type: ignore[arg-type]
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        keys = set(f.keys())
+        tensors = {k: f.get_tensor(k) for k in keys}
+    assert keys == set(model.state_dict())
+    assert all(torch.equal(tensors[k], v) for k, v in model.state_dict().items())
+    assert meta["format"] == "vt-liquid-model" and meta["format_version"] == "1"
+    assert json.loads(meta["info"])["model_id"] == saved.model_id
+    assert meta[DIGEST_KEY] == tensors_digest(tensors)
+    assert saved.model_id.endswith("-" + meta[DIGEST_KEY][:12])
+
+
+def _old_layout(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+    """A checkpoint as the hand-written writer before the safetensors package laid it out:
+    widest dtypes first, compact JSON, no weights digest in the metadata."""
+    order = sorted(tensors, key=lambda k: (-tensors[k].element_size(), k))
+    names = {torch.float32: "F32", torch.int64: "I64"}
+    header: dict[str, Any] = {"__metadata__": metadata}
+    blobs, offset = [], 0
+    for name in order:
+        t = tensors[name].contiguous()
+        blob = t.reshape(-1).view(torch.uint8).numpy().tobytes()
+        header[name] = {
+            "dtype": names[t.dtype],
+            "shape": list(t.shape),
+            "data_offsets": [offset, offset + len(blob)],
+        }
+        blobs.append(blob)
+        offset += len(blob)
+    head = json.dumps(header, separators=(",", ":")).encode()
+    head += b" " * (-len(head) % 8)
+    return struct.pack("<Q", len(head)) + head + b"".join(blobs)
+
+
+def test_a_checkpoint_from_before_the_digest_was_stored_loads_and_is_verified_by_its_id(
+    data: LoadedDataset, tmp_path: Path
+) -> None:
+    model, info = _info(data, "tactile", "reg")
+    saved = save_checkpoint(tmp_path / "new.ckpt", model, info)  # type: ignore[arg-type]
+    state = dict(model.state_dict())
+    meta = {
+        "format": "vt-liquid-model",
+        "format_version": "1",
+        "info": json.dumps(saved.to_dict(), sort_keys=True),
+    }
+    old = tmp_path / "old.ckpt"
+    old.write_bytes(_old_layout(state, meta))
+    loaded, got = load_checkpoint(old)
+    assert got.model_id == saved.model_id
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in state.items())
+    # one flipped bit in the weights: the model id's 12 hex digits no longer match
+    name = max(state, key=lambda k: state[k].numel())
+    state[name] = state[name].clone()
+    state[name].view(-1)[0] += 1.0
+    old.write_bytes(_old_layout(state, meta))
+    with pytest.raises(CheckpointError, match=r"old\.ckpt: the weights are damaged"):
+        load_checkpoint(old)
 
 
 # -- the tactile input and the camera region in the checkpoint --------------------------------
