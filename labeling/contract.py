@@ -29,6 +29,7 @@ import numpy as np
 import pyarrow as pa
 
 from schemas.errors import DatasetError
+from schemas.files import FileReadError, read_regular
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 
 DATASET_VERSION: Final = "1.1"
@@ -239,11 +240,32 @@ def _known(cls: type, raw: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in raw.items() if k in names}
 
 
-def read_manifest(dataset: Path) -> Manifest:
+MAX_MANIFEST_BYTES: Final = 256 * 1024 * 1024
+"""A manifest is a few hundred bytes per trial; a larger file is not one."""
+
+
+def read_manifest_bytes(dataset: Path) -> bytes:
+    """The bytes of ``DATASET/manifest.json``: a regular file (not a FIFO, a device or a
+    directory), at most :data:`MAX_MANIFEST_BYTES`, read once."""
     path = Path(dataset) / MANIFEST_NAME
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         raise DatasetError(f"{dataset}: no {MANIFEST_NAME} (is this a vt-label output folder?)")
-    return Manifest.from_json(path.read_text(encoding="utf-8"), source=path)
+    try:
+        return read_regular(path, limit=MAX_MANIFEST_BYTES, what="dataset manifest")
+    except FileReadError as exc:
+        raise DatasetError(str(exc)) from None
+
+
+def manifest_from_bytes(raw: bytes, *, source: object) -> Manifest:
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"{source}: not a vt-liquid manifest (not UTF-8: {exc})") from None
+    return Manifest.from_json(text, source=source)
+
+
+def read_manifest(dataset: Path) -> Manifest:
+    return manifest_from_bytes(read_manifest_bytes(dataset), source=Path(dataset) / MANIFEST_NAME)
 
 
 def trial_files(dataset: Path, manifest: Manifest) -> list[Path]:
@@ -251,7 +273,11 @@ def trial_files(dataset: Path, manifest: Manifest) -> list[Path]:
     out = []
     for entry in manifest.trials:
         path = Path(dataset) / entry.file
-        if not path.is_file():
+        if not path.exists() and not path.is_symlink():
             raise DatasetError(f"{dataset}: manifest lists {entry.file}, which is missing")
+        if not path.is_file():
+            raise DatasetError(
+                f"{dataset}: manifest lists {entry.file}, which is not a regular file"
+            )
         out.append(path)
     return out

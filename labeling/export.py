@@ -46,6 +46,7 @@ from labeling.store import (
 )
 from labeling.trial import label_bytes
 from schemas.errors import ConfigError, LogError, OutputExistsError
+from schemas.files import FileReadError, read_regular
 
 LOCK_NAME = ".vt-label.lock"
 
@@ -166,16 +167,16 @@ def _locked(out: Path) -> Iterator[None]:
 
 def _hash_task(index: int, path: Path) -> _Hashed:
     try:
-        return _Hashed(index, path, sha256_of(path.read_bytes()))
-    except OSError as exc:
-        return _Hashed(index, path, error=f"{path}: cannot read ({exc.strerror or exc})")
+        return _Hashed(index, path, sha256_of(read_regular(path, what="trial log")))
+    except FileReadError as exc:  # not a regular file (a FIFO, a device), or unreadable
+        return _Hashed(index, path, error=str(exc))
 
 
 def _label_task(index: int, path: Path, out: Path, config: LabelConfig) -> _Labeled:
     try:
-        data = path.read_bytes()
-    except OSError as exc:
-        return _Labeled(index, path, error=f"{path}: cannot read ({exc.strerror or exc})")
+        data = read_regular(path, what="trial log")
+    except FileReadError as exc:
+        return _Labeled(index, path, error=str(exc))
     sha = sha256_of(data)
     try:
         result = label_bytes(data, path=path, sha256=sha, config=config)

@@ -33,8 +33,11 @@ from recorder.rig import Rig, TrialSpec
 from recorder.session import RecordingConfig, StreamStats, TrialResult, WrittenHook, record_trial
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S, partial_path
 from schemas.errors import ConfigError, OutputExistsError, VtError
+from schemas.files import FileReadError, open_regular, read_regular
 
 BATCH_FILE = "batch.json"
+MAX_BATCH_FILE_BYTES = 1024 * 1024
+"""``batch.json`` and a rig config are a few hundred bytes; a larger file is not one."""
 TRIAL_PREFIX = "trial_"
 MAX_VOLUME_ML = 150.0
 """The labelled range (``TrialMetadata.max_volume_ml``); volumes and targets must lie in it."""
@@ -82,6 +85,8 @@ class RecordConfig:
             raise ConfigError(f"--rig must be 'sim' or 'hardware', got {self.rig!r}")
         if self.rig == "hardware" and self.config_path is None:
             raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
+        if self.config_path is not None:
+            _check_regular(self.config_path, "--config", "rig config")
         if self.rig == "hardware" and self.camera is False:
             raise ConfigError(
                 "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
@@ -111,6 +116,22 @@ class RecordConfig:
             raise ConfigError(
                 f"--flush-interval must lie in 0.001..60 s, got {self.flush_interval_s:g}"
             )
+
+
+def _check_regular(path: Path, option: str, what: str) -> None:
+    """Refuse a path that is not a regular file (a FIFO, a device, a directory) before any
+    reader opens it, and one larger than a settings file can be."""
+    try:
+        with open_regular(path, what=what) as (_, size):
+            if size > MAX_BATCH_FILE_BYTES:
+                raise ConfigError(
+                    f"{option} {path}: {size} bytes, more than a {what} can be "
+                    f"({MAX_BATCH_FILE_BYTES} bytes)"
+                )
+    except FileReadError as exc:
+        if exc.detail == "no such file":
+            raise ConfigError(f"{option} {path}: no such {what} file") from None
+        raise ConfigError(f"{option} {exc}") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -250,9 +271,14 @@ def _given_settings(cfg: RecordConfig) -> dict[str, Any]:
 
 def _resume_settings(batch_file: Path, given: dict[str, Any]) -> BatchSettings:
     try:
-        stored = json.loads(batch_file.read_text(encoding="utf-8"))
+        raw = read_regular(batch_file, limit=MAX_BATCH_FILE_BYTES, what="batch settings file")
+        stored = json.loads(raw.decode("utf-8"))
+        if not isinstance(stored, dict):
+            raise TypeError(f"a JSON {type(stored).__name__}, not an object")
         settings = BatchSettings(**stored)
-    except (OSError, ValueError, TypeError) as exc:
+    except FileReadError as exc:
+        raise ConfigError(f"{batch_file}: unreadable batch settings ({exc.detail})") from None
+    except (ValueError, TypeError) as exc:
         raise ConfigError(f"{batch_file}: unreadable batch settings ({exc})") from None
     for key, value in given.items():
         if value is not None and value != getattr(settings, key):

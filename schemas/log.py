@@ -41,6 +41,7 @@ from schemas.errors import (
     SchemaMismatchError,
     TruncatedLogError,
 )
+from schemas.files import FileReadError, read_regular
 from schemas.messages import MESSAGE_TYPES
 from schemas.metadata import (
     OUTCOME_RECORD,
@@ -211,13 +212,10 @@ def open_log(path: str | os.PathLike[str], *, allow_truncated: bool = False) -> 
     """
     path = Path(path)
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise LogError(path, "no such file") from None
-    except IsADirectoryError:
-        raise LogError(path, "is a directory, not a log file") from None
-    except OSError as exc:
-        raise LogError(path, f"cannot read ({exc.strerror})") from None
+        # a regular file only (not a FIFO, a device, a directory), read up to its size
+        data = read_regular(path, what="trial log")
+    except FileReadError as exc:
+        raise LogError(path, exc.detail) from None
     return read_log(data, path=path, allow_truncated=allow_truncated)
 
 

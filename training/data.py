@@ -32,8 +32,9 @@ from labeling.contract import (
     MANIFEST_NAME,
     OPTIONAL_COLUMNS,
     Manifest,
+    manifest_from_bytes,
     n_classes,
-    read_manifest,
+    read_manifest_bytes,
     trial_files,
 )
 from schemas.errors import ConfigError, DatasetError
@@ -163,8 +164,9 @@ def load_dataset(root: Path) -> LoadedDataset:
         raise DatasetError(f"{root}: no such dataset folder")
     if not root.is_dir():
         raise DatasetError(f"{root}: not a folder (a dataset is a folder with {MANIFEST_NAME})")
-    manifest = read_manifest(root)
-    sha = hashlib.sha256((root / MANIFEST_NAME).read_bytes()).hexdigest()
+    raw = read_manifest_bytes(root)  # a regular file, read once: what is parsed is what is hashed
+    manifest = manifest_from_bytes(raw, source=root / MANIFEST_NAME)
+    sha = hashlib.sha256(raw).hexdigest()
     if manifest.n_classes != n_classes(manifest.max_volume_ml):
         raise DatasetError(
             f"{root}: manifest n_classes {manifest.n_classes} disagrees with max_volume_ml "

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from schemas.errors import ConfigError, OutputExistsError
+from schemas.files import FileReadError, read_regular
 from schemas.tactile import N_CHANNELS
 from training.checkpoint import read_info, save_checkpoint, software_version
 from training.curves import plot_curves
@@ -167,16 +168,28 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+MAX_RUN_RECORD_BYTES: Final = 16 * 1024 * 1024
+"""``run.json`` is a few KiB; a larger file is not one."""
+
+
+def _read_run_record(path: Path) -> dict[str, Any] | None:
+    """``RUN/run.json`` as a dict; None when it is missing, not a regular file (a FIFO, a
+    device), too large, or not a JSON object."""
+    try:
+        raw = read_regular(path, limit=MAX_RUN_RECORD_BYTES, what="run record")
+        record = json.loads(raw.decode("utf-8"))
+    except (FileReadError, ValueError, RecursionError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
 def _check_existing(plan: ExperimentPlan, data: LoadedDataset, record: dict[str, Any]) -> None:
     """Refuse a RUN/ that is not empty unless it holds this very run (which then resumes)."""
     path = plan.out / RUN_RECORD
-    if path.exists():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            raise OutputExistsError(
-                plan.out, "its run.json is unreadable; choose another --out"
-            ) from None
+    if path.exists() or path.is_symlink():
+        old = _read_run_record(path)
+        if old is None:
+            raise OutputExistsError(plan.out, "its run.json is unreadable; choose another --out")
         same_data = old.get("dataset", {}).get("manifest_sha256") == data.manifest_sha256
         if old.get("config") != record["config"] or not same_data:
             raise OutputExistsError(
@@ -520,10 +533,11 @@ def _choose_threads(plan: ExperimentPlan) -> int:
     """
     if plan.threads is not None:
         return plan.threads
+    old = _read_run_record(plan.out / RUN_RECORD)
     try:
-        old = json.loads((plan.out / RUN_RECORD).read_text(encoding="utf-8"))
-        return int(old["torch_threads"])
-    except (OSError, ValueError, KeyError, TypeError):
+        if old is not None:
+            return max(1, int(old["torch_threads"]))
+    except (ValueError, KeyError, TypeError, OverflowError):
         pass
     return max(1, torch.get_num_threads() - round(busy_cores()))
 
