@@ -315,10 +315,16 @@ def read_log(data: bytes, *, path: object = "<memory>", allow_truncated: bool = 
             raise truncation
 
     outcome_record = scan.metadata.get(OUTCOME_RECORD)
+    outcome = None
+    if outcome_record is not None:
+        try:
+            outcome = TrialOutcome.from_record(outcome_record)
+        except (ValueError, TypeError) as exc:
+            raise CorruptLogError(path, f"unreadable {OUTCOME_RECORD} record ({exc})") from None
     return TrialLog(
         path=Path(str(path)),
         metadata=metadata,
-        outcome=TrialOutcome.from_record(outcome_record) if outcome_record else None,
+        outcome=outcome,
         recovery=scan.metadata.get(RECOVERY_RECORD),
         channels={topic: schema for topic, schema in channels.values()},
         schemas={s.name: s.data for s in scan.schemas.values()},

@@ -84,21 +84,84 @@ class TrialMetadata:
 
     @classmethod
     def from_record(cls, record: dict[str, str]) -> TrialMetadata:
+        """Parse a ``vt_liquid.trial`` record. Raises :class:`MetadataError` (one line naming
+        the key) for a value of the wrong type or shape: a damaged record is refused, never
+        read as something else."""
         kwargs: dict[str, Any] = {}
         for f in fields(cls):
             if f.name not in record:
                 continue
-            raw = record[f.name]
+            raw = _text(record, f.name)
             kind = str(f.type)
-            if "dict" in kind or "list" in kind:
-                kwargs[f.name] = json.loads(raw)
-            elif "float" in kind:
-                kwargs[f.name] = float(raw)
-            elif "int" in kind:
-                kwargs[f.name] = int(raw)
+            if kind.startswith("dict"):
+                value = _json(raw, f.name, dict)
+                if f.name == "seeds":
+                    _ints(value, f.name)
+                kwargs[f.name] = value
+            elif kind.startswith("list"):
+                value = _json(raw, f.name, list)
+                if f.name == "camera_roi_px" and not (
+                    len(value) == 4 and all(_is_int(v) for v in value)
+                ):
+                    raise MetadataError(f"{f.name} {raw[:60]!r} is not [x, y, width, height]")
+                kwargs[f.name] = value
+            elif kind.startswith("float"):
+                kwargs[f.name] = _float(raw, f.name)
+            elif kind.startswith("int"):
+                kwargs[f.name] = _int(raw, f.name)
             else:
                 kwargs[f.name] = raw
+        if "trial_id" not in kwargs or "rig" not in kwargs:
+            missing = [k for k in ("trial_id", "rig") if k not in kwargs]
+            raise MetadataError(f"no {' or '.join(missing)}")
         return cls(**kwargs)
+
+
+class MetadataError(ValueError):
+    """A metadata record's value does not parse as its field's type (a damaged record)."""
+
+
+def _text(record: dict[str, str], key: str) -> str:
+    value = record[key]
+    if not isinstance(value, str):
+        raise MetadataError(f"{key} is a {type(value).__name__}, not a string")
+    return value
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _json(raw: str, key: str, kind: type) -> Any:
+    try:
+        value = json.loads(raw)
+    except (ValueError, RecursionError) as exc:
+        raise MetadataError(f"{key} is not JSON ({exc})") from None
+    if not isinstance(value, kind):
+        raise MetadataError(
+            f"{key} is a JSON {type(value).__name__}, not a {'object' if kind is dict else 'list'}"
+        )
+    return value
+
+
+def _ints(value: dict[str, Any], key: str) -> None:
+    bad = [k for k, v in value.items() if not _is_int(v)]
+    if bad:
+        raise MetadataError(f"{key}[{bad[0]!r}] is {value[bad[0]]!r}, not an integer")
+
+
+def _float(raw: str, key: str) -> float:
+    try:
+        return float(raw)
+    except ValueError:
+        raise MetadataError(f"{key} {raw[:40]!r} is not a number") from None
+
+
+def _int(raw: str, key: str) -> int:
+    try:
+        return int(raw)
+    except ValueError:
+        raise MetadataError(f"{key} {raw[:40]!r} is not an integer") from None
 
 
 @dataclass(slots=True)
@@ -127,14 +190,30 @@ class TrialOutcome:
 
     @classmethod
     def from_record(cls, record: dict[str, str]) -> TrialOutcome:
+        """Parse a ``vt_liquid.outcome`` record. Raises :class:`MetadataError` (one line naming
+        the key) for a damaged one: no ``status``, a status that is not one of
+        :data:`STATUSES`, a number that does not parse, counts that are not an object of
+        non-negative integers."""
         out = cls()
-        if "status" in record:
-            out.status = record["status"]  # type: ignore[assignment]
-        out.reason = record.get("reason", "")
+        if "status" not in record:
+            raise MetadataError("no status")
+        status = _text(record, "status")
+        if status not in STATUSES:
+            raise MetadataError(f"status {status[:40]!r} is not one of {', '.join(STATUSES)}")
+        out.status = status  # type: ignore[assignment]
+        out.reason = _text(record, "reason") if "reason" in record else ""
         if "final_measured_volume_ml" in record:
-            out.final_measured_volume_ml = float(record["final_measured_volume_ml"])
-        out.end_time_ns = int(record.get("end_time_ns", "0"))
+            out.final_measured_volume_ml = _float(
+                _text(record, "final_measured_volume_ml"), "final_measured_volume_ml"
+            )
+        if "end_time_ns" in record:
+            out.end_time_ns = _int(_text(record, "end_time_ns"), "end_time_ns")
         for name in ("counts", "drops", "events"):
             if name in record:
-                setattr(out, name, json.loads(record[name]))
+                value = _json(_text(record, name), name, dict)
+                _ints(value, name)
+                negative = [k for k, v in value.items() if v < 0]
+                if negative:
+                    raise MetadataError(f"{name}[{negative[0]!r}] is negative")
+                setattr(out, name, value)
         return out

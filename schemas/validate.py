@@ -67,10 +67,13 @@ def check_log(path: str | os.PathLike[str]) -> CheckReport:
         problems.append(
             f"trial status {log.status}" + (f": {log.outcome.reason}" if log.outcome.reason else "")
         )
-    _check_metadata(log, problems)
-    _check_topics(log, problems)
-    _check_times(log, problems)
-    _check_tactile(log, problems)
+    try:
+        _check_metadata(log, problems)
+        _check_topics(log, problems)
+        _check_times(log, problems)
+        _check_tactile(log, problems)
+    except LogError as exc:  # a payload that does not decode with its schema
+        problems.append(exc.detail)
     counts = log.counts()
     duration_s = (log.end_time_ns - log.start_time_ns) / 1e9
     report.summary = (
