@@ -13,6 +13,7 @@ partial file (a trial cut short) stops ``--resume`` until ``vt-recover`` has reb
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import signal
@@ -22,7 +23,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal, TextIO
+from typing import IO, Any, Literal, TextIO
 
 import numpy as np
 
@@ -32,7 +33,7 @@ from recorder.protocol import FillController, ProtocolConfig, StopSignal
 from recorder.rig import Rig, TrialSpec
 from recorder.session import RecordingConfig, StreamStats, TrialResult, WrittenHook, record_trial
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S, partial_path
-from schemas.errors import ConfigError, OutputExistsError, VtError
+from schemas.errors import ConfigError, DiskFullError, OutputExistsError, VtError
 from schemas.files import FileReadError, open_regular, read_regular
 
 BATCH_FILE = "batch.json"
@@ -247,13 +248,18 @@ def plan_batch(cfg: RecordConfig) -> BatchPlan:
     pending = [i for i in range(trials) if i not in set(recorded)]
     for i in pending:
         _check_partial(trial_path(out, i))
-    for i in existing:
+    return BatchPlan(settings=settings, trials=trials, pending=pending, existing=existing)
+
+
+def _clean_stale(out: Path, plan: BatchPlan) -> None:
+    """What a crash left that is ours by name: a second name of a finished trial, the space
+    reserves of trials cut short. Only under the batch lock (a running batch's reserve is live)."""
+    for i in plan.existing:
         _drop_stale_link(trial_path(out, i))
     if out.is_dir():
         # Space reserves of trials cut short by a crash (zero-filled, ours by name).
         for stale in out.glob(f".{TRIAL_PREFIX}*.mcap.reserve"):
             stale.unlink(missing_ok=True)
-    return BatchPlan(settings=settings, trials=trials, pending=pending, existing=existing)
 
 
 def _given_settings(cfg: RecordConfig) -> dict[str, Any]:
@@ -372,6 +378,35 @@ def run_batch(
     and reports it in the result; Ctrl-C (SIGINT) ends the current trial cleanly, a second
     Ctrl-C raises KeyboardInterrupt at once.
     """
+    cfg.validate()
+    # A folder that exists: its writer first, so that a batch being recorded there is reported
+    # as such (not as the trial it is writing, cut short). A new folder is locked once created.
+    lock = _batch_lock(cfg.out) if cfg.out.is_dir() else None
+    try:
+        return _run_locked(
+            cfg,
+            lock,
+            rig_factory=rig_factory,
+            fill_controller=fill_controller,
+            protocol_config=protocol_config,
+            on_written=on_written,
+            stderr=stderr,
+        )
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _run_locked(
+    cfg: RecordConfig,
+    lock: IO[str] | None,
+    *,
+    rig_factory: RigFactory,
+    fill_controller: FillController | None,
+    protocol_config: ProtocolConfig | None,
+    on_written: WrittenHook | None,
+    stderr: TextIO | None,
+) -> BatchResult:
     plan = plan_batch(cfg)
     if cfg.camera is None and not plan.settings.camera:
         cfg = replace(cfg, camera=False)  # resuming a camera-free batch
@@ -381,21 +416,30 @@ def run_batch(
     if not plan.pending:
         return result
     stop = StopSignal()
-    progress = Progress(
-        total=plan.trials,
-        pending=len(plan.pending),
-        stream=err,
-        enabled=not cfg.quiet,
-        hold_s=plan.settings.hold_s,
-    )
     recording = RecordingConfig(flush_interval_s=cfg.flush_interval_s, max_volume_ml=MAX_VOLUME_ML)
-    with _sigint_stops(stop):
+    progress: Progress | None = None
+    with _sigint_stops(stop), contextlib.ExitStack() as held:
         # The rig first: a bad config or a missing device leaves no folder behind.
         rig = rig_factory(cfg)
         try:
             rig.connect()
-            out.mkdir(parents=True, exist_ok=True)
+            if lock is None:
+                _make_folder(out)
+                held.enter_context(contextlib.closing(_batch_lock(out)))
+                # planned again under the lock: another batch may have started meanwhile
+                plan = plan_batch(cfg)
+                result.skipped = len(plan.existing)
+                if not plan.pending:
+                    return result
+            _clean_stale(out, plan)
             _write_batch_file(out / BATCH_FILE, plan.settings)
+            progress = Progress(
+                total=plan.trials,
+                pending=len(plan.pending),
+                stream=err,
+                enabled=not cfg.quiet,
+                hold_s=plan.settings.hold_s,
+            )
             live = LiveView.start(cfg.rerun, stderr=err) if cfg.rerun else None
             try:
                 progress.begin(seed=plan.settings.seed, skipped=len(plan.existing))
@@ -430,27 +474,70 @@ def run_batch(
                     live.close()
         finally:
             rig.disconnect()
-            progress.end()
+            if progress is not None:
+                progress.end()
     return result
 
 
+LOCK_NAME = ".vt-record.lock"
+"""The batch folder's lock file: held (``flock``) by the one ``vt-record`` writing the batch."""
+
+
+def _make_folder(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DiskFullError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
+
+
+def _batch_lock(out: Path) -> IO[str]:
+    """Take the batch folder's lock without waiting; returns the open lock file (closing it
+    releases the lock). Raises :class:`ConfigError` at once when another ``vt-record`` holds it."""
+    try:
+        handle: IO[str] = open(out / LOCK_NAME, "a", encoding="utf-8")  # noqa: SIM115
+    except OSError as exc:
+        raise DiskFullError(
+            f"--out {out}: cannot create the lock file {LOCK_NAME} ({exc.strerror or exc})"
+        ) from None
+    try:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise ConfigError(
+            f"--out {out}: another vt-record is writing this batch; wait for it to finish, "
+            "then --resume, or use another --out"
+        ) from None
+    except BaseException:
+        handle.close()
+        raise
+    return handle
+
+
 def _write_batch_file(path: Path, settings: BatchSettings) -> None:
-    """Create ``batch.json`` once (exclusively; a resumed batch keeps its file)."""
-    if path.exists():
+    """Create ``batch.json`` once (exclusively; a resumed batch keeps its file).
+
+    Written under a temporary name, fsynced, then linked to its name, which fails rather than
+    replace a file: a write that fails (a full disk) raises :class:`DiskFullError` and leaves
+    the folder as it was, without a partial ``batch.json``."""
+    if path.exists() or path.is_symlink():
         return
     tmp = path.with_name(f".{path.name}.partial")
-    with contextlib.suppress(FileNotFoundError):
-        tmp.unlink()
-    with open(tmp, "x", encoding="utf-8") as f:
-        f.write(settings.to_json())
-        f.flush()
-        os.fsync(f.fileno())
     try:
-        os.link(tmp, path)
-    except FileExistsError:
-        pass
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        with open(tmp, "x", encoding="utf-8") as f:
+            f.write(settings.to_json())
+            f.flush()
+            os.fsync(f.fileno())
+        with contextlib.suppress(FileExistsError):
+            os.link(tmp, path)
+    except OSError as exc:
+        raise DiskFullError(
+            f"{path}: cannot write the batch settings ({exc.strerror or exc}); nothing was recorded"
+        ) from None
     finally:
-        tmp.unlink()
+        with contextlib.suppress(OSError):
+            tmp.unlink()
 
 
 @contextlib.contextmanager

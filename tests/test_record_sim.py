@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from recorder.batch import trial_seed
+from recorder.batch import LOCK_NAME, trial_seed
 from recorder.cli import record_main
 from recorder.writer import partial_path
 from schemas import topics as T
@@ -77,7 +77,8 @@ def test_three_trials_pass_vt_check_and_rerun_mcap_check(batch: Path) -> None:
             timeout=60,
         )
         assert res.returncode == 0, res.stdout + res.stderr
-    assert not list(batch.glob(".*")), "no partial or reserve files left"
+    left = [p.name for p in batch.glob(".*") if p.name != LOCK_NAME]  # the batch's lock file stays
+    assert not left, "no partial or reserve files left"
 
 
 def test_trials_follow_the_protocol_and_describe_themselves(batch: Path) -> None:
