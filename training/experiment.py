@@ -14,7 +14,13 @@ Layout of RUN/::
     <variant>/curves.png      training curves
 
 A rerun of the same command on the same RUN resumes: finished folds are read back, an
-unfinished one continues from its ``last.pt``. A RUN made with another configuration is refused.
+unfinished one continues from its ``last.pt``. ``run.json``'s ``status`` says how the run
+stands: ``running`` (while a vt-train holds ``RUN/.vt-train.lock``), ``finished``, ``failed``
+(with the one-line ``error``: a full disk, a bad frame) or ``interrupted`` (Ctrl-C). A RUN
+holding a finished run with another configuration is refused; one holding a run that did not
+finish (failed, interrupted, or ``running`` with its lock free: the process died) is moved
+aside to ``RUN.failed-N``, nothing in it lost, and the new run starts in RUN. A RUN another
+vt-train is writing is refused at once.
 
 Every run also cross-validates the closed-form reference estimators of
 :mod:`training.reference` on the same folds and held-out frames, and turns each variant's
@@ -23,21 +29,24 @@ held-out errors into a split-conformal interval (:func:`training.metrics.interva
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
 import os
 import platform
+import re
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Final
+from typing import IO, Any, Final
 
 import cv2
 import numpy as np
 import torch
 
-from schemas.errors import ConfigError, OutputExistsError
+from schemas.errors import ConfigError, DiskFullError, OutputExistsError, VtError
 from schemas.files import FileReadError, read_regular
 from schemas.tactile import N_CHANNELS
 from training.checkpoint import read_info, save_checkpoint, software_version
@@ -144,17 +153,20 @@ class ExperimentPlan:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(
-        json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8"
-    )
-    os.replace(tmp, path)
+    _write_text(path, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
 def _write_text(path: Path, text: str) -> None:
+    """Write under a temporary name, then rename: a failed write (a full disk) leaves the file
+    as it was, and no temporary behind."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    except OSError as exc:  # a failed write names no file: name the one it was for
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _clean(obj: Any) -> Any:
@@ -183,23 +195,102 @@ def _read_run_record(path: Path) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
-def _check_existing(plan: ExperimentPlan, data: LoadedDataset, record: dict[str, Any]) -> None:
-    """Refuse a RUN/ that is not empty unless it holds this very run (which then resumes)."""
+RUN_LOCK = ".vt-train.lock"
+"""Held (``flock``) by the ``vt-train`` writing a run folder, for as long as it runs."""
+RUN_STATUSES: Final = ("running", "finished", "failed", "interrupted")
+"""``run.json``'s ``status``: ``running`` while a vt-train works on it, then how it ended."""
+
+
+def run_status(record: dict[str, Any]) -> str:
+    """How the run a ``run.json`` describes ended; a record from before ``status`` existed is
+    ``finished`` when it has ``finished_at``, else ``unknown``."""
+    status = record.get("status")
+    if status in RUN_STATUSES:
+        return str(status)
+    return "finished" if "finished_at" in record else "unknown"
+
+
+def _lock_run(out: Path) -> IO[str]:
+    """Take the run folder's lock without waiting; raises :class:`OutputExistsError` at once
+    when another vt-train holds it."""
+    try:
+        handle: IO[str] = open(out / RUN_LOCK, "a", encoding="utf-8")  # noqa: SIM115
+    except OSError as exc:
+        raise DiskFullError(
+            f"{out}: cannot create the lock file {RUN_LOCK} ({exc.strerror or exc})"
+        ) from None
+    try:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise OutputExistsError(
+            out, "another vt-train is running in it; wait for it or choose another --out"
+        ) from None
+    return handle
+
+
+def _set_aside(out: Path) -> Path:
+    """Rename the run folder ``out`` to the first free ``<out>.failed-N`` (nothing in it is
+    lost) and return the new name."""
+    for n in range(1, 10_000):
+        aside = out.with_name(f"{out.name}.failed-{n}")
+        if aside.exists() or aside.is_symlink():
+            continue
+        try:
+            os.rename(out, aside)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise OutputExistsError(
+                out, f"it holds a failed run that cannot be moved aside ({exc.strerror or exc})"
+            ) from None
+        return aside
+    raise OutputExistsError(out, "it holds a failed run and no free name to move it to")
+
+
+def _check_existing(
+    plan: ExperimentPlan, data: LoadedDataset, record: dict[str, Any], lock_free: bool
+) -> bool:
+    """Refuse a RUN/ that is not empty unless it holds this very run (which then resumes) or a
+    run that did not finish (failed, interrupted, or stopped without a word: its lock is free),
+    which a run with another configuration replaces: the old folder is moved aside to
+    ``RUN.failed-N``. Returns True when it was."""
     path = plan.out / RUN_RECORD
     if path.exists() or path.is_symlink():
         old = _read_run_record(path)
         if old is None:
             raise OutputExistsError(plan.out, "its run.json is unreadable; choose another --out")
-        same_data = old.get("dataset", {}).get("manifest_sha256") == data.manifest_sha256
-        if old.get("config") != record["config"] or not same_data:
-            raise OutputExistsError(
-                plan.out,
-                "it holds a run with another configuration or dataset; choose another --out",
+        dataset = old.get("dataset")
+        same_data = (
+            isinstance(dataset, dict) and dataset.get("manifest_sha256") == data.manifest_sha256
+        )
+        if old.get("config") == record["config"] and same_data:
+            record["started_at"] = old.get("started_at", record["started_at"])
+            record["resumed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            return False
+        status = run_status(old)
+        if status in ("failed", "interrupted") or (status == "running" and lock_free):
+            aside = _set_aside(plan.out)
+            why = old.get("error") if status == "failed" else None
+            print(
+                f"vt-train: note: {plan.out} held a run that did not finish ({status}"
+                + (f": {str(why)[:200]}" if why else "")
+                + f") with another configuration or dataset; moved it to {aside}",
+                file=sys.stderr,
             )
-        record["started_at"] = old.get("started_at", record["started_at"])
-        record["resumed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    elif plan.out.exists() and (not plan.out.is_dir() or any(plan.out.iterdir())):
+            return True
+        raise OutputExistsError(
+            plan.out,
+            f"it holds a {'finished ' if status == 'finished' else ''}run with another "
+            "configuration or dataset; choose another --out",
+        )
+    if plan.out.exists() and (not plan.out.is_dir() or _has_other_files(plan.out)):
         raise OutputExistsError(plan.out, "it is not an empty folder and holds no vt-train run")
+    return False
+
+
+def _has_other_files(out: Path) -> bool:
+    return any(p.name != RUN_LOCK for p in out.iterdir())
 
 
 def _prepare_run_dir(plan: ExperimentPlan, data: LoadedDataset, ctx: DistContext) -> dict[str, Any]:
@@ -228,20 +319,76 @@ def _prepare_run_dir(plan: ExperimentPlan, data: LoadedDataset, ctx: DistContext
         "command": sys.argv,
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
+    record["status"] = "running"
     path = plan.out / RUN_RECORD
-    error: OutputExistsError | None = None
+    error: VtError | None = None
     if ctx.is_main:  # one process decides, so the others cannot race its writes
         try:
-            _check_existing(plan, data, record)
-        except OutputExistsError as exc:
+            lock = _lock_run(plan.out) if plan.out.is_dir() else None
+            try:
+                if _check_existing(plan, data, record, lock_free=lock is not None):
+                    if lock is not None:
+                        lock.close()  # it moved aside with the failed run
+                    lock = None
+                if lock is None:
+                    _make_run_dir(plan.out)
+                    lock = _lock_run(plan.out)
+                _write_json(path, _clean(record))
+            except BaseException:
+                if lock is not None:
+                    lock.close()
+                raise
+            _run_locks[plan.out] = lock
+        except VtError as exc:
             error = exc
+        except OSError as exc:
+            error = DiskFullError(f"{plan.out}: cannot write the run record ({exc.strerror})")
     if ctx.any_flag(error is not None):
         raise error or OutputExistsError(plan.out, "see the first process's message")
-    if ctx.is_main:
-        plan.out.mkdir(parents=True, exist_ok=True)
-        _write_json(path, _clean(record))
     ctx.barrier()
     return record
+
+
+_run_locks: dict[Path, IO[str]] = {}
+"""The lock of each run folder this process is writing (main process only)."""
+
+
+def _make_run_dir(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputExistsError(out, "it is a file, not a run folder") from None
+    except OSError as exc:
+        raise DiskFullError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
+
+
+def _unlock_run(out: Path) -> None:
+    lock = _run_locks.pop(out, None)
+    if lock is not None:
+        lock.close()
+
+
+_TMP_NAME: Final = re.compile(r"^\.(?P<name>.+)\.tmp-\d+(\.[A-Za-z0-9]+)?$")
+
+
+def _written_name(filename: object) -> str:
+    """The file a failed write was for: ``RUN/x/.curves.png.tmp-123.png`` -> ``RUN/x/curves.png``."""
+    if filename is None:
+        return ""
+    path = Path(os.fsdecode(filename)) if isinstance(filename, str | bytes) else Path(str(filename))
+    match = _TMP_NAME.match(path.name)
+    return str(path.with_name(match.group("name")) if match else path)
+
+
+def _mark_ended(plan: ExperimentPlan, record: dict[str, Any], status: str, error: str) -> None:
+    """Record in ``run.json`` how the run ended (best effort: on a full disk it may not fit;
+    the lock, free once this process ends, then tells the same)."""
+    record["status"] = status
+    record["ended_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    if error:
+        record["error"] = error[:500]
+    with contextlib.suppress(OSError, ValueError):
+        _write_json(plan.out / RUN_RECORD, _clean(record))
 
 
 @dataclass(slots=True)
@@ -378,7 +525,10 @@ def _run_variant(
             plan, data, ctx, spec, vdir, signature_base, result.interval
         )
     if ctx.is_main:
-        plot_curves(vdir / "curves.png", variant.name, histories)
+        try:
+            plot_curves(vdir / "curves.png", variant.name, histories)
+        except OSError as exc:  # a failed write names no file (or a temporary one)
+            raise OSError(exc.errno, exc.strerror, str(vdir / "curves.png")) from None
     return result
 
 
@@ -714,6 +864,47 @@ def run_experiment(plan: ExperimentPlan, ctx: DistContext) -> dict[str, list[Fol
     # decodes (0 loader workers) or shares them with workers; measured in bench_training.py
     cv2.setNumThreads(1)
     record = _prepare_run_dir(plan, data, ctx)
+    try:
+        results = _run_all(plan, data, ctx, folds, refs, record)
+        if ctx.is_main:
+            record["status"] = "finished"
+            record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            record["seconds_this_invocation"] = time.perf_counter() - t0
+            _write_json(plan.out / RUN_RECORD, _clean(record))
+    except KeyboardInterrupt:
+        if ctx.is_main:
+            _mark_ended(plan, record, "interrupted", "interrupted by Ctrl-C")
+        raise
+    except OSError as exc:
+        # A write failed (a full disk): what was written stays, the run is marked failed and
+        # the same command resumes it once there is room.
+        where = _written_name(exc.filename) or str(plan.out)
+        message = f"{where}: cannot write ({exc.strerror or exc})"
+        if ctx.is_main:
+            _mark_ended(plan, record, "failed", message)
+        raise DiskFullError(
+            f"{message}; the run is marked failed, run the same command again once there is "
+            "room (it resumes)"
+        ) from None
+    except BaseException as exc:
+        if ctx.is_main:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            _mark_ended(plan, record, "failed", f"{type(exc).__name__}: {first}")
+        raise
+    finally:
+        _unlock_run(plan.out)
+    ctx.barrier()
+    return {name: r.metrics for name, r in results.items()}
+
+
+def _run_all(
+    plan: ExperimentPlan,
+    data: LoadedDataset,
+    ctx: DistContext,
+    folds: list[Fold],
+    refs: dict[str, dict[str, ReferenceResult]],
+    record: dict[str, Any],
+) -> dict[str, VariantResult]:
     if plan.show_progress and ctx.is_main:
         _print_references(refs)
     signature_base = {"config": record["config"], "dataset": data.manifest_sha256}
@@ -722,8 +913,4 @@ def run_experiment(plan: ExperimentPlan, ctx: DistContext) -> dict[str, list[Fol
         results[variant.name] = _run_variant(plan, data, ctx, variant, folds, signature_base)
     if ctx.is_main:
         _write_tables(plan, data, results, refs)
-        record["finished_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        record["seconds_this_invocation"] = time.perf_counter() - t0
-        _write_json(plan.out / RUN_RECORD, _clean(record))
-    ctx.barrier()
-    return {name: r.metrics for name, r in results.items()}
+    return results
