@@ -14,9 +14,11 @@ use evenly spaced frames (:func:`spaced_rows`).
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Final
 
 import cv2
 import numpy as np
@@ -29,6 +31,8 @@ from torch.utils.data import Dataset as TorchDataset
 
 from labeling.contract import (
     ARROW_SCHEMA,
+    BIN_WIDTH_ML,
+    IMAGE_FITS,
     MANIFEST_NAME,
     OPTIONAL_COLUMNS,
     Manifest,
@@ -38,7 +42,7 @@ from labeling.contract import (
     trial_files,
 )
 from schemas.errors import ConfigError, DatasetError
-from schemas.tactile import N_CHANNELS
+from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 from training.preprocess import (
     TACTILE_INPUTS,
     jitter_image,
@@ -167,22 +171,19 @@ def load_dataset(root: Path) -> LoadedDataset:
     raw = read_manifest_bytes(root)  # a regular file, read once: what is parsed is what is hashed
     manifest = manifest_from_bytes(raw, source=root / MANIFEST_NAME)
     sha = hashlib.sha256(raw).hexdigest()
-    if manifest.n_classes != n_classes(manifest.max_volume_ml):
-        raise DatasetError(
-            f"{root}: manifest n_classes {manifest.n_classes} disagrees with max_volume_ml "
-            f"{manifest.max_volume_ml} ({n_classes(manifest.max_volume_ml)} classes)"
-        )
-    if len(manifest.image_size) != 2 or min(manifest.image_size) < 8:
-        raise DatasetError(
-            f"{root}: manifest image_size {manifest.image_size} is not (height, width)"
-        )
+    check_manifest(root, manifest)
     files = trial_files(root, manifest)
     if not files:
         raise DatasetError(f"{root}: the manifest lists no trials")
-    parts = [
-        _read_trial(path, entry.trial_id)
-        for path, entry in zip(files, manifest.trials, strict=True)
-    ]
+    parts = []
+    for path, entry in zip(files, manifest.trials, strict=True):
+        part = _read_trial(path, entry.trial_id)
+        rows = len(part["volume_ml"])
+        if rows != entry.n_pairs:
+            raise DatasetError(
+                f"{root}: {entry.file} holds {rows} pairs, the manifest says {entry.n_pairs}"
+            )
+        parts.append(part)
     pairs = Pairs(
         trial_id=np.concatenate([p["trial_id"] for p in parts]),
         pair_index=np.concatenate([p["pair_index"] for p in parts]),
@@ -195,6 +196,124 @@ def load_dataset(root: Path) -> LoadedDataset:
     )
     _check_values(root, pairs, manifest)
     return LoadedDataset(root=root, manifest=manifest, manifest_sha256=sha, pairs=pairs)
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _check_statistics(root: Path, name: str, values: object, *, optional: bool) -> None:
+    if optional and values == []:
+        return
+    if (
+        not isinstance(values, list)
+        or len(values) != N_CHANNELS
+        or not all(_is_number(v) for v in values)
+    ):
+        shown = f"{len(values)} values" if isinstance(values, list) else repr(values)[:40]
+        raise DatasetError(
+            f"{root}: manifest {name} is {shown}, not {N_CHANNELS} finite numbers (one per "
+            "tactile channel)"
+        )
+    if name.endswith("_std") and not all(v >= 0 for v in values):  # type: ignore[operator]
+        raise DatasetError(f"{root}: manifest {name} has a negative standard deviation")
+
+
+def inside(root: Path, relative: str) -> Path | None:
+    """``root / relative`` when it names a path inside ``root`` (after resolving symlinks),
+    else None: an absolute path, ``..`` or a symlink out of the folder."""
+    rel = Path(relative)
+    if not relative or rel.is_absolute() or ".." in rel.parts:
+        return None
+    path = root / rel
+    try:
+        resolved = path.resolve(strict=False)
+        base = root.resolve(strict=True)
+    except (OSError, RuntimeError):  # a symlink loop
+        return None
+    return path if resolved.is_relative_to(base) and resolved != base else None
+
+
+def check_manifest(root: Path, manifest: Manifest) -> None:
+    """The manifest's own consistency, before any trial file is opened: field types, the
+    class count, the image size, the tactile statistics and channel order, and trial entries
+    that are unique and name files inside the dataset folder. Raises DatasetError naming the
+    first problem."""
+    if not _is_number(manifest.max_volume_ml) or manifest.max_volume_ml <= 0:
+        raise DatasetError(
+            f"{root}: manifest max_volume_ml {manifest.max_volume_ml!r} is not a positive number"
+        )
+    if not _is_number(manifest.bin_width_ml) or manifest.bin_width_ml != BIN_WIDTH_ML:
+        raise DatasetError(
+            f"{root}: manifest bin_width_ml {manifest.bin_width_ml!r}, the label rule's is "
+            f"{BIN_WIDTH_ML:g} ml"
+        )
+    if manifest.n_classes != n_classes(manifest.max_volume_ml):
+        raise DatasetError(
+            f"{root}: manifest n_classes {manifest.n_classes} disagrees with max_volume_ml "
+            f"{manifest.max_volume_ml} ({n_classes(manifest.max_volume_ml)} classes)"
+        )
+    size = manifest.image_size
+    if len(size) != 2 or not all(_is_count(v) and v >= 8 for v in size):
+        raise DatasetError(f"{root}: manifest image_size {list(size)} is not (height, width)")
+    if manifest.image_fit not in IMAGE_FITS:
+        raise DatasetError(
+            f"{root}: manifest image_fit {manifest.image_fit!r} is not one of "
+            f"{', '.join(IMAGE_FITS)}"
+        )
+    roi = manifest.image_roi_px
+    if roi is not None and not (
+        isinstance(roi, list)
+        and len(roi) == 4
+        and all(isinstance(v, int) and not isinstance(v, bool) for v in roi)
+        and roi[2] > 0
+        and roi[3] > 0
+    ):
+        raise DatasetError(f"{root}: manifest image_roi_px {roi!r} is not [x, y, width, height]")
+    empty = manifest.n_pairs == 0  # no pairs, no statistics (refused below, for that)
+    _check_statistics(root, "tactile_mean", manifest.tactile_mean, optional=empty)
+    _check_statistics(root, "tactile_std", manifest.tactile_std, optional=empty)
+    _check_statistics(root, "tactile_tared_mean", manifest.tactile_tared_mean, optional=True)
+    _check_statistics(root, "tactile_tared_std", manifest.tactile_tared_std, optional=True)
+    if list(manifest.tactile_channels) != list(CHANNEL_NAMES):
+        raise DatasetError(
+            f"{root}: manifest tactile_channels are not the format's channel order "
+            "(schemas/tactile.py); relabel with this vt-label"
+        )
+    if not isinstance(manifest.trials, list):
+        raise DatasetError(f"{root}: manifest trials is not a list")
+    ids: set[str] = set()
+    files: set[str] = set()
+    for entry in manifest.trials:
+        if not isinstance(entry.trial_id, str) or not entry.trial_id:
+            raise DatasetError(f"{root}: manifest trial id {entry.trial_id!r} is not a name")
+        if not isinstance(entry.file, str) or inside(root, entry.file) is None:
+            raise DatasetError(
+                f"{root}: manifest entry {entry.trial_id} names {entry.file!r}, which is not a "
+                "file inside the dataset folder; refusing to open it"
+            )
+        if not _is_count(entry.n_pairs):
+            raise DatasetError(
+                f"{root}: manifest entry {entry.trial_id} n_pairs {entry.n_pairs!r} is not a count"
+            )
+        if entry.trial_id in ids or entry.file in files:
+            raise DatasetError(f"{root}: manifest lists trial {entry.trial_id} twice")
+        ids.add(entry.trial_id)
+        files.add(entry.file)
+    total = sum(e.n_pairs for e in manifest.trials)
+    if manifest.n_pairs != total:
+        raise DatasetError(
+            f"{root}: manifest n_pairs {manifest.n_pairs!r}, its trials hold {total}"
+        )
+
+
+VOLUME_MARGIN_ML: Final = BIN_WIDTH_ML
+"""How far a ground-truth volume may lie outside ``[0, max_volume_ml]`` (sensor noise, the
+water still in the tube) before the dataset is refused as inconsistent."""
 
 
 def _check_values(root: Path, pairs: Pairs, manifest: Manifest) -> None:
@@ -218,6 +337,16 @@ def _check_values(root: Path, pairs: Pairs, manifest: Manifest) -> None:
         )
     if not np.isfinite(pairs.volume_ml).all():
         raise DatasetError(f"{root}: non-finite volumes")
+    low, high = -VOLUME_MARGIN_ML, manifest.max_volume_ml + VOLUME_MARGIN_ML
+    outside = (pairs.volume_ml < low) | (pairs.volume_ml > high)
+    if outside.any():
+        row = int(np.flatnonzero(outside)[0])
+        raise DatasetError(
+            f"{root}: trial {pairs.trial_id[row]} pair {pairs.pair_index[row]}: volume "
+            f"{pairs.volume_ml[row]:g} ml lies far outside the manifest's range 0.."
+            f"{manifest.max_volume_ml:g} ml ({int(outside.sum())} pairs; the labels would "
+            "clip them)"
+        )
     bad = (pairs.label < 0) | (pairs.label >= manifest.n_classes)
     if bad.any():
         raise DatasetError(
