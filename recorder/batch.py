@@ -67,6 +67,10 @@ class RecordConfig:
     """Run fill trials to this volume under open-loop pump control."""
     flow_ml_s: float | None = None
     """Pump flow of fill trials (default: the protocol's)."""
+    grip_force_n: float | None = None
+    """Commanded grip force of every trial, N (default: the rig's nominal force, which the
+    simulated rig perturbs per trial). Training data for a closed loop whose grasp controller
+    changes the grip should cover the forces it commands."""
     hold_s: float | None = None
     """Hold duration, s (default 5; fill trials: the settling hold after the fill)."""
     realtime: bool = False
@@ -111,6 +115,8 @@ class RecordConfig:
             raise ConfigError("--flow applies to fill trials only (add --fill-to ML)")
         if self.flow_ml_s is not None and self.flow_ml_s <= 0:
             raise ConfigError(f"--flow must be positive, got {self.flow_ml_s:g} ml/s")
+        if self.grip_force_n is not None and not 0.0 < self.grip_force_n <= 1000.0:
+            raise ConfigError(f"--grip-force must lie in (0, 1000] N, got {self.grip_force_n:g}")
         if self.hold_s is not None and not 0.0 <= self.hold_s <= 3600.0:
             raise ConfigError(f"--hold must lie in 0..3600 s, got {self.hold_s:g}")
         if not 0.001 <= self.flush_interval_s <= 60.0:
@@ -145,6 +151,7 @@ class BatchSettings:
     fill_to_ml: float | None = None
     flow_ml_s: float | None = None
     hold_s: float = 5.0
+    grip_force_n: float | None = None
     rig: str = "sim"
     camera: bool = True
     """False: recorded with ``--no-camera`` (a camera-free simulated rig). Batches recorded
@@ -209,6 +216,7 @@ def trial_spec(settings: BatchSettings, index: int) -> TrialSpec:
         target_ml=settings.fill_to_ml if fill else None,
         flow_ml_s=settings.flow_ml_s,
         hold_s=settings.hold_s,
+        grip_force_n=settings.grip_force_n,
         seed=trial_seed(settings.seed, index),
         batch_index=index,
     )
@@ -270,6 +278,7 @@ def _given_settings(cfg: RecordConfig) -> dict[str, Any]:
         "fill_to_ml": cfg.fill_to_ml,
         "flow_ml_s": cfg.flow_ml_s,
         "hold_s": cfg.hold_s,
+        "grip_force_n": cfg.grip_force_n,
         "rig": cfg.rig,
         "camera": None if cfg.camera is None else bool(cfg.camera),
     }
@@ -293,9 +302,12 @@ def _resume_settings(batch_file: Path, given: dict[str, Any]) -> BatchSettings:
                     f"--no-camera contradicts the batch being resumed (recorded with a camera, "
                     f"{batch_file}); drop it or use another --out"
                 )
-            flag = {"fill_to_ml": "--fill-to", "volume_ml": "--volume", "flow_ml_s": "--flow"}.get(
-                key, f"--{key.removesuffix('_s')}"
-            )
+            flag = {
+                "fill_to_ml": "--fill-to",
+                "volume_ml": "--volume",
+                "flow_ml_s": "--flow",
+                "grip_force_n": "--grip-force",
+            }.get(key, f"--{key.removesuffix('_s')}")
             raise ConfigError(
                 f"{flag} {value} contradicts the batch being resumed ({key} = "
                 f"{getattr(settings, key)} in {batch_file}); drop it or use another --out"

@@ -67,6 +67,13 @@ def _record_parser() -> ArgumentParser:
         "--fill-to", type=float, metavar="ML", help="fill trials: pump to this volume (open loop)"
     )
     parser.add_argument("--flow", type=float, metavar="ML_S", help="pump flow of fill trials")
+    parser.add_argument(
+        "--grip-force",
+        type=float,
+        metavar="N",
+        help="commanded grip force of every trial, N (default: the rig's, perturbed per trial "
+        "on the simulated rig)",
+    )
     parser.add_argument("--hold", type=float, metavar="S", help="hold time, s (default 5)")
     parser.add_argument(
         "--realtime", action="store_true", help="pace the simulated rig to the wall clock"
@@ -111,6 +118,7 @@ def _record(argv: Sequence[str] | None) -> int:
         volume_ml=args.volume,
         fill_to_ml=args.fill_to,
         flow_ml_s=args.flow,
+        grip_force_n=args.grip_force,
         hold_s=args.hold,
         realtime=args.realtime,
         camera=False if args.no_camera else None,
