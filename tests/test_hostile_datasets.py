@@ -25,7 +25,7 @@ def good(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
 
 
-def _manifest(change: Callable[[dict], None]) -> Callable[[Path], None]:
+def _manifest(change: Callable[[dict], object]) -> Callable[[Path], None]:
     def apply(ds: Path) -> None:
         raw = json.loads((ds / "manifest.json").read_text())
         change(raw)
@@ -70,7 +70,7 @@ def _duplicate_trial(ds: Path) -> None:
     _manifest(lambda m: m["trials"].append(dict(m["trials"][0])))(ds)
 
 
-BROKEN: dict[str, tuple[Callable[[Path], None], str]] = {
+BROKEN: dict[str, tuple[Callable[[Path], object], str]] = {
     "inconsistent_dataset_volumes_far_above_the_maximum": (_volumes(900.0), "900 ml"),
     "inconsistent_dataset_volumes_far_below_zero": (_volumes(-50.0), "-50 ml"),
     "inconsistent_dataset_tactile_mean_of_2_values": (

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import IO
 
 import pytest
 
@@ -25,7 +26,7 @@ def _one_line(code: int, err: str, needle: str) -> None:
     assert len(lines) == 1 and needle in lines[0], lines
 
 
-def _held(path: Path):  # type: ignore[no-untyped-def]
+def _held(path: Path) -> IO[str]:
     handle = open(path, "a", encoding="utf-8")  # noqa: SIM115
     fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     return handle

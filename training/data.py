@@ -219,7 +219,7 @@ def _check_statistics(root: Path, name: str, values: object, *, optional: bool) 
             f"{root}: manifest {name} is {shown}, not {N_CHANNELS} finite numbers (one per "
             "tactile channel)"
         )
-    if name.endswith("_std") and not all(v >= 0 for v in values):  # type: ignore[operator]
+    if name.endswith("_std") and not all(v >= 0 for v in values):
         raise DatasetError(f"{root}: manifest {name} has a negative standard deviation")
 
 
