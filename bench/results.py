@@ -156,6 +156,8 @@ EPOCHS = 8
 
 
 PYTHON = ".venv/bin/python"
+GRASP_GRIPS_N = (2.4, 6.4)
+"""The default grasp plans' light and heavy grips on the simulated rig (0.6 and 1.6 x 4 N)."""
 TABLE1_STAGES = ("label-static", "train-table1", "train-table1-raw", "train-fc27")
 _TIMES_LOCK = threading.Lock()
 
@@ -246,8 +248,9 @@ class Paths:
     def fc27_preset(self) -> Path:
         return self.out / "presets" / "cpu-fc27.toml"
 
-    def fill_raw(self, flow: float) -> Path:
-        return self.out / "cl" / f"raw_fill{flow:g}"
+    def fill_raw(self, flow: float, grip_n: float | None = None) -> Path:
+        grip = "" if grip_n is None else f"_grip{grip_n:g}"
+        return self.out / "cl" / f"raw_fill{flow:g}{grip}"
 
     @property
     def cl_dataset(self) -> Path:
@@ -320,10 +323,22 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
                 _rel(p.fill_raw(flow)), *hold, "--resume", "-q"]
         # fmt: on
         out.append((f"record-fill{flow:g}", argv, p.fill_raw(flow)))
+    # and at the grasp controller's light and heavy grips: a model that has seen only the
+    # nominal grip misreads the skin once the controller raises the grip above 100 ml
+    for k, grip in enumerate(GRASP_GRIPS_N):
+        for flow, seed in zip(size.fill_flows, size.fill_seeds, strict=True):
+            # fmt: off
+            argv = ["vt-record", "--rig", "sim", "--trials", str(max(1, size.fill_trials // 2)),
+                    "--fill-to", f"{size.fill_to_ml:g}", "--flow", f"{flow:g}", "--grip-force",
+                    f"{grip:g}", "--seed", str(seed + 10 * (k + 1)), "--out",
+                    _rel(p.fill_raw(flow, grip)), *hold, "--resume", "-q"]
+            # fmt: on
+            out.append((f"record-fill{flow:g}-grip{grip:g}", argv, p.fill_raw(flow, grip)))
     out += [
         (
             "label-closed-loop",
             ["vt-label", _rel(p.static_raw), *(_rel(p.fill_raw(f)) for f in size.fill_flows),
+             *(_rel(p.fill_raw(f, g)) for g in GRASP_GRIPS_N for f in size.fill_flows),
              "--out", _rel(p.cl_dataset), "--jobs", "2", "-q"],
             p.cl_dataset / "manifest.json",
         ),
@@ -386,6 +401,9 @@ def estimate(size: Size) -> dict[str, float]:
     }
     for flow, sim in zip(size.fill_flows, fill_sim, strict=True):
         out[f"record-fill{flow:g}"] = size.fill_trials * sim / RECORD_FILL_SIM_PER_WALL
+        for grip in GRASP_GRIPS_N:
+            n = max(1, size.fill_trials // 2)
+            out[f"record-fill{flow:g}-grip{grip:g}"] = n * sim / RECORD_FILL_SIM_PER_WALL
     out["label-closed-loop"] = LABEL_S_PER_SIM_S * (static_sim + all_fill_sim)
     out["train-closed-loop-tactile"] = 2 * (k + 1) * TACTILE_FOLD_S
     out["train-closed-loop-fused"] = image_variant(n_cl, True)
@@ -662,6 +680,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--doc", type=Path, default=None, help="page to fill (default docs/results.md)")
     ap.add_argument("--estimate", action="store_true", help="print the plan and time, and exit")
+    ap.add_argument(
+        "--lane",
+        choices=("table1", "closed-loop"),
+        default=None,
+        help="run one lane only (another invocation runs the other; the page is written when "
+        "every stage is done)",
+    )
     args = ap.parse_args(argv)
     size = SIZES[args.size]
     out = args.out or ROOT / "runs" / ("results" if args.size == "full" else f"results-{args.size}")
@@ -699,6 +724,8 @@ def main(argv: list[str] | None = None) -> int:
         [s for s in plan if s[0] in TABLE1_STAGES],
         [s for s in plan if s[0] not in TABLE1_STAGES and s[0] != "record-static"],
     ]
+    if args.lane is not None:
+        lanes = [lanes[0] if args.lane == "table1" else lanes[1]]
     failures: list[str] = []
 
     def run_lane(lane: list[tuple[str, list[str], Path]]) -> None:
@@ -722,6 +749,9 @@ def main(argv: list[str] | None = None) -> int:
     if failures:
         print("\n".join(failures), file=sys.stderr)
         return 1
+    if args.lane is not None and not all(stages.done(n, a, p_) for n, a, p_ in plan):
+        print(f"[results] lane {args.lane} done; run without --lane to write the page")
+        return 0
     if not doc.is_file():
         doc.parent.mkdir(parents=True, exist_ok=True)
         doc.write_text(DOC.read_text("utf-8"), "utf-8")
