@@ -99,12 +99,9 @@ class TrialMetadata:
                     _ints(value, f.name)
                 kwargs[f.name] = value
             elif kind.startswith("list"):
-                value = _json(raw, f.name, list)
-                if f.name == "camera_roi_px" and not (
-                    len(value) == 4 and all(_is_int(v) for v in value)
-                ):
-                    raise MetadataError(f"{f.name} {raw[:60]!r} is not [x, y, width, height]")
-                kwargs[f.name] = value
+                # a list; what its values mean is for its reader to check (the labeler says
+                # how to label a log whose camera region is unusable)
+                kwargs[f.name] = _json(raw, f.name, list)
             elif kind.startswith("float"):
                 kwargs[f.name] = _float(raw, f.name)
             elif kind.startswith("int"):
