@@ -151,7 +151,8 @@ def test_endless_input_dataset_trial_file_refused_by_vt_train(
     code = train_main([str(ds), "--out", str(tmp_path / "run"), "--tactile", "raw"])
     err = capsys.readouterr().err
     _one_line(code, err, victim.name)
-    assert "not a regular file" in err
+    # a FIFO is refused as such; the symlink already as pointing out of the dataset folder
+    assert "not a regular file" in err or "not a file inside the dataset folder" in err
 
 
 @pytest.mark.parametrize("kind", sorted(ENDLESS))
