@@ -29,6 +29,8 @@ class DemoSize:
 
     static_trials: int
     fill_trials: int
+    grip_fill_trials: int
+    """Open-loop fills at each of the grasp controller's light and heavy grips."""
     hold_s: float
     fills: int
     modalities: str
@@ -38,11 +40,25 @@ class DemoSize:
 
 SIZES = {
     "full": DemoSize(
-        static_trials=40, fill_trials=6, hold_s=5.0, fills=4, modalities="all", epochs=None, folds=3
+        static_trials=40,
+        fill_trials=4,
+        grip_fill_trials=2,
+        hold_s=5.0,
+        fills=4,
+        modalities="all",
+        epochs=None,
+        folds=3,
     ),
     # The end-to-end test: every stage, as small as still means something.
     "tiny": DemoSize(
-        static_trials=6, fill_trials=1, hold_s=1.5, fills=1, modalities="fused", epochs=1, folds=2
+        static_trials=6,
+        fill_trials=1,
+        grip_fill_trials=1,
+        hold_s=1.5,
+        fills=1,
+        modalities="fused",
+        epochs=1,
+        folds=2,
     ),
 }
 
@@ -97,8 +113,18 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
     stages.run("record-fill", [
         _bin("vt-record"), "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to", "150",
         "--out", str(fills_raw), "--seed", str(seed + 1), "--resume"], produces=fills_raw)
+    # and at the grasp controller's light and heavy grips (0.6 and 1.6 x the rig's 4 N), which
+    # the closed-loop fills command below 50 and above 100 ml
+    grip_raws = []
+    for k, grip in enumerate(("2.4", "6.4")):
+        grip_raw = out / f"raw_fill_grip{grip}"
+        stages.run(f"record-fill-grip{grip}", [
+            _bin("vt-record"), "--rig", "sim", "--trials", str(size.grip_fill_trials),
+            "--fill-to", "150", "--grip-force", grip, "--out", str(grip_raw),
+            "--seed", str(seed + 10 * (k + 1)), "--resume"], produces=grip_raw)
+        grip_raws.append(str(grip_raw))
     stages.run("label", [
-        _bin("vt-label"), str(raw), str(fills_raw), "--out", str(dataset)],
+        _bin("vt-label"), str(raw), str(fills_raw), *grip_raws, "--out", str(dataset)],
         produces=dataset / "manifest.json")
     train_argv = [
         _bin("vt-train"), str(dataset), "--out", str(train), "--preset", "cpu",

@@ -35,8 +35,10 @@ def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
         assert report.ok, report.lines()
 
     manifest = json.loads((out / "dataset" / "manifest.json").read_text())
-    assert len(manifest["trials"]) == 6 and manifest["n_pairs"] > 0
-    assert len(list((out / "dataset" / "trials").glob("*.parquet"))) == 6
+    # 6 static trials and the open-loop fills: 1 at the nominal grip, 1 at each of two others
+    scenarios = sorted(t["scenario"] for t in manifest["trials"])
+    assert scenarios == ["fill"] * 3 + ["static"] * 6 and manifest["n_pairs"] > 0
+    assert len(list((out / "dataset" / "trials").glob("*.parquet"))) == 9
 
     metrics = json.loads((out / "train" / "metrics.json").read_text())
     assert metrics["rows"]["multi-task"]["fused"]["mae_ml_mean"] >= 0
@@ -55,7 +57,13 @@ def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
     )
     assert verify.returncode == 0, verify.stdout + verify.stderr
 
-    for png in ("table1.png", "fill_estimate.png", "fill_traces.png", "static_traces.png"):
+    for png in (
+        "table1.png",
+        "fills.png",
+        "fill_estimate.png",
+        "fill_traces.png",
+        "static_traces.png",
+    ):
         assert (out / png).stat().st_size > 10_000, png
     assert "open it with: rerun" in res.stdout
 

@@ -311,9 +311,11 @@ def check_manifest(root: Path, manifest: Manifest) -> None:
         )
 
 
-VOLUME_MARGIN_ML: Final = BIN_WIDTH_ML
-"""How far a ground-truth volume may lie outside ``[0, max_volume_ml]`` (sensor noise, the
-water still in the tube) before the dataset is refused as inconsistent."""
+VOLUME_MARGIN_ML: Final = 5 * BIN_WIDTH_ML
+"""How far a ground-truth volume may lie above ``max_volume_ml`` (below 0: one bin) before the dataset is
+refused as inconsistent. An open-loop fill to the top of the range runs past it (the pump's
+latency, its per-trial flow error: 160 ml measured at 15 ml/s), and those pairs are real
+ground truth in the last class; a volume of several times the range is a broken dataset."""
 
 
 def _check_values(root: Path, pairs: Pairs, manifest: Manifest) -> None:
@@ -337,7 +339,7 @@ def _check_values(root: Path, pairs: Pairs, manifest: Manifest) -> None:
         )
     if not np.isfinite(pairs.volume_ml).all():
         raise DatasetError(f"{root}: non-finite volumes")
-    low, high = -VOLUME_MARGIN_ML, manifest.max_volume_ml + VOLUME_MARGIN_ML
+    low, high = -BIN_WIDTH_ML, manifest.max_volume_ml + VOLUME_MARGIN_ML
     outside = (pairs.volume_ml < low) | (pairs.volume_ml > high)
     if outside.any():
         row = int(np.flatnonzero(outside)[0])
