@@ -14,4 +14,3 @@ def test_a_camera_free_log_passes_the_checker(tmp_path: Path) -> None:
     (log,) = sorted(out.glob("*.mcap"))
     report = check_log(log)
     assert report.ok, report.lines()
-
