@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Final, Literal
 
 from schemas.errors import ConfigError
+from schemas.files import CONFIG_FILE_LIMIT, FileReadError, read_regular
 from schemas.tactile import N_CHANNELS
 
 TactileFormat = Literal["ascii", "binary"]
@@ -195,10 +196,10 @@ def load_rig_config(path: str | Path) -> RigConfig:
     """Read and validate a TOML rig config. Raises :class:`ConfigError` with a one-line fix."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such rig config file") from None
-    except (OSError, UnicodeDecodeError) as exc:
+        text = read_regular(path, limit=CONFIG_FILE_LIMIT, what="rig config").decode("utf-8")
+    except FileReadError as exc:
+        raise ConfigError(f"{path}: cannot read rig config: {exc.detail}") from None
+    except UnicodeDecodeError as exc:
         raise ConfigError(f"{path}: cannot read rig config: {exc}") from None
     return parse_rig_config(text, source=str(path))
 

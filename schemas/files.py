@@ -17,6 +17,9 @@ from typing import BinaryIO
 
 from schemas.errors import VtError
 
+CONFIG_FILE_LIMIT = 1 << 20
+"""Bytes a TOML settings file (rig config, sim config, preset) may have: 1 MiB."""
+
 
 class FileReadError(VtError):
     """A path cannot be read as a regular file; ``detail`` says why (without the path)."""

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Final, Literal
 
 from schemas.errors import ConfigError
+from schemas.files import CONFIG_FILE_LIMIT, FileReadError, read_regular
 
 Optimizer = Literal["sgd", "adamw"]
 
@@ -166,10 +167,11 @@ def preset_from_toml(path: Path) -> Preset:
     Its name is the file's stem; every changed field shows in the run record's differences.
     """
     try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"--preset {path}: no such file") from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        text = read_regular(path, limit=CONFIG_FILE_LIMIT, what="preset file").decode("utf-8")
+        raw = tomllib.loads(text)
+    except FileReadError as exc:
+        raise ConfigError(f"--preset {path}: {exc.detail}") from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError(f"--preset {path}: unreadable ({exc})") from None
     base = raw.pop("base", "paper")
     if base not in PRESETS:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from schemas.errors import ConfigError
+from schemas.files import CONFIG_FILE_LIMIT, FileReadError, read_regular
 
 
 @dataclass(slots=True)
@@ -257,11 +258,11 @@ class SimConfig:
         """Read a TOML file whose top level is this config (``[cup]``, ``[skin]``, ...)."""
         path = Path(path)
         try:
-            with path.open("rb") as f:
-                data = tomllib.load(f)
-        except FileNotFoundError:
-            raise ConfigError(f"{path}: no such sim config file") from None
-        except tomllib.TOMLDecodeError as exc:
+            raw = read_regular(path, limit=CONFIG_FILE_LIMIT, what="sim config")
+            data = tomllib.loads(raw.decode("utf-8"))
+        except FileReadError as exc:
+            raise ConfigError(f"{path}: cannot read sim config: {exc.detail}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
             raise ConfigError(f"{path}: not valid TOML: {exc}") from None
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
