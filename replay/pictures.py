@@ -139,12 +139,16 @@ def plot_fills(summary_path: Path, out: Path) -> Path:
 
 def plot_table1(metrics_path: Path, out: Path) -> Path:
     """Bars of mean absolute error (ml) with standard errors, grouped like the paper's Table 1
-    (``vt-train``'s metrics.json: rows = tasks, columns = modalities)."""
-    rows = json.loads(metrics_path.read_text())["rows"]
+    (``vt-train``'s metrics.json: rows = tasks, columns = modalities), only the tasks the run
+    trained, and the closed-form references as dashed lines."""
+    metrics = json.loads(metrics_path.read_text())
+    rows = metrics["rows"]
+    tasks = [
+        ROW_NAMES[t] for t in TASKS if any(rows.get(ROW_NAMES[t], {}).get(m) for m in MODALITIES)
+    ]
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
     width = 0.25
-    tasks = [ROW_NAMES[t] for t in TASKS]
     for j, modality in enumerate(MODALITIES):
         cells = [(i, rows.get(task, {}).get(modality)) for i, task in enumerate(tasks)]
         cells = [(i, c) for i, c in cells if c is not None]
@@ -157,10 +161,19 @@ def plot_table1(metrics_path: Path, out: Path) -> Path:
                 capsize=3,
                 label=modality,
             )
+            for i, c in cells:
+                ax.annotate(f"{c['mae_ml_mean']:.1f}", (i + (j - 1) * width, c["mae_ml_mean"]),
+                            textcoords="offset points", xytext=(0, 3), ha="center", fontsize=8)  # fmt: skip
+    styles = iter(("--", ":", "-."))
+    for kind, by_mode in (metrics.get("references") or {}).items():
+        for mode, entry in by_mode.items():
+            if entry and entry.get("mae_ml_mean") is not None:
+                ax.axhline(entry["mae_ml_mean"], color="grey", lw=1, ls=next(styles, "--"),
+                           label=f"reference {kind} ({mode}): {entry['mae_ml_mean']:.1f}")  # fmt: skip
     ax.set_xticks(range(len(tasks)), tasks)
     ax.set_ylabel("mean absolute error (ml)")
     ax.set_title("Table 1 analog: volume error by input and task (mean +/- SE over folds)")
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     return out
