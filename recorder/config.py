@@ -195,6 +195,8 @@ class RigConfig:
 def load_rig_config(path: str | Path) -> RigConfig:
     """Read and validate a TOML rig config. Raises :class:`ConfigError` with a one-line fix."""
     path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        raise ConfigError(f"{path}: no such rig config file")
     try:
         text = read_regular(path, limit=CONFIG_FILE_LIMIT, what="rig config").decode("utf-8")
     except FileReadError as exc:

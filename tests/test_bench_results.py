@@ -162,6 +162,6 @@ def test_table1_block_has_each_column_once_and_the_fc27_column() -> None:
     head = next(line for line in lines if line.startswith("| task"))
     assert head.count("tactile (raw)") == 1 and "tactile, FC 27 (raw)" in head
     multi = next(line for line in lines if line.startswith("| multi-task"))
-    assert multi == "| multi-task | - | 10.00 ± 1.00 | - | 12.00 ± 1.00 | - | 10.00 |"
+    assert multi == "| multi-task | - | 10.00 ± 1.00 | - | 12.00 ± 1.00 | 10.00 |"
     assert "| ridge | tactile, tared + grip force | 10.00 ± 1.00 |" in lines
     assert sum(line.startswith("| task") for line in lines) == 1

@@ -75,4 +75,4 @@ def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
         timeout=300,
     )
     assert again.returncode == 0, again.stderr[-2000:]
-    assert again.stdout.count("reusing") == 7
+    assert again.stdout.count("reusing") == 9  # every stage

@@ -341,7 +341,10 @@ def test_the_interval_stop_rule_stops_once_the_lower_end_reaches_the_target(
         assert isinstance(run["truth_in_interval_at_stop"], bool)
     assert est["stop_estimate_ml"] >= 30.0
     assert itv["stop_low_ml"] >= 30.0  # the lower end reached the target
-    assert itv["final_ml"] > est["final_ml"]  # the same world, a later stop
+    # the same world: never an earlier stop (the same one when the estimate jumps past both
+    # thresholds in one step, as this small model's can)
+    assert itv["final_ml"] >= est["final_ml"]
+    assert itv["stop_estimate_ml"] >= 36.0
 
     # A replay of the interval-rule fill, with the same rule, stops at the same frame.
     replayed = work / "rule_replayed.json"

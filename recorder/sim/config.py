@@ -257,6 +257,8 @@ class SimConfig:
     def from_toml(cls, path: str | Path) -> SimConfig:
         """Read a TOML file whose top level is this config (``[cup]``, ``[skin]``, ...)."""
         path = Path(path)
+        if not path.exists() and not path.is_symlink():
+            raise ConfigError(f"{path}: no such sim config file")
         try:
             raw = read_regular(path, limit=CONFIG_FILE_LIMIT, what="sim config")
             data = tomllib.loads(raw.decode("utf-8"))
