@@ -30,6 +30,11 @@ from replay.player import Step
 from schemas.tactile import BASELINE_PHASE, GLITCH_JUMP_UT, despike
 
 FILL_PHASE = "fill"
+GRIP_SETTLE_S = 1.0
+"""After a grasp-plan change the pump controller does not stop the pump for this long: the skin
+creeps towards the new grip (2 s time constant in the simulator) and the single-step estimate
+swings meanwhile; measured, without it unfiltered fills to 80 and 120 ml stopped at the 50 and
+100 ml plan changes (docs/replay.md)."""
 HELD_PHASES = ("hold", "fill")
 
 
@@ -70,6 +75,7 @@ class Pipeline:
         filter_config: FilterConfig | None = None,
         latch: bool = True,
         stop_rule: str = "estimate",
+        grip_settle_s: float = GRIP_SETTLE_S,
     ) -> None:
         self.estimator = estimator
         self.pump = (
@@ -85,6 +91,8 @@ class Pipeline:
         """Tactile frames with a channel's read glitch replaced (see :meth:`_despike`)."""
         self._last_phase: str | None = None
         self._held_since_ns: int | None = None
+        self._settle_ns = round(grip_settle_s * 1e9)
+        self._plan_changed_ns: int | None = None
 
     @property
     def target_ml(self) -> float | None:
@@ -131,11 +139,22 @@ class Pipeline:
         control = filtered if math.isfinite(filtered) else estimate.volume_ml
         low, high = self.estimator.interval(control)
         pump_command = None
+        settling = (
+            self._plan_changed_ns is not None
+            and step.time_ns - self._plan_changed_ns < self._settle_ns
+        )
         if self.pump is not None and step.phase == FILL_PHASE:
-            pump_command = self.pump.step(control, time_ns=step.time_ns, low_ml=low, high_ml=high)
+            if settling and not self.pump.stopped:
+                pump_command = True  # the skin is settling to a new grip: no stop on it
+            else:
+                pump_command = self.pump.step(
+                    control, time_ns=step.time_ns, low_ml=low, high_ml=high
+                )
         change = None
         if held and math.isfinite(control):
             change = self.grasp.step(control, time_ns=step.time_ns)
+            if change is not None:
+                self._plan_changed_ns = step.time_ns
         return Decision(
             step, estimate, filtered, control, pump_command, change, self.grasp.current, low, high
         )
