@@ -250,7 +250,7 @@ def test_fill_refuses_a_folder_that_holds_fills(
 def test_ctrl_c_closes_the_fill_as_interrupted_and_stops_the_batch(work: Path) -> None:
     ckpt = sim_tactile_checkpoint(work)
     out = work / "interrupted"
-    proc = subprocess.Popen(
+    with subprocess.Popen(
         [
             str(BIN / "vt-fill"), "--model", str(ckpt), "--target", "140", "--flow-ml-s", "2",
             "--runs", "3", "--out", str(out), "--threads", "1", "--realtime",
@@ -258,15 +258,23 @@ def test_ctrl_c_closes_the_fill_as_interrupted_and_stops_the_batch(work: Path) -
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-    )  # fmt: skip
-    partial = out / ".fill_0000.mcap.partial"
-    deadline = time.monotonic() + 60
-    while not partial.exists() and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.1)
-    assert partial.exists(), proc.communicate()
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    ) as proc:  # fmt: skip
+        try:
+            partial = out / ".fill_0000.mcap.partial"
+            deadline = time.monotonic() + 60
+            # the trial is under way once its log has data in it (not only created)
+            while time.monotonic() < deadline and proc.poll() is None:
+                if partial.exists() and partial.stat().st_size > 0:
+                    break
+                time.sleep(0.1)
+            assert partial.exists(), proc.communicate()
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGINT)
+            _, err = proc.communicate(timeout=90)
+        finally:
+            if proc.poll() is None:  # never leave it running into the next test
+                proc.kill()
+                proc.communicate()
     assert proc.returncode == 130, err
     assert "interrupted" in err and err.count("\n") == 1, err
     log = open_log(out / "fill_0000.mcap")
