@@ -4,7 +4,7 @@
 checks it against the contract. :class:`PairSet` yields uint8 image crops and the model's tactile
 input before z-scoring (:func:`tactile_inputs`: the raw values, or minus each trial's pre-contact
 baseline); normalisation happens in the training step on the compute device, since moving
-float32 batches between loader processes costs more than the decoding itself (MEASURED.md).
+float32 batches between loader processes costs more than the decoding itself (measured on the 2-core machine).
 
 Consecutive frames of a static trial are near-duplicates (same volume, same scene), so an epoch
 may draw only ``frames_per_trial`` frames from each trial (:func:`epoch_rows`); evaluation may
