@@ -7,7 +7,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 # A local wheel folder (the CPU build of torch) is used when the machine has one.
 FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
-PACKAGES := schemas recorder labeling training replay
+PACKAGES := schemas rigs recorder labeling training replay
 
 .PHONY: venv test demo lint bench schemas clean-demo results
 

@@ -33,23 +33,23 @@ import cv2
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from recorder.config import parse_rig_config  # noqa: E402
-from recorder.drivers import HardwareRig  # noqa: E402
-from recorder.drivers.emulators import (  # noqa: E402
+from rigs.hardware import HardwareRig  # noqa: E402
+from rigs.hardware.config import parse_rig_config  # noqa: E402
+from rigs.hardware.emulators import (  # noqa: E402
     PtyDevice,
     Robotiq2F85Emulator,
     Robotiq2F85Model,
     TactileEmulator,
     write_test_video,
 )
-from recorder.drivers.emulators.serial_devices import default_frame  # noqa: E402
-from recorder.drivers.tactile_frames import (  # noqa: E402
+from rigs.hardware.emulators.serial_devices import default_frame  # noqa: E402
+from rigs.hardware.tactile_frames import (  # noqa: E402
     AsciiFrameParser,
     BinaryFrameParser,
     encode_ascii_frame,
     encode_binary_frame,
 )
-from recorder.rig import TrialSpec  # noqa: E402
+from rigs.rig import TrialSpec  # noqa: E402
 from schemas.topics import CAMERA, GRIPPER_STATE, TACTILE  # noqa: E402
 
 BUDGET_CORE_SHARE = 0.10

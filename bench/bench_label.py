@@ -30,15 +30,14 @@ import numpy as np
 import pyarrow.parquet as pq
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the synthetic log writer lives with the tests
-
-from label_synth import cup_image, jpeg, write_trial  # noqa: E402
+sys.path.insert(0, str(ROOT))  # the synthetic log writer lives with the tests (tests.support)
 
 from labeling.config import LabelConfig  # noqa: E402
 from labeling.contract import fit_image, read_manifest  # noqa: E402
 from labeling.export import label_dataset  # noqa: E402
 from schemas import topics as T  # noqa: E402
 from schemas.log import open_log  # noqa: E402
+from tests.support.labels import cup_image, jpeg, write_trial  # noqa: E402
 
 
 def _write_logs(folder: Path, n: int) -> list[Path]:

@@ -38,8 +38,8 @@ from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import register_schema
 
 from recorder.protocol import ProtocolResult
-from recorder.rig import Rig, TrialSpec
 from recorder.session import RecordingConfig, record_trial
+from rigs.rig import Rig, TrialSpec
 from schemas import topics as T
 from schemas.messages import (
     MESSAGE_TYPES,
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
 def _sim_run(seconds: float, folder: Path | None, *, realtime: bool = False) -> dict[str, float]:
     """One static trial of ``seconds`` on the simulated rig; recorded into ``folder`` or (None)
     the simulator alone, its samples published to no one."""
-    from recorder.sim import SimRig
+    from rigs.sim import SimRig
 
     rig = SimRig(realtime=realtime)
     rig.connect()
@@ -297,7 +297,7 @@ def _sim_protocol(seconds: float) -> Any:
 def _bench_sim(*, quick: bool, folder: Path, repeats: int) -> None:
     """Sections 2b, 2c and 3: the simulated rig with and without recording."""
     try:
-        import recorder.sim  # noqa: F401
+        import rigs.sim  # noqa: F401
     except ImportError:
         print("\n(simulated rig not available: sections 2b, 2c and 3 skipped)")
         return

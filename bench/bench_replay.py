@@ -40,6 +40,7 @@ from replay.replayer import replay_log
 from replay.views import ReplayView, ViewTarget
 from schemas import topics as T
 from schemas.log import open_log
+from schemas.metadata import MAX_VOLUME_ML
 from training.checkpoint import ModelInfo, save_checkpoint
 from training.model import ModelConfig, build_model
 from training.preprocess import IMAGE_MEAN, IMAGE_STD, prepare_image, resize_size_for
@@ -63,7 +64,7 @@ def matmul_gflops(threads: int, *, n: int = 1024, repeats: int = 30) -> tuple[fl
 
 
 def make_checkpoint(folder: Path, *, input_size: int, bf16: bool, channels_last: bool) -> Path:
-    cfg = ModelConfig("fused", "multi", n_classes(150.0))
+    cfg = ModelConfig("fused", "multi", n_classes(MAX_VOLUME_ML))
     torch.manual_seed(0)
     model = build_model(cfg).eval()
     info = ModelInfo(
@@ -76,7 +77,7 @@ def make_checkpoint(folder: Path, *, input_size: int, bf16: bool, channels_last:
         tactile_mean=[0.0] * 27,
         tactile_std=[1.0] * 27,
         bin_width_ml=10.0,
-        max_volume_ml=150.0,
+        max_volume_ml=MAX_VOLUME_ML,
         label_rule="bench",
         image_mean=IMAGE_MEAN,
         image_std=IMAGE_STD,
@@ -90,7 +91,7 @@ def make_checkpoint(folder: Path, *, input_size: int, bf16: bool, channels_last:
 
 
 def model_gflop(input_size: int) -> float:
-    model = build_model(ModelConfig("fused", "multi", n_classes(150.0))).eval()
+    model = build_model(ModelConfig("fused", "multi", n_classes(MAX_VOLUME_ML))).eval()
     counter = FlopCounterMode(display=False)
     with counter, torch.inference_mode():
         model(torch.zeros(1, 3, input_size, input_size), torch.zeros(1, 27))

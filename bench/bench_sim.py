@@ -29,9 +29,9 @@ from pathlib import Path
 
 import cv2
 
-from recorder.rig import TrialSpec
 from recorder.session import record_trial
-from recorder.sim import SimRig
+from rigs.rig import TrialSpec
+from rigs.sim import SimRig
 
 TARGET_RATIO = 20.0
 

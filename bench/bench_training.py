@@ -32,11 +32,12 @@ import cv2
 import numpy as np
 import torch
 
+from schemas.metadata import MAX_VOLUME_ML
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the contract-following dataset factory lives there
+sys.path.insert(0, str(ROOT))  # the contract-following dataset factory: tests.support
 
-from training_factory import write_dataset  # noqa: E402
-
+from tests.support.training import write_dataset  # noqa: E402
 from training.data import LoadedDataset, PairSet, epoch_rows, load_dataset, make_loader  # noqa: E402
 from training.inference import autocast_context, forward_batch, volumes_from_outputs  # noqa: E402
 from training.losses import task_loss  # noqa: E402
@@ -100,7 +101,7 @@ class _Step:
             out = self.model(image, tac)
         loss, _ = task_loss(
             out,
-            volume_norm=volume / 150.0,
+            volume_norm=volume / MAX_VOLUME_ML,
             label=label,
             config=self.cfg,
             lambda_cls=1.0,
@@ -110,7 +111,9 @@ class _Step:
         loss.backward()
         self.opt.step()
         with torch.no_grad():
-            volumes_from_outputs(out, config=self.cfg, max_volume_ml=150.0, bin_width_ml=10.0)
+            volumes_from_outputs(
+                out, config=self.cfg, max_volume_ml=MAX_VOLUME_ML, bin_width_ml=10.0
+            )
 
     def evaluate(self, images: torch.Tensor, tactile: torch.Tensor) -> None:
         self.model.eval()

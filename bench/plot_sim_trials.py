@@ -25,9 +25,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 from google.protobuf.message import Message
 
-from recorder.rig import TrialSpec
-from recorder.sim import SimConfig, SimRig
-from recorder.sim.cup import CupGeometry, level_mm
+from rigs.rig import TrialSpec
+from rigs.sim import SimConfig, SimRig
+from rigs.sim.cup import CupGeometry, level_mm
 from schemas import topics
 from schemas.tactile import BX, BZ
 

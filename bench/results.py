@@ -40,6 +40,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+from schemas.metadata import MAX_VOLUME_ML
+
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "results.md"
 
@@ -86,7 +88,7 @@ SIZES = {
         static_trials=110,
         static_seed=11,
         fill_trials=12,
-        fill_to_ml=150.0,
+        fill_to_ml=MAX_VOLUME_ML,
         fill_flows=(5.0, 15.0),
         fill_seeds=(12, 13),
         hold_s=None,

@@ -54,11 +54,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from schemas.metadata import MAX_VOLUME_ML
+
 TARGETS_ML = (40.0, 80.0, 120.0, 140.0)
 FLOWS_ML_S = (5.0, 15.0)
 VARIANTS = ("tactile-multi", "tactile-multi-raw", "fused-multi")
-MAX_VOLUME_ML = 150.0
-"""The protocol's safety limit: a fill that reaches it is stopped (``volume_limit``)."""
 GRIP_THRESHOLD_ML = 50.0
 """Eq. 4.2's theta1: below it the grasp controller's light plan."""
 STRESS_GRIP_N = 0.8
@@ -334,7 +334,8 @@ def endings_lines(cells: Sequence[dict[str, Any]]) -> list[str]:
         lim, tim = t.get("volume_limit", 0), t.get("time_limit", 0)
         lines.append(
             f"- {variant}, stop rule {rule}: {lim} of {n} fills "
-            f"({100 * lim / n if n else math.nan:.1f} %) ended at the 150 ml safety limit, "
+            f"({100 * lim / n if n else math.nan:.1f} %) ended at the {MAX_VOLUME_ML:g} ml "
+            "safety limit, "
             f"{tim} ({100 * tim / n if n else math.nan:.1f} %) at the time limit."
         )
     return lines
@@ -657,10 +658,10 @@ def _fmt_s(s: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from recorder.sim import SimRig
     from replay.estimator import Estimator
     from replay.fill import run_fill_batch
     from replay.filters import FilterConfig
+    from rigs.sim import SimRig
     from schemas.errors import ConfigError, OutputExistsError
 
     grasp_variant = args.grasp_variant or None

@@ -30,6 +30,7 @@ import pyarrow as pa
 
 from schemas.errors import DatasetError
 from schemas.files import FileReadError, read_regular
+from schemas.metadata import MAX_VOLUME_ML
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 
 DATASET_VERSION: Final = "1.1"
@@ -169,7 +170,7 @@ class TrialEntry:
     rig: str = ""
     container: str = ""
     batch_index: int | None = None
-    max_volume_ml: float = 150.0
+    max_volume_ml: float = MAX_VOLUME_ML
     format_version: str = ""
     note: str = ""
     """Why a value is less certain: truncation, a ground truth that could not be rescaled, no
@@ -186,7 +187,7 @@ class Manifest:
     """The trial log format version the sources were written in."""
     label_rule: str = "class k holds (10k, 10(k+1)] ml; class 0 holds [0, 10] ml"
     bin_width_ml: float = BIN_WIDTH_ML
-    max_volume_ml: float = 150.0
+    max_volume_ml: float = MAX_VOLUME_ML
     n_classes: int = 15
     image_size: tuple[int, int] = (256, 256)
     """(height, width) of the stored JPEGs."""

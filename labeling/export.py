@@ -19,7 +19,6 @@ the same bytes.
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 import signal
@@ -28,7 +27,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import cv2
 
@@ -46,7 +45,8 @@ from labeling.store import (
 )
 from labeling.trial import label_bytes
 from schemas.errors import ConfigError, LogError, OutputExistsError
-from schemas.files import FileReadError, read_regular
+from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
+from schemas.metadata import MAX_VOLUME_ML
 
 LOCK_NAME = ".vt-label.lock"
 
@@ -149,14 +149,10 @@ def prepare_output(out: Path) -> None:
 def _locked(out: Path) -> Iterator[None]:
     """Hold an exclusive lock on the dataset folder: one writer at a time."""
     try:
-        handle: IO[str] = open(out / LOCK_NAME, "a", encoding="utf-8")  # noqa: SIM115
-    except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot create a lock file ({exc.strerror})") from None
+        handle = lock_folder(out, LOCK_NAME)
+    except FolderBusy:
+        raise ConfigError(f"--out {out}: another vt-label is writing this dataset") from None
     try:
-        try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ConfigError(f"--out {out}: another vt-label is writing this dataset") from None
         yield
     finally:
         handle.close()
@@ -393,7 +389,7 @@ def _manifest(
     max_volume_ml = (
         config.max_volume_ml
         if config.max_volume_ml is not None
-        else (max_volumes[-1] if max_volumes else 150.0)
+        else (max_volumes[-1] if max_volumes else MAX_VOLUME_ML)
     )
     stats = merge_all(k.footer.stats for k in chosen)
     tared = merge_all(k.footer.tared_stats for k in chosen)

@@ -13,7 +13,6 @@ partial file (a trial cut short) stops ``--resume`` until ``vt-recover`` has reb
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import os
 import signal
@@ -27,21 +26,21 @@ from typing import IO, Any, Literal, TextIO
 
 import numpy as np
 
+import rigs.factory
 from recorder.live import LiveView
 from recorder.progress import Progress
 from recorder.protocol import FillController, ProtocolConfig, StopSignal
-from recorder.rig import Rig, TrialSpec
 from recorder.session import RecordingConfig, StreamStats, TrialResult, WrittenHook, record_trial
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S, partial_path
+from rigs.rig import Rig, TrialSpec
 from schemas.errors import ConfigError, DiskFullError, OutputExistsError, VtError
-from schemas.files import FileReadError, open_regular, read_regular
+from schemas.files import FileReadError, FolderBusy, lock_folder, open_regular, read_regular
+from schemas.metadata import MAX_VOLUME_ML
 
 BATCH_FILE = "batch.json"
 MAX_BATCH_FILE_BYTES = 1024 * 1024
 """``batch.json`` and a rig config are a few hundred bytes; a larger file is not one."""
 TRIAL_PREFIX = "trial_"
-MAX_VOLUME_ML = 150.0
-"""The labelled range (``TrialMetadata.max_volume_ml``); volumes and targets must lie in it."""
 
 RigKind = Literal["sim", "hardware"]
 
@@ -351,28 +350,8 @@ RigFactory = Callable[[RecordConfig], Rig]
 
 
 def make_rig(cfg: RecordConfig) -> Rig:
-    """The rig ``cfg`` names: the simulated rig (with the config's ``[sim]`` settings, if any)
-    or the hardware rig of the TOML config."""
-    rig_config = None
-    if cfg.config_path is not None:
-        from recorder.config import load_rig_config
-
-        rig_config = load_rig_config(cfg.config_path)
-        if rig_config.kind != cfg.rig:
-            raise ConfigError(
-                f"{cfg.config_path} describes a {rig_config.kind} rig but --rig is {cfg.rig}"
-            )
-    if cfg.rig == "sim":
-        from recorder.sim import SimConfig, SimRig
-
-        sim_config = None
-        if rig_config is not None and rig_config.sim:
-            sim_config = SimConfig.from_dict(rig_config.sim)
-        return SimRig(sim_config, realtime=cfg.realtime, camera=cfg.camera)
-    from recorder.drivers import HardwareRig
-
-    assert rig_config is not None  # validate(): hardware needs --config
-    return HardwareRig(rig_config)
+    """The rig ``cfg`` names (:func:`rigs.factory.make_rig`)."""
+    return rigs.factory.make_rig(cfg.rig, cfg.config_path, realtime=cfg.realtime, camera=cfg.camera)
 
 
 def run_batch(
@@ -506,23 +485,12 @@ def _batch_lock(out: Path) -> IO[str]:
     """Take the batch folder's lock without waiting; returns the open lock file (closing it
     releases the lock). Raises :class:`ConfigError` at once when another ``vt-record`` holds it."""
     try:
-        handle: IO[str] = open(out / LOCK_NAME, "a", encoding="utf-8")  # noqa: SIM115
-    except OSError as exc:
-        raise DiskFullError(
-            f"--out {out}: cannot create the lock file {LOCK_NAME} ({exc.strerror or exc})"
-        ) from None
-    try:
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        handle.close()
+        return lock_folder(out, LOCK_NAME)
+    except FolderBusy:
         raise ConfigError(
             f"--out {out}: another vt-record is writing this batch; wait for it to finish, "
             "then --resume, or use another --out"
         ) from None
-    except BaseException:
-        handle.close()
-        raise
-    return handle
 
 
 def _write_batch_file(path: Path, settings: BatchSettings) -> None:

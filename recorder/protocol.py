@@ -1,6 +1,6 @@
 """The trial protocol: approach, close, lift, hold or fill, release, done.
 
-:func:`run_trial` drives one trial on any :class:`~recorder.rig.Rig` as a straight sequence of
+:func:`run_trial` drives one trial on any :class:`~rigs.rig.Rig` as a straight sequence of
 phases (a state machine with one path; an early end leaves it from any state). Entering a phase
 publishes a ``TrialEvent`` of kind ``PHASE`` on :data:`schemas.topics.EVENTS`; every gripper
 command is published on :data:`schemas.topics.GRIPPER_COMMAND` with its source before it is
@@ -42,9 +42,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, cast
 
-from recorder.rig import Rig, TrialSpec
+from rigs.rig import LIFT_HEIGHT_M, Rig, TrialSpec
 from schemas.errors import ConfigError, DeviceError, VtError
 from schemas.messages import GripperCommand, PumpState, TactileFrame, TrialEvent
+from schemas.metadata import MAX_VOLUME_ML
 from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES
 from schemas.topics import EVENTS, GRIPPER_COMMAND, GRIPPER_STATE, PUMP_STATE, TACTILE
 
@@ -113,7 +114,7 @@ class ProtocolConfig:
     """No object detected this long after the close command: the trial fails (DeviceError)."""
     settle_s: float = 0.3
     """Pause after contact, before lifting."""
-    lift_height_m: float = 0.05
+    lift_height_m: float = LIFT_HEIGHT_M
     lift_s: float = 0.7
     """Time given to the lift motion before the hold starts."""
     grip_force_n: float = 20.0
@@ -153,7 +154,7 @@ def run_trial(
     fill_controller: FillController | None = None,
     stop: StopSignal | None = None,
     config: ProtocolConfig | None = None,
-    max_volume_ml: float = 150.0,
+    max_volume_ml: float = MAX_VOLUME_ML,
     manipulation: Manipulation | None = None,
 ) -> ProtocolResult:
     """Run the protocol for one trial that ``rig.begin_trial(spec)`` has prepared.

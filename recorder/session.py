@@ -53,12 +53,12 @@ from recorder.protocol import (
     TrialStopped,
     run_trial,
 )
-from recorder.rig import Rig, Sink, TrialSpec
 from recorder.seal import SpaceReserve, reserve_path, seal_in_place
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S, TrialWriter, publish_no_clobber
+from rigs.rig import Rig, Sink, TrialSpec
 from schemas.errors import LogError, VtError
 from schemas.messages import TrialEvent
-from schemas.metadata import TrialMetadata, TrialOutcome
+from schemas.metadata import MAX_VOLUME_ML, TrialMetadata, TrialOutcome
 from schemas.topics import EVENTS
 
 WrittenHook = Callable[[str, int], None]
@@ -79,7 +79,7 @@ class RecordingConfig:
     blocking: bool | None = None
     """Full queue: wait (True) or drop and count (False); None: wait for the simulated rig only."""
     fsync: bool = True
-    max_volume_ml: float = 150.0
+    max_volume_ml: float = MAX_VOLUME_ML
 
 
 @dataclass(slots=True)
@@ -254,7 +254,7 @@ _METADATA_KEYS = frozenset(
 
 
 def trial_metadata(
-    rig: Rig, spec: TrialSpec, info: Mapping[str, Any], *, max_volume_ml: float = 150.0
+    rig: Rig, spec: TrialSpec, info: Mapping[str, Any], *, max_volume_ml: float = MAX_VOLUME_ML
 ) -> TrialMetadata:
     """The ``vt_liquid.trial`` record from the spec and what ``begin_trial`` returned.
 

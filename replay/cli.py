@@ -20,6 +20,7 @@ from typing import Any
 
 from schemas.cli import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, ArgumentParser, run
 from schemas.errors import ConfigError, OutputExistsError
+from schemas.metadata import MAX_VOLUME_ML
 
 # -- shared ------------------------------------------------------------------------------------
 
@@ -309,7 +310,6 @@ def replay_main(argv: Sequence[str] | None = None) -> int:
 
 # -- vt-fill -------------------------------------------------------------------------------------
 
-MAX_VOLUME_ML = 150.0
 """The labelled range; targets must lie in it (recorder.batch uses the same)."""
 
 
@@ -444,14 +444,13 @@ def _fill_parser() -> ArgumentParser:
 
 def _fill(argv: Sequence[str] | None) -> int:
     cfg = FillConfig(**vars(_fill_parser().parse_args(argv))).validate()
-    from recorder.batch import RecordConfig, make_rig
     from replay.estimator import Estimator
     from replay.fill import run_fill_batch
     from replay.filters import FilterConfig
 
     grasp_table = None
     if cfg.config is not None:
-        from recorder.config import load_rig_config
+        from rigs.hardware.config import load_rig_config
 
         grasp_table = load_rig_config(cfg.config).grasp or None
     estimator = Estimator.load(cfg.model, threads=cfg.threads)
@@ -464,14 +463,13 @@ def _fill(argv: Sequence[str] | None) -> int:
             f"--no-camera: {estimator.model_id} reads camera frames; drop --no-camera or use a "
             "tactile-only model"
         )
+    from rigs.factory import make_rig
+
     rig = make_rig(
-        RecordConfig(
-            out=cfg.out,
-            rig=cfg.rig,  # type: ignore[arg-type]
-            config_path=cfg.config,
-            realtime=cfg.realtime,
-            camera=camera if cfg.rig == "sim" else None,
-        )
+        cfg.rig,  # type: ignore[arg-type]
+        cfg.config,
+        realtime=cfg.realtime,
+        camera=camera if cfg.rig == "sim" else None,
     )
     with rig:
         summary = run_fill_batch(

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from schemas.cli import EXIT_BAD_INPUT, EXIT_OK
+from schemas.metadata import MAX_VOLUME_ML
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +112,7 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
     # open-loop fills from empty to the top of the range: training data for what a fill shows
     # (the pouring stream, a moving level), every volume on the way with the exact ground truth
     stages.run("record-fill", [
-        _bin("vt-record"), "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to", "150",
+        _bin("vt-record"), "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to", f"{MAX_VOLUME_ML:g}",
         "--out", str(fills_raw), "--seed", str(seed + 1), "--resume"], produces=fills_raw)
     # and at the grasp controller's light and heavy grips (0.6 and 1.6 x the rig's 4 N), which
     # the closed-loop fills command below 50 and above 100 ml
@@ -120,7 +121,7 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
         grip_raw = out / f"raw_fill_grip{grip}"
         stages.run(f"record-fill-grip{grip}", [
             _bin("vt-record"), "--rig", "sim", "--trials", str(size.grip_fill_trials),
-            "--fill-to", "150", "--grip-force", grip, "--out", str(grip_raw),
+            "--fill-to", f"{MAX_VOLUME_ML:g}", "--grip-force", grip, "--out", str(grip_raw),
             "--seed", str(seed + 10 * (k + 1)), "--resume"], produces=grip_raw)
         grip_raws.append(str(grip_raw))
     stages.run("label", [

@@ -44,7 +44,6 @@ from recorder.protocol import (
     run_trial,
     set_pump,
 )
-from recorder.rig import Rig, TrialSpec
 from recorder.session import RecordingConfig, TrialResult, record_trial
 from replay.controllers import GraspPlans, grasp_plans_from_config
 from replay.estimator import Estimator
@@ -52,6 +51,7 @@ from replay.filters import FilterConfig
 from replay.pipeline import FILL_PHASE, Decision, Pipeline
 from replay.player import Step, ground_truth_at, ground_truth_series
 from replay.replayer import estimate_message
+from rigs.rig import Rig, TrialSpec
 from schemas import topics as T
 from schemas.errors import ConfigError, LogError
 from schemas.log import open_log
@@ -118,7 +118,7 @@ class ClosedLoop:
             return (self._phases[i - 1], self._phase_times[i - 1]) if i else ("", None)
 
     def sink(self, topic: str, log_time_ns: int, publish_time_ns: int, message: Message) -> None:
-        """A rig sink (:data:`recorder.rig.Sink`): phase events, the newest camera frame, pump
+        """A rig sink (:data:`rigs.rig.Sink`): phase events, the newest camera frame, pump
         state and grip force, and each tactile frame's context; a tactile frame before the fill
         also becomes a step for :meth:`Pipeline.observe` (the fill's frames reach the hook)."""
         if topic == T.EVENTS and isinstance(message, TrialEvent):

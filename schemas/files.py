@@ -10,12 +10,14 @@ format sets): a file that grows while it is read is read up to the size it had w
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
 import stat
 from collections.abc import Iterator
-from typing import BinaryIO
+from pathlib import Path
+from typing import IO, BinaryIO
 
-from schemas.errors import VtError
+from schemas.errors import DiskFullError, VtError
 
 CONFIG_FILE_LIMIT = 1 << 20
 """Bytes a TOML settings file (rig config, sim config, preset) may have: 1 MiB."""
@@ -97,3 +99,31 @@ def read_regular(
             return f.read(size)
         except OSError as exc:
             raise FileReadError(path, f"cannot read ({exc.strerror or exc})") from None
+
+
+class FolderBusy(VtError):
+    """Another process holds a folder's lock (:func:`lock_folder`)."""
+
+
+def lock_folder(folder: Path, name: str) -> IO[str]:
+    """Take the exclusive ``flock`` on ``folder / name`` without waiting; the returned handle
+    holds it until closed (or the process ends, however it ends).
+
+    Raises :class:`FolderBusy` at once when another process holds it, and
+    :class:`~schemas.errors.DiskFullError` when the lock file cannot be created; each caller
+    words the busy case for its own command."""
+    try:
+        handle: IO[str] = open(folder / name, "a", encoding="utf-8")  # noqa: SIM115
+    except OSError as exc:
+        raise DiskFullError(
+            f"{folder}: cannot create the lock file {name} ({exc.strerror or exc})"
+        ) from None
+    try:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise FolderBusy(f"{folder}: locked by another process") from None
+    except BaseException:
+        handle.close()
+        raise
+    return handle

@@ -37,6 +37,11 @@ def _software_version() -> str:
         return "0+unknown"
 
 
+MAX_VOLUME_ML: Final = 150.0
+"""The labelled volume range of the paper's container, ml (0 to this); every trial's
+``max_volume_ml`` unless its rig says otherwise, and the protocol's safety limit."""
+
+
 @dataclass(slots=True)
 class TrialMetadata:
     """What is known when a trial starts."""
@@ -51,7 +56,7 @@ class TrialMetadata:
     """Volume in the cup before the trial, weighed (hardware) or set (simulator)."""
     target_volume_ml: float | None = None
     """Fill trials: the volume the pump should stop at."""
-    max_volume_ml: float = 150.0
+    max_volume_ml: float = MAX_VOLUME_ML
     """The labelled range; the 10 ml class count derives from it."""
     seed: int | None = None
     seeds: dict[str, int] = field(default_factory=dict)

@@ -8,10 +8,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 ALLOWED = {
     "schemas": set(),
-    "recorder": {"schemas"},
+    "rigs": {"schemas"},
+    "recorder": {"schemas", "rigs"},
     "labeling": {"schemas"},
     "training": {"schemas", "labeling"},
-    "replay": {"schemas", "recorder", "labeling", "training"},
+    "replay": {"schemas", "rigs", "recorder", "labeling", "training"},
 }
 
 

@@ -30,7 +30,6 @@ held-out errors into a split-conformal interval (:func:`training.metrics.interva
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import math
 import os
@@ -47,7 +46,7 @@ import numpy as np
 import torch
 
 from schemas.errors import ConfigError, DiskFullError, OutputExistsError, VtError
-from schemas.files import FileReadError, read_regular
+from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
 from schemas.tactile import N_CHANNELS
 from training.checkpoint import read_info, save_checkpoint, software_version
 from training.curves import plot_curves
@@ -214,19 +213,11 @@ def _lock_run(out: Path) -> IO[str]:
     """Take the run folder's lock without waiting; raises :class:`OutputExistsError` at once
     when another vt-train holds it."""
     try:
-        handle: IO[str] = open(out / RUN_LOCK, "a", encoding="utf-8")  # noqa: SIM115
-    except OSError as exc:
-        raise DiskFullError(
-            f"{out}: cannot create the lock file {RUN_LOCK} ({exc.strerror or exc})"
-        ) from None
-    try:
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        handle.close()
+        return lock_folder(out, RUN_LOCK)
+    except FolderBusy:
         raise OutputExistsError(
             out, "another vt-train is running in it; wait for it or choose another --out"
         ) from None
-    return handle
 
 
 def _set_aside(out: Path) -> Path:

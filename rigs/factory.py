@@ -1,0 +1,51 @@
+"""One factory for every rig: vt-record, vt-fill, the benches and the tests build rigs here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from rigs.rig import Rig
+from schemas.errors import ConfigError
+
+RigKind = Literal["sim", "hardware"]
+RIG_KINDS: tuple[RigKind, ...] = ("sim", "hardware")
+
+
+def make_rig(
+    kind: RigKind,
+    config_path: str | Path | None = None,
+    *,
+    realtime: bool = False,
+    camera: bool | None = None,
+) -> Rig:
+    """The rig of ``kind``: the simulated rig (with the ``[sim]`` table of ``config_path``, if
+    given) or the hardware rig the TOML file at ``config_path`` describes.
+
+    ``realtime`` paces the simulator to the wall clock; ``camera=False`` runs it without
+    rendering (None: as the sim config says). Both are simulator options; a hardware rig has the devices its
+    config names. A config that describes the other kind of rig is a :class:`ConfigError`.
+    """
+    if kind not in RIG_KINDS:
+        raise ConfigError(f"unknown rig kind {kind!r}; expected one of {', '.join(RIG_KINDS)}")
+    rig_config = None
+    if config_path is not None:
+        from rigs.hardware.config import load_rig_config
+
+        rig_config = load_rig_config(config_path)
+        if rig_config.kind != kind:
+            raise ConfigError(
+                f"{config_path} describes a {rig_config.kind} rig but --rig is {kind}"
+            )
+    if kind == "sim":
+        from rigs.sim import SimConfig, SimRig
+
+        sim_config = None
+        if rig_config is not None and rig_config.sim:
+            sim_config = SimConfig.from_dict(rig_config.sim)
+        return SimRig(sim_config, realtime=realtime, camera=camera)
+    if rig_config is None:
+        raise ConfigError("a hardware rig needs a rig config (--config RIG.toml)")
+    from rigs.hardware import HardwareRig
+
+    return HardwareRig(rig_config)

@@ -1,0 +1,167 @@
+"""The rendering of bench/table2.py and bench/results.py on synthetic summaries (no fills run)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[2] / "bench"
+
+
+def _load(name: str) -> ModuleType:
+    key = f"vt_bench_{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, BENCH / f"{name}.py")
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[key] = module
+        spec.loader.exec_module(module)
+    return sys.modules[key]
+
+
+results = _load("results")
+table2 = _load("table2")
+
+
+def _run(target: float, final: float | None, stop: float | None, truth: float | None, **kw: Any):
+    return {
+        "log": "fill.mcap",
+        "status": "complete",
+        "target_ml": target,
+        "final_ml": final,
+        "stop_estimate_ml": stop,
+        "stop_ground_truth_ml": truth,
+        "fill_stop": "controller" if stop is not None else "volume_limit",
+        "truth_in_interval_at_stop": None,
+        "slips": 0,
+        "deformations": 0,
+        "grasp_controller": True,
+        **kw,
+    }
+
+
+def _fill_cell(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    return {
+        "kind": "fill",
+        "variant": "tactile-multi",
+        "stop_rule": "estimate",
+        "filter": False,
+        "flow_ml_s": 5.0,
+        "target_ml": 80.0,
+        "runs": len(runs),
+        "camera": False,
+        "summary": {"runs_detail": runs},
+    }
+
+
+def test_e_is_target_against_final_volume_not_the_estimate() -> None:
+    runs = [
+        # the estimate said 84 at the stop (truth 85), the cup ended at 90: E = |80 - 90| = 10
+        _run(80.0, 90.0, 84.0, 85.0),
+        # E = |80 - 74| = 6; the estimate's error at the stop |78 - 76| = 2
+        _run(80.0, 74.0, 78.0, 76.0),
+        # never stopped by the controller: the safety limit, E = 70, no estimate error
+        _run(80.0, 150.0, None, None),
+    ]
+    s = table2.fill_stats(runs)
+    assert s["error_ml"]["mean"] == pytest.approx((10 + 6 + 70) / 3)
+    assert s["error_ml"]["n"] == 3
+    assert s["estimate_error_at_stop_ml"]["mean"] == pytest.approx(1.5)
+    assert s["estimate_error_at_stop_ml"]["n"] == 2
+    assert s["final_minus_target_ml"]["mean"] == pytest.approx((10 - 6 + 70) / 3)
+    assert s["ended_by"] == {"controller": 2, "volume_limit": 1}
+
+    row = table2.fill_table([_fill_cell(runs)])[2]
+    assert "**28.7 ± 35.9**" in row  # mean and sd of 10, 6, 70
+    assert "1.5 ± 0.7 (n=2)" in row
+    assert row.endswith("| 2 / 1 / 0 |")
+    (line,) = table2.endings_lines([_fill_cell(runs)])
+    assert "1 of 3 fills (33.3 %) ended at the 150 ml safety limit" in line
+
+
+def test_wilson_and_newcombe_on_known_values() -> None:
+    # Newcombe (1998), Stat. Med. 17: 81/263 -> 0.2553-0.3662; 56/70 - 48/80 -> 0.0524-0.3339
+    assert table2.wilson(81, 263) == pytest.approx((0.2553, 0.3662), abs=5e-5)
+    assert table2.wilson(8, 10) == pytest.approx((0.4902, 0.9433), abs=5e-5)
+    lo, hi = table2.wilson(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=5e-5)
+    assert table2.wilson(10, 10)[1] == pytest.approx(1.0)
+    assert table2.newcombe(56, 70, 48, 80) == pytest.approx((0.0524, 0.3339), abs=5e-5)
+
+
+def test_grasp_table_gives_rates_intervals_difference_and_grip() -> None:
+    def arm(n_ok: int, n: int, grasp: bool, grip: float) -> list[dict[str, Any]]:
+        return [
+            _run(
+                40.0,
+                40.0,
+                40.0,
+                40.0,
+                grasp_controller=grasp,
+                grip_below_n=grip,
+                slips=int(i >= n_ok),
+            )
+            for i in range(n)
+        ]
+
+    cells = [
+        {
+            "kind": "grasp",
+            "variant": "tactile-multi",
+            "target_ml": t,
+            "grip_force_n": 0.8,
+            "flow_ml_s": 5.0,
+            "runs": 10,
+            "camera": False,
+            "summary": {"runs_detail": arm(9, 10, True, 0.48) + arm(6, 10, False, 0.8)},
+        }
+        for t in (40.0, 140.0)
+    ]
+    lines = table2.grasp_table(cells)
+    assert len(lines) == 2 + 2 + 1  # header, one row per target, the pooled row
+    assert "90 % (9/10; 60-98 %)" in lines[2]
+    assert "60 % (6/10; 31-83 %)" in lines[2]
+    assert "+30 pt" in lines[2]
+    assert "1 / 4" in lines[2]  # runs with a slip
+    assert "0.48 / 0.80 (saved 0.32)" in lines[2]
+    assert "90 % (18/20;" in lines[-1] and "**all**" in lines[-1]
+
+
+def test_the_page_keeps_its_prose_and_refuses_missing_markers() -> None:
+    page = "# Title\n\nprose 1\n\n<!-- table1 -->\nold\n<!-- /table1 -->\n\nprose 2\n"
+    out = results.fill_page(page, {"table1": "| a |\n|---|"})
+    assert (
+        out == "# Title\n\nprose 1\n\n<!-- table1 -->\n| a |\n|---|\n<!-- /table1 -->\n\nprose 2\n"
+    )
+    assert results.fill_page(out, {"table1": "| a |\n|---|"}) == out
+    with pytest.raises(SystemExit, match="table2"):
+        results.fill_page(page, {"table1": "x", "table2": "y"})
+    doc = results.DOC.read_text("utf-8")
+    names = {m.group("name") for m in results.MARKER.finditer(doc)}
+    assert {"setup", "commands", "table1", "table2", "grasp", "times"} <= names
+
+
+def test_table1_block_has_each_column_once_and_the_fc27_column() -> None:
+    entry = {"variant": "x", "mae_ml_mean": 10.0, "mae_ml_se": 1.0, "folds": 3}
+    metrics = {
+        "folds": 3,
+        "split": "grouped",
+        "preset": "cpu",
+        "rows": {"multi-task": {"tactile": entry, "tactile-raw": {**entry, "mae_ml_mean": 12.0}}},
+        "references": {"ridge": {"tared": {**entry, "features": ["grip_force_n"]}}},
+        "intervals": {"tactile-multi": None},
+        "interval_level": 0.9,
+    }
+    fc27 = {"preset": "cpu-fc27", "rows": {"multi-task": {"tactile": {**entry, "mae_ml_se": None}}}}
+    lines = results.table1_block(metrics, fc27)
+    head = next(line for line in lines if line.startswith("| task"))
+    assert head.count("tactile (raw)") == 1 and "tactile, FC 27 (raw)" in head
+    multi = next(line for line in lines if line.startswith("| multi-task"))
+    assert multi == "| multi-task | - | 10.00 ± 1.00 | - | 12.00 ± 1.00 | 10.00 |"
+    assert "| ridge | tactile, tared + grip force | 10.00 ± 1.00 |" in lines
+    assert sum(line.startswith("| task") for line in lines) == 1

@@ -1,0 +1,153 @@
+"""The shared pipeline: estimates only once the cup is held, the filter's start, intervals."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recorder.batch import RecordConfig, run_batch
+from replay.controllers import GraspPlans
+from replay.estimator import Estimate, Estimator
+from replay.filters import FilterConfig, VolumeKalman
+from replay.pipeline import FILL_PHASE, HELD_PHASES, Pipeline
+from replay.player import Step, play
+from schemas.log import open_log
+from tests.support.replay import tiny_checkpoint, with_interval
+from tests.support.training import one_thread  # noqa: F401  (one torch thread in this module)
+
+PERIOD_NS = 100_000_000
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("pipeline")
+
+
+@pytest.fixture(scope="module")
+def fill_log(work: Path) -> Path:
+    out = work / "raw"
+    cfg = RecordConfig(
+        out=out, rig="sim", trials=1, seed=3, fill_to_ml=30, flow_ml_s=15, hold_s=0.5,
+        quiet=True, camera=False,
+    )  # fmt: skip
+    assert not run_batch(cfg).error
+    return out / "trial_0000.mcap"
+
+
+class _Counting:
+    """An estimator that counts its calls and returns a fixed ramp (no model)."""
+
+    uses_image = False
+    uses_tactile = True
+    needs_baseline = False
+    reads_grip_force = False
+    model_id = "counting"
+
+    def __init__(self, half_width: float | None = None) -> None:
+        self.calls = 0
+        self.interval_ml = half_width
+
+    def interval(self, volume_ml: float) -> tuple[float, float]:
+        if self.interval_ml is None or not math.isfinite(volume_ml):
+            return math.nan, math.nan
+        return max(volume_ml - self.interval_ml, 0.0), min(volume_ml + self.interval_ml, 150.0)
+
+    def estimate(self, image, tactile, *, input_time_ns, **_kw) -> Estimate:
+        self.calls += 1
+        volume = 1.0 * self.calls
+        return Estimate(volume, None, 1, input_time_ns, *self.interval(volume))
+
+
+def test_nothing_is_estimated_or_driven_before_the_cup_is_held(fill_log: Path) -> None:
+    est = _Counting()
+    pipe = Pipeline(
+        est,  # type: ignore[arg-type]
+        target_ml=25.0,
+        plans=GraspPlans.around(4.0),
+        filter_config=FilterConfig(),
+    )
+    held = 0
+    for _, step in play(open_log(fill_log)):
+        if step is None:
+            continue
+        d = pipe.step(step)
+        if step.phase in HELD_PHASES:
+            held += 1
+            assert d.estimated
+            continue
+        assert not d.estimated
+        assert math.isnan(d.estimate.volume_ml) and d.estimate.latency_ns == 0
+        assert math.isnan(d.filtered_ml) and math.isnan(d.control_ml)
+        assert d.pump_command is None and d.plan_change is None
+        assert held or d.plan is None  # no plan before the first held step
+    assert held > 10 and est.calls == held
+
+
+def _fill_steps(n: int, *, phase: str = FILL_PHASE) -> list[Step]:
+    return [
+        Step(i, i * PERIOD_NS, np.zeros(27, np.float32), None, None, True, 10.0, phase)
+        for i in range(n)
+    ]
+
+
+def test_the_filter_starts_after_the_lift_has_settled() -> None:
+    cfg = FilterConfig(start_after_s=1.0)
+    est = _Counting()
+    pipe = Pipeline(est, target_ml=None, plans=GraspPlans.around(4.0), filter_config=cfg)  # type: ignore[arg-type]
+    decisions = [pipe.step(s) for s in _fill_steps(30)]
+    for d in decisions[:10]:  # the first second of the fill: the single-step estimate
+        assert math.isnan(d.filtered_ml) and d.control_ml == d.estimate.volume_ml
+    # from 1 s on, the filter, started at the estimate of that step (not the earlier ones)
+    kf = VolumeKalman(cfg)
+    for d in decisions[10:]:
+        expected = kf.update(
+            d.estimate.volume_ml, time_ns=d.step.time_ns, pump_on=True, flow_ml_s=10
+        )
+        assert d.filtered_ml == expected and d.control_ml == d.filtered_ml
+    assert decisions[10].filtered_ml == decisions[10].estimate.volume_ml
+
+
+def test_a_later_fill_restarts_the_filter_and_its_settling_time() -> None:
+    est = _Counting()
+    pipe = Pipeline(est, target_ml=None, plans=GraspPlans.around(4.0), filter_config=FilterConfig())  # type: ignore[arg-type]
+    steps = _fill_steps(15, phase="hold") + [
+        Step(15 + i, (15 + i) * PERIOD_NS, np.zeros(27, np.float32), None, None, True, 10.0, "fill")
+        for i in range(15)
+    ]
+    out = [pipe.step(s).filtered_ml for s in steps]
+    assert np.isfinite(out[10:15]).all()
+    assert np.isnan(out[15:25]).all() and np.isfinite(out[25:]).all()
+
+
+def test_the_interval_comes_from_the_checkpoint_within_the_labelled_range(work: Path) -> None:
+    ckpt = tiny_checkpoint(work, modality="tactile")
+    plain = Estimator.load(ckpt, threads=1)
+    assert plain.interval_ml is None and plain.interval_level is None
+    e = plain.estimate(None, np.asarray(plain.info.tactile_mean, np.float32), input_time_ns=0)
+    assert math.isnan(e.low_ml) and math.isnan(e.high_ml)
+    est = Estimator.load(with_interval(ckpt, work / "i.ckpt", 10.0, 0.8), threads=1)
+    assert est.interval_ml == 10.0 and est.interval_level == 0.8
+    assert est.interval(50.0) == (40.0, 60.0)
+    assert est.interval(4.0) == (0.0, 14.0)
+    assert est.interval(145.0) == (135.0, 150.0)
+    assert all(math.isnan(v) for v in est.interval(math.nan))
+    e = est.estimate(None, np.asarray(est.info.tactile_mean, np.float32), input_time_ns=0)
+    assert (e.low_ml, e.high_ml) == est.interval(e.volume_ml)
+
+
+def test_the_pipeline_hands_the_interval_to_the_pump_law() -> None:
+    est = _Counting(half_width=5.0)
+    pipe = Pipeline(
+        est,  # type: ignore[arg-type]
+        target_ml=10.0,
+        plans=GraspPlans.around(4.0),
+        stop_rule="interval",
+    )
+    commands = [pipe.step(s).pump_command for s in _fill_steps(20)]
+    # estimates 1, 2, 3, ...: the lower end (v - 5) reaches 10 ml at the 15th step
+    assert commands.index(False) == 14
+    assert pipe.pump is not None and pipe.pump.stopped_at_ml == 15.0
+    assert (pipe.pump.stopped_at_low_ml, pipe.pump.stopped_at_high_ml) == (10.0, 20.0)

@@ -1,0 +1,103 @@
+"""The simulated rig's config: defaults, TOML, round trips, and errors that name the key."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rigs.sim import SimConfig
+from schemas.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_TOML = REPO / "configs" / "sim_default.toml"
+
+
+def test_documented_default_file_is_the_built_in_default() -> None:
+    # configs/sim_default.toml documents every key; it must say exactly what the code does
+    assert SimConfig.from_toml(DEFAULT_TOML) == SimConfig()
+
+
+def test_documented_default_file_lists_every_key() -> None:
+    import tomllib
+
+    with DEFAULT_TOML.open("rb") as f:
+        data = tomllib.load(f)
+
+    def keys(obj: Any, prefix: str = "") -> set[str]:
+        out: set[str] = set()
+        for fld in dataclasses.fields(obj):
+            value = getattr(obj, fld.name)
+            if dataclasses.is_dataclass(value):
+                out |= keys(value, f"{prefix}{fld.name}.")
+            else:
+                out.add(prefix + fld.name)
+        return out
+
+    def flat(d: dict, prefix: str = "") -> set[str]:
+        out: set[str] = set()
+        for k, v in d.items():
+            out |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k}
+        return out
+
+    assert flat(data) == keys(SimConfig())
+
+
+def test_to_dict_is_json_and_round_trips() -> None:
+    cfg = SimConfig.from_dict(
+        {"name": "bench", "cup": {"mass_g": 12.0}, "camera": {"position_mm": [5, -200, 190]}}
+    )
+    text = json.dumps(cfg.to_dict())
+    again = SimConfig.from_dict(json.loads(text))
+    assert again == cfg
+    assert again.camera.position_mm == (5.0, -200.0, 190.0)
+    assert again.cup.mass_g == 12.0
+
+
+def test_integers_are_accepted_for_float_keys() -> None:
+    assert SimConfig.from_dict({"pump": {"nominal_flow_ml_s": 6}}).pump.nominal_flow_ml_s == 6.0
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (
+            {"cup": {"heigth_mm": 90}},
+            r"unknown key cup\.heigth_mm \(did you mean cup\.height_mm\?\)",
+        ),
+        ({"skn": {}}, r"unknown key skn"),
+        ({"skin": {"noise_xy_ut": "low"}}, r"skin\.noise_xy_ut: expected a number"),
+        ({"skin": {"noise_xy_ut": True}}, r"skin\.noise_xy_ut: expected a number"),
+        ({"camera": {"width": 640.5}}, r"camera\.width: expected an integer"),
+        ({"camera": {"position_mm": [0, 1]}}, r"camera\.position_mm: expected a list of 3"),
+        ({"cup": 3}, r"cup: expected a table"),
+        ({"contact": {"mu_kinetic": 1.2}}, r"contact\.mu_kinetic must be <= contact\.mu_static"),
+        ({"camera": {"fps": 7}}, r"camera\.fps must be > 0 and divide physics_rate_hz"),
+        ({"geometry_rate_hz": 7}, r"geometry_rate_hz must be > 0 and divide physics_rate_hz"),
+        ({"skin": {"rate_hz": 0}}, r"skin\.rate_hz must be > 0"),
+        ({"cup": {"grasp_height_mm": 95}}, r"cup\.grasp_height_mm must be inside the cup"),
+        ({"pump": {"nominal_flow_ml_s": 30}}, r"pump\.nominal_flow_ml_s must be within"),
+        ({"liquid": {"opacity": 1.5}}, r"liquid\.opacity must be between 0 and 1"),
+        ({"camera": {"jpeg_quality_min": 99, "jpeg_quality_max": 80}}, r"camera\.jpeg_quality_min"),
+        ({"gripper": {"nominal_force_n": 50}}, r"gripper\.nominal_force_n must be <="),
+    ],
+)
+def test_bad_values_name_the_key(data: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        SimConfig.from_dict(data)
+
+
+def test_toml_errors_name_the_file(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[cup]\nheight_mm = \n")
+    with pytest.raises(ConfigError, match=r"bad\.toml: not valid TOML"):
+        SimConfig.from_toml(bad)
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("[cup]\nvolume = 3\n")
+    with pytest.raises(ConfigError, match=r"unknown\.toml: unknown key cup\.volume"):
+        SimConfig.from_toml(unknown)
+    with pytest.raises(ConfigError, match="no such sim config file"):
+        SimConfig.from_toml(tmp_path / "missing.toml")

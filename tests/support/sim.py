@@ -1,0 +1,216 @@
+"""Drives simulated-rig trials through the rig interface, as the recorder's protocol does, and
+keeps what they publish (for tests/test_sim_*.py)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from google.protobuf.message import Message
+
+from rigs.rig import TrialSpec
+from rigs.sim import SimConfig, SimRig
+from schemas import topics
+from schemas.tactile import BX, BZ
+
+
+@dataclass
+class Recording:
+    metadata: dict[str, Any] = field(default_factory=dict)
+    outcome: dict[str, Any] = field(default_factory=dict)
+    messages: list[tuple[str, int, int, Message]] = field(default_factory=list)
+    phases: dict[str, float] = field(default_factory=dict)
+    """Simulated time (s) at which each phase began."""
+    sink_mm: float = 0.0
+    """How far the cup slid down through the pads by the end of the hold."""
+    level_mm: float = 0.0
+    """Flat-surface level at the end of the hold (the simulator's number)."""
+
+    def of(self, topic: str) -> list[tuple[int, Message]]:
+        return [(t, m) for name, t, _p, m in self.messages if name == topic]
+
+    def tactile(self) -> tuple[np.ndarray, np.ndarray]:
+        """(times in s since trial start, frames as an (n, 27) array)."""
+        rows = self.of(topics.TACTILE)
+        t0 = self.metadata["start_time_ns"]
+        times = np.array([(t - t0) * 1e-9 for t, _m in rows])
+        return times, np.array([list(m.flux_ut) for _t, m in rows])
+
+    def window_mean(self, start_s: float, end_s: float) -> np.ndarray:
+        t, x = self.tactile()
+        sel = (t >= start_s) & (t < end_s)
+        assert sel.any(), f"no tactile frames in [{start_s}, {end_s})"
+        return x[sel].mean(axis=0)
+
+    def hold_change(self, axis: tuple[int, ...]) -> float:
+        """Mean over taxels of the hold-phase mean minus the pre-grasp mean, uT."""
+        pre = self.window_mean(0.0, self.phases["close"])
+        hold = self.window_mean(self.phases["hold"] + 1.0, self.phases["release"])
+        return float((hold - pre)[list(axis)].mean())
+
+    def events(self, kind: int) -> list[Message]:
+        return [m for _t, m in self.of(topics.EVENTS) if m.kind == kind]
+
+
+def drive_trial(
+    rig: SimRig,
+    *,
+    volume_ml: float | None,
+    seed: int,
+    force_n: float | None = None,
+    hold_s: float = 2.0,
+    lift_m: float = 0.05,
+    compensate_perturbation: bool = False,
+    fill_flow_ml_s: float | None = None,
+    fill_to_ml: float | None = None,
+) -> Recording:
+    """approach, close, lift, hold (or fill), lower, open: the protocol's sequence.
+
+    ``compensate_perturbation`` commands ``force_n`` minus the trial's drawn force perturbation,
+    so the applied setpoint is exactly ``force_n``.
+    """
+    rec = Recording()
+
+    def sink(topic: str, log_ns: int, pub_ns: int, msg: Message) -> None:
+        rec.messages.append((topic, log_ns, pub_ns, msg))
+
+    def mark(name: str) -> None:
+        world = rig.world
+        assert world is not None
+        rec.phases[name] = world.t
+
+    rig.subscribe(sink)
+    try:
+        scenario = "fill" if fill_flow_ml_s is not None else "static"
+        rec.metadata = rig.begin_trial(
+            TrialSpec(trial_id=f"t{seed}", scenario=scenario, volume_ml=volume_ml, seed=seed)
+        )
+        force = rec.metadata["grip_force_n"] if force_n is None else force_n
+        if compensate_perturbation:
+            force -= rec.metadata["grip_force_perturbation_n"]
+        mark("approach")
+        rig.wait(0.4)
+        mark("close")
+        rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=force)
+        rig.wait(0.9)
+        mark("lift")
+        rig.arm.lift(lift_m)
+        rig.wait(0.8)
+        if fill_flow_ml_s is not None:
+            mark("fill")
+            rig.pump.set(on=True, flow_ml_s=fill_flow_ml_s)
+            target = fill_to_ml if fill_to_ml is not None else float("inf")
+            while (rig.ground_truth_ml() or 0.0) < target:
+                got = rig.wait_for(topics.TACTILE, timeout_s=1.0)
+                assert got is not None
+                if rig.world is not None and rig.world.t > 60.0:
+                    break
+            rig.pump.set(on=False, source="pump_controller")
+        mark("hold")
+        rig.wait(hold_s)
+        world = rig.world
+        assert world is not None
+        rec.sink_mm = world.sink_mm()
+        rec.level_mm = world.level_mm
+        mark("release")
+        rig.arm.lower()
+        rig.wait(0.5)
+        rig.gripper.open()
+        rig.wait(0.3)
+        rec.outcome = rig.end_trial()
+    finally:
+        rig.unsubscribe(sink)
+    return rec
+
+
+@dataclass
+class CupPixels:
+    """Where the cup, its water and the jet are drawn in one rendered frame (raw BGR, before
+    JPEG), found as the pixels that differ between two renderings of the same trial whose cup
+    and water have opposite colours (same seeds: the same scene, pose, shake and noise)."""
+
+    what: str
+    """The moment of the trial ("approach", "lifting", "fill", ...)."""
+    mask: np.ndarray
+    """(height, width) bool."""
+    frame: np.ndarray
+    """The frame with the default colours (for looking at it)."""
+
+
+def cup_pixels(
+    seed: int,
+    *,
+    volume_ml: float,
+    force_n: float | None = None,
+    fill: bool = False,
+    threshold: int = 25,
+) -> list[CupPixels]:
+    """Render a trial's frames at the moments the protocol holds the cup: standing (jaws
+    open), grasped, lifting (moving: shake x3, motion blur), lifted, filling (the jet, sloshing),
+    lowering. The physics runs on a camera-free rig; two renderers draw the same world."""
+    from rigs.sim.camera import CameraRenderer
+    from rigs.sim.rig import sub_seeds
+
+    rig = SimRig(camera=False)
+    rig.connect()
+    scenario = "fill" if fill else "static"
+    md = rig.begin_trial(
+        TrialSpec(trial_id=f"roi{seed}", scenario=scenario, volume_ml=volume_ml, seed=seed)
+    )
+    world = rig.world
+    assert world is not None
+    seeds = sub_seeds(seed)
+    base = SimConfig()
+    dark = SimConfig.from_dict(
+        {"camera": {"cup_color_bgr": [0, 0, 0]}, "liquid": {"color_bgr": [0, 0, 0]}}
+    )
+    light = SimConfig.from_dict(
+        {
+            "camera": {"cup_color_bgr": [255, 255, 255], "cup_opacity": 0.6},
+            "liquid": {"color_bgr": [255, 255, 255], "opacity": 0.9},
+        }
+    )
+
+    def renderer(cfg: SimConfig) -> CameraRenderer:
+        rngs = np.random.default_rng(seeds["camera"]), np.random.default_rng(seeds["scene"])
+        return CameraRenderer(cfg, world, rngs[0], rngs[1])
+
+    views = renderer(base), renderer(dark), renderer(light)
+    out: list[CupPixels] = []
+
+    def shot(what: str) -> None:
+        frames = [v.render().astype(np.int16) for v in views]
+        mask = np.abs(frames[1] - frames[2]).max(axis=2) > threshold
+        out.append(CupPixels(what, mask, frames[0].astype(np.uint8)))
+
+    shot("approach")
+    force = md["grip_force_n"] if force_n is None else force_n
+    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=force)
+    rig.wait(1.0)
+    shot("grasped")
+    rig.arm.lift(0.05)
+    for _ in range(3):
+        rig.wait(0.1)
+        shot("lifting")
+    rig.wait(0.6)
+    shot("lifted")
+    if fill:
+        rig.pump.set(on=True, flow_ml_s=10.0)
+        for _ in range(4):
+            rig.wait(0.5)
+            shot("fill")
+    rig.arm.lower()
+    rig.wait(0.15)
+    shot("lowering")
+    rig.end_trial()
+    return out
+
+
+def new_rig(config: SimConfig | None = None) -> SimRig:
+    rig = SimRig(config)
+    rig.connect()
+    return rig
+
+
+__all__ = ["BX", "BZ", "CupPixels", "Recording", "cup_pixels", "drive_trial", "new_rig"]

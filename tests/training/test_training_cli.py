@@ -1,0 +1,284 @@
+"""``vt-train``: a whole tiny run, its outputs and resumption; bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from tests.support.training import one_thread, write_dataset  # noqa: F401 (an autouse fixture)
+from training.checkpoint import load_checkpoint
+from training.cli import main
+from training.experiment import ExperimentPlan
+from training.train import FitSpec
+
+TINY_PRESET = """\
+base = "cpu"
+input_size = 16
+epochs = 2
+batch_size = 8
+frames_per_trial = 4
+eval_frames_per_trial = "all"
+bf16_cpu = false
+num_workers = 0
+"""
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_dataset(
+        tmp_path_factory.mktemp("cli") / "ds", n_trials=4, pairs_per_trial=4, image_size=24
+    )
+
+
+@pytest.fixture(scope="module")
+def preset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("preset") / "tiny.toml"
+    path.write_text(TINY_PRESET)
+    return path
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], match: str) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("vt-train: error: "), err
+    assert match in err, err
+
+
+def test_a_tiny_run_writes_table_records_checkpoints_and_resumes(
+    dataset: Path, preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    argv = [
+        str(dataset),
+        "--out",
+        str(run),
+        "--preset",
+        str(preset),
+        "--modality",
+        "fused",
+        "--task",
+        "multi",
+        "--folds",
+        "2",
+        "--seed",
+        "5",
+    ]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert "fused-multi fold 1/2 epoch 2/2" in err and "held-out mae" in err
+
+    table = (run / "table.md").read_text()
+    assert "| task \\ input | vision | tactile | fused |" in table
+    first = table.split("| task \\ input")[1].split("\n\n")[0]  # Table 1; others may follow
+    rows = [line for line in first.splitlines() if line.startswith("| ") and "input" not in line]
+    assert [r.split("|")[1].strip() for r in rows] == ["classification", "regression", "multi-task"]
+    assert rows[2].split("|")[3].strip() == "-" and "±" in rows[2].split("|")[4]
+
+    metrics = json.loads((run / "metrics.json").read_text())
+    cell = metrics["rows"]["multi-task"]["fused"]
+    assert cell["folds"] == 2 and len(cell["per_fold"]) == 2 and cell["mae_ml_se"] is not None
+    for k in range(2):
+        fold = json.loads((run / "fused-multi" / f"fold{k}" / "metrics.json").read_text())
+        assert fold["metrics"]["mae_ml"] == cell["per_fold"][k]["mae_ml"]
+        assert len(fold["history"]) == 2 and len(fold["test_trials"]) == 2
+        assert not (run / "fused-multi" / f"fold{k}" / "last.pt").exists()
+    assert (run / "fused-multi" / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    record = json.loads((run / "run.json").read_text())
+    assert record["seed"] == 5 and record["config"]["split"] == "grouped"
+    assert len(record["dataset"]["manifest_sha256"]) == 64
+    assert record["software"]["vt_liquid"] and record["software"]["torch"]
+    diffs = record["preset_differences_from_paper"]
+    assert diffs["input_size"] == {"paper": 224, "used": 16} and diffs["epochs"]["paper"] == 100
+
+    _, info = load_checkpoint(run / "fused-multi" / "model.ckpt")
+    assert info.variant == "fused-multi" and info.n_train_pairs == 16 and info.seed == 5
+    assert info.dataset_sha256 == record["dataset"]["manifest_sha256"]
+
+    # the same command again resumes: everything is done, nothing retrains
+    before = (run / "fused-multi" / "model.ckpt").stat().st_mtime_ns
+    assert main(argv) == 0
+    assert "epoch" not in capsys.readouterr().err
+    assert (run / "fused-multi" / "model.ckpt").stat().st_mtime_ns == before
+    assert "resumed_at" in json.loads((run / "run.json").read_text())
+    # another configuration in the same folder is refused
+    _one_line_error(capsys, [*argv[:-1], "6"], "another configuration")
+
+
+def test_bad_datasets_exit_2_with_one_line(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = ["--out", str(tmp_path / "run")]
+    _one_line_error(capsys, [str(tmp_path / "absent"), *out], "no such dataset folder")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _one_line_error(capsys, [str(empty), *out], "no manifest.json")
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "manifest.json").write_text('{"dataset_version": "7.0"}')
+    _one_line_error(capsys, [str(foreign), *out], "dataset version '7.0'")
+    (foreign / "manifest.json").write_text("[1, 2")
+    _one_line_error(capsys, [str(foreign), *out], "not a vt-liquid manifest")
+
+    broken = tmp_path / "broken"
+    write_dataset(broken, n_trials=2, pairs_per_trial=2, image_size=24)
+    victim = sorted((broken / "trials").glob("*.parquet"))[0]
+    pq.write_table(pa.table({"trial_id": ["trial-000"], "volume_ml": ["lots"]}), victim)
+    _one_line_error(capsys, [str(broken), *out], "column 'pair_index' missing")
+    victim.unlink()
+    _one_line_error(capsys, [str(broken), *out], "which is missing")
+    assert not (tmp_path / "run").exists()
+
+
+def test_bad_options_exit_2_with_one_line(
+    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = [str(dataset), "--out", str(tmp_path / "run")]
+    _one_line_error(capsys, [*base, "--modality", "sonar"], "--modality 'sonar'")
+    _one_line_error(capsys, [*base, "--folds", "1"], "at least 2 folds")
+    _one_line_error(capsys, [*base, "--folds", "9"], "4 trials cannot make 9 grouped folds")
+    _one_line_error(capsys, [*base, "--preset", "fast"], "--preset 'fast'")
+    _one_line_error(capsys, [*base, "--epochs", "0"], "--epochs 0")
+    _one_line_error(capsys, [*base, "--pretrained", str(tmp_path / "none.pth")], "no such file")
+    _one_line_error(capsys, [*base, "--folds", "two"], "invalid int value")
+    bad = tmp_path / "bad.toml"
+    bad.write_text('base = "cpu"\nlearning_rate = 3\n')
+    _one_line_error(capsys, [*base, "--preset", str(bad)], "unknown fields ['learning_rate']")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.txt").write_text("mine")
+    _one_line_error(
+        capsys, [str(dataset), "--out", str(tmp_path / "junk")], "holds no vt-train run"
+    )
+    assert (tmp_path / "junk" / "notes.txt").read_text() == "mine"
+
+
+def test_the_console_script_exits_2_on_a_missing_dataset(tmp_path: Path) -> None:
+    exe = Path(sys.executable).parent / "vt-train"
+    res = subprocess.run(
+        [str(exe), str(tmp_path / "absent"), "--out", str(tmp_path / "r")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip().count("\n") == 0 and "no such dataset folder" in res.stderr
+
+
+def test_threads_explicit_recorded_or_the_idle_cores(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import os
+    from dataclasses import replace
+
+    import torch
+
+    from training import experiment
+    from training.cli import TrainConfig
+    from training.ddp import DistContext
+    from training.experiment import _choose_threads
+
+    plan = TrainConfig(dataset=tmp_path / "ds", out=tmp_path / "run").resolve(DistContext())
+    assert _choose_threads(replace(plan, threads=3)) == 3
+    monkeypatch.setattr(torch, "get_num_threads", lambda: 4)
+    for busy, threads in ((0.2, 4), (1.6, 2), (9.0, 1)):
+        monkeypatch.setattr(experiment, "busy_cores", lambda busy=busy: busy)
+        assert _choose_threads(plan) == threads
+    assert 0.0 <= experiment.busy_cores(0.05) <= (os.cpu_count() or 1)
+    plan.out.mkdir()
+    (plan.out / "run.json").write_text('{"torch_threads": 7}')
+    assert _choose_threads(plan) == 7  # a resumed run keeps its count: results depend on it
+
+
+def test_the_cpu_presets_docstring_names_every_difference_from_the_paper() -> None:
+    from training.presets import cpu, differences_from_paper
+
+    diffs = differences_from_paper(cpu())
+    assert {"input_size", "epochs", "optimizer", "frames_per_trial", "bf16_cpu"} <= diffs.keys()
+    doc = cpu.__doc__ or ""
+    assert [f for f in diffs if f"``{f}``" not in doc] == []
+
+
+def test_the_schedule_steps_at_milestones_and_warms_up() -> None:
+    from dataclasses import replace
+
+    from training.presets import paper
+
+    p = paper()
+    assert [p.lr_at(e) for e in (0, 39, 40, 69, 70)] == pytest.approx(
+        [1e-3, 1e-3, 1e-4, 1e-4, 1e-5]
+    )
+    w = replace(p, warmup_epochs=2.0)
+    assert w.lr_at(0, 0.5) == pytest.approx(2.5e-4) and w.lr_at(1, 1.0) == pytest.approx(1e-3)
+
+
+# -- the tactile input ------------------------------------------------------------------------
+
+_PLAN_TAKES_TACTILE = "tactile_inputs" in {f.name for f in fields(ExperimentPlan)}
+_SPEC_TAKES_TACTILE = "tactile_input" in {f.name for f in fields(FitSpec)}
+needs_plan_inputs = pytest.mark.skipif(
+    not _PLAN_TAKES_TACTILE, reason="training.experiment.ExperimentPlan has no tactile_inputs"
+)
+needs_spec_input = pytest.mark.skipif(
+    not _SPEC_TAKES_TACTILE, reason="training.train.FitSpec has no tactile_input"
+)
+
+
+@needs_plan_inputs
+def test_tactile_option_chooses_the_inputs_to_train(dataset: Path, tmp_path: Path) -> None:
+    from training.cli import TrainConfig
+    from training.ddp import DistContext
+
+    def inputs(**kw: object) -> tuple[str, ...]:
+        cfg = TrainConfig(dataset=dataset, out=tmp_path / "run", **kw)  # type: ignore[arg-type]
+        return cfg.resolve(DistContext()).tactile_inputs
+
+    assert inputs() == ("tared",)  # the default
+    assert inputs(tactile="raw") == ("raw",)
+    assert inputs(tactile="all") == ("tared", "raw")  # the tared variants keep the plain names
+    assert not (tmp_path / "run").exists()
+
+
+@needs_plan_inputs
+def test_tared_on_trials_without_a_baseline_is_refused_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    old = write_dataset(
+        tmp_path / "old", n_trials=4, pairs_per_trial=2, without_baseline=frozenset({0, 2})
+    )
+    out = ["--out", str(tmp_path / "run")]
+    _one_line_error(capsys, [str(old), *out], "2 of 4 trials have no pre-contact baseline")
+    _one_line_error(capsys, [str(old), *out, "--tactile", "all"], "use --tactile raw")
+    _one_line_error(capsys, [str(old), *out, "--tactile", "sideways"], "--tactile 'sideways'")
+    assert not (tmp_path / "run").exists()
+    from training.cli import TrainConfig
+    from training.ddp import DistContext
+
+    # the raw input, or models that do not read the skin, need no baseline
+    raw = TrainConfig(dataset=old, out=tmp_path / "run", tactile="raw").resolve(DistContext())
+    assert raw.tactile_inputs == ("raw",)
+    vision = TrainConfig(dataset=old, out=tmp_path / "run", modality="vision")
+    assert vision.resolve(DistContext()).modalities == ("vision",)
+
+
+@needs_plan_inputs
+@needs_spec_input
+def test_a_run_with_both_tactile_inputs_records_each_in_its_checkpoint(
+    dataset: Path, preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    argv = [str(dataset), "--out", str(run), "--preset", str(preset), "--modality", "tactile"]
+    assert main([*argv, "--task", "reg", "--folds", "2", "--tactile", "all"]) == 0
+    record = json.loads((run / "run.json").read_text())
+    assert record["config"]["tactile_inputs"] == ["tared", "raw"]
+    _, tared = load_checkpoint(run / "tactile-reg" / "model.ckpt")
+    _, raw = load_checkpoint(run / "tactile-reg-raw" / "model.ckpt")
+    assert (tared.tactile_input, raw.tactile_input) == ("tared", "raw")
+    assert tared.tactile_mean != raw.tactile_mean  # each the statistics of its own input
+    assert "tactile (raw)" in (run / "table.md").read_text()
