@@ -32,7 +32,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from labeling.contract import IMAGE_SIZE, n_classes
-from recorder.batch import RecordConfig, run_batch
+from recorder.batch import run_batch
+from recorder.config import RecordConfig
 from replay.controllers import GraspPlans
 from replay.estimator import Estimator
 from replay.pipeline import Pipeline

@@ -22,122 +22,24 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any, Literal, TextIO
+from typing import IO, Any, TextIO
 
 import numpy as np
 
 import rigs.factory
+from recorder.config import MAX_SETTINGS_FILE_BYTES, RecordConfig
 from recorder.live import LiveView
 from recorder.progress import Progress
 from recorder.protocol import FillController, ProtocolConfig, StopSignal
 from recorder.session import RecordingConfig, StreamStats, TrialResult, WrittenHook, record_trial
-from recorder.writer import DEFAULT_FLUSH_INTERVAL_S, partial_path
+from recorder.writer import partial_path
 from rigs.rig import Rig, TrialSpec
 from schemas.errors import ConfigError, DiskFullError, OutputExistsError, VtError
-from schemas.files import FileReadError, FolderBusy, lock_folder, open_regular, read_regular
+from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
 from schemas.metadata import MAX_VOLUME_ML
 
 BATCH_FILE = "batch.json"
-MAX_BATCH_FILE_BYTES = 1024 * 1024
-"""``batch.json`` and a rig config are a few hundred bytes; a larger file is not one."""
 TRIAL_PREFIX = "trial_"
-
-RigKind = Literal["sim", "hardware"]
-
-
-@dataclass(slots=True)
-class RecordConfig:
-    """What ``vt-record`` was asked to do. Options left None take the batch's recorded value on
-    ``--resume`` (or the default for a new batch)."""
-
-    out: Path
-    """The batch folder; created if missing."""
-    rig: RigKind = "sim"
-    config_path: Path | None = None
-    """TOML rig config (required for ``hardware``; optional ``[sim]`` settings for ``sim``)."""
-    trials: int | None = None
-    """Trials the batch should hold in total (default 1)."""
-    seed: int | None = None
-    """Batch seed; per-trial seeds derive from it (default 0)."""
-    volume_ml: float | None = None
-    """Static trials: every trial holds this volume (default: the rig draws one per trial).
-    Fill trials: the start volume (default 0)."""
-    fill_to_ml: float | None = None
-    """Run fill trials to this volume under open-loop pump control."""
-    flow_ml_s: float | None = None
-    """Pump flow of fill trials (default: the protocol's)."""
-    grip_force_n: float | None = None
-    """Commanded grip force of every trial, N (default: the rig's nominal force, which the
-    simulated rig perturbs per trial). Training data for a closed loop whose grasp controller
-    changes the grip should cover the forces it commands."""
-    hold_s: float | None = None
-    """Hold duration, s (default 5; fill trials: the settling hold after the fill)."""
-    realtime: bool = False
-    """Pace the simulated rig to the wall clock (hardware always runs in real time)."""
-    camera: bool | None = None
-    """False (``--no-camera``): a camera-free simulated rig, for tactile-only evaluation (no
-    frames drawn, encoded or logged). None: the batch's setting on ``--resume``, else what the
-    sim config says (a camera by default). Hardware rigs always record their camera."""
-    resume: bool = False
-    flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S
-    rerun: str | None = None
-    """Live view: "spawn" (a viewer), a path ending .rrd, or a rerun+http:// URL; None = off."""
-    quiet: bool = False
-
-    def validate(self) -> None:
-        if self.rig not in ("sim", "hardware"):
-            raise ConfigError(f"--rig must be 'sim' or 'hardware', got {self.rig!r}")
-        if self.rig == "hardware" and self.config_path is None:
-            raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
-        if self.config_path is not None:
-            _check_regular(self.config_path, "--config", "rig config")
-        if self.rig == "hardware" and self.camera is False:
-            raise ConfigError(
-                "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
-            )
-        if self.trials is not None and self.trials < 1:
-            raise ConfigError(f"--trials must be at least 1, got {self.trials}")
-        if self.seed is not None and not 0 <= self.seed < 2**63:
-            raise ConfigError(f"--seed must be a non-negative integer below 2**63, got {self.seed}")
-        if self.volume_ml is not None and not 0.0 <= self.volume_ml <= MAX_VOLUME_ML:
-            raise ConfigError(
-                f"--volume must lie in 0..{MAX_VOLUME_ML:g} ml, got {self.volume_ml:g}"
-            )
-        if self.fill_to_ml is not None:
-            start = self.volume_ml or 0.0
-            if not start < self.fill_to_ml <= MAX_VOLUME_ML:
-                raise ConfigError(
-                    f"--fill-to must lie above the start volume ({start:g} ml) and at most "
-                    f"{MAX_VOLUME_ML:g} ml, got {self.fill_to_ml:g}"
-                )
-        elif self.flow_ml_s is not None:
-            raise ConfigError("--flow applies to fill trials only (add --fill-to ML)")
-        if self.flow_ml_s is not None and self.flow_ml_s <= 0:
-            raise ConfigError(f"--flow must be positive, got {self.flow_ml_s:g} ml/s")
-        if self.grip_force_n is not None and not 0.0 < self.grip_force_n <= 1000.0:
-            raise ConfigError(f"--grip-force must lie in (0, 1000] N, got {self.grip_force_n:g}")
-        if self.hold_s is not None and not 0.0 <= self.hold_s <= 3600.0:
-            raise ConfigError(f"--hold must lie in 0..3600 s, got {self.hold_s:g}")
-        if not 0.001 <= self.flush_interval_s <= 60.0:
-            raise ConfigError(
-                f"--flush-interval must lie in 0.001..60 s, got {self.flush_interval_s:g}"
-            )
-
-
-def _check_regular(path: Path, option: str, what: str) -> None:
-    """Refuse a path that is not a regular file (a FIFO, a device, a directory) before any
-    reader opens it, and one larger than a settings file can be."""
-    try:
-        with open_regular(path, what=what) as (_, size):
-            if size > MAX_BATCH_FILE_BYTES:
-                raise ConfigError(
-                    f"{option} {path}: {size} bytes, more than a {what} can be "
-                    f"({MAX_BATCH_FILE_BYTES} bytes)"
-                )
-    except FileReadError as exc:
-        if exc.detail == "no such file":
-            raise ConfigError(f"{option} {path}: no such {what} file") from None
-        raise ConfigError(f"{option} {exc}") from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -285,7 +187,7 @@ def _given_settings(cfg: RecordConfig) -> dict[str, Any]:
 
 def _resume_settings(batch_file: Path, given: dict[str, Any]) -> BatchSettings:
     try:
-        raw = read_regular(batch_file, limit=MAX_BATCH_FILE_BYTES, what="batch settings file")
+        raw = read_regular(batch_file, limit=MAX_SETTINGS_FILE_BYTES, what="batch settings file")
         stored = json.loads(raw.decode("utf-8"))
         if not isinstance(stored, dict):
             raise TypeError(f"a JSON {type(stored).__name__}, not an object")

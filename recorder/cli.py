@@ -106,7 +106,8 @@ def _record_parser() -> ArgumentParser:
 
 
 def _record(argv: Sequence[str] | None) -> int:
-    from recorder.batch import RecordConfig, run_batch
+    from recorder.batch import run_batch
+    from recorder.config import RecordConfig
 
     args = _record_parser().parse_args(argv)
     cfg = RecordConfig(

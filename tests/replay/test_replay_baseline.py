@@ -13,7 +13,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from labeling.cli import main as label_main
-from recorder.batch import RecordConfig, run_batch
+from recorder.batch import run_batch
+from recorder.config import RecordConfig
 from recorder.writer import TrialWriter
 from replay import estimator as estimator_module
 from replay.baseline import BaselineTracker, log_baseline

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.batch import RecordConfig, run_batch
+from recorder.batch import run_batch
+from recorder.config import RecordConfig
 from recorder.writer import TrialWriter
 from replay.cli import replay_main
 from replay.filters import FilterConfig

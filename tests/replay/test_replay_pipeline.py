@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.batch import RecordConfig, run_batch
+from recorder.batch import run_batch
+from recorder.config import RecordConfig
 from replay.controllers import GraspPlans
 from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman

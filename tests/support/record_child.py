@@ -25,7 +25,8 @@ import sys
 from pathlib import Path
 
 import rigs.sim  # noqa: F401  - imported before forking, so each child starts warm
-from recorder.batch import RecordConfig, run_batch
+from recorder.batch import run_batch
+from recorder.config import RecordConfig
 from schemas.topics import TOPICS
 
 TOPIC_INDEX = {name: i for i, name in enumerate(TOPICS)}

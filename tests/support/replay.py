@@ -120,7 +120,8 @@ def sim_tactile_checkpoint(root: Path) -> Path:
     if key in _CACHE:
         return _CACHE[key]
     from labeling.cli import main as label_main
-    from recorder.batch import RecordConfig, run_batch
+    from recorder.batch import run_batch
+    from recorder.config import RecordConfig
 
     folder = root / "sim-tactile"
     raw = folder / "raw"
