@@ -145,6 +145,15 @@ class ProtocolResult:
     """How the fill ended: "open_loop", "controller", "volume_limit", "time_limit" ("" static)."""
     grip_force_n: float = 0.0
 
+    def phase_start_ns(self, phase: str) -> int | None:
+        """Log time (ns) at which ``phase`` was first entered; None if the trial never was."""
+        return next((t for name, t in self.phases if name == phase), None)
+
+    def phase_starts_s(self, origin_ns: int) -> dict[str, float]:
+        """Each entered phase's start in seconds of log time after ``origin_ns`` (e.g. the
+        trial's ``start_time_ns``), in the order entered (each phase is entered once)."""
+        return {name: (t - origin_ns) * 1e-9 for name, t in self.phases}
+
 
 def run_trial(
     rig: Rig,

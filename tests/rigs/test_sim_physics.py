@@ -1,7 +1,7 @@
 """Physics of the simulated rig, each test able to fail if the model is wrong.
 
-Trials are driven through the rig interface exactly as the recorder's protocol drives them
-(tests/support/sim.py); the assertions use what the rig publishes (tactile frames, events) or
+Trials are run by the recorder's protocol (``recorder.protocol.run_trial`` through
+tests/support/sim.py), with its phase times; the assertions use what the rig publishes (tactile frames, events) or
 quantities with a closed-form expectation (frustum volume, sloshing frequency).
 """
 
@@ -147,21 +147,16 @@ def slip_pair() -> tuple[Recording, Recording, float]:
     )
     limit_n = weight / md["friction_limit_per_newton_grip"]
     probe.end_trial()
-    below = drive_trial(
-        new_rig(),
-        volume_ml=150.0,
-        seed=21,
-        force_n=0.75 * limit_n,
-        compensate_perturbation=True,
-        hold_s=2.0,
-    )
-    above = drive_trial(
-        new_rig(),
-        volume_ml=150.0,
-        seed=21,
-        force_n=1.6 * limit_n,
-        compensate_perturbation=True,
-        hold_s=2.0,
+    below, above = (
+        drive_trial(
+            new_rig(),
+            volume_ml=150.0,
+            seed=21,
+            force_n=fraction * limit_n,
+            compensate_perturbation=True,
+            hold_s=2.0,
+        )
+        for fraction in (0.75, 1.6)
     )
     return below, above, limit_n
 

@@ -1,5 +1,5 @@
-"""Drives simulated-rig trials through the rig interface, as the recorder's protocol does, and
-keeps what they publish (for tests/test_sim_*.py)."""
+"""Simulated-rig trials run by the recorder's protocol, keeping what they publish (for
+tests/rigs/test_sim_*.py)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,11 @@ from typing import Any
 import numpy as np
 from google.protobuf.message import Message
 
-from rigs.rig import TrialSpec
+from recorder.protocol import ProtocolResult, run_trial
+from rigs.rig import Rig, TrialSpec
 from rigs.sim import SimConfig, SimRig
 from schemas import topics
+from schemas.messages import TactileFrame, TrialEvent
 from schemas.tactile import BX, BZ
 
 
@@ -20,8 +22,9 @@ class Recording:
     metadata: dict[str, Any] = field(default_factory=dict)
     outcome: dict[str, Any] = field(default_factory=dict)
     messages: list[tuple[str, int, int, Message]] = field(default_factory=list)
+    protocol: ProtocolResult = field(default_factory=ProtocolResult)
     phases: dict[str, float] = field(default_factory=dict)
-    """Simulated time (s) at which each phase began."""
+    """Seconds after the trial's start at which each phase of the protocol began."""
     sink_mm: float = 0.0
     """How far the cup slid down through the pads by the end of the hold."""
     level_mm: float = 0.0
@@ -60,64 +63,58 @@ def drive_trial(
     seed: int,
     force_n: float | None = None,
     hold_s: float = 2.0,
-    lift_m: float = 0.05,
     compensate_perturbation: bool = False,
     fill_flow_ml_s: float | None = None,
     fill_to_ml: float | None = None,
 ) -> Recording:
-    """approach, close, lift, hold (or fill), lower, open: the protocol's sequence.
+    """One trial run by the recorder's protocol (:func:`recorder.protocol.run_trial`, default
+    :class:`ProtocolConfig`), keeping all it publishes and the log time of each phase.
 
-    ``compensate_perturbation`` commands ``force_n`` minus the trial's drawn force perturbation,
-    so the applied setpoint is exactly ``force_n``.
+    ``force_n`` replaces the grip force the rig proposes (the protocol reads it from the trial
+    info); ``compensate_perturbation`` commands ``force_n`` minus the trial's drawn force
+    perturbation, so the applied setpoint is exactly ``force_n``. ``fill_flow_ml_s`` makes it a
+    fill trial, stopped by a closed-loop controller once the simulator's exact volume reaches
+    ``fill_to_ml`` (so the stop lands within one tactile period of the target).
     """
     rec = Recording()
 
     def sink(topic: str, log_ns: int, pub_ns: int, msg: Message) -> None:
         rec.messages.append((topic, log_ns, pub_ns, msg))
+        if topic == topics.EVENTS and msg.kind == TrialEvent.PHASE and msg.phase == "release":
+            world = rig.world  # the end of the hold, before the arm lowers the cup
+            assert world is not None
+            rec.sink_mm = world.sink_mm()
+            rec.level_mm = world.level_mm
 
-    def mark(name: str) -> None:
-        world = rig.world
-        assert world is not None
-        rec.phases[name] = world.t
+    fill = fill_flow_ml_s is not None
+    if fill and fill_to_ml is None:
+        raise ValueError("a fill trial needs fill_to_ml")
+    spec = TrialSpec(
+        trial_id=f"t{seed}",
+        scenario="fill" if fill else "static",
+        volume_ml=volume_ml,
+        target_ml=fill_to_ml if fill else None,
+        flow_ml_s=fill_flow_ml_s,
+        hold_s=hold_s,
+        seed=seed,
+    )
+
+    def reached(rig_: Rig, _log_ns: int, _frame: TactileFrame) -> bool:
+        assert fill_to_ml is not None
+        return (rig_.ground_truth_ml() or 0.0) >= fill_to_ml
 
     rig.subscribe(sink)
     try:
-        scenario = "fill" if fill_flow_ml_s is not None else "static"
-        rec.metadata = rig.begin_trial(
-            TrialSpec(trial_id=f"t{seed}", scenario=scenario, volume_ml=volume_ml, seed=seed)
-        )
-        force = rec.metadata["grip_force_n"] if force_n is None else force_n
+        rec.metadata = rig.begin_trial(spec)
+        info = dict(rec.metadata)
+        if force_n is not None:
+            info["grip_force_n"] = force_n
         if compensate_perturbation:
-            force -= rec.metadata["grip_force_perturbation_n"]
-        mark("approach")
-        rig.wait(0.4)
-        mark("close")
-        rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=force)
-        rig.wait(0.9)
-        mark("lift")
-        rig.arm.lift(lift_m)
-        rig.wait(0.8)
-        if fill_flow_ml_s is not None:
-            mark("fill")
-            rig.pump.set(on=True, flow_ml_s=fill_flow_ml_s)
-            target = fill_to_ml if fill_to_ml is not None else float("inf")
-            while (rig.ground_truth_ml() or 0.0) < target:
-                got = rig.wait_for(topics.TACTILE, timeout_s=1.0)
-                assert got is not None
-                if rig.world is not None and rig.world.t > 60.0:
-                    break
-            rig.pump.set(on=False, source="pump_controller")
-        mark("hold")
-        rig.wait(hold_s)
-        world = rig.world
-        assert world is not None
-        rec.sink_mm = world.sink_mm()
-        rec.level_mm = world.level_mm
-        mark("release")
-        rig.arm.lower()
-        rig.wait(0.5)
-        rig.gripper.open()
-        rig.wait(0.3)
+            info["grip_force_n"] -= rec.metadata["grip_force_perturbation_n"]
+        rec.protocol = run_trial(
+            rig, spec, trial_info=info, fill_controller=reached if fill else None
+        )
+        rec.phases = rec.protocol.phase_starts_s(rec.metadata["start_time_ns"])
         rec.outcome = rig.end_trial()
     finally:
         rig.unsubscribe(sink)
