@@ -38,8 +38,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # the contract-following dataset factory: tests.support
 
 from tests.support.training import write_dataset  # noqa: E402
-from training.data import LoadedDataset, PairSet, epoch_rows, load_dataset, make_loader  # noqa: E402
+from training.data import LoadedDataset, load_dataset  # noqa: E402
 from training.inference import autocast_context, forward_batch, volumes_from_outputs  # noqa: E402
+from training.loader import PairSet, epoch_rows, make_loader  # noqa: E402
 from training.losses import task_loss  # noqa: E402
 from training.model import ModelConfig, build_model  # noqa: E402
 from training.preprocess import normalise_images, normalise_tactile  # noqa: E402

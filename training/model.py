@@ -24,6 +24,7 @@ from torch import Tensor, nn
 
 from schemas.errors import CheckpointError
 from schemas.tactile import N_CHANNELS
+from training.tensorfile import read_tensor_file  # the one safe reader for weight files
 
 Modality = Literal["vision", "tactile", "fused"]
 Task = Literal["cls", "reg", "multi"]
@@ -325,12 +326,6 @@ def build_model(config: ModelConfig) -> VisuoTactileNet:
 # -- ImageNet weights --------------------------------------------------------------------------
 
 
-def _read_state_dict(path: Path) -> dict[str, Tensor]:
-    from training.checkpoint import read_tensor_file  # the one safe reader for weight files
-
-    return read_tensor_file(path)
-
-
 def load_pretrained(model: VisuoTactileNet, path: Path) -> int:
     """Load ImageNet ResNet-34 weights in torchvision's naming into the image branch.
 
@@ -344,7 +339,7 @@ def load_pretrained(model: VisuoTactileNet, path: Path) -> int:
         raise CheckpointError(
             f"--pretrained {path}: a {model.config.modality} model has no image branch"
         )
-    raw = _read_state_dict(Path(path))
+    raw = read_tensor_file(Path(path))
     state = {
         k.removeprefix("module."): v
         for k, v in raw.items()

@@ -25,16 +25,10 @@ from torch.utils.data import DataLoader
 from schemas.errors import CheckpointError
 from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo, load_train_state, save_train_state
-from training.data import (
-    LoadedDataset,
-    PairSet,
-    epoch_rows,
-    make_loader,
-    spaced_rows,
-    tactile_inputs,
-)
+from training.data import LoadedDataset, tactile_inputs
 from training.ddp import DistContext, check_in_sync, wrap
 from training.inference import autocast_context, forward_batch, volumes_from_outputs
+from training.loader import PairSet, epoch_rows, make_loader, spaced_rows
 from training.losses import task_loss
 from training.metrics import ErrorSums
 from training.model import ModelConfig, VisuoTactileNet, build_model, load_pretrained

@@ -18,7 +18,7 @@ import torch
 
 from replay.cli import replay_main
 from tests.support.logs import write_trial_log
-from tests.support.training import one_thread, write_dataset  # noqa: F401 (autouse fixture)
+from tests.support.training import write_dataset
 from training.checkpoint import DIGEST_KEY, save_checkpoint
 from training.data import load_dataset
 from training.model import ModelConfig, build_model

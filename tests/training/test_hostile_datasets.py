@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tests.support.training import one_thread, write_dataset  # noqa: F401 (autouse fixture)
+from tests.support.training import write_dataset
 from training.cli import main as train_main
 
 

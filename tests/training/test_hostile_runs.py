@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from tests.cli.test_hostile_disk_full import TINY_PRESET, fail_at_curves, train_argv
-from tests.support.training import one_thread, write_dataset  # noqa: F401 (autouse fixture)
+from tests.support.training import write_dataset
 from training.cli import main as train_main
-from training.experiment import RUN_LOCK, run_status
+from training.run_folder import RUN_LOCK, run_status
 
 
 @pytest.fixture(scope="module")

@@ -17,14 +17,13 @@ import torch
 
 from labeling.contract import fit_image
 from schemas.errors import CheckpointError
-from tests.support.training import draw_frame, one_thread, write_dataset  # noqa: F401 (autouse fixture)
+from tests.support.training import draw_frame, write_dataset
 from training.checkpoint import (
     CHECKPOINT_FORMAT_VERSION,
     DIGEST_KEY,
     ModelInfo,
     load_checkpoint,
     load_train_state,
-    read_tensor_file,
     save_checkpoint,
     save_train_state,
     tensors_digest,
@@ -33,6 +32,7 @@ from training.data import LoadedDataset, load_dataset
 from training.inference import predict, predict_batch
 from training.model import ModelConfig, build_model
 from training.presets import cpu
+from training.tensorfile import read_tensor_file
 from training.train import FitSpec, make_info
 
 

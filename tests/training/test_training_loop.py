@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from labeling.contract import volume_to_label
-from tests.support.training import one_thread, write_dataset  # noqa: F401 (an autouse fixture)
+from tests.support.training import write_dataset
 from training.data import LoadedDataset, load_dataset
 from training.ddp import DistContext
 from training.inference import predict_batch

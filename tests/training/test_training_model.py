@@ -9,9 +9,8 @@ import pytest
 import torch
 
 from schemas.errors import CheckpointError
-from tests.support.training import one_thread  # noqa: F401 (an autouse fixture)
-from training.checkpoint import write_tensor_file
 from training.model import ModelConfig, build_model, load_pretrained, resnet34
+from training.tensorfile import write_tensor_file
 
 
 def _bn(prefix: str, c: int) -> list[tuple[str, tuple[int, ...]]]:

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from tests.support.training import one_thread  # noqa: F401
 from training.checkpoint import ModelInfo
 from training.inference import predict, predict_batch
 from training.model import ModelConfig, Poly2, build_model

@@ -21,12 +21,12 @@ from schemas.errors import ConfigError, DatasetError
 from tests.support.labels import Synth, write_trial
 from tests.support.training import draw_frame, write_dataset
 from training.data import (
-    PairSet,
     load_dataset,
     manifest_trials_without_baseline,
     tactile_inputs,
     trials_without_baseline,
 )
+from training.loader import PairSet
 from training.preprocess import (
     IMAGE_MEAN,
     IMAGE_STD,

@@ -13,15 +13,17 @@ import pytest
 import torch
 
 from schemas.errors import ConfigError
-from tests.support.training import one_thread, write_dataset  # noqa: F401 (an autouse fixture)
+from tests.support.training import write_dataset
 from training import reference
 from training.checkpoint import load_checkpoint
 from training.data import load_dataset
 from training.ddp import DistContext
-from training.experiment import ExperimentPlan, held_out_rows, run_experiment
+from training.experiment import run_experiment
 from training.folds import Fold, grouped_folds, make_folds
+from training.held_out import held_out_rows
 from training.metrics import FoldMetrics, conformal_quantile, interval_check
 from training.model import MODALITIES
+from training.plan import ExperimentPlan
 from training.presets import cpu
 from training.reference import (
     Design,

@@ -1,0 +1,114 @@
+"""Each cross-validation fold's held-out frames, what a model predicted for them, and the
+metrics and split-conformal interval made of them."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from training.data import LoadedDataset
+from training.folds import Fold
+from training.loader import spaced_rows
+from training.metrics import INTERVAL_LEVEL, FoldMetrics, IntervalCheck, interval_check
+
+PREDICTIONS = "predictions.npz"
+
+
+@dataclass(slots=True)
+class HeldOut:
+    """One fold's held-out frames and what the model predicted for them."""
+
+    rows: np.ndarray
+    """Dataset rows (int64), in evaluation order."""
+    trial_id: np.ndarray
+    pred_ml: np.ndarray
+    true_ml: np.ndarray
+
+    @property
+    def abs_error_ml(self) -> np.ndarray:
+        return np.abs(self.pred_ml - self.true_ml)
+
+    def save(self, path: Path) -> None:
+        """``foldK/predictions.npz`` (written atomically; plain arrays, no pickles)."""
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        with tmp.open("wb") as f:
+            np.savez(
+                f,
+                rows=self.rows.astype(np.int64),
+                trial_id=self.trial_id.astype(str),
+                pred_ml=self.pred_ml.astype(np.float64),
+                true_ml=self.true_ml.astype(np.float64),
+            )
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path) -> HeldOut | None:
+        """None when the file is missing (a fold finished by an older version) or unreadable."""
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                out = cls(z["rows"], z["trial_id"].astype(object), z["pred_ml"], z["true_ml"])
+        except (OSError, ValueError, KeyError):
+            return None
+        n = len(out.rows)
+        return out if len(out.trial_id) == len(out.pred_ml) == len(out.true_ml) == n else None
+
+
+@dataclass(slots=True)
+class FoldResult:
+    metrics: FoldMetrics
+    history: list[dict[str, Any]]
+    held_out: HeldOut | None = None
+
+
+@dataclass(slots=True)
+class VariantResult:
+    folds: list[FoldResult] = field(default_factory=list)
+    interval: IntervalCheck | None = None
+
+    @property
+    def metrics(self) -> list[FoldMetrics]:
+        return [f.metrics for f in self.folds]
+
+
+def read_fold_metrics(path: Path) -> tuple[FoldMetrics, list[dict[str, Any]]] | None:
+    if not path.exists():
+        return None
+    raw = json.loads(path.read_text(encoding="utf-8"))
+    return FoldMetrics(**raw["metrics"]), raw["history"]
+
+
+def held_out_rows(data: LoadedDataset, fold: Fold, frames_per_trial: int | None) -> np.ndarray:
+    """The held-out rows a fold is scored on, learned models and references alike: every
+    frame of each held-out trial, or ``frames_per_trial`` evenly spaced ones."""
+    return spaced_rows(data.rows_by_trial(fold.test), frames_per_trial=frames_per_trial)
+
+
+def fold_record(held: HeldOut, has_cls: bool, correct: np.ndarray, fold: int) -> FoldMetrics:
+    err = held.pred_ml - held.true_ml
+    n = len(err)
+    return FoldMetrics(
+        fold=fold,
+        mae_ml=float(np.abs(err).mean()) if n else float("nan"),
+        rmse_ml=float(np.sqrt((err**2).mean())) if n else float("nan"),
+        accuracy=float(correct.mean()) if has_cls and n else None,
+        n_test=n,
+        n_test_trials=len(set(held.trial_id.tolist())),
+    )
+
+
+def variant_interval(result: VariantResult) -> IntervalCheck | None:
+    """The split-conformal half-width over every fold's held-out frames and its
+    leave-one-fold-out coverage; None when a fold's predictions are not recorded."""
+    held = [f.held_out for f in result.folds]
+    if not held or any(h is None or len(h.rows) == 0 for h in held):
+        return None
+    return interval_check(
+        [h.abs_error_ml for h in held if h is not None],
+        [h.trial_id for h in held if h is not None],
+        level=INTERVAL_LEVEL,
+    )

@@ -1,0 +1,94 @@
+"""What ``vt-train`` was asked to do, resolved: the plan of a run and the variants it trains."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from training.folds import Split
+from training.model import Modality, Task
+from training.presets import Preset
+from training.table import variant_name
+
+
+@dataclass(frozen=True, slots=True)
+class Variant:
+    """One model of the table: what it reads, how it is trained, its name in RUN/."""
+
+    modality: Modality
+    task: Task
+    tactile_input: str
+    name: str
+
+
+@dataclass(frozen=True, slots=True)
+class ExperimentPlan:
+    """What ``vt-train`` was asked to do, resolved (see ``training.cli.TrainConfig``)."""
+
+    dataset: Path
+    out: Path
+    preset: Preset
+    modalities: tuple[Modality, ...]
+    tasks: tuple[Task, ...]
+    folds: int
+    split: Split
+    seed: int
+    device: torch.device
+    pretrained: Path | None
+    num_workers: int
+    final_models: bool = True
+    show_progress: bool = True
+    threads: int | None = None
+    """torch intra-op threads; None keeps torch's default."""
+    tactile_inputs: tuple[str, ...] = ("raw",)
+    """The tactile inputs to train (``raw``, ``tared``; :func:`training.data.tactile_inputs`).
+    The first names the plain variants (``tactile-multi``); a second one trains the tactile and
+    fused variants again, named with its suffix (``tactile-multi-raw``). Vision-only variants
+    do not read the skin and are trained once."""
+
+    @property
+    def autocast(self) -> bool:
+        return self.device.type == "cuda" or (self.device.type == "cpu" and self.preset.bf16_cpu)
+
+    @property
+    def tactile_input(self) -> str:
+        """The input of the plain variants."""
+        return self.tactile_inputs[0]
+
+    def variants(self) -> list[Variant]:
+        """Every model to cross-validate, in training order (the first input's, then the
+        others')."""
+        out = [
+            Variant(m, t, self.tactile_input, variant_name(m, t))
+            for t in self.tasks
+            for m in self.modalities
+        ]
+        for extra in self.tactile_inputs[1:]:
+            out += [
+                Variant(m, t, extra, variant_name(m, t, extra))
+                for t in self.tasks
+                for m in self.modalities
+                if m != "vision"
+            ]
+        return out
+
+    def config_record(self) -> dict[str, Any]:
+        """The part of the record a resumed run must match exactly (as JSON reads it back)."""
+        record = {
+            "preset": self.preset.to_dict(),
+            "modalities": list(self.modalities),
+            "tasks": list(self.tasks),
+            "folds": self.folds,
+            "split": self.split,
+            "seed": self.seed,
+            "pretrained": None if self.pretrained is None else str(self.pretrained),
+            "autocast_bf16": self.autocast,
+            "final_models": self.final_models,
+        }
+        if self.tactile_inputs != ("raw",):  # a run from before the option reads back equal
+            record["tactile_inputs"] = list(self.tactile_inputs)
+        return json.loads(json.dumps(record))

@@ -1,0 +1,238 @@
+"""The run folder RUN/ of a ``vt-train`` run: its record ``run.json``, its lock, and what a rerun
+finds there.
+
+``run.json``'s ``status`` says how the run stands: ``running`` (while a vt-train holds
+``RUN/.vt-train.lock``), ``finished``, ``failed`` (with the one-line ``error``: a full disk, a
+bad frame) or ``interrupted`` (Ctrl-C). A RUN holding a finished run with another
+configuration is refused; one holding a run that did not finish (failed, interrupted, or
+``running`` with its lock free: the process died) is moved aside to ``RUN.failed-N``, nothing
+in it lost, and the new run starts in RUN. A RUN another vt-train is writing is refused at
+once."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+from typing import IO, Any, Final
+
+import numpy as np
+import torch
+
+from schemas.errors import DiskFullError, OutputExistsError, VtError
+from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
+from training.checkpoint import software_version
+from training.data import LoadedDataset
+from training.ddp import DistContext
+from training.jsonfile import write_json
+from training.plan import ExperimentPlan
+from training.presets import differences_from_paper
+
+RUN_RECORD = "run.json"
+
+MAX_RUN_RECORD_BYTES: Final = 16 * 1024 * 1024
+"""``run.json`` is a few KiB; a larger file is not one."""
+
+
+def read_run_record(path: Path) -> dict[str, Any] | None:
+    """``RUN/run.json`` as a dict; None when it is missing, not a regular file (a FIFO, a
+    device), too large, or not a JSON object."""
+    try:
+        raw = read_regular(path, limit=MAX_RUN_RECORD_BYTES, what="run record")
+        record = json.loads(raw.decode("utf-8"))
+    except (FileReadError, ValueError, RecursionError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+RUN_LOCK = ".vt-train.lock"
+"""Held (``flock``) by the ``vt-train`` writing a run folder, for as long as it runs."""
+RUN_STATUSES: Final = ("running", "finished", "failed", "interrupted")
+"""``run.json``'s ``status``: ``running`` while a vt-train works on it, then how it ended."""
+
+
+def run_status(record: dict[str, Any]) -> str:
+    """How the run a ``run.json`` describes ended; a record from before ``status`` existed is
+    ``finished`` when it has ``finished_at``, else ``unknown``."""
+    status = record.get("status")
+    if status in RUN_STATUSES:
+        return str(status)
+    return "finished" if "finished_at" in record else "unknown"
+
+
+def _lock_run(out: Path) -> IO[str]:
+    """Take the run folder's lock without waiting; raises :class:`OutputExistsError` at once
+    when another vt-train holds it."""
+    try:
+        return lock_folder(out, RUN_LOCK)
+    except FolderBusy:
+        raise OutputExistsError(
+            out, "another vt-train is running in it; wait for it or choose another --out"
+        ) from None
+
+
+def _set_aside(out: Path) -> Path:
+    """Rename the run folder ``out`` to the first free ``<out>.failed-N`` (nothing in it is
+    lost) and return the new name."""
+    for n in range(1, 10_000):
+        aside = out.with_name(f"{out.name}.failed-{n}")
+        if aside.exists() or aside.is_symlink():
+            continue
+        try:
+            os.rename(out, aside)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise OutputExistsError(
+                out, f"it holds a failed run that cannot be moved aside ({exc.strerror or exc})"
+            ) from None
+        return aside
+    raise OutputExistsError(out, "it holds a failed run and no free name to move it to")
+
+
+def _check_existing(
+    plan: ExperimentPlan, data: LoadedDataset, record: dict[str, Any], lock_free: bool
+) -> bool:
+    """Refuse a RUN/ that is not empty unless it holds this very run (which then resumes) or a
+    run that did not finish (failed, interrupted, or stopped without a word: its lock is free),
+    which a run with another configuration replaces: the old folder is moved aside to
+    ``RUN.failed-N``. Returns True when it was."""
+    path = plan.out / RUN_RECORD
+    if path.exists() or path.is_symlink():
+        old = read_run_record(path)
+        if old is None:
+            raise OutputExistsError(plan.out, "its run.json is unreadable; choose another --out")
+        dataset = old.get("dataset")
+        same_data = (
+            isinstance(dataset, dict) and dataset.get("manifest_sha256") == data.manifest_sha256
+        )
+        if old.get("config") == record["config"] and same_data:
+            record["started_at"] = old.get("started_at", record["started_at"])
+            record["resumed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            return False
+        status = run_status(old)
+        if status in ("failed", "interrupted") or (status == "running" and lock_free):
+            aside = _set_aside(plan.out)
+            why = old.get("error") if status == "failed" else None
+            print(
+                f"vt-train: note: {plan.out} held a run that did not finish ({status}"
+                + (f": {str(why)[:200]}" if why else "")
+                + f") with another configuration or dataset; moved it to {aside}",
+                file=sys.stderr,
+            )
+            return True
+        raise OutputExistsError(
+            plan.out,
+            f"it holds a {'finished ' if status == 'finished' else ''}run with another "
+            "configuration or dataset; choose another --out",
+        )
+    if plan.out.exists() and (not plan.out.is_dir() or _has_other_files(plan.out)):
+        raise OutputExistsError(plan.out, "it is not an empty folder and holds no vt-train run")
+    return False
+
+
+def _has_other_files(out: Path) -> bool:
+    return any(p.name != RUN_LOCK for p in out.iterdir())
+
+
+def prepare_run_dir(plan: ExperimentPlan, data: LoadedDataset, ctx: DistContext) -> dict[str, Any]:
+    """Create RUN/ or check that it holds a compatible run; returns the record."""
+    record = {
+        "config": plan.config_record(),
+        "dataset": {
+            "path": str(plan.dataset),
+            "manifest_sha256": data.manifest_sha256,
+            "n_pairs": len(data.pairs),
+            "n_trials": data.n_trials,
+            "n_classes": data.manifest.n_classes,
+            "max_volume_ml": data.manifest.max_volume_ml,
+        },
+        "preset_differences_from_paper": differences_from_paper(plan.preset),
+        "software": {
+            "vt_liquid": software_version(),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            "numpy": np.__version__,
+        },
+        "seed": plan.seed,
+        "device": str(plan.device),
+        "torch_threads": torch.get_num_threads(),
+        "world_size": ctx.world_size,
+        "command": sys.argv,
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    record["status"] = "running"
+    path = plan.out / RUN_RECORD
+    error: VtError | None = None
+    if ctx.is_main:  # one process decides, so the others cannot race its writes
+        try:
+            lock = _lock_run(plan.out) if plan.out.is_dir() else None
+            try:
+                if _check_existing(plan, data, record, lock_free=lock is not None):
+                    if lock is not None:
+                        lock.close()  # it moved aside with the failed run
+                    lock = None
+                if lock is None:
+                    _make_run_dir(plan.out)
+                    lock = _lock_run(plan.out)
+                write_json(path, record)
+            except BaseException:
+                if lock is not None:
+                    lock.close()
+                raise
+            _run_locks[plan.out] = lock
+        except VtError as exc:
+            error = exc
+        except OSError as exc:
+            error = DiskFullError(f"{plan.out}: cannot write the run record ({exc.strerror})")
+    if ctx.any_flag(error is not None):
+        raise error or OutputExistsError(plan.out, "see the first process's message")
+    ctx.barrier()
+    return record
+
+
+_run_locks: dict[Path, IO[str]] = {}
+"""The lock of each run folder this process is writing (main process only)."""
+
+
+def _make_run_dir(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputExistsError(out, "it is a file, not a run folder") from None
+    except OSError as exc:
+        raise DiskFullError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
+
+
+def unlock_run(out: Path) -> None:
+    lock = _run_locks.pop(out, None)
+    if lock is not None:
+        lock.close()
+
+
+_TMP_NAME: Final = re.compile(r"^\.(?P<name>.+)\.tmp-\d+(\.[A-Za-z0-9]+)?$")
+
+
+def written_name(filename: object) -> str:
+    """The file a failed write was for: ``RUN/x/.curves.png.tmp-123.png`` -> ``RUN/x/curves.png``."""
+    if filename is None:
+        return ""
+    path = Path(os.fsdecode(filename)) if isinstance(filename, str | bytes) else Path(str(filename))
+    match = _TMP_NAME.match(path.name)
+    return str(path.with_name(match.group("name")) if match else path)
+
+
+def mark_ended(plan: ExperimentPlan, record: dict[str, Any], status: str, error: str) -> None:
+    """Record in ``run.json`` how the run ended (best effort: on a full disk it may not fit;
+    the lock, free once this process ends, then tells the same)."""
+    record["status"] = status
+    record["ended_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    if error:
+        record["error"] = error[:500]
+    with contextlib.suppress(OSError, ValueError):
+        write_json(plan.out / RUN_RECORD, record)
