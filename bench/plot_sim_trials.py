@@ -9,13 +9,17 @@
   the fill trial's rendered frames (image rows, from the column colour profile).
 - ``sim_frames_static.png`` / ``sim_frames_fill.png``: strips of rendered frames.
 
-The trials are driven through the rig interface exactly as the recorder's protocol does.
+The trials are run by the recorder's protocol (``recorder.protocol.run_trial``, default
+``ProtocolConfig``) on ``make_rig("sim")``; the phases shaded are those it entered. The fill is
+open loop, as ``vt-record --fill-to`` records it: the pump runs until its commanded volume
+reaches the target.
 """
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import cv2
 import matplotlib
@@ -25,97 +29,55 @@ import matplotlib.pyplot as plt
 import numpy as np
 from google.protobuf.message import Message
 
+from recorder.protocol import run_trial
+from rigs.factory import make_rig
 from rigs.rig import TrialSpec
 from rigs.sim import SimConfig, SimRig
 from rigs.sim.cup import CupGeometry, level_mm
 from schemas import topics
+from schemas.messages import TrialEvent
 from schemas.tactile import BX, BZ
 
 
 class _Recorder:
-    """Collects what a trial publishes, and the phase boundaries the driver marks."""
+    """Collects what a trial publishes (times in seconds after the trial's start), and the
+    start of each protocol phase from the protocol's result."""
 
     def __init__(self, rig: SimRig) -> None:
         self.rig = rig
+        self.t0_ns = 0
         self.tactile: list[tuple[float, np.ndarray]] = []
         self.frames: list[tuple[float, bytes, float]] = []
         self.events: list[tuple[float, str]] = []
         self.level: list[tuple[float, float, float]] = []
         self.phases: list[tuple[str, float]] = []
-        rig.subscribe(self)
 
     def __call__(self, topic: str, log_ns: int, pub_ns: int, msg: Message) -> None:
         world = self.rig.world
         assert world is not None
+        t = (log_ns - self.t0_ns) * 1e-9
         if topic == topics.TACTILE:
-            self.tactile.append((world.t, np.array(msg.flux_ut)))
-            self.level.append((world.t, world.volume_ml, world.level_mm))
+            self.tactile.append((t, np.array(msg.flux_ut)))
+            self.level.append((t, world.volume_ml, world.level_mm))
         elif topic == topics.CAMERA:
-            self.frames.append((world.t, bytes(msg.data), world.volume_ml))
-        elif topic == topics.EVENTS:
-            self.events.append((world.t, msg.text))
-
-    def phase(self, name: str) -> None:
-        world = self.rig.world
-        assert world is not None
-        self.phases.append((name, world.t))
+            self.frames.append((t, bytes(msg.data), world.volume_ml))
+        elif topic == topics.EVENTS and msg.kind != TrialEvent.PHASE:
+            self.events.append((t, msg.text))
 
 
-def run_static(rig: SimRig, seed: int, volume_ml: float) -> tuple[_Recorder, dict]:
+def run_trial_recorded(rig: SimRig, spec: TrialSpec) -> tuple[_Recorder, dict[str, Any]]:
+    """One trial run by the recorder's protocol (:func:`recorder.protocol.run_trial`)."""
     rec = _Recorder(rig)
-    md = rig.begin_trial(TrialSpec(trial_id="plot-static", volume_ml=volume_ml, seed=seed))
-    rec.phase("approach")
-    rig.wait(0.5)
-    rec.phase("close")
-    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=md["grip_force_n"])
-    rig.wait(1.0)
-    rec.phase("lift")
-    rig.arm.lift(0.05)
-    rig.wait(1.0)
-    rec.phase("hold")
-    rig.wait(5.0)
-    rec.phase("release")
-    rig.arm.lower()
-    rig.wait(0.8)
-    rig.gripper.open()
-    rig.wait(0.7)
-    rec.phase("done")
-    rig.end_trial()
-    rig.unsubscribe(rec)
-    return rec, md
-
-
-def run_fill(rig: SimRig, seed: int, target_ml: float, flow_ml_s: float) -> tuple[_Recorder, dict]:
-    rec = _Recorder(rig)
-    md = rig.begin_trial(
-        TrialSpec(
-            trial_id="plot-fill", scenario="fill", volume_ml=10.0, target_ml=target_ml, seed=seed
-        )
-    )
-    rec.phase("approach")
-    rig.wait(0.5)
-    rec.phase("close")
-    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=md["grip_force_n"])
-    rig.wait(1.0)
-    rec.phase("lift")
-    rig.arm.lift(0.05)
-    rig.wait(1.0)
-    rec.phase("fill")
-    rig.pump.set(on=True, flow_ml_s=flow_ml_s)
-    while (rig.ground_truth_ml() or 0.0) < target_ml:
-        if rig.wait_for(topics.TACTILE, timeout_s=1.0) is None:
-            break
-    rig.pump.set(on=False)
-    rec.phase("hold")
-    rig.wait(3.0)
-    rec.phase("release")
-    rig.arm.lower()
-    rig.wait(0.8)
-    rig.gripper.open()
-    rig.wait(0.7)
-    rec.phase("done")
-    rig.end_trial()
-    rig.unsubscribe(rec)
+    rig.subscribe(rec)
+    try:
+        md = rig.begin_trial(spec)
+        rec.t0_ns = md["start_time_ns"]
+        result = run_trial(rig, spec, trial_info=md)
+        rec.phases = list(result.phase_starts_s(rec.t0_ns).items())
+        md["grip_force_n"] = result.grip_force_n
+        rig.end_trial()
+    finally:
+        rig.unsubscribe(rec)
     return rec, md
 
 
@@ -127,12 +89,15 @@ def _shade_phases(ax: plt.Axes, rec: _Recorder) -> None:
         "fill": "#dff2df",
         "release": "#eeeeee",
     }
-    for (name, t0), (_, t1) in zip(rec.phases, rec.phases[1:], strict=False):
+    total_s = rec.phases[-1][1] - rec.phases[0][1]
+    for i, ((name, t0), (_, t1)) in enumerate(zip(rec.phases, rec.phases[1:], strict=False)):
         if name in colours:
             ax.axvspan(t0, t1, color=colours[name], zorder=0)
+            # labels of short phases alternate in height so that neighbours do not overlap
+            raised = t1 - t0 < 0.08 * total_s and i % 2 == 0
             ax.text(
                 0.5 * (t0 + t1),
-                1.0,
+                1.07 if raised else 1.0,
                 name,
                 transform=ax.get_xaxis_transform(),
                 ha="center",
@@ -144,7 +109,7 @@ def _shade_phases(ax: plt.Axes, rec: _Recorder) -> None:
 def plot_tactile(rec: _Recorder, title: str, path: Path) -> None:
     t = np.array([x[0] for x in rec.tactile])
     flux = np.stack([x[1] for x in rec.tactile])
-    flux = flux - flux[t < 0.45].mean(axis=0)
+    flux = flux - flux[t < dict(rec.phases)["close"]].mean(axis=0)
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for ax, idx, name in ((axes[0], BX, "Bx"), (axes[1], BZ, "Bz")):
         _shade_phases(ax, rec)
@@ -247,11 +212,25 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=7)
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    config = SimConfig()
-    rig = SimRig(config)
+    rig = make_rig("sim")
+    assert isinstance(rig, SimRig)
+    config = rig.config
     with rig:
-        static, md_s = run_static(rig, args.seed, 120.0)
-        fill, _ = run_fill(rig, args.seed + 1, 140.0, 6.0)
+        static, md_s = run_trial_recorded(
+            rig, TrialSpec(trial_id="plot-static", volume_ml=120.0, seed=args.seed)
+        )
+        fill, _ = run_trial_recorded(
+            rig,
+            TrialSpec(
+                trial_id="plot-fill",
+                scenario="fill",
+                volume_ml=10.0,
+                target_ml=140.0,
+                flow_ml_s=6.0,
+                hold_s=3.0,
+                seed=args.seed + 1,
+            ),
+        )
     plot_tactile(
         static,
         f"static trial, 120 ml, grip {md_s['grip_force_n']:g} N (seed {args.seed})",
