@@ -89,7 +89,7 @@ def _with(section: str, line: str) -> str:
             r"\[tactile\] unknown key 'baud'; did you mean 'baudrate'\?",
         ),
         (_with("camera", "fps = 0"), r"\[camera\] fps must be from 0.1 to 1000, got 0"),
-        (_with("camera", 'fps = "thirty"'), r"\[camera\] fps must be a number, got 'thirty'"),
+        (_with("camera", 'fps = "thirty"'), r"\[camera\] fps must be a number from 0.1 to 1000, got 'thirty'"),
         (_with("camera", "width = 640.5"), r"\[camera\] width must be a whole number"),
         (_with("camera", 'exposure = "dark"'), r"\[camera\] exposure must be \"auto\" or a number"),
         (_with("camera", 'fourcc = "MJPEG"'), r"\[camera\] fourcc must be four characters"),

@@ -1,0 +1,130 @@
+"""Markdown tables of settings dataclasses, and the docs pages' tables kept equal to them.
+
+:func:`settings_table` renders one dataclass (key, type, default, unit, range, meaning, from
+the fields' :func:`schemas.settings.setting` metadata); :func:`refresh_doc_tables` regenerates
+every marked table of a page. ``python -m schemas.settings_docs docs/PAGE.md`` rewrites a page;
+the tests fail when a page's table differs from the code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import types
+import typing
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Final, Literal
+
+from schemas.settings import Setting, quoted, settings_of
+
+
+def type_name(s: Setting) -> str:
+    """The type as a docs table writes it: ``float``, ``"a" / "b"``, ``4 ints``, ..."""
+    if s.limits.choices is not None:
+        text = " / ".join(quoted(c) for c in s.limits.choices)
+    else:
+        text = _type_name(s.kind)
+    if s.limits.none_word is not None:
+        text = f'"{s.limits.none_word}" or {text}'
+    return text
+
+
+def _type_name(kind: Any) -> str:
+    origin = typing.get_origin(kind)
+    names = {bool: "bool", int: "int", float: "float", str: "string", Path: "path"}
+    if kind in names:
+        return names[kind]
+    if origin is Literal:
+        return " / ".join(quoted(c) for c in typing.get_args(kind))
+    if origin is tuple:
+        args = typing.get_args(kind)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"{_type_name(args[0])} or list"
+        return f"{len(args)} {_type_name(args[0])}s"
+    if origin in (typing.Union, types.UnionType):
+        members = [a for a in typing.get_args(kind) if a is not type(None)]
+        return " or ".join(_type_name(a) for a in members)
+    return getattr(kind, "__name__", str(kind))
+
+
+def format_value(s: Setting, value: Any) -> str:
+    """A value as the settings file writes it (``required`` for a missing default)."""
+    if value is dataclasses.MISSING:
+        return "required"
+    if value is None:
+        return f'`"{s.limits.none_word}"`' if s.limits.none_word is not None else "none"
+    return f"`{_toml(value)}`"
+
+
+def _toml(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, tuple | list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def settings_table(
+    cls: type, *, values: dict[str, Any] | None = None, skip: Sequence[str] = ()
+) -> str:
+    """A markdown table of ``cls``'s fields: key, type, default, unit, range, meaning.
+
+    ``values`` (``{column: instance}``) replaces the default column by one column of values per
+    instance (e.g. one per preset). Fields not read from settings files are left out."""
+    columns = list(values) if values is not None else ["default"]
+    head = ["key", "type", *columns, "unit", "range", "meaning"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in settings_of(cls):
+        if not s.limits.load or s.name in skip or s.nested is not None:
+            continue
+        if values is None:
+            cells = [format_value(s, s.default)]
+        else:
+            cells = [format_value(s, getattr(v, s.name)) for v in values.values()]
+        row = [f"`{s.name}`", type_name(s), *cells, s.limits.unit, s.limits.range_text()]
+        row.append(s.help.replace("|", "\\|"))
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+DOC_TABLE_START: Final = "<!-- settings-table "
+DOC_TABLE_END: Final = "<!-- /settings-table -->"
+
+
+def refresh_doc_tables(text: str) -> str:
+    """``text`` (a markdown page) with every marked table regenerated from its dataclass.
+
+    A table is marked ``<!-- settings-table module:Class -->`` ... ``<!-- /settings-table -->``;
+    ``<!-- settings-table module:Class values=module:a,module:b -->`` renders one column per
+    function ``a``, ``b`` returning an instance (e.g. the training presets)."""
+    out: list[str] = []
+    rest = text
+    while (start := rest.find(DOC_TABLE_START)) >= 0:
+        head_end = rest.index("-->", start) + 3
+        end = rest.index(DOC_TABLE_END, head_end)
+        spec = rest[start + len(DOC_TABLE_START) : head_end - 3].split()
+        module, name = spec[0].split(":")
+        cls = getattr(importlib.import_module(module), name)
+        values = None
+        for option in spec[1:]:
+            if option.startswith("values="):
+                values = {}
+                for ref in option.removeprefix("values=").split(","):
+                    mod, fn = ref.split(":")
+                    values[fn] = getattr(importlib.import_module(mod), fn)()
+        out.append(rest[:head_end] + "\n" + settings_table(cls, values=values) + "\n")
+        rest = rest[end:]
+    return "".join(out) + rest
+
+
+if __name__ == "__main__":  # python -m schemas.settings docs/PAGE.md ...: rewrite the tables
+    import sys
+
+    for page in sys.argv[1:]:
+        doc = Path(page)
+        doc.write_text(refresh_doc_tables(doc.read_text(encoding="utf-8")), encoding="utf-8")
