@@ -6,79 +6,41 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 from recorder.cli import record_main
-from rigs.hardware.emulators import (
-    PtyDevice,
-    PumpEmulator,
-    Robotiq2F85Emulator,
-    Robotiq2F85Model,
-    TactileEmulator,
-    write_test_video,
-)
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.messages import TrialEvent
 from schemas.tactile import MIN_BASELINE_FRAMES
 from schemas.validate import check_log
-
-
-@dataclass
-class Bench:
-    config: Path
-    tactile: TactileEmulator
-    gripper: Robotiq2F85Emulator
-    pump: PumpEmulator
+from tests.support.hardware import EmulatedBench, start_emulated_bench
 
 
 @pytest.fixture
-def bench(tmp_path: Path) -> Iterator[Bench]:
-    video = write_test_video(tmp_path / "cam.avi", frames=60, width=320, height=240, fps=30.0)
-    tactile_port, pump_port = PtyDevice(), PtyDevice()
-    tactile = TactileEmulator(tactile_port, fmt="binary", rate_hz=10.0).start()
-    # An object 40 mm across: the fingers stop on it while closing (gOBJ = 2).
-    gripper = Robotiq2F85Emulator(Robotiq2F85Model(object_counts=135)).start()
-    pump = PumpEmulator(pump_port)
-    config = tmp_path / "rig.toml"
-    config.write_text(
-        f"""
-[rig]
-name = "bench rig (emulated)"
-container = "pp cup"
-
-[camera]
-source = "{video}"
-width = 320
-height = 240
-fps = 30.0
-roi_px = [80, 20, 160, 200]
-
-[tactile]
-port = "{tactile_port.path}"
-format = "binary"
-scale_ut_per_count = 1.0
-
-[gripper]
-port = "{gripper.port}"
-
-[pump]
-port = "{pump_port.path}"
-""",
-        encoding="utf-8",
-    )
-    yield Bench(config, tactile, gripper, pump)
-    tactile.stop()
-    pump.stop()
-    gripper.stop()
-    tactile_port.close()
-    pump_port.close()
+def bench(tmp_path: Path) -> Iterator[EmulatedBench]:
+    """A rig without a balance; an object 40 mm across: the fingers stop on it while closing
+    (gOBJ = 2)."""
+    with start_emulated_bench(
+        tmp_path,
+        size=(320, 240),
+        video_frames=60,
+        skin_rate_hz=10.0,
+        object_counts=135,
+        scale_g=None,
+        name="bench rig (emulated)",
+        container="pp cup",
+        tuning={
+            "camera": {"roi_px": "[80, 20, 160, 200]"},
+            "tactile": {"scale_ut_per_count": "1.0"},
+        },
+    ) as emulated:
+        yield emulated
 
 
-def _record(bench: Bench, out: Path, *extra: str) -> int:
+def _record(bench: EmulatedBench, out: Path, *extra: str) -> int:
     argv = ["--rig", "hardware", "--config", str(bench.config), "--out", str(out), "-q"]
     return record_main([*argv, "--hold", "0.5", *extra])
 
@@ -88,7 +50,7 @@ def _phases(path: Path) -> list[str]:
     return [m.message.phase for m in log.messages([T.EVENTS]) if m.message.kind == TrialEvent.PHASE]
 
 
-def test_fill_trial_from_emulated_devices(bench: Bench, tmp_path: Path) -> None:
+def test_fill_trial_from_emulated_devices(bench: EmulatedBench, tmp_path: Path) -> None:
     out = tmp_path / "raw"
     assert _record(bench, out, "--fill-to", "2", "--flow", "5") == 0
     path = out / "trial_0000.mcap"
@@ -122,10 +84,10 @@ def test_fill_trial_from_emulated_devices(bench: Bench, tmp_path: Path) -> None:
 
 
 def test_tactile_skin_unplugged_mid_trial_ends_it_incomplete(
-    bench: Bench, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    bench: EmulatedBench, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "raw"
-    timer = threading.Timer(1.5, bench.tactile.unplug)
+    timer = threading.Timer(1.5, bench.skin.unplug)
     timer.start()
     try:
         rc = _record(bench, out)

@@ -6,9 +6,6 @@ from __future__ import annotations
 import itertools
 import sys
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -19,110 +16,12 @@ from google.protobuf.message import Message
 
 from rigs.hardware import HardwareRig
 from rigs.hardware.config import load_rig_config
-from rigs.hardware.emulators import (
-    PtyDevice,
-    PumpEmulator,
-    Robotiq2F85Emulator,
-    Robotiq2F85Model,
-    ScaleEmulator,
-    TactileEmulator,
-    write_test_video,
-)
 from rigs.rig import TrialSpec
 from schemas.errors import DeviceError
 from schemas.topics import CAMERA, GRIPPER_STATE, PUMP_STATE, TACTILE
+from tests.support.hardware import EmulatedBench
 
 Sample = tuple[str, int, int, Message]
-
-
-@dataclass
-class Bench:
-    """Every emulated device of one rig, and the config file pointing at them."""
-
-    video: Path
-    skin_port: PtyDevice
-    skin: TactileEmulator
-    pump_port: PtyDevice
-    pump: PumpEmulator
-    scale_port: PtyDevice
-    scale: ScaleEmulator
-    gripper: Robotiq2F85Emulator
-    config: Path
-    extra: list[str] = field(default_factory=list)
-
-    def write_config(self, **overrides: str) -> Path:
-        ports = {
-            "camera": f'source = "{self.video}"',
-            "tactile": f'port = "{self.skin_port.path}"',
-            "gripper": f'port = "{self.gripper.port}"',
-            "pump": f'port = "{self.pump_port.path}"',
-            "scale": f'port = "{self.scale_port.path}"',
-            **overrides,
-        }
-        self.config.write_text(
-            f"""
-[rig]
-name = "emulated bench"
-container = "test cup"
-
-[camera]
-{ports["camera"]}
-width = 160
-height = 120
-fps = 30.0
-jpeg_quality = 80
-timeout_s = 1.0
-
-[tactile]
-{ports["tactile"]}
-format = "binary"
-rate_hz = 20.0
-timeout_s = 0.5
-
-[gripper]
-{ports["gripper"]}
-timeout_s = 0.1
-retries = 0
-poll_hz = 10.0
-max_failed_polls = 2
-
-[pump]
-{ports["pump"]}
-timeout_s = 0.3
-
-[scale]
-{ports["scale"]}
-tare_g = 30.0
-timeout_s = 0.3
-"""
-            + "\n".join(self.extra)
-        )
-        return self.config
-
-
-@pytest.fixture
-def bench(tmp_path: Path) -> Iterator[Bench]:
-    skin_port, pump_port, scale_port = PtyDevice(), PtyDevice(), PtyDevice()
-    gripper = Robotiq2F85Emulator(Robotiq2F85Model(object_counts=150, activation_s=0.05)).start()
-    b = Bench(
-        video=write_test_video(tmp_path / "cam.avi", frames=15, width=160, height=120, fps=30.0),
-        skin_port=skin_port,
-        skin=TactileEmulator(skin_port, fmt="binary", rate_hz=20.0).start(),
-        pump_port=pump_port,
-        pump=PumpEmulator(pump_port),
-        scale_port=scale_port,
-        scale=ScaleEmulator(scale_port, grams=130.0),
-        gripper=gripper,
-        config=tmp_path / "rig.toml",
-    )
-    b.write_config()
-    yield b
-    b.skin.stop()
-    b.pump.stop()
-    b.scale.stop()
-    b.gripper.stop()
-    for port in (skin_port, pump_port, scale_port):
-        port.close()
 
 
 def _by_topic(samples: list[Sample]) -> dict[str, list[Sample]]:
@@ -147,8 +46,8 @@ def _released(path: str) -> bool:
     return True
 
 
-def test_rig_records_every_stream_with_device_timestamps(bench: Bench) -> None:
-    rig = HardwareRig(load_rig_config(bench.config))
+def test_rig_records_every_stream_with_device_timestamps(emulated_bench: EmulatedBench) -> None:
+    rig = HardwareRig(load_rig_config(emulated_bench.config))
     samples: list[Sample] = []
     rig.subscribe(lambda *sample: samples.append(sample))
     with rig:
@@ -157,7 +56,7 @@ def test_rig_records_every_stream_with_device_timestamps(bench: Bench) -> None:
         assert meta["container"] == "test cup"
         assert meta["premeasured_volume_source"] == "scale"
         assert meta["premeasured_volume_ml"] == pytest.approx(100.0)
-        assert meta["rig_config"]["tactile"]["port"] == bench.skin_port.path
+        assert meta["rig_config"]["tactile"]["port"] == emulated_bench.skin_port.path
         assert meta["rig_config"]["devices"]["camera"]["source_kind"] == "file"
         rig.gripper.command(position_m=0.0, speed_m_s=0.15, force_n=80.0)
         assert rig.pump is not None
@@ -168,7 +67,7 @@ def test_rig_records_every_stream_with_device_timestamps(bench: Bench) -> None:
         rig.pump.set(on=False)
         outcome = rig.end_trial()
         wall_after_ns = time.time_ns()
-        assert bench.pump.on is False
+        assert emulated_bench.pump.on is False
 
         # a second trial on the same connection starts fresh streams
         second = rig.begin_trial(TrialSpec(trial_id="t2", volume_ml=42.0))
@@ -199,7 +98,7 @@ def test_rig_records_every_stream_with_device_timestamps(bench: Bench) -> None:
     tactile = [s[3] for s in topics[TACTILE]]
     sequences = [m.sequence for m in tactile]
     assert sequences == list(range(1, len(tactile) + 1))
-    sent = np.array(bench.skin.sent, np.float32)
+    sent = np.array(emulated_bench.skin.sent, np.float32)
     last = np.array(tactile[-1].flux_ut, np.float32)
     assert any(np.array_equal(last, row) for row in sent)
 
@@ -215,42 +114,46 @@ def test_rig_records_every_stream_with_device_timestamps(bench: Bench) -> None:
     assert set(outcome["drops"]) == {CAMERA, TACTILE, GRIPPER_STATE}
     assert outcome["final_measured_volume_ml"] == pytest.approx(100.0)
     assert "fault" not in outcome
-    for path in (bench.skin_port.path, bench.pump_port.path, bench.scale_port.path):
+    for path in (
+        emulated_bench.skin_port.path,
+        emulated_bench.pump_port.path,
+        emulated_bench.scale_port.path,
+    ):
         assert _released(path)
 
 
-def test_unplugged_skin_ends_the_trial_from_the_next_wait(bench: Bench) -> None:
-    rig = HardwareRig(load_rig_config(bench.config))
+def test_unplugged_skin_ends_the_trial_from_the_next_wait(emulated_bench: EmulatedBench) -> None:
+    rig = HardwareRig(load_rig_config(emulated_bench.config))
     with rig:
         rig.begin_trial(TrialSpec(trial_id="t1"))
         rig.wait(0.2)
-        bench.skin.unplug()
+        emulated_bench.skin.unplug()
         started = time.monotonic()
-        with pytest.raises(DeviceError, match=rf"tactile skin on {bench.skin_port.path}"):
+        with pytest.raises(DeviceError, match=rf"tactile skin on {emulated_bench.skin_port.path}"):
             rig.wait(5.0)
         assert time.monotonic() - started < 1.0
         with pytest.raises(DeviceError, match=r"tactile skin"):  # and stays raised
             rig.wait_for(CAMERA, timeout_s=1.0)
         outcome = rig.end_trial()
         assert "tactile skin" in outcome["fault"]
-    assert bench.pump.requests[-1] == "OFF"
+    assert emulated_bench.pump.requests[-1] == "OFF"
 
 
-def test_silent_skin_is_caught_by_the_watchdog(bench: Bench) -> None:
-    rig = HardwareRig(load_rig_config(bench.config))
+def test_silent_skin_is_caught_by_the_watchdog(emulated_bench: EmulatedBench) -> None:
+    rig = HardwareRig(load_rig_config(emulated_bench.config))
     with rig:
         rig.begin_trial(TrialSpec(trial_id="t1"))
-        bench.skin.stop()  # the port stays open, frames just stop coming
+        emulated_bench.skin.stop()  # the port stays open, frames just stop coming
         with pytest.raises(DeviceError, match=r"tactile skin on .*: no sample for 0.[5-9] s"):
             rig.wait(3.0)
         rig.end_trial()
 
 
-def test_vanished_gripper_ends_the_trial_naming_it(bench: Bench) -> None:
-    rig = HardwareRig(load_rig_config(bench.config))
+def test_vanished_gripper_ends_the_trial_naming_it(emulated_bench: EmulatedBench) -> None:
+    rig = HardwareRig(load_rig_config(emulated_bench.config))
     with rig:
         rig.begin_trial(TrialSpec(trial_id="t1"))
-        bench.gripper.unplug()
+        emulated_bench.gripper.unplug()
         with pytest.raises(
             DeviceError, match=r"gripper \(Robotiq 2F-85.*2 state polls in a row failed"
         ):
@@ -258,44 +161,48 @@ def test_vanished_gripper_ends_the_trial_naming_it(bench: Bench) -> None:
         rig.end_trial()
 
 
-def test_failed_connect_releases_the_devices_already_opened(bench: Bench) -> None:
-    config = bench.write_config(pump='port = "/dev/vt-no-such-pump"')
+def test_failed_connect_releases_the_devices_already_opened(emulated_bench: EmulatedBench) -> None:
+    config = emulated_bench.write_config(pump='port = "/dev/vt-no-such-pump"')
     rig = HardwareRig(load_rig_config(config))
     with pytest.raises(DeviceError, match=r"pump on /dev/vt-no-such-pump: cannot open serial port"):
         rig.connect()
-    assert _released(bench.skin_port.path) and _released(bench.scale_port.path)
+    assert _released(emulated_bench.skin_port.path) and _released(emulated_bench.scale_port.path)
     rig.disconnect()  # after a failed connect, and twice: harmless
     rig.disconnect()
 
 
-def test_configured_arm_without_ur_rtde_fails_connect_clearly(bench: Bench) -> None:
-    bench.extra.append('[arm]\nhost = "192.0.2.1"\n')
-    rig = HardwareRig(load_rig_config(bench.write_config()))
+def test_configured_arm_without_ur_rtde_fails_connect_clearly(
+    emulated_bench: EmulatedBench,
+) -> None:
+    emulated_bench.extra.append('[arm]\nhost = "192.0.2.1"\n')
+    rig = HardwareRig(load_rig_config(emulated_bench.write_config()))
     if "rtde_control" in sys.modules:
         pytest.skip("ur_rtde is importable here")
     with pytest.raises(DeviceError, match=r"arm: the ur_rtde package is not installed"):
         rig.connect()
-    assert _released(bench.skin_port.path)
+    assert _released(emulated_bench.skin_port.path)
 
 
-def test_begin_trial_needs_connect(bench: Bench) -> None:
-    rig = HardwareRig(load_rig_config(bench.config))
+def test_begin_trial_needs_connect(emulated_bench: EmulatedBench) -> None:
+    rig = HardwareRig(load_rig_config(emulated_bench.config))
     with pytest.raises(DeviceError, match=r"before connect"):
         rig.begin_trial(TrialSpec(trial_id="t1"))
 
 
-def test_serial_garbage_mid_trial_is_counted_and_shows_as_sequence_gaps(bench: Bench) -> None:
-    rig = HardwareRig(load_rig_config(bench.config))
+def test_serial_garbage_mid_trial_is_counted_and_shows_as_sequence_gaps(
+    emulated_bench: EmulatedBench,
+) -> None:
+    rig = HardwareRig(load_rig_config(emulated_bench.config))
     frames: list[Any] = []
     rig.subscribe(lambda topic, _log, _pub, msg: frames.append(msg) if topic == TACTILE else None)
     with rig:
         rig.begin_trial(TrialSpec(trial_id="t1"))
         rig.wait(0.2)
-        bench.skin.inject(b"\x00\x01line noise\x7f")
+        emulated_bench.skin.inject(b"\x00\x01line noise\x7f")
         rig.wait(0.2)
-        damaged = bytearray(bench.skin.encode(tuple(float(c) for c in range(27))))
+        damaged = bytearray(emulated_bench.skin.encode(tuple(float(c) for c in range(27))))
         damaged[50] ^= 0x40
-        bench.skin.inject(bytes(damaged))
+        emulated_bench.skin.inject(bytes(damaged))
         rig.wait(0.3)
         outcome = rig.end_trial()
     assert outcome["bad_frames"] == {TACTILE: 2}
