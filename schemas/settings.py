@@ -296,7 +296,7 @@ def _value(s: Setting, value: Any, source: str, table: str) -> Any:
         rng = s.limits.range_phrase()
         accepted = describe(s)
         if rng and not s.limits.expect and s.limits.choices is None:
-            accepted += f" {rng}"
+            accepted += f" {rng}" if rng.startswith("from") else f" ({rng})"
         raise fail(source, table, s.name, f"must be {accepted}", value) from None
     problem = check_limits(s, out)
     if problem:

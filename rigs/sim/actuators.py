@@ -12,7 +12,7 @@ from collections import deque
 
 import numpy as np
 
-from rigs.sim.config import ArmConfig, GripperConfig, PumpConfig
+from rigs.sim.config import SimArmConfig, SimGripperConfig, SimPumpConfig
 from schemas.errors import ConfigError
 
 
@@ -98,7 +98,7 @@ class MinJerkAxis:
 class ArmModel:
     """The tool's offset from the grasp pose, m (x along the grasp axis, z up)."""
 
-    def __init__(self, cfg: ArmConfig) -> None:
+    def __init__(self, cfg: SimArmConfig) -> None:
         kw = {"v_max": cfg.max_speed_m_s, "a_max": cfg.max_acceleration_m_s2}
         self.x = MinJerkAxis(0.0, **kw)
         self.y = MinJerkAxis(0.0, **kw)
@@ -123,7 +123,7 @@ class PumpModel:
     exact volume bookkeeping are the world's.
     """
 
-    def __init__(self, cfg: PumpConfig, rng: np.random.Generator, normal: NormalStream) -> None:
+    def __init__(self, cfg: SimPumpConfig, rng: np.random.Generator, normal: NormalStream) -> None:
         self.cfg = cfg
         self.on = False
         self.flow_ml_s = cfg.nominal_flow_ml_s
@@ -191,7 +191,7 @@ class GripperModel:
     force accuracy), clamped to the gripper's range.
     """
 
-    def __init__(self, cfg: GripperConfig, *, perturbation_n: float) -> None:
+    def __init__(self, cfg: SimGripperConfig, *, perturbation_n: float) -> None:
         self.cfg = cfg
         self.perturbation_n = perturbation_n
         self.q_mm = cfg.stroke_mm

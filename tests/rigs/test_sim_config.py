@@ -66,28 +66,43 @@ def test_integers_are_accepted_for_float_keys() -> None:
     [
         (
             {"cup": {"heigth_mm": 90}},
-            r"unknown key cup\.heigth_mm \(did you mean cup\.height_mm\?\)",
+            r"\[cup\] unknown key 'heigth_mm'; did you mean 'height_mm'\? \(known keys: ",
         ),
-        ({"skn": {}}, r"unknown key skn"),
-        ({"skin": {"noise_xy_ut": "low"}}, r"skin\.noise_xy_ut: expected a number"),
-        ({"skin": {"noise_xy_ut": True}}, r"skin\.noise_xy_ut: expected a number"),
-        ({"camera": {"width": 640.5}}, r"camera\.width: expected an integer"),
-        ({"camera": {"position_mm": [0, 1]}}, r"camera\.position_mm: expected a list of 3"),
-        ({"cup": 3}, r"cup: expected a table"),
-        ({"contact": {"mu_kinetic": 1.2}}, r"contact\.mu_kinetic must be <= contact\.mu_static"),
-        ({"camera": {"fps": 7}}, r"camera\.fps must be > 0 and divide physics_rate_hz"),
+        ({"skn": {}}, r"unknown key 'skn'; did you mean 'skin'\?"),
+        ({"skin": {"noise_xy_ut": "low"}}, r"\[skin\] noise_xy_ut must be a number \(at least 0\)"),
+        ({"skin": {"noise_xy_ut": True}}, r"\[skin\] noise_xy_ut must be a number \(at least 0\)"),
+        ({"camera": {"width": 640.5}}, r"\[camera\] width must be a whole number from 16 to 4096"),
+        (
+            {"camera": {"position_mm": [0, 1]}},
+            r"\[camera\] position_mm must be a list of 3 numbers",
+        ),
+        ({"cup": 3}, r"cup must be a table \(\[cup\]\), got 3"),
+        ({"contact": {"mu_kinetic": 1.2}}, r"\[contact\] mu_kinetic must be <= mu_static \(0\.9\)"),
+        ({"camera": {"fps": 7}}, r"\[camera\] fps must be > 0 and divide physics_rate_hz"),
         ({"geometry_rate_hz": 7}, r"geometry_rate_hz must be > 0 and divide physics_rate_hz"),
-        ({"skin": {"rate_hz": 0}}, r"skin\.rate_hz must be > 0"),
-        ({"cup": {"grasp_height_mm": 95}}, r"cup\.grasp_height_mm must be inside the cup"),
-        ({"pump": {"nominal_flow_ml_s": 30}}, r"pump\.nominal_flow_ml_s must be within"),
-        ({"liquid": {"opacity": 1.5}}, r"liquid\.opacity must be between 0 and 1"),
-        ({"camera": {"jpeg_quality_min": 99, "jpeg_quality_max": 80}}, r"camera\.jpeg_quality_min"),
-        ({"gripper": {"nominal_force_n": 50}}, r"gripper\.nominal_force_n must be <="),
+        ({"skin": {"rate_hz": 0}}, r"\[skin\] rate_hz must be above 0"),
+        ({"cup": {"grasp_height_mm": 95}}, r"\[cup\] grasp_height_mm must be inside the cup"),
+        ({"pump": {"nominal_flow_ml_s": 30}}, r"\[pump\] nominal_flow_ml_s must be within"),
+        ({"liquid": {"opacity": 1.5}}, r"\[liquid\] opacity must be from 0 to 1"),
+        (
+            {"camera": {"jpeg_quality_min": 99, "jpeg_quality_max": 80}},
+            r"\[camera\] jpeg_quality_min must be <= jpeg_quality_max",
+        ),
+        (
+            {"gripper": {"nominal_force_n": 50}},
+            r"\[gripper\] nominal_force_n must be <= max_force_n",
+        ),
     ],
 )
 def test_bad_values_name_the_key(data: dict, match: str) -> None:
-    with pytest.raises(ConfigError, match=match):
+    with pytest.raises(ConfigError, match=match) as info:
         SimConfig.from_dict(data)
+    assert str(info.value).startswith("sim config: ") and "\n" not in str(info.value)
+
+
+def test_a_rig_configs_sim_table_is_named_in_messages() -> None:
+    with pytest.raises(ConfigError, match=r"^rig\.toml: \[sim\.cup\] mass_g must be above 0"):
+        SimConfig.from_dict({"cup": {"mass_g": 0}}, source="rig.toml", table="sim")
 
 
 def test_toml_errors_name_the_file(tmp_path: Path) -> None:
@@ -97,7 +112,7 @@ def test_toml_errors_name_the_file(tmp_path: Path) -> None:
         SimConfig.from_toml(bad)
     unknown = tmp_path / "unknown.toml"
     unknown.write_text("[cup]\nvolume = 3\n")
-    with pytest.raises(ConfigError, match=r"unknown\.toml: unknown key cup\.volume"):
+    with pytest.raises(ConfigError, match=r"unknown\.toml: \[cup\] unknown key 'volume'"):
         SimConfig.from_toml(unknown)
     with pytest.raises(ConfigError, match="no such sim config file"):
         SimConfig.from_toml(tmp_path / "missing.toml")
