@@ -25,40 +25,36 @@ check of the chain, a few minutes; it writes its page to OUT/results.md, not to 
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import json
 import os
-import platform
-import re
 import shlex
-import subprocess
 import sys
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 from schemas.metadata import MAX_VOLUME_ML
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))  # bench/table2_*.py, bench/results_*.py
+
+from bench import table2_plan as table2  # noqa: E402
+from bench.results_page import (  # noqa: E402
+    closed_loop_block,
+    fill_page,
+    git_commit,
+    hms,
+    machine,
+    read_json,
+    table1_block,
+    times_block,
+)
+from bench.results_stages import PYTHON, Paths, Stages  # noqa: E402
+from bench.table2_tables import render_fills, render_grasp  # noqa: E402
+
 DOC = ROOT / "docs" / "results.md"
-
-
-def load_bench(name: str) -> ModuleType:
-    """A script of bench/ as a module (bench/ is not a package), loaded once."""
-    key = f"vt_bench_{name}"
-    if key not in sys.modules:
-        spec = importlib.util.spec_from_file_location(key, Path(__file__).with_name(f"{name}.py"))
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[key] = module  # before running it: dataclasses look their module up
-        spec.loader.exec_module(module)
-    return sys.modules[key]
-
-
-table2 = load_bench("table2")
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,118 +153,9 @@ FRAMES_PER_TRIAL = 8
 EPOCHS = 8
 
 
-PYTHON = ".venv/bin/python"
 GRASP_GRIPS_N = (2.4, 6.4)
 """The default grasp plans' light and heavy grips on the simulated rig (0.6 and 1.6 x 4 N)."""
 TABLE1_STAGES = ("label-static", "train-table1", "train-table1-raw", "train-fc27")
-_TIMES_LOCK = threading.Lock()
-
-
-def _executable(argv: list[str]) -> list[str]:
-    """A stage's command as it runs: console scripts and the interpreter of this venv."""
-    head = argv[0]
-    if head == PYTHON:
-        return [sys.executable, *argv[1:]]
-    if head.startswith("vt-"):
-        return [str(Path(sys.executable).parent / head), *argv[1:]]
-    return argv
-
-
-class Stages:
-    """Run commands once: a stamp (OUT/.stage-NAME.json) records the command and its output;
-    wall times accumulate over invocations in OUT/times.json."""
-
-    def __init__(self, out: Path) -> None:
-        self.out = out
-        self.times_path = out / "times.json"
-        self.times: dict[str, Any] = (
-            json.loads(self.times_path.read_text("utf-8")) if self.times_path.is_file() else {}
-        )
-
-    def done(self, name: str, argv: list[str], produces: Path) -> bool:
-        stamp = self.out / f".stage-{name}.json"
-        if not (stamp.is_file() and produces.exists()):
-            return False
-        return bool(json.loads(stamp.read_text("utf-8")).get("command") == shlex.join(argv))
-
-    def _add_time(self, name: str, seconds: float, command: str) -> None:
-        with _TIMES_LOCK:
-            self._add_time_locked(name, seconds, command)
-
-    def _add_time_locked(self, name: str, seconds: float, command: str) -> None:
-        entry = self.times.setdefault(name, {"seconds": 0.0, "invocations": 0})
-        entry["seconds"] += seconds
-        entry["invocations"] += 1
-        entry["command"] = command
-        self.times_path.write_text(json.dumps(self.times, indent=1) + "\n", "utf-8")
-
-    def run(self, name: str, argv: list[str], *, produces: Path) -> None:
-        command = shlex.join(argv)
-        if self.done(name, argv, produces):
-            print(f"[results] {name}: reusing {produces}", flush=True)
-            return
-        print(f"[results] {name}: {command}", flush=True)
-        t0 = time.monotonic()
-        try:
-            res = subprocess.run(_executable(argv), check=False, cwd=ROOT)
-        finally:
-            self._add_time(name, time.monotonic() - t0, command)
-        if res.returncode != 0:
-            raise SystemExit(f"[results] {name} failed with exit code {res.returncode}: {command}")
-        if not produces.exists():
-            raise SystemExit(f"[results] {name} finished without writing {produces}")
-        stamp = self.out / f".stage-{name}.json"
-        stamp.write_text(json.dumps({"command": command}) + "\n", "utf-8")
-        print(f"[results] {name}: done in {time.monotonic() - t0:.0f} s", flush=True)
-
-
-@dataclass(frozen=True, slots=True)
-class Paths:
-    out: Path
-
-    @property
-    def static_raw(self) -> Path:
-        return self.out / "t1" / "raw"
-
-    @property
-    def static_dataset(self) -> Path:
-        return self.out / "t1" / "dataset"
-
-    @property
-    def table1(self) -> Path:
-        return self.out / "t1" / "train"
-
-    @property
-    def table1_raw(self) -> Path:
-        return self.out / "t1" / "train-raw"
-
-    @property
-    def fc27(self) -> Path:
-        return self.out / "t1" / "train-fc27"
-
-    @property
-    def fc27_preset(self) -> Path:
-        return self.out / "presets" / "cpu-fc27.toml"
-
-    def fill_raw(self, flow: float, grip_n: float | None = None) -> Path:
-        grip = "" if grip_n is None else f"_grip{grip_n:g}"
-        return self.out / "cl" / f"raw_fill{flow:g}{grip}"
-
-    @property
-    def cl_dataset(self) -> Path:
-        return self.out / "cl" / "dataset"
-
-    @property
-    def cl_tactile(self) -> Path:
-        return self.out / "cl" / "train-tactile"
-
-    @property
-    def cl_fused(self) -> Path:
-        return self.out / "cl" / "train-fused"
-
-    @property
-    def table2(self) -> Path:
-        return self.out / "table2"
 
 
 def _rel(path: Path) -> str:
@@ -424,192 +311,23 @@ def estimate(size: Size) -> dict[str, float]:
     return {name: seconds + PROCESS_S for name, seconds in out.items()}
 
 
-def _hms(seconds: float) -> str:
-    s = round(seconds)
-    h, rest = divmod(s, 3600)
-    m, s = divmod(rest, 60)
-    return f"{h} h {m:02d} min" if h else f"{m} min {s:02d} s" if m else f"{s} s"
-
-
 # -- the page ------------------------------------------------------------------------------------
-
-
-def _read_json(path: Path) -> Any:
-    return json.loads(path.read_text("utf-8"))
-
-
-def _mae(entry: dict[str, Any] | None) -> str:
-    if not entry:
-        return "-"
-    se = entry.get("mae_ml_se")
-    return f"{entry['mae_ml_mean']:.2f}" + ("" if se is None else f" ± {se:.2f}")
-
-
-TABLE1_COLUMNS = (
-    ("vision", "vision"),
-    ("tactile", "tactile (tared)"),
-    ("fused", "fused (tared)"),
-    ("tactile-raw", "tactile (raw)"),
-)
-ROWS = ("classification", "regression", "multi-task")
-
-
-def table1_block(metrics: dict[str, Any], fc27: dict[str, Any] | None) -> list[str]:
-    """Table 1 (learned cells, the FC 27 column), the references and the intervals, from the
-    runs' metrics.json."""
-    heads = [h for _, h in TABLE1_COLUMNS] + (["tactile, FC 27 (raw)"] if fc27 else [])
-    caption = (
-        f"Mean absolute volume error (ml), mean ± standard error over {metrics['folds']} "
-        f"{metrics['split']} folds, preset `{metrics['preset']}`"
-        + (f" (the FC 27 column: preset `{fc27['preset']}`)" if fc27 else "")
-        + "."
-    )
-    lines = [
-        caption,
-        "",
-        "| task \\ input | " + " | ".join(heads) + " |",
-        "|---|" + "---:|" * len(heads),
-    ]
-    for row in ROWS:
-        cells = [_mae(metrics["rows"].get(row, {}).get(key)) for key, _ in TABLE1_COLUMNS]
-        if fc27:
-            cells.append(_mae(fc27["rows"].get(row, {}).get("tactile")))
-        lines.append(f"| {row} | " + " | ".join(cells) + " |")
-    refs = metrics.get("references") or {}
-    if refs:
-        lines += [
-            "",
-            "Closed-form reference estimators on the same folds and held-out frames (penalty "
-            "chosen inside each training fold):",
-            "",
-            "| reference | input | MAE (ml) |",
-            "|---|---|---:|",
-        ]
-        for kind, by_mode in refs.items():
-            for mode, entry in by_mode.items():
-                grip = " + grip force" if "grip_force_n" in (entry.get("features") or []) else ""
-                label = "image (small RGB grid)" if mode == "image" else f"tactile, {mode}{grip}"
-                lines.append(f"| {kind} | {label} | {_mae(entry)} |")
-    lines += interval_lines(metrics)
-    return lines
-
-
-def interval_lines(metrics: dict[str, Any]) -> list[str]:
-    intervals = metrics.get("intervals") or {}
-    if not intervals:
-        return []
-    level = metrics.get("interval_level")
-    lines = [
-        "",
-        f"Split-conformal intervals at level {level:g}: half-width from every fold's held-out "
-        "errors; coverage of each fold by the half-width of the other folds (new trials).",
-        "",
-        "| model | half-width (ml) | coverage per fold | coverage, mean |",
-        "|---|---:|---|---:|",
-    ]
-    for name, check in intervals.items():
-        if check is None:
-            lines.append(f"| {name} | - | - | - |")
-            continue
-        per = " / ".join(f"{c:.2f}" for c in check.get("coverage_per_fold") or [])
-        width, mean = check.get("half_width_ml"), check.get("coverage_mean")
-        lines.append(
-            f"| {name} | {'-' if width is None else f'{width:.2f}'} | {per or '-'} | "
-            f"{'-' if mean is None else f'{mean:.2f}'} |"
-        )
-    return lines
-
-
-def closed_loop_block(runs: list[dict[str, Any]], manifest: dict[str, Any]) -> list[str]:
-    """The closed-loop models' cross-validation on static + fill trials."""
-    lines = [
-        f"Closed-loop models: {len(manifest['trials'])} trials ({manifest['n_pairs']} pairs, "
-        "static and open-loop fills), multi-task, mean absolute error (ml) ± standard error over "
-        f"{runs[0]['folds']} grouped folds, and the interval each all-data checkpoint carries.",
-        "",
-        "| model | tactile input | MAE (ml) | interval half-width (ml) | coverage, mean |",
-        "|---|---|---:|---:|---:|",
-    ]
-    for m in runs:
-        for key, entry in m["rows"].get("multi-task", {}).items():
-            name = entry["variant"]
-            check = (m.get("intervals") or {}).get(name) or {}
-            width, cover = check.get("half_width_ml"), check.get("coverage_mean")
-            mode = "raw" if key.endswith("-raw") else m["tactile_inputs"][0]
-            lines.append(
-                f"| {name} | {mode} | {_mae(entry)} | "
-                f"{'-' if width is None else f'{width:.2f}'} | "
-                f"{'-' if cover is None else f'{cover:.2f}'} |"
-            )
-    return lines
-
-
-def machine() -> list[str]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = ""
-    try:
-        kb = int(Path("/proc/meminfo").read_text().split()[1])
-        mem = f", {kb / 2**20:.0f} GiB memory"
-    except (OSError, ValueError, IndexError):
-        pass
-    import torch
-
-    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
-    return [
-        f"{os.cpu_count()} cores ({cpu}){mem}, {gpu}; {platform.system()} {platform.release()}, "
-        f"Python {platform.python_version()}, torch {torch.__version__}"
-    ]
-
-
-def _git() -> str:
-    def git(*a: str) -> str:
-        r = subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, check=False)
-        return r.stdout.strip()
-
-    head = git("rev-parse", "--short", "HEAD")
-    dirty = git("status", "--porcelain", "--untracked-files=no")
-    return (head or "unknown") + (" with uncommitted changes" if dirty else "")
-
-
-def times_block(times: dict[str, Any], expected: dict[str, float], loads: list[str]) -> list[str]:
-    lines = [
-        "| stage | wall time | invocations | estimated beforehand |",
-        "|---|---:|---:|---:|",
-    ]
-    total = 0.0
-    for name, est in expected.items():
-        t = times.get(name)
-        if t is None:
-            lines.append(f"| {name} | - | - | {_hms(est)} |")
-            continue
-        total += t["seconds"]
-        lines.append(f"| {name} | {_hms(t['seconds'])} | {t['invocations']} | {_hms(est)} |")
-    lines.append(f"| **all** | **{_hms(total)}** | | {_hms(sum(expected.values()))} |")
-    lines += ["", *loads]
-    return lines
 
 
 def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dict[str, str]:
     """The generated blocks of the page, by marker name."""
-    metrics = _read_json(p.table1 / "metrics.json")
-    raw = _read_json(p.table1_raw / "metrics.json")
+    metrics = read_json(p.table1 / "metrics.json")
+    raw = read_json(p.table1_raw / "metrics.json")
     for row, cells in raw["rows"].items():  # the raw input's touch-only cells, run on their own
         if cells.get("tactile"):
             metrics["rows"].setdefault(row, {})["tactile-raw"] = cells["tactile"]
     for kind, by_mode in (raw.get("references") or {}).items():
         metrics.setdefault("references", {}).setdefault(kind, {}).update(by_mode)
-    fc27 = _read_json(p.fc27 / "metrics.json")
-    manifest = _read_json(p.static_dataset / "manifest.json")
-    cl_manifest = _read_json(p.cl_dataset / "manifest.json")
-    cl_runs = [_read_json(p.cl_tactile / "metrics.json"), _read_json(p.cl_fused / "metrics.json")]
-    record = _read_json(p.table2 / "table2.json")
+    fc27 = read_json(p.fc27 / "metrics.json")
+    manifest = read_json(p.static_dataset / "manifest.json")
+    cl_manifest = read_json(p.cl_dataset / "manifest.json")
+    cl_runs = [read_json(p.cl_tactile / "metrics.json"), read_json(p.cl_fused / "metrics.json")]
+    record = read_json(p.table2 / "table2.json")
     cmds = "\n".join(shlex.join(a) for _, a, _ in commands(size, p))
     now = os.getloadavg()
     load_now = " / ".join(f"{v:.1f}" for v in now)
@@ -623,7 +341,7 @@ def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dic
         "setup": "\n".join(
             [
                 f"Generated by `make results` (bench/results.py, size `{started['size']}`) on "
-                f"{time.strftime('%Y-%m-%d')}, code at commit {_git()}.",
+                f"{time.strftime('%Y-%m-%d')}, code at commit {git_commit()}.",
                 "",
                 "Machine: " + machine()[0] + ".",
             ]
@@ -638,34 +356,10 @@ def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dic
             ]
         ),
         "closed-loop-models": "\n".join(closed_loop_block(cl_runs, cl_manifest)),
-        "table2": "\n".join(table2.render_fills(record)),
-        "grasp": "\n".join(table2.render_grasp(record)),
+        "table2": "\n".join(render_fills(record)),
+        "grasp": "\n".join(render_grasp(record)),
         "times": "\n".join(times_block(stages.times, estimate(size), loads)),
     }
-
-
-MARKER = re.compile(r"<!-- (?P<name>[a-z0-9-]+) -->\n(?P<body>.*?)<!-- /(?P=name) -->", re.S)
-
-
-def fill_page(text: str, generated: dict[str, str]) -> str:
-    """Replace the body of every ``<!-- NAME -->`` ... ``<!-- /NAME -->`` block of ``text``
-    with ``generated[NAME]``; everything else is kept. Every generated block must have its
-    markers in the page (none is dropped silently)."""
-    found = {m.group("name") for m in MARKER.finditer(text)}
-    missing = sorted(set(generated) - found)
-    if missing:
-        raise SystemExit(
-            "[results] the page lacks the markers of "
-            + ", ".join(f"<!-- {n} --> ... <!-- /{n} -->" for n in missing)
-        )
-
-    def sub(m: re.Match[str]) -> str:
-        name = m.group("name")
-        if name not in generated:
-            return m.group(0)
-        return f"<!-- {name} -->\n{generated[name].rstrip()}\n<!-- /{name} -->"
-
-    return MARKER.sub(sub, text)
 
 
 # -- main ----------------------------------------------------------------------------------------
@@ -698,13 +392,13 @@ def main(argv: list[str] | None = None) -> int:
     plan = commands(size, p)
     print(f"[results] plan ({args.size}), output under {_rel(out)}:", flush=True)
     for name, argv_, _ in plan:
-        print(f"  {name:<26} ~{_hms(expected[name]):>12}  {shlex.join(argv_)}", flush=True)
+        print(f"  {name:<26} ~{hms(expected[name]):>12}  {shlex.join(argv_)}", flush=True)
     lanes_s = max(
         sum(expected[n] for n in expected if n in TABLE1_STAGES),
         sum(expected[n] for n in expected if n not in TABLE1_STAGES),
     )
     print(
-        f"[results] estimated wall time on 2 cores: {_hms(sum(expected.values()))} of work, about {_hms(lanes_s)} with the two lanes side by side",
+        f"[results] estimated wall time on 2 cores: {hms(sum(expected.values()))} of work, about {hms(lanes_s)} with the two lanes side by side",
         flush=True,
     )
     if args.estimate:

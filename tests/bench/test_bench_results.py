@@ -25,7 +25,8 @@ def _load(name: str) -> ModuleType:
 
 
 results = _load("results")
-table2 = _load("table2")
+results_page = _load("results_page")
+table2 = _load("table2_tables")
 
 
 def _run(target: float, final: float | None, stop: float | None, truth: float | None, **kw: Any):
@@ -142,8 +143,33 @@ def test_the_page_keeps_its_prose_and_refuses_missing_markers() -> None:
     with pytest.raises(SystemExit, match="table2"):
         results.fill_page(page, {"table1": "x", "table2": "y"})
     doc = results.DOC.read_text("utf-8")
-    names = {m.group("name") for m in results.MARKER.finditer(doc)}
+    names = {m.group("name") for m in results_page.MARKER.finditer(doc)}
     assert {"setup", "commands", "table1", "table2", "grasp", "times"} <= names
+
+
+def _tables(text: str) -> list[str]:
+    """Every Markdown table of ``text``: its header row, rule and rows, as one string."""
+    tables, current = [], []
+    for line in [*text.splitlines(), ""]:
+        if line.startswith("|"):
+            current.append(line)
+        elif current:
+            tables.append("\n".join(current))
+            current = []
+    return tables
+
+
+def test_no_table_stands_twice_on_the_page_or_in_a_filled_one() -> None:
+    doc = results.DOC.read_text("utf-8")
+    tables = _tables(doc)
+    assert tables and len(tables) == len(set(tables))
+    heads = [t.splitlines()[0] for t in tables]
+    assert len(heads) == len(set(heads)), "a table's header row stands twice"
+    page = "<!-- grasp -->\nold\n<!-- /grasp -->\n\n<!-- grasp -->\nold\n<!-- /grasp -->\n"
+    with pytest.raises(SystemExit, match="more than once"):
+        results.fill_page(page, {"grasp": "| a |\n|---|"})
+    record = {"settings": {"hold_s": 1.0, "seed": 0}, "cells": []}
+    assert table2.render_fills(record) == [] and table2.render_grasp(record) == []
 
 
 def test_table1_block_has_each_column_once_and_the_fc27_column() -> None:

@@ -1,0 +1,216 @@
+"""The generated blocks of docs/results.md (bench/results.py): Table 1, the closed-loop models,
+the machine, the wall times, and the page's markers, filled in place."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import subprocess
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def hms(seconds: float) -> str:
+    s = round(seconds)
+    h, rest = divmod(s, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h} h {m:02d} min" if h else f"{m} min {s:02d} s" if m else f"{s} s"
+
+
+def read_json(path: Path) -> Any:
+    return json.loads(path.read_text("utf-8"))
+
+
+def _mae(entry: dict[str, Any] | None) -> str:
+    if not entry:
+        return "-"
+    se = entry.get("mae_ml_se")
+    return f"{entry['mae_ml_mean']:.2f}" + ("" if se is None else f" ± {se:.2f}")
+
+
+TABLE1_COLUMNS = (
+    ("vision", "vision"),
+    ("tactile", "tactile (tared)"),
+    ("fused", "fused (tared)"),
+    ("tactile-raw", "tactile (raw)"),
+)
+ROWS = ("classification", "regression", "multi-task")
+
+
+def table1_block(metrics: dict[str, Any], fc27: dict[str, Any] | None) -> list[str]:
+    """Table 1 (learned cells, the FC 27 column), the references and the intervals, from the
+    runs' metrics.json."""
+    heads = [h for _, h in TABLE1_COLUMNS] + (["tactile, FC 27 (raw)"] if fc27 else [])
+    caption = (
+        f"Mean absolute volume error (ml), mean ± standard error over {metrics['folds']} "
+        f"{metrics['split']} folds, preset `{metrics['preset']}`"
+        + (f" (the FC 27 column: preset `{fc27['preset']}`)" if fc27 else "")
+        + "."
+    )
+    lines = [
+        caption,
+        "",
+        "| task \\ input | " + " | ".join(heads) + " |",
+        "|---|" + "---:|" * len(heads),
+    ]
+    for row in ROWS:
+        cells = [_mae(metrics["rows"].get(row, {}).get(key)) for key, _ in TABLE1_COLUMNS]
+        if fc27:
+            cells.append(_mae(fc27["rows"].get(row, {}).get("tactile")))
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    refs = metrics.get("references") or {}
+    if refs:
+        lines += [
+            "",
+            "Closed-form reference estimators on the same folds and held-out frames (penalty "
+            "chosen inside each training fold):",
+            "",
+            "| reference | input | MAE (ml) |",
+            "|---|---|---:|",
+        ]
+        for kind, by_mode in refs.items():
+            for mode, entry in by_mode.items():
+                grip = " + grip force" if "grip_force_n" in (entry.get("features") or []) else ""
+                label = "image (small RGB grid)" if mode == "image" else f"tactile, {mode}{grip}"
+                lines.append(f"| {kind} | {label} | {_mae(entry)} |")
+    lines += interval_lines(metrics)
+    return lines
+
+
+def interval_lines(metrics: dict[str, Any]) -> list[str]:
+    intervals = metrics.get("intervals") or {}
+    if not intervals:
+        return []
+    level = metrics.get("interval_level")
+    lines = [
+        "",
+        f"Split-conformal intervals at level {level:g}: half-width from every fold's held-out "
+        "errors; coverage of each fold by the half-width of the other folds (new trials).",
+        "",
+        "| model | half-width (ml) | coverage per fold | coverage, mean |",
+        "|---|---:|---|---:|",
+    ]
+    for name, check in intervals.items():
+        if check is None:
+            lines.append(f"| {name} | - | - | - |")
+            continue
+        per = " / ".join(f"{c:.2f}" for c in check.get("coverage_per_fold") or [])
+        width, mean = check.get("half_width_ml"), check.get("coverage_mean")
+        lines.append(
+            f"| {name} | {'-' if width is None else f'{width:.2f}'} | {per or '-'} | "
+            f"{'-' if mean is None else f'{mean:.2f}'} |"
+        )
+    return lines
+
+
+def closed_loop_block(runs: list[dict[str, Any]], manifest: dict[str, Any]) -> list[str]:
+    """The closed-loop models' cross-validation on static + fill trials."""
+    lines = [
+        f"Closed-loop models: {len(manifest['trials'])} trials ({manifest['n_pairs']} pairs, "
+        "static and open-loop fills), multi-task, mean absolute error (ml) ± standard error over "
+        f"{runs[0]['folds']} grouped folds, and the interval each all-data checkpoint carries.",
+        "",
+        "| model | tactile input | MAE (ml) | interval half-width (ml) | coverage, mean |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for m in runs:
+        for key, entry in m["rows"].get("multi-task", {}).items():
+            name = entry["variant"]
+            check = (m.get("intervals") or {}).get(name) or {}
+            width, cover = check.get("half_width_ml"), check.get("coverage_mean")
+            mode = "raw" if key.endswith("-raw") else m["tactile_inputs"][0]
+            lines.append(
+                f"| {name} | {mode} | {_mae(entry)} | "
+                f"{'-' if width is None else f'{width:.2f}'} | "
+                f"{'-' if cover is None else f'{cover:.2f}'} |"
+            )
+    return lines
+
+
+def machine() -> list[str]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        kb = int(Path("/proc/meminfo").read_text().split()[1])
+        mem = f", {kb / 2**20:.0f} GiB memory"
+    except (OSError, ValueError, IndexError):
+        pass
+    import torch
+
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return [
+        f"{os.cpu_count()} cores ({cpu}){mem}, {gpu}; {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}, torch {torch.__version__}"
+    ]
+
+
+def git_commit() -> str:
+    def git(*a: str) -> str:
+        r = subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, check=False)
+        return r.stdout.strip()
+
+    head = git("rev-parse", "--short", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return (head or "unknown") + (" with uncommitted changes" if dirty else "")
+
+
+def times_block(times: dict[str, Any], expected: dict[str, float], loads: list[str]) -> list[str]:
+    lines = [
+        "| stage | wall time | invocations | estimated beforehand |",
+        "|---|---:|---:|---:|",
+    ]
+    total = 0.0
+    for name, est in expected.items():
+        t = times.get(name)
+        if t is None:
+            lines.append(f"| {name} | - | - | {hms(est)} |")
+            continue
+        total += t["seconds"]
+        lines.append(f"| {name} | {hms(t['seconds'])} | {t['invocations']} | {hms(est)} |")
+    lines.append(f"| **all** | **{hms(total)}** | | {hms(sum(expected.values()))} |")
+    lines += ["", *loads]
+    return lines
+
+
+MARKER = re.compile(r"<!-- (?P<name>[a-z0-9-]+) -->\n(?P<body>.*?)<!-- /(?P=name) -->", re.S)
+
+
+def fill_page(text: str, generated: dict[str, str]) -> str:
+    """Replace the body of every ``<!-- NAME -->`` ... ``<!-- /NAME -->`` block of ``text``
+    with ``generated[NAME]``; everything else is kept. Every generated block must have its
+    markers in the page (none is dropped silently), once: a block whose markers stand twice
+    would put its tables on the page twice."""
+    names = [m.group("name") for m in MARKER.finditer(text)]
+    twice = sorted({n for n in names if names.count(n) > 1 and n in generated})
+    if twice:
+        raise SystemExit(
+            "[results] the page holds the markers of "
+            + ", ".join(f"<!-- {n} -->" for n in twice)
+            + " more than once; keep one block of each"
+        )
+    found = set(names)
+    missing = sorted(set(generated) - found)
+    if missing:
+        raise SystemExit(
+            "[results] the page lacks the markers of "
+            + ", ".join(f"<!-- {n} --> ... <!-- /{n} -->" for n in missing)
+        )
+
+    def sub(m: re.Match[str]) -> str:
+        name = m.group("name")
+        if name not in generated:
+            return m.group(0)
+        return f"<!-- {name} -->\n{generated[name].rstrip()}\n<!-- /{name} -->"
+
+    return MARKER.sub(sub, text)
