@@ -3,64 +3,74 @@
 Each preset is built by a function whose docstring says where every value comes from; the
 run record (``run.json``) lists the fields in which the chosen preset differs from ``paper``
 (:func:`differences_from_paper`). A TOML file may stand in for a preset name (see
-:func:`preset_from_toml`). ``--epochs`` overrides a preset's epoch count and is recorded
-as a difference too.
+:func:`preset_from_toml`); the preset table of docs/training.md is rendered from the fields.
+``--epochs`` overrides a preset's epoch count and is recorded as a difference too.
 """
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Final, Literal
 
 from schemas.errors import ConfigError
-from schemas.files import CONFIG_FILE_LIMIT, FileReadError, read_regular
+from schemas.settings import load_settings, read_toml, setting, suggest
 
 Optimizer = Literal["sgd", "adamw"]
 
 
 @dataclass(frozen=True, slots=True)
 class Preset:
-    name: str
-    epochs: int
-    batch_size: int
+    """A training protocol. Every field but ``name`` may be set by a preset file; the ranges
+    in the metadata are what :func:`preset_from_toml` accepts."""
+
+    name: str = setting(load=False)
+    """``paper``, ``cpu``, or a preset file's stem."""
+    epochs: int = setting(low=1)
+    """Training epochs per model."""
+    batch_size: int = setting(low=2)
     """Global batch; split evenly over DDP processes."""
-    optimizer: Optimizer
-    lr: float
-    momentum: float
+    optimizer: Optimizer = setting()  # noqa: RUF009 - a field with metadata
+    """``sgd`` or ``adamw``."""
+    lr: float = setting(above=0)
+    """Learning rate at the start (after the warm-up)."""
+    momentum: float = setting()
     """SGD momentum (AdamW ignores it)."""
-    weight_decay: float
-    milestones: tuple[int, ...]
+    weight_decay: float = setting()
+    milestones: tuple[int, ...] = setting()
     """Epochs (0-based, counted from the start) at which the learning rate is multiplied by gamma."""
-    gamma: float
-    input_size: int
-    """Square crop side, pixels; the resize side keeps the paper's 256/224 ratio."""
-    frames_per_trial: int | None
-    """Frames drawn per training trial per epoch by models with an image branch; None: every
+    gamma: float = setting()
+    """Learning-rate factor at each milestone."""
+    input_size: int = setting(unit="px", low=16)
+    """Square crop side; the resize side keeps the paper's 256/224 ratio."""
+    frames_per_trial: int | None = setting(low=1, none_word="all")
+    """Frames drawn per training trial per epoch by models with an image branch; "all": every
     frame every epoch. Tactile-only models always see every frame (they cost microseconds)."""
-    eval_frames_per_trial: int | None
-    """Evenly spaced frames per held-out trial for evaluation; None: every frame."""
-    bf16_cpu: bool
+    eval_frames_per_trial: int | None = setting(low=1, none_word="all")
+    """Evenly spaced frames per held-out trial for evaluation; "all": every frame."""
+    bf16_cpu: bool = setting()
     """bf16 autocast when training on CPU (CUDA always uses bf16 autocast)."""
-    channels_last: bool
-    num_workers: int
+    channels_last: bool = setting()
+    """Channels-last memory format for the image branch."""
+    num_workers: int = setting(low=0)
     """DataLoader worker processes decoding JPEGs (0: decode in the training process)."""
     lambda_cls: float = 1.0
+    """Weight of the classification loss (cross-entropy)."""
     lambda_reg: float = 100.0
+    """Weight of the regression loss (MSE of the normalised volume)."""
     warmup_epochs: float = 0.0
     """Linear learning-rate warm-up from 0 over this many epochs (per step); 0: none."""
-    tactile_branch: str = "fc"
+    tactile_branch: str = setting("fc", choices=("fc", "poly2"))
     """``fc``: the paper's FC 27 + ReLU; ``poly2``: the second-order expansion with its
     regression weights started at the training rows' ridge law (training/model.py)."""
     grip_force_input: bool = False
     """The tactile branch also reads the gripper's measured force (28 inputs)."""
-    photometric_jitter: float = 0.0
+    photometric_jitter: float = setting(0.0, low=0.0, below=1.0)
     """Training crops of image models get an exposure gain drawn from ``1 +- jitter`` and a
     white-balance gain per channel from ``1 +- jitter / 2`` (uniform; 0: none): the simulated
     (and a real) camera's lighting and white balance vary per trial."""
-    warm_lr_scale: float = 0.1
+    warm_lr_scale: float = setting(0.1, above=0.0, high=1.0)
     """Learning-rate factor of a ``poly2`` branch's regression weights, which start at the ridge
     solution: at the full rate Adam's steps walk them away from it (docs/training.md)."""
 
@@ -162,62 +172,24 @@ PRESETS: Final[dict[str, Callable[[], Preset]]] = {"paper": paper, "cpu": cpu}
 def preset_from_toml(path: Path) -> Preset:
     """A preset file: ``base = "cpu"`` (or "paper") and any :class:`Preset` fields to change.
 
-    ``frames_per_trial = "all"`` stands for None (every frame).
+    ``frames_per_trial = "all"`` stands for None (every frame). Types and ranges are those of
+    the fields' metadata (:func:`schemas.settings.load_settings`).
 
     Its name is the file's stem; every changed field shows in the run record's differences.
     """
-    try:
-        text = read_regular(path, limit=CONFIG_FILE_LIMIT, what="preset file").decode("utf-8")
-        raw = tomllib.loads(text)
-    except FileReadError as exc:
-        raise ConfigError(f"--preset {path}: {exc.detail}") from None
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"--preset {path}: unreadable ({exc})") from None
+    source = f"--preset {path}"
+    raw = read_toml(path, what="preset", source=source)
     base = raw.pop("base", "paper")
     if base not in PRESETS:
-        raise ConfigError(f"--preset {path}: base {base!r} is not one of {', '.join(PRESETS)}")
-    known = {f.name for f in fields(Preset)} - {"name"}
-    unknown = sorted(set(raw) - known)
+        raise ConfigError(f"{source}: base {base!r} is not one of {', '.join(PRESETS)}")
+    known = sorted(f.name for f in fields(Preset) if f.name != "name")
+    unknown = sorted(set(raw) - set(known))
     if unknown:
         raise ConfigError(
-            f"--preset {path}: unknown fields {unknown}; known: {', '.join(sorted(known))}"
+            f"{source}: unknown fields {unknown}{suggest(unknown[0], known)} "
+            f"(known: {', '.join(known)})"
         )
-    if "milestones" in raw:
-        raw["milestones"] = tuple(raw["milestones"])
-    for name in ("frames_per_trial", "eval_frames_per_trial"):
-        if raw.get(name) == "all":  # TOML has no null
-            raw[name] = None
-    preset = replace(PRESETS[base](), name=path.stem, **raw)
-    _validate(preset, str(path))
-    return preset
-
-
-def _validate(preset: Preset, source: str) -> None:
-    problems = []
-    if preset.epochs < 1:
-        problems.append(f"epochs {preset.epochs} < 1")
-    if preset.batch_size < 2:
-        problems.append(f"batch_size {preset.batch_size} < 2")
-    if preset.lr <= 0:
-        problems.append(f"lr {preset.lr} <= 0")
-    if preset.input_size < 16:
-        problems.append(f"input_size {preset.input_size} < 16")
-    if preset.optimizer not in ("sgd", "adamw"):
-        problems.append(f"optimizer {preset.optimizer!r} not sgd or adamw")
-    if not 0.0 <= preset.photometric_jitter < 1.0:
-        problems.append(f"photometric_jitter {preset.photometric_jitter} outside [0, 1)")
-    if not 0.0 < preset.warm_lr_scale <= 1.0:
-        problems.append(f"warm_lr_scale {preset.warm_lr_scale} outside (0, 1]")
-    if preset.tactile_branch not in ("fc", "poly2"):
-        problems.append(f"tactile_branch {preset.tactile_branch!r} not fc or poly2")
-    for name in ("frames_per_trial", "eval_frames_per_trial"):
-        v = getattr(preset, name)
-        if v is not None and v < 1:
-            problems.append(f"{name} {v} < 1")
-    if preset.num_workers < 0:
-        problems.append(f"num_workers {preset.num_workers} < 0")
-    if problems:
-        raise ConfigError(f"--preset {source}: " + "; ".join(problems))
+    return load_settings(Preset, raw, source=source, base=replace(PRESETS[base](), name=path.stem))
 
 
 def get_preset(name: str, *, epochs: int | None = None) -> Preset:
