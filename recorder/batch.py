@@ -2,9 +2,8 @@
 
 A batch is a folder of trials ``trial_0000.mcap``, ``trial_0001.mcap``, ... and ``batch.json``,
 which records the batch's settings (seed, scenario, volumes) so that ``--resume`` continues the
-same batch. Trial ``i`` is recorded with a seed derived from the batch seed and ``i`` alone
-(:func:`trial_seed`), so a trial's content does not depend on which trials came before it, on
-resuming, or on how many trials the batch has.
+same batch. The folder's machinery (its lock, ``batch.json``, per-trial seeds, trial ids, partial
+files, Ctrl-C) is :mod:`recorder.batch_folder`, which ``vt-fill`` runs its fills through too.
 
 Never overwritten: a trial file that exists is skipped on ``--resume`` and refused otherwise; a
 partial file (a trial cut short) stops ``--resume`` until ``vt-recover`` has rebuilt it.
@@ -12,33 +11,42 @@ partial file (a trial cut short) stops ``--resume`` until ``vt-recover`` has reb
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
 import sys
-import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any, TextIO
-
-import numpy as np
+from typing import Any, TextIO
 
 import rigs.factory
-from recorder.config import MAX_SETTINGS_FILE_BYTES, RecordConfig
+from recorder.batch_folder import (
+    BATCH_FILE,
+    BatchLock,
+    batch_id,
+    check_partial,
+    clean_stale,
+    contradiction,
+    load_settings,
+    recorded,
+    require_resume,
+    run_trials,
+    sigint_stops,
+    trial_file,
+    write_settings_file,
+)
+from recorder.batch_folder import LOCK_NAME as LOCK_NAME  # where tests and tools look for it
+from recorder.batch_folder import trial_id as _trial_id
+from recorder.batch_folder import trial_seed as trial_seed
+from recorder.config import RecordConfig
 from recorder.live import LiveView
 from recorder.progress import Progress
 from recorder.protocol import FillController, ProtocolConfig, StopSignal
-from recorder.session import RecordingConfig, StreamStats, TrialResult, WrittenHook, record_trial
-from recorder.writer import partial_path
+from recorder.session import RecordingConfig, TrialResult, record_trial
+from recorder.writer_thread import StreamStats, WrittenHook
 from rigs.rig import Rig, TrialSpec
-from schemas.errors import ConfigError, DiskFullError, OutputExistsError, VtError
-from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
+from schemas.errors import ConfigError, VtError
 from schemas.metadata import MAX_VOLUME_ML
 
-BATCH_FILE = "batch.json"
 TRIAL_PREFIX = "trial_"
 
 
@@ -82,15 +90,9 @@ class BatchResult:
     error: VtError | None = None
 
 
-def trial_seed(batch_seed: int, index: int) -> int:
-    """The seed of trial ``index`` of a batch: a 63-bit integer from NumPy's ``SeedSequence``
-    over (batch seed, index), independent of every other trial."""
-    words = np.random.SeedSequence(batch_seed, spawn_key=(index,)).generate_state(2, np.uint32)
-    return int((int(words[0]) << 31) ^ int(words[1]))
-
-
 def trial_id(index: int) -> str:
-    return f"{TRIAL_PREFIX}{index:04d}"
+    """The id of trial ``index`` of a batch recorded before batch ids existed."""
+    return _trial_id("", index, prefix=TRIAL_PREFIX)
 
 
 def default_batch_id(settings: BatchSettings) -> str:
@@ -98,20 +100,19 @@ def default_batch_id(settings: BatchSettings) -> str:
     hardware batches by the UTC time they started, since a rig never records the same trial twice.
     A camera-free simulated batch ends in ``-nocam``: its trials have the tactile streams of the
     batch with a camera and the same seed, but no frames."""
-    if settings.rig == "sim":
-        return f"sim-{settings.scenario}-s{settings.seed}" + ("" if settings.camera else "-nocam")
-    return f"{settings.rig}-{settings.scenario}-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"
+    variant = "" if settings.camera or settings.rig != "sim" else "-nocam"
+    return batch_id(rig=settings.rig, kind=settings.scenario, seed=settings.seed, variant=variant)
 
 
 def trial_path(out: Path, index: int) -> Path:
-    return out / f"{trial_id(index)}.mcap"
+    return trial_file(out, index, prefix=TRIAL_PREFIX)
 
 
 def trial_spec(settings: BatchSettings, index: int) -> TrialSpec:
     """The spec of trial ``index``; the rig draws volume and perturbations from its seed."""
     fill = settings.scenario == "fill"
     return TrialSpec(
-        trial_id=f"{settings.batch_id}-{index:04d}" if settings.batch_id else trial_id(index),
+        trial_id=_trial_id(settings.batch_id, index, prefix=TRIAL_PREFIX),
         scenario=settings.scenario,
         volume_ml=(settings.volume_ml or 0.0) if fill else settings.volume_ml,
         target_ml=settings.fill_to_ml if fill else None,
@@ -139,11 +140,7 @@ def plan_batch(cfg: RecordConfig) -> BatchPlan:
         raise ConfigError(f"--out {out} is a file, not a folder")
     recorded = _recorded(out)
     batch_file = out / BATCH_FILE
-    if (recorded or batch_file.exists()) and not cfg.resume:
-        what = f"{len(recorded)} trial logs" if recorded else BATCH_FILE
-        raise OutputExistsError(
-            out, f"it holds {what}; pass --resume to continue it or another --out"
-        )
+    require_resume(out, logs=len(recorded), resume=cfg.resume, what="trial logs")
     given = _given_settings(cfg)
     if cfg.resume and batch_file.exists():
         settings = _resume_settings(batch_file, given)
@@ -156,19 +153,8 @@ def plan_batch(cfg: RecordConfig) -> BatchPlan:
     existing = sorted(i for i in recorded if i < trials)
     pending = [i for i in range(trials) if i not in set(recorded)]
     for i in pending:
-        _check_partial(trial_path(out, i))
+        check_partial(trial_path(out, i))
     return BatchPlan(settings=settings, trials=trials, pending=pending, existing=existing)
-
-
-def _clean_stale(out: Path, plan: BatchPlan) -> None:
-    """What a crash left that is ours by name: a second name of a finished trial, the space
-    reserves of trials cut short. Only under the batch lock (a running batch's reserve is live)."""
-    for i in plan.existing:
-        _drop_stale_link(trial_path(out, i))
-    if out.is_dir():
-        # Space reserves of trials cut short by a crash (zero-filled, ours by name).
-        for stale in out.glob(f".{TRIAL_PREFIX}*.mcap.reserve"):
-            stale.unlink(missing_ok=True)
 
 
 def _given_settings(cfg: RecordConfig) -> dict[str, Any]:
@@ -186,63 +172,30 @@ def _given_settings(cfg: RecordConfig) -> dict[str, Any]:
 
 
 def _resume_settings(batch_file: Path, given: dict[str, Any]) -> BatchSettings:
-    try:
-        raw = read_regular(batch_file, limit=MAX_SETTINGS_FILE_BYTES, what="batch settings file")
-        stored = json.loads(raw.decode("utf-8"))
-        if not isinstance(stored, dict):
-            raise TypeError(f"a JSON {type(stored).__name__}, not an object")
-        settings = BatchSettings(**stored)
-    except FileReadError as exc:
-        raise ConfigError(f"{batch_file}: unreadable batch settings ({exc.detail})") from None
-    except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{batch_file}: unreadable batch settings ({exc})") from None
-    for key, value in given.items():
-        if value is not None and value != getattr(settings, key):
-            if key == "camera":
-                raise ConfigError(
-                    f"--no-camera contradicts the batch being resumed (recorded with a camera, "
-                    f"{batch_file}); drop it or use another --out"
-                )
-            flag = {
-                "fill_to_ml": "--fill-to",
-                "volume_ml": "--volume",
-                "flow_ml_s": "--flow",
-                "grip_force_n": "--grip-force",
-            }.get(key, f"--{key.removesuffix('_s')}")
-            raise ConfigError(
-                f"{flag} {value} contradicts the batch being resumed ({key} = "
-                f"{getattr(settings, key)} in {batch_file}); drop it or use another --out"
-            )
-    return settings
+    settings = load_settings(batch_file, BatchSettings)
+    found = contradiction(settings, given)
+    if found is None:
+        return settings
+    key, value, stored = found
+    if key == "camera":
+        raise ConfigError(
+            f"--no-camera contradicts the batch being resumed (recorded with a camera, "
+            f"{batch_file}); drop it or use another --out"
+        )
+    flag = {
+        "fill_to_ml": "--fill-to",
+        "volume_ml": "--volume",
+        "flow_ml_s": "--flow",
+        "grip_force_n": "--grip-force",
+    }.get(key, f"--{key.removesuffix('_s')}")
+    raise ConfigError(
+        f"{flag} {value} contradicts the batch being resumed ({key} = {stored} in "
+        f"{batch_file}); drop it or use another --out"
+    )
 
 
 def _recorded(out: Path) -> list[int]:
-    if not out.is_dir():
-        return []
-    found = []
-    for p in out.glob(f"{TRIAL_PREFIX}*.mcap"):
-        digits = p.stem.removeprefix(TRIAL_PREFIX)
-        if digits.isdigit():
-            found.append(int(digits))
-    return sorted(found)
-
-
-def _check_partial(final: Path) -> None:
-    partial = partial_path(final)
-    if partial.exists():
-        raise ConfigError(
-            f"{partial}: {final.stem} was cut short; run `vt-recover {partial}` (it becomes "
-            f"{final.name}) or move it away, then --resume"
-        )
-
-
-def _drop_stale_link(final: Path) -> None:
-    """A crash between linking a finished trial and unlinking its partial name leaves two names
-    for one file; the extra name is removed (the data stays under the final one)."""
-    partial = partial_path(final)
-    with contextlib.suppress(OSError):
-        if partial.exists() and os.path.samefile(partial, final):
-            partial.unlink()
+    return sorted(recorded(out, prefix=TRIAL_PREFIX))
 
 
 # -- running -----------------------------------------------------------------------------------
@@ -269,13 +222,10 @@ def run_batch(
 
     Stops at the first trial that does not complete (interrupt, device failure, full disk)
     and reports it in the result; Ctrl-C (SIGINT) ends the current trial cleanly, a second
-    Ctrl-C raises KeyboardInterrupt at once.
+    Ctrl-C raises KeyboardInterrupt at once (:func:`recorder.batch_folder.sigint_stops`).
     """
     cfg.validate()
-    # A folder that exists: its writer first, so that a batch being recorded there is reported
-    # as such (not as the trial it is writing, cut short). A new folder is locked once created.
-    lock = _batch_lock(cfg.out) if cfg.out.is_dir() else None
-    try:
+    with BatchLock(cfg.out, command="vt-record") as lock:
         return _run_locked(
             cfg,
             lock,
@@ -285,14 +235,11 @@ def run_batch(
             on_written=on_written,
             stderr=stderr,
         )
-    finally:
-        if lock is not None:
-            lock.close()
 
 
 def _run_locked(
     cfg: RecordConfig,
-    lock: IO[str] | None,
+    lock: BatchLock,
     *,
     rig_factory: RigFactory,
     fill_controller: FillController | None,
@@ -311,21 +258,19 @@ def _run_locked(
     stop = StopSignal()
     recording = RecordingConfig(flush_interval_s=cfg.flush_interval_s, max_volume_ml=MAX_VOLUME_ML)
     progress: Progress | None = None
-    with _sigint_stops(stop), contextlib.ExitStack() as held:
+    with sigint_stops(stop):
         # The rig first: a bad config or a missing device leaves no folder behind.
         rig = rig_factory(cfg)
         try:
             rig.connect()
-            if lock is None:
-                _make_folder(out)
-                held.enter_context(contextlib.closing(_batch_lock(out)))
+            if lock.create():
                 # planned again under the lock: another batch may have started meanwhile
                 plan = plan_batch(cfg)
                 result.skipped = len(plan.existing)
                 if not plan.pending:
                     return result
-            _clean_stale(out, plan)
-            _write_batch_file(out / BATCH_FILE, plan.settings)
+            clean_stale(out, [trial_path(out, i) for i in plan.existing], prefix=TRIAL_PREFIX)
+            write_settings_file(out / BATCH_FILE, plan.settings.to_json())
             progress = Progress(
                 total=plan.trials,
                 pending=len(plan.pending),
@@ -334,107 +279,39 @@ def _run_locked(
                 hold_s=plan.settings.hold_s,
             )
             live = LiveView.start(cfg.rerun, stderr=err) if cfg.rerun else None
+            observers = [live.sink] if live is not None else []
+
+            def record(index: int) -> TrialResult:
+                assert progress is not None
+                stats = StreamStats()
+                progress.trial_started(index, stats)
+                trial = record_trial(
+                    rig,
+                    trial_spec(plan.settings, index),
+                    trial_path(out, index),
+                    config=recording,
+                    fill_controller=fill_controller,
+                    protocol_config=protocol_config,
+                    stop=stop,
+                    observers=observers,
+                    on_written=on_written,
+                    stats=stats,
+                )
+                progress.trial_done(trial)
+                return trial
+
             try:
                 progress.begin(seed=plan.settings.seed, skipped=len(plan.existing))
-                for index in plan.pending:
-                    if stop.is_set():
-                        result.interrupted = True
-                        break
-                    stats = StreamStats()
-                    progress.trial_started(index, stats)
-                    trial = record_trial(
-                        rig,
-                        trial_spec(plan.settings, index),
-                        trial_path(out, index),
-                        config=recording,
-                        fill_controller=fill_controller,
-                        protocol_config=protocol_config,
-                        stop=stop,
-                        observers=[live.sink] if live is not None else [],
-                        on_written=on_written,
-                        stats=stats,
-                    )
-                    result.results.append(trial)
-                    progress.trial_done(trial)
-                    if trial.status == "interrupted":
-                        result.interrupted = True
-                        break
-                    if trial.status != "complete":
-                        result.error = VtError(trial.message())
-                        break
+                run = run_trials(plan.pending, record, status=lambda t: t.status, stop=stop)
             finally:
                 if live is not None:
                     live.close()
+            result.results = run.done
+            result.interrupted = run.interrupted
+            if run.failed is not None:
+                result.error = VtError(run.failed.message())
         finally:
             rig.disconnect()
             if progress is not None:
                 progress.end()
     return result
-
-
-LOCK_NAME = ".vt-record.lock"
-"""The batch folder's lock file: held (``flock``) by the one ``vt-record`` writing the batch."""
-
-
-def _make_folder(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise DiskFullError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
-
-
-def _batch_lock(out: Path) -> IO[str]:
-    """Take the batch folder's lock without waiting; returns the open lock file (closing it
-    releases the lock). Raises :class:`ConfigError` at once when another ``vt-record`` holds it."""
-    try:
-        return lock_folder(out, LOCK_NAME)
-    except FolderBusy:
-        raise ConfigError(
-            f"--out {out}: another vt-record is writing this batch; wait for it to finish, "
-            "then --resume, or use another --out"
-        ) from None
-
-
-def _write_batch_file(path: Path, settings: BatchSettings) -> None:
-    """Create ``batch.json`` once (exclusively; a resumed batch keeps its file).
-
-    Written under a temporary name, fsynced, then linked to its name, which fails rather than
-    replace a file: a write that fails (a full disk) raises :class:`DiskFullError` and leaves
-    the folder as it was, without a partial ``batch.json``."""
-    if path.exists() or path.is_symlink():
-        return
-    tmp = path.with_name(f".{path.name}.partial")
-    try:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        with open(tmp, "x", encoding="utf-8") as f:
-            f.write(settings.to_json())
-            f.flush()
-            os.fsync(f.fileno())
-        with contextlib.suppress(FileExistsError):
-            os.link(tmp, path)
-    except OSError as exc:
-        raise DiskFullError(
-            f"{path}: cannot write the batch settings ({exc.strerror or exc}); nothing was recorded"
-        ) from None
-    finally:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-
-
-@contextlib.contextmanager
-def _sigint_stops(stop: StopSignal) -> Iterator[None]:
-    """First Ctrl-C: end the current trial cleanly; second: KeyboardInterrupt at once."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: object) -> None:
-        if not stop.request("interrupted", "interrupted by Ctrl-C"):
-            raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)

@@ -12,7 +12,8 @@ import threading
 import time
 from typing import TextIO
 
-from recorder.session import StreamStats, TrialResult
+from recorder.session import TrialResult
+from recorder.writer_thread import StreamStats
 from schemas.topics import CAMERA, GRIPPER_STATE, TACTILE
 
 _SHOWN = ((CAMERA, "camera"), (TACTILE, "tactile"), (GRIPPER_STATE, "gripper"))
