@@ -39,7 +39,7 @@ from schemas.messages import TrialEvent
 from schemas.tactile import BX, BZ
 
 
-class _Recorder:
+class _TrialTrace:
     """Collects what a trial publishes (times in seconds after the trial's start), and the
     start of each protocol phase from the protocol's result."""
 
@@ -65,9 +65,9 @@ class _Recorder:
             self.events.append((t, msg.text))
 
 
-def run_trial_recorded(rig: SimRig, spec: TrialSpec) -> tuple[_Recorder, dict[str, Any]]:
+def run_trial_recorded(rig: SimRig, spec: TrialSpec) -> tuple[_TrialTrace, dict[str, Any]]:
     """One trial run by the recorder's protocol (:func:`recorder.protocol.run_trial`)."""
-    rec = _Recorder(rig)
+    rec = _TrialTrace(rig)
     rig.subscribe(rec)
     try:
         md = rig.begin_trial(spec)
@@ -81,7 +81,7 @@ def run_trial_recorded(rig: SimRig, spec: TrialSpec) -> tuple[_Recorder, dict[st
     return rec, md
 
 
-def _shade_phases(ax: plt.Axes, rec: _Recorder) -> None:
+def _shade_phases(ax: plt.Axes, rec: _TrialTrace) -> None:
     colours = {
         "close": "#f2e6d9",
         "lift": "#f9d6d5",
@@ -106,7 +106,7 @@ def _shade_phases(ax: plt.Axes, rec: _Recorder) -> None:
             )
 
 
-def plot_tactile(rec: _Recorder, title: str, path: Path) -> None:
+def plot_tactile(rec: _TrialTrace, title: str, path: Path) -> None:
     t = np.array([x[0] for x in rec.tactile])
     flux = np.stack([x[1] for x in rec.tactile])
     flux = flux - flux[t < dict(rec.phases)["close"]].mean(axis=0)
@@ -145,7 +145,7 @@ def level_row(jpeg: bytes, column: int) -> float | None:
     return float(rows[0]) if len(rows) else None
 
 
-def plot_level(config: SimConfig, fill: _Recorder, path: Path) -> None:
+def plot_level(config: SimConfig, fill: _TrialTrace, path: Path) -> None:
     geo = CupGeometry.from_config(config.cup)
     fig, (ax, ax1, ax2) = plt.subplots(1, 3, figsize=(15, 4.5))
     volumes = np.linspace(0, 200, 201)
@@ -189,7 +189,7 @@ def plot_level(config: SimConfig, fill: _Recorder, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_frames(rec: _Recorder, times: list[float], title: str, path: Path) -> None:
+def plot_frames(rec: _TrialTrace, times: list[float], title: str, path: Path) -> None:
     frames = rec.frames
     fig, axes = plt.subplots(1, len(times), figsize=(3.2 * len(times), 2.9))
     for ax, t in zip(axes, times, strict=True):

@@ -25,6 +25,7 @@ from rigs.rig import Rig, TrialSpec
 from rigs.sim.camera import CameraRenderer
 from rigs.sim.config import SimConfig
 from rigs.sim.cup import CupGeometry
+from rigs.sim.devices import SimArm, SimCamera, SimGripper, SimPump, SimTactile, finite
 from rigs.sim.roi import camera_roi_px
 from rigs.sim.skin import SkinSensor, SkinTrial
 from rigs.sim.world import Draws, World
@@ -67,110 +68,6 @@ class _SimClock:
 
     def now_ns(self) -> int:
         return self._rig._time_ns(self._rig._n)
-
-
-class SimCamera:
-    def __init__(self, rig: SimRig) -> None:
-        cam = rig.config.camera
-        self.enabled = cam.enabled
-        """False on a camera-free rig: nothing is published on the camera topic."""
-        self.width = cam.width
-        self.height = cam.height
-        self.fps = cam.fps
-
-
-class SimTactile:
-    def __init__(self, rig: SimRig) -> None:
-        self.sensor_id = rig.config.skin.sensor_id
-        self.rate_hz = rig.config.skin.rate_hz
-
-    @property
-    def bad_frames(self) -> int:
-        return 0
-
-
-class SimGripper:
-    """Commands reach the simulated jaws at the current simulated time."""
-
-    def __init__(self, rig: SimRig) -> None:
-        self._rig = rig
-
-    def command(self, *, position_m: float, speed_m_s: float, force_n: float) -> None:
-        """Move towards ``position_m`` (opening, 0 = closed) at ``speed_m_s``, regulating the
-        grip force to ``force_n`` once on the cup (plus the trial's force perturbation)."""
-        self._rig._world_or_fail().gripper.command(
-            position_m=position_m, speed_m_s=speed_m_s, force_n=force_n
-        )
-
-    def open(self) -> None:
-        self._rig._world_or_fail().gripper.open()
-
-    @property
-    def max_force_n(self) -> float:
-        return self._rig.config.gripper.max_force_n
-
-    @property
-    def max_opening_m(self) -> float:
-        return self._rig.config.gripper.stroke_mm * 1e-3
-
-    @property
-    def nominal_force_n(self) -> float:
-        """The grip force the protocol commands when a trial does not set one."""
-        return self._rig.config.gripper.nominal_force_n
-
-
-class SimPump:
-    def __init__(self, rig: SimRig) -> None:
-        self._rig = rig
-
-    def set(self, *, on: bool, flow_ml_s: float | None = None, source: str = "protocol") -> None:
-        """Switch the pump; ``flow_ml_s`` (clamped to the pump's range) changes the commanded
-        flow, None keeps it. Publishes PumpState when the commanded state changes."""
-        rig = self._rig
-        world = rig._world_or_fail()
-        if world.pump.command(world.t, on=on, flow_ml_s=flow_ml_s):
-            rig._publish_pump(source)
-
-    @property
-    def flow_ml_s(self) -> float:
-        world = self._rig._world
-        return (
-            world.pump.flow_ml_s if world is not None else self._rig.config.pump.nominal_flow_ml_s
-        )
-
-
-class SimArm:
-    def __init__(self, rig: SimRig) -> None:
-        self._rig = rig
-
-    def lift(self, height_m: float) -> None:
-        """Raise the gripper to ``height_m`` above its grasp pose (minimum-jerk move)."""
-        _finite(height_m, "arm lift height_m")
-        world = self._rig._world_or_fail()
-        world.arm.z.move_to(world.t, height_m)
-
-    def lower(self) -> None:
-        """Return to the grasp pose: the cup back on the table."""
-        world = self._rig._world_or_fail()
-        for axis in (world.arm.x, world.arm.y, world.arm.z):
-            axis.move_to(world.t, 0.0)
-
-    def move(self, *, dx_m: float = 0.0, dy_m: float = 0.0, dz_m: float = 0.0) -> None:
-        """Move relative to the current target pose."""
-        world = self._rig._world_or_fail()
-        for axis, d, name in (
-            (world.arm.x, dx_m, "dx_m"),
-            (world.arm.y, dy_m, "dy_m"),
-            (world.arm.z, dz_m, "dz_m"),
-        ):
-            _finite(d, f"arm move {name}")
-            if d != 0.0:
-                axis.move_to(world.t, axis.target_m + d)
-
-
-def _finite(v: float, name: str) -> None:
-    if not isinstance(v, int | float) or not math.isfinite(v):
-        raise ConfigError(f"{name} must be a finite number, got {v!r}")
 
 
 class SimRig(Rig):
@@ -346,7 +243,7 @@ class SimRig(Rig):
         return info
 
     def end_trial(self) -> dict[str, Any]:
-        world = self._world_or_fail()
+        world = self.world_or_fail()
         out = {
             "final_measured_volume_ml": world.volume_ml,
             "drops": {},
@@ -366,14 +263,15 @@ class SimRig(Rig):
     def _time_ns(self, n: int) -> int:
         return self._base_ns + (n * 1_000_000_000) // self.config.physics_rate_hz
 
-    def _world_or_fail(self) -> World:
+    def world_or_fail(self) -> World:
+        """The running trial's world; a DeviceError between trials (commands need a trial)."""
         if self._world is None:
             raise DeviceError("simulated rig: no trial running (call begin_trial first)")
         return self._world
 
     def wait(self, seconds: float) -> None:
         """Advance ``seconds`` of simulated time (rounded to whole physics steps)."""
-        _finite(seconds, "wait seconds")
+        finite(seconds, "wait seconds")
         if seconds < 0:
             raise ConfigError(f"wait seconds must be >= 0, got {seconds}")
         if self._world is None:
@@ -391,7 +289,7 @@ class SimRig(Rig):
 
     def wait_for(self, topic: str, timeout_s: float = 1.0) -> tuple[int, Message] | None:
         """Step until the next sample on ``topic``; None after ``timeout_s`` of simulated time."""
-        _finite(timeout_s, "wait_for timeout_s")
+        finite(timeout_s, "wait_for timeout_s")
         if self._world is None:
             return None
         end = self._n + round(max(timeout_s, 0.0) * self.config.physics_rate_hz)
@@ -461,13 +359,14 @@ class SimRig(Rig):
             return (t_ns, msg)
         return hit
 
-    def _publish_pump(self, source: str) -> None:
+    def publish_pump_state(self, source: str) -> None:
+        """Publish the pump's state now, saying who commanded it (``source``)."""
         t_ns = self._time_ns(self._n)
         self._pump_source = source
         self.publish(PUMP_STATE, t_ns, t_ns, self._pump_msg(t_ns))
 
     def _pump_msg(self, t_ns: int) -> pb.PumpState:
-        pump = self._world_or_fail().pump
+        pump = self.world_or_fail().pump
         return pb.PumpState(
             capture_time_ns=t_ns,
             on=pump.on,
