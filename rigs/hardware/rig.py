@@ -27,7 +27,13 @@ from rigs.hardware.config import RigConfig
 from rigs.hardware.pump import SerialPump
 from rigs.hardware.robotiq import Robotiq2F85
 from rigs.hardware.scale import SerialScale
-from rigs.hardware.streams import CameraStream, GripperStream, ScaleStream, TactileStream
+from rigs.hardware.streams import (
+    CameraStream,
+    GripperStream,
+    ScaleStream,
+    StreamWiring,
+    TactileStream,
+)
 from rigs.hardware.tactile import SerialTactileSensor
 from rigs.hardware.ur import URArm
 from rigs.rig import Rig, TrialSpec
@@ -184,18 +190,14 @@ class HardwareRig(Rig):
         return outcome
 
     def _make_streams(self) -> list[CaptureStream]:
-        common: dict[str, Any] = {
-            "clock": self.clock,
-            "publish": self.publish,
-            "on_fault": self._on_fault,
-        }
+        wiring = StreamWiring(clock=self.clock, publish=self.publish, on_fault=self._on_fault)
         streams: list[CaptureStream] = [
-            CameraStream(self.camera, **common),
-            TactileStream(self.tactile, **common),
-            GripperStream(self.gripper, **common),
+            CameraStream(self.camera, wiring),
+            TactileStream(self.tactile, wiring),
+            GripperStream(self.gripper, wiring),
         ]
         if self.scale is not None and self.scale.config.stream_hz > 0:
-            streams.append(ScaleStream(self.scale, rate_hz=self.scale.config.stream_hz, **common))
+            streams.append(ScaleStream(self.scale, wiring, rate_hz=self.scale.config.stream_hz))
         return streams
 
     def _await_first_samples(self) -> None:

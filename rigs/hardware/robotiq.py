@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 from typing import Final
 
@@ -28,6 +27,7 @@ from pymodbus.client import ModbusSerialClient
 from pymodbus.exceptions import ModbusException
 from pymodbus.framer import FramerType
 
+from rigs.hardware._waiting import poll_until
 from rigs.hardware.config import ROBOTIQ_FORCE_RANGE_N, ROBOTIQ_SPEED_RANGE_M_S, GripperConfig
 from schemas.errors import DeviceError
 from schemas.vt_liquid_pb2 import GripperState
@@ -185,19 +185,23 @@ class Robotiq2F85:
         """Reset, then set rACT and wait for gSTA = 3 (the fingers open and close once)."""
         self._write(encode_request(activate=False, go=False, position=0, speed=0, force=0))
         self._write(encode_request(activate=True, go=False, position=0, speed=0, force=0))
-        deadline = time.monotonic() + self.config.activate_timeout_s
-        while True:
-            status = self.read_status()
-            if status.activation == GSTA_ACTIVE:
-                return
-            if status.fault and status.fault not in (0x05,):
-                raise DeviceError(f"{self.name}: activation failed: {_fault_text(status.fault)}")
-            if time.monotonic() > deadline:
-                raise DeviceError(
-                    f"{self.name}: not active {self.config.activate_timeout_s:g} s after "
-                    f"activation (gSTA = {status.activation}); is it powered and free to move?"
-                )
-            time.sleep(0.05)
+
+        def status() -> RobotiqStatus:
+            got = self.read_status()
+            if got.activation != GSTA_ACTIVE and got.fault and got.fault not in (0x05,):
+                raise DeviceError(f"{self.name}: activation failed: {_fault_text(got.fault)}")
+            return got
+
+        poll_until(
+            status,
+            lambda got: got.activation == GSTA_ACTIVE,
+            timeout_s=self.config.activate_timeout_s,
+            period_s=0.05,
+            timeout_error=lambda got: DeviceError(
+                f"{self.name}: not active {self.config.activate_timeout_s:g} s after "
+                f"activation (gSTA = {got.activation}); is it powered and free to move?"
+            ),
+        )
 
     def close(self) -> None:
         """Release the port; the fingers stay where they are (opening could drop the cup)."""

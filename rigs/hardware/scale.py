@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import re
 import threading
-import time
 from typing import Final
 
 import serial
 
 from rigs.hardware._serial import SERIAL_ERRORS, error_text, open_serial
+from rigs.hardware._waiting import poll_until
 from rigs.hardware.config import ScaleConfig
 from schemas.errors import DeviceError
 
@@ -48,26 +48,21 @@ class SerialScale:
 
     def read_g(self) -> float:
         """One stable reading, grams (including the container)."""
-        deadline = time.monotonic() + self.config.settle_timeout_s
-        while True:
-            header, grams = self._read_once()
-            if header in _STABLE:
-                return grams
-            if header == "OL":
-                raise DeviceError(f"{self.name}: overload (is something heavy on the pan?)")
-            if time.monotonic() > deadline:
-                raise DeviceError(
-                    f"{self.name}: no stable reading within {self.config.settle_timeout_s:g} s "
-                    f"(last {grams:g} g, {header})"
-                )
-            time.sleep(0.1)
+        _header, grams = poll_until(
+            self._read_once,
+            lambda reading: reading[0] in _STABLE,
+            timeout_s=self.config.settle_timeout_s,
+            period_s=0.1,
+            timeout_error=lambda reading: DeviceError(
+                f"{self.name}: no stable reading within {self.config.settle_timeout_s:g} s "
+                f"(last {reading[1]:g} g, {reading[0]})"
+            ),
+        )
+        return grams
 
     def read_any_g(self) -> float:
         """One reading, grams, stable or not (a cup being filled never settles)."""
-        header, grams = self._read_once()
-        if header == "OL":
-            raise DeviceError(f"{self.name}: overload (is something heavy on the pan?)")
-        return grams
+        return self._read_once()[1]
 
     def volume_ml(self, grams: float) -> float:
         """Liquid volume for a reading: ``(grams - tare_g) / density_g_ml``."""
@@ -100,7 +95,7 @@ class SerialScale:
             raise DeviceError(f"{self.name}: unreadable reply {line!r}")
         header = match["header"]
         if header == "OL":
-            return header, float("nan")
+            raise DeviceError(f"{self.name}: overload (is something heavy on the pan?)")
         unit = match["unit"]
         if unit != "g":
             raise DeviceError(f"{self.name}: reports in {unit!r}; set the balance to grams")

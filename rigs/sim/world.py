@@ -122,13 +122,9 @@ class World:
         self.shear_n = 0.0
         """Tangential force of each pad on the cup, upward positive (the skin's shear along Bx)."""
 
-        # cup body
-        self.cup_x_m = 0.0
-        self.cup_y_m = 0.0
-        self.cup_z_m = 0.0
-        self.cup_vz = 0.0
-        self.cup_ax = 0.0
-        self.cup_ay = 0.0
+        # cup body, at rest on the table (m, m/s, m/s^2)
+        self.cup_x_m = self.cup_y_m = self.cup_z_m = 0.0
+        self.cup_vz = self.cup_ax = self.cup_ay = 0.0
         self.cup_mass_kg = cfg.cup.mass_g * 1e-3
 
         # liquid
@@ -137,14 +133,10 @@ class World:
         self.inflow_ml_s = 0.0
         self.nozzle_flow_ml_s = 0.0
         self._parcels: deque[tuple[float, float]] = deque()
-        self.slope_x = 0.0
-        self.slope_y = 0.0
-        self._vx = 0.0
-        self._vy = 0.0
-        self._accx = 0.0
-        self._accy = 0.0
-        self._jet_x = 0.0
-        self._jet_y = 0.0
+        # the surface at rest: no tilt, no sloshing velocity, the jet straight down
+        self.slope_x = self.slope_y = 0.0
+        self._vx = self._vy = self._accx = self._accy = 0.0
+        self._jet_x = self._jet_y = 0.0
         self.meniscus_mm = meniscus_mm(cfg.liquid, cfg.cup.contact_angle_deg)
         self._tab_squeeze = -1.0
         self._tab_contact = -1.0
