@@ -72,8 +72,8 @@ def option_help(s: Setting) -> str:
     shown = s.default
     if shown is dataclasses.MISSING:
         return text
-    if isinstance(shown, bool):
-        value = "on" if shown else "off"
+    if strip_none(s.kind) is bool:
+        value = "off"  # a flag: given, it sets the other value
     elif shown is None:
         value = "none"
     else:

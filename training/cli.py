@@ -10,73 +10,97 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any
 
-import torch
+from schemas.cli import ArgumentParser, add_options, option_values, run
+from schemas.errors import ConfigError, DatasetError
+from schemas.settings import setting
 
-from labeling.contract import MANIFEST_NAME, read_manifest
-from schemas.errors import ConfigError, DatasetError, VtError
-from training import ddp
-from training.data import baseline_refusal, manifest_trials_without_baseline
-from training.experiment import ExperimentPlan, run_experiment
-from training.folds import SPLITS
-from training.model import MODALITIES, TASKS
-from training.preprocess import TACTILE_INPUTS
-from training.presets import get_preset
+if TYPE_CHECKING:  # torch and the trainer load after the options are parsed: --help is instant
+    import torch
+
+    from training import ddp
+    from training.experiment import ExperimentPlan
 
 PROG = "vt-train"
-TACTILE_CHOICES = (*TACTILE_INPUTS, "all")
-"""``--tactile``: ``tared`` (the default), ``raw`` (the paper's input), or ``all`` (both, as
-separate variants: ``tactile-multi`` tared, ``tactile-multi-raw`` raw)."""
-_PLAN_TAKES_TACTILE = "tactile_inputs" in {f.name for f in fields(ExperimentPlan)}
-"""Whether the experiment trains the tactile input it is given (else only the raw input)."""
+INTERRUPTED = "interrupted; run the same command again to resume from the last epoch"
+
+
+def tactile_choices() -> tuple[str, ...]:
+    """``--tactile``: ``tared`` (the default), ``raw`` (the paper's input), or ``all`` (both, as
+    separate variants: ``tactile-multi`` tared, ``tactile-multi-raw`` raw)."""
+    from training.preprocess import TACTILE_INPUTS
+
+    return (*TACTILE_INPUTS, "all")
+
+
+def _plan_takes_tactile() -> bool:
+    """Whether the experiment trains the tactile input it is given (else only the raw input)."""
+    from training.experiment import ExperimentPlan
+
+    return "tactile_inputs" in {f.name for f in fields(ExperimentPlan)}
 
 
 @dataclass(frozen=True, slots=True)
 class TrainConfig:
-    """Every ``vt-train`` option, validated by :meth:`resolve`."""
+    """Every ``vt-train`` option (one per field, generated), validated by :meth:`resolve`."""
 
-    dataset: Path
+    dataset: Path = setting(option="", metavar="DATASET", help="vt-label output folder")  # noqa: RUF009
     """A ``vt-label`` output folder (manifest.json + trials/)."""
-    out: Path
+    out: Path = setting(metavar="RUN", help="run folder (created, or resumed)")  # noqa: RUF009
     """The run folder; created, or resumed if it holds this same run."""
-    preset: str = "cpu"
+    preset: str = setting("cpu", help="paper, cpu or a preset .toml file")
     """``paper`` (Zhu et al., needs a GPU) or ``cpu`` (the demo-sized preset)."""
-    modality: str = "all"
+    modality: str = setting("all", help="vision|tactile|fused|all")
     """vision, tactile, fused, or all three."""
-    task: str = "all"
+    task: str = setting("all", help="cls|reg|multi|all")
     """cls, reg, multi, or all three."""
-    folds: int = 3
+    folds: int = setting(3, metavar="K", help="K-fold cross-validation (K >= 2)")
     """K of the K-fold cross-validation (>= 2)."""
-    split: str = "grouped"
+    split: str = setting("grouped", help="grouped (whole trials per fold) or random (leaks)")
     """grouped (whole trials per fold) or random (per sample, leaks; for comparison)."""
-    epochs: int | None = None
+    epochs: int | None = setting(
+        None, metavar="N", help="override the preset's epochs (default: the preset's)"
+    )
     """Overrides the preset's epoch count (recorded as a difference from the paper)."""
-    pretrained: Path | None = None
+    pretrained: Path | None = setting(  # noqa: RUF009 - a field with metadata
+        None, metavar="PATH", help="ImageNet resnet34 state dict (torchvision naming)"
+    )
     """ImageNet ResNet-34 state dict in torchvision naming (.pth or .safetensors)."""
-    device: str = "auto"
+    device: str = setting("auto", help="auto|cpu|cuda")
     """auto (CUDA if available), cpu, or cuda."""
-    seed: int = 0
-    workers: int | None = None
+    seed: int = setting(0, help="seed of the folds, the initial weights and the batches")
+    workers: int | None = setting(
+        None, metavar="N", help="DataLoader workers (default: the preset's)"
+    )
     """DataLoader worker processes; default: the preset's."""
-    final: bool = True
+    final: bool = setting(True, option="--no-final", help="skip the all-data models")
     """Train one model per variant on all data after cross-validation."""
-    threads: int | None = None
+    threads: int | None = setting(
+        None, metavar="N", help="torch intra-op threads (default: the idle cores, chosen once)"
+    )
     """torch intra-op threads; default: the cores the load average leaves idle, chosen once
     and recorded (results depend on it; see ``training.experiment._choose_threads``)."""
-    tactile: str | None = None
+    tactile: str | None = setting(
+        None,
+        metavar="raw|tared|all",
+        help="tactile input: tared (minus the grasp's pre-contact baseline; default), raw (as "
+        "logged, the paper) or all (both, as separate variants: tactile-multi, tactile-multi-raw)",
+    )
     """The tactile input of the models that use the skin: ``tared`` (minus each trial's
     pre-contact baseline; the default), ``raw`` (as logged, the paper) or ``all`` (both)."""
 
     def tactile_inputs(self, modalities: tuple[str, ...]) -> tuple[str, ...]:
         """The tactile inputs to train, checked against the dataset's baselines (tared first)."""
         value = "tared" if self.tactile is None else self.tactile
-        if value not in TACTILE_CHOICES:
-            raise ConfigError(f"--tactile {value!r}: choose one of {', '.join(TACTILE_CHOICES)}")
+        choices = tactile_choices()
+        if value not in choices:
+            raise ConfigError(f"--tactile {value!r}: choose one of {', '.join(choices)}")
         modes = ("tared", "raw") if value == "all" else (value,)
-        if not _PLAN_TAKES_TACTILE:
+        if not _plan_takes_tactile():
             if self.tactile is not None and modes != ("raw",):
                 raise ConfigError(
                     f"--tactile {value}: this vt-train trains the raw tactile input only; "
@@ -88,6 +112,11 @@ class TrainConfig:
         return modes
 
     def resolve(self, ctx: ddp.DistContext) -> ExperimentPlan:
+        from training.experiment import ExperimentPlan
+        from training.folds import SPLITS
+        from training.model import MODALITIES, TASKS
+        from training.presets import get_preset
+
         def pick(value: str, choices: tuple[str, ...], flag: str) -> tuple[str, ...]:
             if value == "all":
                 return choices
@@ -113,7 +142,7 @@ class TrainConfig:
             raise ConfigError(f"--pretrained {self.pretrained}: no such file")
         modalities = pick(self.modality, MODALITIES, "--modality")
         tactile = self.tactile_inputs(modalities)
-        extra: dict[str, Any] = {"tactile_inputs": tactile} if _PLAN_TAKES_TACTILE else {}
+        extra: dict[str, Any] = {"tactile_inputs": tactile} if _plan_takes_tactile() else {}
         return ExperimentPlan(
             dataset=self.dataset,
             out=self.out,
@@ -136,6 +165,9 @@ def _check_baselines(dataset: Path) -> None:
     """Refuse the tared input, before anything is loaded or written, on a dataset whose
     trials lack a pre-contact baseline (one line naming how many). A dataset folder without a
     manifest is left to the loader's own message."""
+    from labeling.contract import MANIFEST_NAME, read_manifest
+    from training.data import baseline_refusal, manifest_trials_without_baseline
+
     if not (Path(dataset) / MANIFEST_NAME).is_file():
         return
     manifest = read_manifest(dataset)
@@ -146,6 +178,8 @@ def _check_baselines(dataset: Path) -> None:
 
 
 def _device(name: str, ctx: ddp.DistContext) -> torch.device:
+    import torch
+
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda":
@@ -157,81 +191,38 @@ def _device(name: str, ctx: ddp.DistContext) -> torch.device:
     raise ConfigError(f"--device {name!r}: choose auto, cpu or cuda")
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{PROG}: error: {message} (see {PROG} --help)\n")
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Train and cross-validate the visuo-tactile volume model.")
-    p.add_argument("dataset", type=Path, metavar="DATASET", help="vt-label output folder")
-    p.add_argument(
-        "--out", type=Path, required=True, metavar="RUN", help="run folder (created, or resumed)"
+    p = ArgumentParser(
+        prog=PROG, description="Train and cross-validate the visuo-tactile volume model."
     )
-    p.add_argument("--preset", default="cpu", help="paper, cpu (default) or a preset .toml file")
-    p.add_argument("--modality", default="all", help="vision|tactile|fused|all (default all)")
-    p.add_argument("--task", default="all", help="cls|reg|multi|all (default all)")
-    p.add_argument("--folds", type=int, default=3, metavar="K", help="K-fold CV (default 3)")
-    p.add_argument("--split", default="grouped", help="grouped (default) or random")
-    p.add_argument(
-        "--epochs", type=int, default=None, metavar="N", help="override the preset's epochs"
-    )
-    p.add_argument(
-        "--pretrained",
-        type=Path,
-        default=None,
-        metavar="PATH",
-        help="ImageNet resnet34 state dict (torchvision naming)",
-    )
-    p.add_argument("--device", default="auto", help="auto|cpu|cuda (default auto)")
-    p.add_argument("--seed", type=int, default=0, help="default 0")
-    p.add_argument("--workers", type=int, default=None, metavar="N", help="DataLoader workers")
-    p.add_argument(
-        "--no-final", dest="final", action="store_false", help="skip the all-data models"
-    )
-    p.add_argument(
-        "--tactile",
-        default=None,
-        metavar="raw|tared|all",
-        help="tactile input: tared (minus the grasp's pre-contact baseline; default), raw (as "
-        "logged, the paper) or all (both, as separate variants: tactile-multi, tactile-multi-raw)",
-    )
-    p.add_argument(
-        "--threads",
-        type=int,
-        default=None,
-        metavar="N",
-        help="torch intra-op threads (default: the idle cores, chosen once)",
-    )
+    add_options(p, TrainConfig)
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    try:
-        args = _parser().parse_args(argv)
-    except SystemExit as exc:  # usage errors (exit 2, one line) and --help (exit 0)
-        return exc.code if isinstance(exc.code, int) else 2
-    cfg = TrainConfig(**vars(args))
+def _main(argv: Sequence[str] | None) -> int:
+    cfg = TrainConfig(**option_values(TrainConfig, _parser().parse_args(argv)))
+    from training import ddp
+    from training.experiment import run_experiment
+
     ctx = ddp.from_env()
+    plan = cfg.resolve(ctx)
+    ctx = ddp.init(ctx, plan.device)
     try:
-        plan = cfg.resolve(ctx)
-        ctx = ddp.init(ctx, plan.device)
-        try:
-            results = run_experiment(plan, ctx)
-        finally:
-            ddp.shutdown(ctx)
-    except VtError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(
-            f"{PROG}: interrupted; run the same command again to resume from the last epoch",
-            file=sys.stderr,
-        )
-        return 130
+        results = run_experiment(plan, ctx)
+    finally:
+        ddp.shutdown(ctx)
     if ctx.is_main:
         print(f"{PROG}: {len(results)} variants, table in {plan.out / 'table.md'}", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Exit code of ``vt-train``; usage errors (2, one line) and ``--help`` (0) are returned
+    too, so that tests and ``torchrun -m training.cli`` get a code instead of SystemExit."""
+    try:
+        return run(PROG, _main, argv, interrupted=INTERRUPTED)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
 
 
 if __name__ == "__main__":
