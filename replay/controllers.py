@@ -36,6 +36,15 @@ STOP_RULES: Final = ("estimate", "interval")
 """What the pump law compares with the target: the volume (eq. 4.1), or its interval's lower end."""
 
 
+def require_interval(rule: str, *, model_id: str, interval_ml: float | None) -> None:
+    """Refuse the ``interval`` rule for a checkpoint without an interval (one line)."""
+    if rule == "interval" and interval_ml is None:
+        raise ConfigError(
+            f"--stop-rule interval needs a checkpoint with an interval; {model_id} has none "
+            "(interval_ml; vt-train records one from its cross-validation folds)"
+        )
+
+
 def pump_on(target_ml: float, estimate_ml: float) -> bool:
     """Eq. 4.1: True while ``target_ml - estimate_ml > 0``; a NaN estimate stops the pump."""
     return target_ml - estimate_ml > 0.0

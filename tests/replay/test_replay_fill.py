@@ -249,17 +249,18 @@ def test_fill_refuses_a_folder_that_holds_fills(
     out, _ = fills
     before = sorted(p.stat().st_mtime_ns for p in out.glob("*.mcap"))
     assert fill_main(["--model", str(work / "x.ckpt"), "--target", "30", "--out", str(out)]) == 2
-    assert "holds fill logs" in capsys.readouterr().err
+    assert "holds 2 fill logs; pass --resume" in capsys.readouterr().err
     assert sorted(p.stat().st_mtime_ns for p in out.glob("*.mcap")) == before
 
 
-@pytest.mark.xfail(
-    reason="open defect: in a fresh clone's first full suite run a --realtime vt-fill did not "
-    "exit within 90 s of SIGINT (three runs of three); alone, and in later runs, it exits with "
-    "130 at once; cause not found yet",
-    strict=False,
-)
+def _sigint_ignored() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def test_ctrl_c_closes_the_fill_as_interrupted_and_stops_the_batch(work: Path) -> None:
+    """Even in a process started with SIGINT ignored (a test suite run as a background job of a
+    shell without job control passes that on; Python then installs no KeyboardInterrupt handler
+    of its own), the batch's own handler turns Ctrl-C into a fill closed as interrupted."""
     ckpt = sim_tactile_checkpoint(work)
     out = work / "interrupted"
     with subprocess.Popen(
@@ -270,6 +271,7 @@ def test_ctrl_c_closes_the_fill_as_interrupted_and_stops_the_batch(work: Path) -
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_sigint_ignored,
     ) as proc:  # fmt: skip
         try:
             partial = out / ".fill_0000.mcap.partial"
@@ -289,9 +291,11 @@ def test_ctrl_c_closes_the_fill_as_interrupted_and_stops_the_batch(work: Path) -
                 proc.communicate()
     assert proc.returncode == 130, err
     assert "interrupted" in err and err.count("\n") == 1, err
+    assert "--resume continues the batch" in err, err
     log = open_log(out / "fill_0000.mcap")
     assert log.status == "interrupted"
     assert not (out / "fill_0001.mcap").exists()
+    assert json.loads((out / "batch.json").read_text())["target_ml"] == 140.0
 
 
 def test_replaying_a_fill_log_reproduces_the_live_estimates_and_stop(work: Path) -> None:

@@ -1,0 +1,97 @@
+"""vt-fill's batches: vt-record's batch machinery (batch.json, ids, --resume) for closed-loop fills."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from recorder.batch import trial_seed
+from replay.cli import fill_main
+from schemas.log import open_log
+from tests.support.replay import sim_tactile_checkpoint
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("fill_batch")
+
+
+def _argv(ckpt: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "--model", str(ckpt), "--out", str(out), "--flow-ml-s", "15", "--hold-s", "0",
+        "--threads", "1", *extra,
+    ]  # fmt: skip
+
+
+def test_fill_ids_name_the_batch_so_two_batches_never_collide(work: Path) -> None:
+    ckpt = sim_tactile_checkpoint(work)
+    a, b = work / "a", work / "b"
+    assert fill_main(_argv(ckpt, a, "--target", "20", "--seed", "3")) == 0
+    assert fill_main(_argv(ckpt, b, "--target", "30", "--seed", "3")) == 0
+    meta_a, meta_b = (
+        open_log(a / "fill_0000.mcap").metadata,
+        open_log(b / "fill_0000.mcap").metadata,
+    )
+    settings = json.loads((a / "batch.json").read_text())
+    assert meta_a.trial_id == f"{settings['batch_id']}-0000"
+    assert settings["batch_id"].startswith("sim-closedloop-s3-")
+    assert meta_a.trial_id != meta_b.trial_id  # same seed, another target: another batch
+    assert meta_a.seed == trial_seed(3, 0) == meta_b.seed  # the same world
+    assert settings["target_ml"] == 20.0 and settings["seed"] == 3
+    assert settings["model_id"].startswith("tactile-reg-") and settings["kind"] == "closedloop"
+    assert settings["flow_ml_s"] == 15.0 and settings["camera"] is False
+
+
+def test_resume_continues_the_batch_and_refuses_other_settings(
+    work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ckpt = sim_tactile_checkpoint(work)
+    out = work / "resumed"
+    assert fill_main(_argv(ckpt, out, "--target", "20", "--seed", "5")) == 0
+    first = (out / "fill_0000.mcap").stat().st_mtime_ns
+    capsys.readouterr()
+    # without --resume the folder is refused; with other settings too
+    assert fill_main(_argv(ckpt, out, "--target", "20", "--seed", "5")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pass --resume" in err, err
+    assert fill_main(_argv(ckpt, out, "--target", "25", "--resume")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--target 25.0 contradicts the batch" in err, err
+    assert fill_main(_argv(ckpt, out, "--filter", "--resume")) == 2
+    assert "--filter contradicts" in capsys.readouterr().err
+    # options left out take the batch's values
+    argv = ["--model", str(ckpt), "--out", str(out), "--runs", "2", "--resume", "--threads", "1"]
+    assert fill_main([*argv, "--json", str(work / "resumed.json")]) == 0
+    summary = json.loads((work / "resumed.json").read_text())
+    assert summary["skipped"] == 1 and len(summary["runs_detail"]) == 1
+    assert (out / "fill_0000.mcap").stat().st_mtime_ns == first
+    second = open_log(out / "fill_0001.mcap").metadata
+    assert second.trial_id == f"{summary['batch_id']}-0001" and second.seed == trial_seed(5, 1)
+    assert second.target_volume_ml == 20.0
+    capsys.readouterr()
+    assert fill_main([*argv]) == 0
+    assert "nothing to do" in capsys.readouterr().err
+
+
+def test_resume_stops_at_a_fill_cut_short(work: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    ckpt = sim_tactile_checkpoint(work)
+    out = work / "cut"
+    assert fill_main(_argv(ckpt, out, "--target", "20")) == 0
+    (out / ".fill_0001.mcap.partial").write_bytes(b"\x89MCAP0\r\n")
+    assert fill_main(_argv(ckpt, out, "--runs", "2", "--resume")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "vt-recover" in err, err
+    assert not (out / "fill_0001.mcap").exists()
+
+
+def test_a_vt_record_batch_is_not_resumed_as_fills(
+    work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ckpt = sim_tactile_checkpoint(work)
+    out = work / "sim-tactile" / "raw"  # the checkpoint's vt-record batch
+    assert fill_main(_argv(ckpt, out, "--target", "20", "--resume")) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "batch settings" in err, err
+    assert not list(out.glob("fill_*"))
