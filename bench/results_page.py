@@ -11,6 +11,8 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+from training.table import interval_rows
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -86,25 +88,13 @@ def interval_lines(metrics: dict[str, Any]) -> list[str]:
     if not intervals:
         return []
     level = metrics.get("interval_level")
-    lines = [
+    return [
         "",
         f"Split-conformal intervals at level {level:g}: half-width from every fold's held-out "
         "errors; coverage of each fold by the half-width of the other folds (new trials).",
         "",
-        "| model | half-width (ml) | coverage per fold | coverage, mean |",
-        "|---|---:|---|---:|",
+        *interval_rows(intervals),
     ]
-    for name, check in intervals.items():
-        if check is None:
-            lines.append(f"| {name} | - | - | - |")
-            continue
-        per = " / ".join(f"{c:.2f}" for c in check.get("coverage_per_fold") or [])
-        width, mean = check.get("half_width_ml"), check.get("coverage_mean")
-        lines.append(
-            f"| {name} | {'-' if width is None else f'{width:.2f}'} | {per or '-'} | "
-            f"{'-' if mean is None else f'{mean:.2f}'} |"
-        )
-    return lines
 
 
 def closed_loop_block(runs: list[dict[str, Any]], manifest: dict[str, Any]) -> list[str]:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, Final
 
 import torch
 from torch import Tensor, nn
@@ -25,13 +25,14 @@ from torch import Tensor, nn
 from schemas.errors import CheckpointError
 from schemas.tactile import N_CHANNELS
 from training.tensorfile import read_tensor_file  # the one safe reader for weight files
-
-Modality = Literal["vision", "tactile", "fused"]
-Task = Literal["cls", "reg", "multi"]
-MODALITIES: Final[tuple[Modality, ...]] = ("vision", "tactile", "fused")
-TASKS: Final[tuple[Task, ...]] = ("cls", "reg", "multi")
-TactileBranch = Literal["fc", "poly2"]
-TACTILE_BRANCHES: Final[tuple[TactileBranch, ...]] = ("fc", "poly2")
+from training.variants import (  # re-exported: replay and the vt-train CLI name them from here
+    MODALITIES,
+    TACTILE_BRANCHES,
+    TASKS,
+    Modality,
+    TactileBranch,
+    Task,
+)
 
 RESNET34_LAYERS: Final = (3, 4, 6, 3)
 RESNET_FEATURES: Final = 512

@@ -10,9 +10,9 @@ from typing import Any
 import torch
 
 from training.folds import Split
-from training.model import Modality, Task
 from training.presets import Preset
 from training.table import variant_name
+from training.variants import Modality, Task
 
 
 @dataclass(frozen=True, slots=True)

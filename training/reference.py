@@ -201,33 +201,45 @@ class RidgeModel:
         return _clip(pred, self.max_volume_ml)
 
 
+@dataclass(frozen=True, slots=True)
+class PenaltySearch:
+    """How a reference's ridge penalty is chosen: among ``alphas``, by an inner
+    ``inner_folds``-fold split grouped by trial (shuffled with ``seed``), scoring predictions
+    clipped to [0, ``max_volume_ml``] (None: not clipped) as the fitted model's are."""
+
+    alphas: tuple[float, ...] = ALPHAS
+    inner_folds: int = INNER_FOLDS
+    seed: int = 0
+    max_volume_ml: float | None = None
+
+
+_DEFAULT_SEARCH: Final = PenaltySearch()
+
+
 @_on_one_blas_thread
 def choose_alpha(
     kind: str,
     x: np.ndarray,
     y: np.ndarray,
     groups: np.ndarray,
-    *,
-    alphas: tuple[float, ...] = ALPHAS,
-    inner_folds: int = INNER_FOLDS,
-    seed: int = 0,
-    max_volume_ml: float | None = None,
+    search: PenaltySearch = _DEFAULT_SEARCH,
 ) -> tuple[float, list[float]]:
     """The penalty with the lowest mean absolute error over an inner K-fold split of the rows
     given (grouped by ``groups``, the trial ids; design refitted on each inner training part),
     and that error for every penalty. With fewer than 2 groups, the middle penalty.
     """
-    grid = np.asarray(alphas, dtype=np.float64)
+    grid = np.asarray(search.alphas, dtype=np.float64)
     n_groups = len(np.unique(groups))
     if n_groups < 2:
         return float(grid[len(grid) // 2]), [math.nan] * len(grid)
     abs_err = np.zeros(len(grid))
     n = 0
-    for fold in grouped_folds(groups, y, k=min(inner_folds, n_groups), seed=seed):
+    k = min(search.inner_folds, n_groups)
+    for fold in grouped_folds(groups, y, k=k, seed=search.seed):
         design = Design.fit(kind, x[fold.train])
         sol = _Solution.of(design.transform(x[fold.train]), y[fold.train])
         pred = design.transform(x[fold.test]) @ sol.weights(grid) + sol.y_mean
-        abs_err += np.abs(_clip(pred, max_volume_ml) - y[fold.test][:, None]).sum(axis=0)
+        abs_err += np.abs(_clip(pred, search.max_volume_ml) - y[fold.test][:, None]).sum(axis=0)
         n += len(fold.test)
     mae = abs_err / n
     return float(grid[int(np.argmin(mae))]), [float(v) for v in mae]
@@ -239,11 +251,7 @@ def fit_reference(
     x: np.ndarray,
     y: np.ndarray,
     groups: np.ndarray,
-    *,
-    alphas: tuple[float, ...] = ALPHAS,
-    inner_folds: int = INNER_FOLDS,
-    seed: int = 0,
-    max_volume_ml: float | None = None,
+    search: PenaltySearch = _DEFAULT_SEARCH,
 ) -> tuple[RidgeModel, list[float]]:
     """Choose the penalty on ``(x, y)`` (:func:`choose_alpha`), then fit on all of it; returns
     the model and the inner mean absolute error per penalty."""
@@ -251,20 +259,11 @@ def fit_reference(
     y = np.asarray(y, dtype=np.float64)
     if x.ndim != 2 or len(x) != len(y) or len(x) == 0:
         raise ValueError(f"expected (n > 0, d) features and n volumes, got {x.shape}, {y.shape}")
-    alpha, inner = choose_alpha(
-        kind,
-        x,
-        y,
-        np.asarray(groups),
-        alphas=alphas,
-        inner_folds=inner_folds,
-        seed=seed,
-        max_volume_ml=max_volume_ml,
-    )
+    alpha, inner = choose_alpha(kind, x, y, np.asarray(groups), search)
     design = Design.fit(kind, x)
     sol = _Solution.of(design.transform(x), y)
     weights = sol.weights(np.asarray([alpha]))[:, 0]
-    return RidgeModel(design, weights, sol.y_mean, alpha, max_volume_ml), inner
+    return RidgeModel(design, weights, sol.y_mean, alpha, search.max_volume_ml), inner
 
 
 @dataclass(slots=True)
@@ -312,15 +311,10 @@ def cross_validate(
     out = ReferenceResult(name or kind, tactile_mode, list(features or []))
     for fold, rows in zip(folds, test_rows, strict=True):
         tr = fold.train
-        model, _ = fit_reference(
-            kind,
-            x[tr],
-            y[tr],
-            ids[tr],
-            alphas=alphas,
-            seed=seed + 7919 * (fold.index + 1),
-            max_volume_ml=max_volume_ml,
+        search = PenaltySearch(
+            alphas, seed=seed + 7919 * (fold.index + 1), max_volume_ml=max_volume_ml
         )
+        model, _ = fit_reference(kind, x[tr], y[tr], ids[tr], search)
         pred = model.predict(x[rows])
         truth = y[rows]
         err = pred - truth

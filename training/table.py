@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from typing import Any, Final
 
 from training.metrics import FoldMetrics, IntervalCheck, mean_se
-from training.model import MODALITIES, TASKS
+from training.variants import MODALITIES, TASKS
 
 ROW_NAMES: Final = {"cls": "classification", "reg": "regression", "multi": "multi-task"}
 METRIC: Final = "mean absolute volume error, ml (mean and standard error over folds)"
@@ -81,13 +81,15 @@ def references_markdown(
     return lines
 
 
-def _coverage(check: IntervalCheck) -> str:
-    if not check.coverage_per_fold:
-        return "-"
-    return " / ".join(f"{c:.2f}" for c in check.coverage_per_fold)
-
-
 def intervals_markdown(intervals: dict[str, IntervalCheck | None]) -> list[str]:
+    """The interval table of :class:`IntervalCheck` values (:func:`interval_rows`)."""
+    return interval_rows({n: None if c is None else c.to_dict() for n, c in intervals.items()})
+
+
+def interval_rows(intervals: dict[str, dict[str, Any] | None]) -> list[str]:
+    """The interval table: each variant's half-width (ml) and its leave-one-fold-out coverage,
+    from :meth:`IntervalCheck.to_dict` entries as ``metrics.json`` holds them (an infinite
+    value read back from JSON is null: shown as ``-``)."""
     lines = [
         "| model | half-width (ml) | coverage per fold | coverage, mean |",
         "|---|---:|---|---:|",
@@ -96,10 +98,11 @@ def intervals_markdown(intervals: dict[str, IntervalCheck | None]) -> list[str]:
         if check is None:
             lines.append(f"| {name} | - | no held-out predictions recorded | - |")
             continue
-        width = f"{check.half_width_ml:.2f}" if math.isfinite(check.half_width_ml) else "inf"
-        mean = check.coverage_mean
-        mean_text = f"{mean:.2f}" if math.isfinite(mean) else "-"
-        lines.append(f"| {name} | {width} | {_coverage(check)} | {mean_text} |")
+        width, mean = check.get("half_width_ml"), check.get("coverage_mean")
+        width_text = "-" if width is None else f"{width:.2f}" if math.isfinite(width) else "inf"
+        mean_text = f"{mean:.2f}" if mean is not None and math.isfinite(mean) else "-"
+        per = " / ".join(f"{c:.2f}" for c in check.get("coverage_per_fold") or []) or "-"
+        lines.append(f"| {name} | {width_text} | {per} | {mean_text} |")
     return lines
 
 

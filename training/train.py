@@ -115,7 +115,10 @@ def _warm_start(
 ) -> None:
     """Start a ``poly2`` tactile branch at the ridge law of the training rows: the penalty is
     chosen by the reference estimators' inner grouped split of ``train_rows`` only."""
-    from training.reference import choose_alpha  # numpy only; kept out of the import path
+    from training.reference import (  # numpy only; kept out of the import path
+        PenaltySearch,
+        choose_alpha,
+    )
 
     grip = info.config.tactile_inputs > N_CHANNELS
     values = tactile_inputs(data.pairs, train_rows, info.tactile_input, grip=grip)
@@ -125,8 +128,9 @@ def _warm_start(
         values,
         volume,
         data.pairs.trial_id[train_rows],
-        seed=stable_seed(spec.seed, spec.variant, "alpha"),
-        max_volume_ml=info.max_volume_ml,
+        PenaltySearch(
+            seed=stable_seed(spec.seed, spec.variant, "alpha"), max_volume_ml=info.max_volume_ml
+        ),
     )
     z = normalise_tactile(values, info.tactile_mean, info.tactile_std)
     target = torch.as_tensor(volume / info.max_volume_ml, dtype=torch.float64)
@@ -224,20 +228,11 @@ def predict_rows(
     return pred, correct.astype(bool)
 
 
-def evaluate(
-    model: VisuoTactileNet,
-    info: ModelInfo,
-    data: LoadedDataset,
-    rows: np.ndarray,
-    *,
-    ctx: DistContext,
-    batch_size: int,
-    num_workers: int,
+def error_sums(
+    data: LoadedDataset, rows: np.ndarray, pred: np.ndarray, correct: np.ndarray
 ) -> ErrorSums:
-    """Errors on ``rows`` through the serving path (:func:`predict_rows`)."""
-    pred, correct = predict_rows(
-        model, info, data, rows, ctx=ctx, batch_size=batch_size, num_workers=num_workers
-    )
+    """Errors of :func:`predict_rows`' volumes ``pred`` (ml) and class hits ``correct`` on
+    ``rows``."""
     sums = ErrorSums()
     sums.add(pred, data.pairs.volume_ml[rows], int(correct.sum()))
     return sums
@@ -418,7 +413,7 @@ def fit(
             "val_mae_ml": None,
         }
         if val is not None:
-            v = evaluate(
+            pred, correct = predict_rows(
                 model,
                 info,
                 data,
@@ -427,7 +422,7 @@ def fit(
                 batch_size=local_batch,
                 num_workers=spec.num_workers,
             )
-            record["val_mae_ml"] = v.mae
+            record["val_mae_ml"] = error_sums(data, val, pred, correct).mae
         record["seconds"] = time.perf_counter() - t0
         history.append(record)
         check_in_sync(model, ctx)

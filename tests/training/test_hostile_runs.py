@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.cli.test_hostile_disk_full import TINY_PRESET, fail_at_curves, train_argv
+from tests.support.train_cli import fail_at_curves, train_argv, write_tiny_preset
 from tests.support.training import write_dataset
 from training.cli import main as train_main
 from training.run_folder import RUN_LOCK, run_status
@@ -25,9 +25,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def preset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("runs-preset") / "tiny.toml"
-    path.write_text(TINY_PRESET)
-    return path
+    return write_tiny_preset(tmp_path_factory.mktemp("runs-preset") / "tiny.toml")
 
 
 def _one_line(capsys: pytest.CaptureFixture[str], code: int, needle: str) -> None:

@@ -8,27 +8,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+from tests.support.train_cli import write_tiny_preset
 from tests.support.training import write_dataset
-
-PRESET = """\
-base = "cpu"
-input_size = 16
-epochs = 2
-batch_size = 8
-frames_per_trial = 4
-eval_frames_per_trial = "all"
-bf16_cpu = false
-num_workers = 0
-"""
 
 
 def test_torchrun_two_gloo_processes_train_in_step(tmp_path: Path) -> None:
     dataset = write_dataset(tmp_path / "ds", n_trials=4, pairs_per_trial=4, image_size=24)
-    (tmp_path / "tiny.toml").write_text(PRESET)
+    preset = write_tiny_preset(tmp_path / "tiny.toml")
     run = tmp_path / "run"
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-        "-m", "training.cli", str(dataset), "--out", str(run), "--preset", str(tmp_path / "tiny.toml"),
+        "-m", "training.cli", str(dataset), "--out", str(run), "--preset", str(preset),
         "--modality", "fused", "--task", "multi", "--folds", "2", "--device", "cpu", "--no-final",
         "--epochs", "1",
     ]  # fmt: skip

@@ -5,6 +5,7 @@ it makes the two modules one concept split across two files."""
 from __future__ import annotations
 
 import ast
+from graphlib import CycleError, TopologicalSorter
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -33,40 +34,13 @@ def import_graph(package: str) -> dict[str, set[str]]:
     return {name: imported_modules(path, package) & set(modules) for name, path in modules.items()}
 
 
-def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """The strongly connected components of more than one module, or of one that imports
-    itself (Tarjan's algorithm)."""
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on_stack: set[str] = set()
-    out: list[list[str]] = []
-
-    def visit(v: str) -> None:
-        index[v] = low[v] = len(index)
-        stack.append(v)
-        on_stack.add(v)
-        for w in sorted(graph[v]):
-            if w not in index:
-                visit(w)
-                low[v] = min(low[v], low[w])
-            elif w in on_stack:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            component = []
-            while True:
-                w = stack.pop()
-                on_stack.discard(w)
-                component.append(w)
-                if w == v:
-                    break
-            if len(component) > 1 or v in graph[v]:
-                out.append(sorted(component))
-
-    for v in sorted(graph):
-        if v not in index:
-            visit(v)
-    return out
+def cycle(graph: dict[str, set[str]]) -> list[str]:
+    """One import cycle of ``graph`` (its modules, the first repeated at the end), or []."""
+    try:
+        tuple(TopologicalSorter(graph).static_order())
+    except CycleError as exc:
+        return list(exc.args[1])
+    return []
 
 
 def test_the_cycle_finder_sees_a_function_level_import(tmp_path: Path) -> None:
@@ -77,10 +51,10 @@ def test_the_cycle_finder_sees_a_function_level_import(tmp_path: Path) -> None:
     graph = {
         f"pkg.{p.stem}": imported_modules(p, "pkg") & {"pkg.a", "pkg.b"} for p in pkg.glob("*.py")
     }
-    assert cycles(graph) == [["pkg.a", "pkg.b"]]
+    assert sorted(set(cycle(graph))) == ["pkg.a", "pkg.b"]
 
 
 def test_no_training_module_takes_part_in_an_import_cycle() -> None:
     graph = import_graph("training")
     assert graph.get("training.checkpoint")
-    assert cycles(graph) == []
+    assert cycle(graph) == []

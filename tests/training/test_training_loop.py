@@ -17,7 +17,7 @@ from training.ddp import DistContext
 from training.inference import predict_batch
 from training.model import MODALITIES, TASKS, ModelConfig
 from training.presets import Preset, cpu
-from training.train import FitSpec, evaluate, fit
+from training.train import FitSpec, error_sums, fit, predict_rows
 
 
 @pytest.fixture(scope="module")
@@ -142,7 +142,10 @@ def test_held_out_metrics_equal_what_the_serving_path_predicts(data: LoadedDatas
     train, test = split(data)
     spec = spec_for("fused", "multi", tiny_preset(epochs=1), data)
     model, info, _ = fit(data, train, None, spec=spec, label="e", ctx=DistContext())
-    sums = evaluate(model, info, data, test, ctx=DistContext(), batch_size=5, num_workers=0)
+    pred, correct = predict_rows(
+        model, info, data, test, ctx=DistContext(), batch_size=5, num_workers=0
+    )
+    sums = error_sums(data, test, pred, correct)
     assert sums.n == len(test)
     volumes, probs = predict_batch(
         model, info, [data.pairs.image_jpeg[r] for r in test], data.pairs.tactile_ut[test]

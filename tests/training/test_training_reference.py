@@ -27,6 +27,7 @@ from training.plan import ExperimentPlan
 from training.presets import cpu
 from training.reference import (
     Design,
+    PenaltySearch,
     choose_alpha,
     cross_validate,
     fit_reference,
@@ -82,7 +83,7 @@ def test_poly2_recovers_a_quadratic_law_that_a_linear_ridge_cannot() -> None:
 def test_predictions_are_clipped_to_the_volume_range() -> None:
     x, ids, _ = _trials(12, 4, 2, seed=3)
     y = 75.0 + 200.0 * x[:, 0]  # far outside [0, 150] at the ends
-    model, _ = fit_reference("ridge", x, y, ids, max_volume_ml=150.0)
+    model, _ = fit_reference("ridge", x, y, ids, PenaltySearch(max_volume_ml=150.0))
     pred = model.predict(x)
     assert pred.min() == 0.0 and pred.max() == 150.0
 
@@ -110,9 +111,11 @@ def test_the_penalty_search_and_the_fit_never_see_held_out_trials(
     seen: list[set[str]] = []
     real = reference.choose_alpha
 
-    def spy(kind: str, x_: np.ndarray, y_: np.ndarray, groups: np.ndarray, **kw: object) -> object:
+    def spy(
+        kind: str, x_: np.ndarray, y_: np.ndarray, groups: np.ndarray, *search: PenaltySearch
+    ) -> object:
         seen.append(set(groups.tolist()))
-        return real(kind, x_, y_, groups, **kw)  # type: ignore[arg-type]
+        return real(kind, x_, y_, groups, *search)
 
     monkeypatch.setattr(reference, "choose_alpha", spy)
     clean = cross_validate("poly2-ridge", x, y, ids, folds, tests)
