@@ -5,6 +5,7 @@ ValueError or JSONDecodeError traceback. Each damage is its own case, named afte
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import pytest
@@ -15,7 +16,7 @@ from replay.cli import replay_main
 from schemas.errors import CorruptLogError
 from schemas.log import open_log
 from schemas.metadata import OUTCOME_RECORD, TRIAL_RECORD, MetadataError, TrialOutcome
-from tests.support.logs import write_trial_log
+from tests.support.logs import START_NS, write_trial_log
 
 
 @pytest.fixture(scope="module")
@@ -41,37 +42,28 @@ def _flip(data: bytes, record: str, old: bytes, new: bytes) -> bytes:
     return data[:at] + new + data[at + len(old) :]
 
 
+def _value(record: str, key: str, old: str, new: str) -> tuple[str, bytes, bytes]:
+    """The metadata value of ``key`` written as ``old`` and flipped to ``new`` (as long). A
+    metadata map entry is the key, the value's length (4 bytes, little endian) and the value;
+    the value is matched together with what precedes it."""
+    assert len(old) == len(new)
+    prefix = key.encode() + struct.pack("<I", len(old))
+    return record, prefix + old.encode(), prefix + new.encode()
+
+
 # (record, bytes as written, bytes after the flip)
 DAMAGE: dict[str, tuple[str, bytes, bytes]] = {
     "flipped_byte_in_outcome_volume": (OUTCOME_RECORD, b"42.0", b"42/0"),
     "flipped_byte_in_outcome_counts_json": (OUTCOME_RECORD, b'{"/camera', b'z"/camera'),
     "flipped_byte_in_outcome_counts_value": (OUTCOME_RECORD, b'/tactile": 2', b'/tactile": x'),
-    "flipped_byte_in_outcome_drops_json": (
-        OUTCOME_RECORD,
-        b"drops\x02\x00\x00\x00{}",
-        b"drops\x02\x00\x00\x00[]",
-    ),
+    "flipped_byte_in_outcome_drops_json": _value(OUTCOME_RECORD, "drops", "{}", "[]"),
     "flipped_byte_in_outcome_status_value": (OUTCOME_RECORD, b"complete", b"complefe"),
     "flipped_byte_in_outcome_status_key": (OUTCOME_RECORD, b"status", b"stbtus"),
-    "flipped_byte_in_outcome_end_time": (
-        OUTCOME_RECORD,
-        b"end_time_ns\x01\x00\x00\x000",
-        b"end_time_ns\x01\x00\x00\x00:",
-    ),
-    "flipped_byte_in_trial_seeds": (
-        TRIAL_RECORD,
-        b"seeds\x02\x00\x00\x00{}",
-        b"seeds\x02\x00\x00\x00[]",
-    ),
-    "flipped_byte_in_trial_rig_config": (
-        TRIAL_RECORD,
-        b"rig_config\x02\x00\x00\x00{}",
-        b"rig_config\x02\x00\x00\x00[]",
-    ),
-    "flipped_byte_in_trial_start_time": (
-        TRIAL_RECORD,
-        b"start_time_ns\x13\x00\x00\x001",
-        b"start_time_ns\x13\x00\x00\x00!",
+    "flipped_byte_in_outcome_end_time": _value(OUTCOME_RECORD, "end_time_ns", "0", ":"),
+    "flipped_byte_in_trial_seeds": _value(TRIAL_RECORD, "seeds", "{}", "[]"),
+    "flipped_byte_in_trial_rig_config": _value(TRIAL_RECORD, "rig_config", "{}", "[]"),
+    "flipped_byte_in_trial_start_time": _value(
+        TRIAL_RECORD, "start_time_ns", str(START_NS), "!" + str(START_NS)[1:]
     ),
 }
 

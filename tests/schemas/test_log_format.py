@@ -18,28 +18,10 @@ from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from schemas import errors
 from schemas import topics as T
-from schemas.errors import (
-    CorruptLogError,
-    EmptyLogError,
-    ForeignLogError,
-    FormatVersionError,
-    LogError,
-    SchemaMismatchError,
-    TruncatedLogError,
-)
 from schemas.log import open_log, read_log
-from schemas.messages import (
-    MESSAGE_TYPES,
-    CompressedImage,
-    GripperCommand,
-    GripperState,
-    PumpState,
-    TactileFrame,
-    TrialEvent,
-    VolumeEstimate,
-    VolumeSample,
-)
+from schemas.messages import MESSAGE_TYPES, PumpState, TactileFrame, TrialEvent, VolumeSample
 from schemas.metadata import TRIAL_RECORD, TrialMetadata
 from tests.support.logs import write_trial_log
 
@@ -48,24 +30,30 @@ f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 i64 = st.integers(min_value=-(2**63), max_value=2**63 - 1)
 times = st.integers(min_value=0, max_value=2**62)
 
+
+def _builds(topic: str, **fields: st.SearchStrategy) -> st.SearchStrategy:
+    """Messages of the type the topic registry gives ``topic``, with these field strategies."""
+    return st.builds(MESSAGE_TYPES[T.TOPICS[topic].schema], **fields)
+
+
 MESSAGE_STRATEGIES = {
-    T.TACTILE: st.builds(
-        TactileFrame,
+    T.TACTILE: _builds(
+        T.TACTILE,
         capture_time_ns=i64,
         sensor_id=st.text(max_size=12),
         sequence=st.integers(0, 2**64 - 1),
         flux_ut=st.lists(f32, min_size=27, max_size=27),
     ),
-    T.GRIPPER_STATE: st.builds(
-        GripperState,
+    T.GRIPPER_STATE: _builds(
+        T.GRIPPER_STATE,
         capture_time_ns=i64,
         position_m=st.floats(allow_nan=False),
         force_n=st.floats(allow_nan=False),
         object_detected=st.booleans(),
         fault=st.integers(0, 2**32 - 1),
     ),
-    T.GRIPPER_COMMAND: st.builds(
-        GripperCommand,
+    T.GRIPPER_COMMAND: _builds(
+        T.GRIPPER_COMMAND,
         command_time_ns=i64,
         position_m=st.floats(allow_nan=False),
         speed_m_s=st.floats(allow_nan=False),
@@ -73,28 +61,28 @@ MESSAGE_STRATEGIES = {
         source=st.sampled_from(["protocol", "grasp_controller", "operator"]),
         plan=st.text(max_size=8),
     ),
-    T.PUMP_STATE: st.builds(
-        PumpState,
+    T.PUMP_STATE: _builds(
+        T.PUMP_STATE,
         capture_time_ns=i64,
         on=st.booleans(),
         commanded_flow_ml_s=st.floats(allow_nan=False),
         source=st.text(max_size=16),
     ),
-    T.EVENTS: st.builds(
-        TrialEvent,
+    T.EVENTS: _builds(
+        T.EVENTS,
         event_time_ns=i64,
         kind=st.sampled_from(list(TrialEvent.Kind.values())),
         phase=st.sampled_from(list(T.PHASES)),
         text=st.text(max_size=40),
     ),
-    T.GROUND_TRUTH: st.builds(
-        VolumeSample,
+    T.GROUND_TRUTH: _builds(
+        T.GROUND_TRUTH,
         sample_time_ns=i64,
         volume_ml=st.floats(allow_nan=False),
         source=st.sampled_from(list(VolumeSample.Source.values())),
     ),
-    T.ESTIMATE: st.builds(
-        VolumeEstimate,
+    T.ESTIMATE: _builds(
+        T.ESTIMATE,
         input_time_ns=i64,
         volume_ml=st.floats(allow_nan=False),
         filtered_volume_ml=st.floats(allow_nan=False),
@@ -102,8 +90,8 @@ MESSAGE_STRATEGIES = {
         model_id=st.text(max_size=16),
         latency_ns=i64,
     ),
-    T.CAMERA: st.builds(
-        CompressedImage,
+    T.CAMERA: _builds(
+        T.CAMERA,
         frame_id=st.just("camera"),
         format=st.just("jpeg"),
         data=st.binary(max_size=256),
@@ -238,7 +226,7 @@ def _another_schema_set(path: Path) -> None:
         w.finish()
 
 
-def _faults(good: bytes, tmp: Path) -> dict[str, tuple[bytes, type[LogError]]]:
+def _faults(good: bytes, tmp: Path) -> dict[str, tuple[bytes, type[errors.LogError]]]:
     records = _records(good)
     first_chunk = next(end for op, _, end in records if op == 0x06)  # Chunk
     data_end = next(start for op, start, _ in records if op == 0x0F)  # DataEnd
@@ -249,15 +237,18 @@ def _faults(good: bytes, tmp: Path) -> dict[str, tuple[bytes, type[LogError]]]:
     assert ok
     _another_schema_set(tmp / "other.mcap")
     return {
-        "empty": (b"", EmptyLogError),
-        "4 bytes": (good[:4], TruncatedLogError),
-        "header only": (header_only, TruncatedLogError),
-        "cut inside the first chunk": (good[: first_chunk - 100], TruncatedLogError),
-        "cut mid-file": (good[: len(good) // 2], TruncatedLogError),
-        "cut before the summary": (good[:data_end], TruncatedLogError),
-        "one flipped bit in a chunk": (bytes(flipped), CorruptLogError),
-        "a PNG renamed .mcap": (png.tobytes(), ForeignLogError),
-        "an MCAP of another schema set": ((tmp / "other.mcap").read_bytes(), ForeignLogError),
+        "empty": (b"", errors.EmptyLogError),
+        "4 bytes": (good[:4], errors.TruncatedLogError),
+        "header only": (header_only, errors.TruncatedLogError),
+        "cut inside the first chunk": (good[: first_chunk - 100], errors.TruncatedLogError),
+        "cut mid-file": (good[: len(good) // 2], errors.TruncatedLogError),
+        "cut before the summary": (good[:data_end], errors.TruncatedLogError),
+        "one flipped bit in a chunk": (bytes(flipped), errors.CorruptLogError),
+        "a PNG renamed .mcap": (png.tobytes(), errors.ForeignLogError),
+        "an MCAP of another schema set": (
+            (tmp / "other.mcap").read_bytes(),
+            errors.ForeignLogError,
+        ),
     }
 
 
@@ -273,7 +264,7 @@ def test_fault_suite_gives_typed_errors_and_one_line_vt_check(
         res = _vt_check(path)
         assert "Traceback" not in res.stderr + res.stdout, name
         lines = (res.stdout + res.stderr).strip().splitlines()
-        if error is TruncatedLogError and name not in ("4 bytes", "header only"):
+        if error is errors.TruncatedLogError and name not in ("4 bytes", "header only"):
             assert res.returncode == 1, (name, res.stdout)
             assert "run vt-recover" in res.stdout, name
         else:
@@ -302,7 +293,9 @@ def test_wrong_format_version_is_refused(tmp_path: Path) -> None:
     meta = TrialMetadata(trial_id="v", rig="sim", format_version="2.0")
     path = tmp_path / "v2.mcap"
     path.write_bytes(_mcap_in_memory([], meta))
-    with pytest.raises(FormatVersionError, match=r"format version 2\.0; this software reads 1\.x"):
+    with pytest.raises(
+        errors.FormatVersionError, match=r"format version 2\.0; this software reads 1\.x"
+    ):
         open_log(path)
 
 
@@ -314,7 +307,9 @@ def test_registered_topic_with_another_schema_is_refused(tmp_path: Path) -> None
     w.register_channel(T.TACTILE, MessageEncoding.Protobuf, sid)
     w.add_metadata(TRIAL_RECORD, TrialMetadata(trial_id="x", rig="sim").to_record())
     w.finish()
-    with pytest.raises(SchemaMismatchError, match=r"/tactile recorded as vt_liquid\.PumpState"):
+    with pytest.raises(
+        errors.SchemaMismatchError, match=r"/tactile recorded as vt_liquid\.PumpState"
+    ):
         read_log(buf.getvalue())
 
 
