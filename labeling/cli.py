@@ -11,16 +11,14 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from labeling.config import EVENT_MODES, LabelConfig
-from labeling.contract import IMAGE_FITS, IMAGE_ROIS
+from labeling.config import LabelConfig
 from labeling.export import label_dataset
-from schemas.cli import EXIT_OK, EXIT_PROBLEMS, ArgumentParser, run
+from schemas.cli import EXIT_OK, EXIT_PROBLEMS, ArgumentParser, add_options, option_values, run
 
 PROG = "vt-label"
 
 
 def _parser() -> ArgumentParser:
-    d = LabelConfig()
     parser = ArgumentParser(
         prog=PROG,
         description="Pair tactile frames with camera frames, give each pair its ground-truth "
@@ -30,56 +28,7 @@ def _parser() -> ArgumentParser:
     )
     parser.add_argument("inputs", nargs="+", metavar="LOG_OR_DIR", help="trial logs or folders")
     parser.add_argument("--out", required=True, type=Path, metavar="DATASET", help="dataset folder")
-    parser.add_argument(
-        "--tolerance-ms",
-        type=float,
-        metavar="MS",
-        default=d.tolerance_ms,
-        help=f"largest tactile-camera time offset in a pair (default {d.tolerance_ms:g})",
-    )
-    parser.add_argument(
-        "--jobs", "-j", type=int, default=d.jobs, metavar="N", help="worker processes (default 1)"
-    )
-    parser.add_argument(
-        "--settle-s",
-        type=float,
-        metavar="S",
-        default=d.settle_s,
-        help=f"skip this long after the hold/fill phase starts (default {d.settle_s:g})",
-    )
-    parser.add_argument(
-        "--event-window-s",
-        type=float,
-        metavar="S",
-        default=d.event_window_s,
-        help=f"flag pairs this close to a slip/deformation (default {d.event_window_s:g})",
-    )
-    parser.add_argument(
-        "--events",
-        choices=EVENT_MODES,
-        default=d.events,
-        help="mark flagged pairs in the flags column, or exclude them (default mark)",
-    )
-    parser.add_argument(
-        "--max-volume-ml",
-        type=float,
-        metavar="ML",
-        default=None,
-        help="labelled range for the class count (default: the trials' metadata)",
-    )
-    parser.add_argument(
-        "--image-fit",
-        choices=IMAGE_FITS,
-        default=d.image_fit,
-        help="resize the whole frame to the square (squash, default) or centre-crop it first (crop)",
-    )
-    parser.add_argument(
-        "--image-roi",
-        choices=IMAGE_ROIS,
-        default=d.image_roi,
-        help="cut frames to the log's camera region before fitting them (log, default; logs "
-        "without one keep the whole frame) or never (none: the paper's whole-frame dataset)",
-    )
+    add_options(parser, LabelConfig)
     parser.add_argument(
         "-q", "--quiet", action="store_true", help="print only problems and the summary"
     )
@@ -88,16 +37,7 @@ def _parser() -> ArgumentParser:
 
 def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
-    config = LabelConfig(
-        tolerance_ms=args.tolerance_ms,
-        settle_s=args.settle_s,
-        event_window_s=args.event_window_s,
-        events=args.events,
-        max_volume_ml=args.max_volume_ml,
-        image_fit=args.image_fit,
-        image_roi=args.image_roi,
-        jobs=args.jobs,
-    ).validate()
+    config = LabelConfig(**option_values(LabelConfig, args)).validate()
     report = label_dataset(
         args.inputs,
         out=args.out,

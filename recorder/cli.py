@@ -12,6 +12,8 @@ from schemas.cli import (
     EXIT_OK,
     EXIT_PROBLEMS,
     ArgumentParser,
+    add_options,
+    option_values,
     run,
 )
 from schemas.errors import LogError
@@ -44,6 +46,8 @@ def check_main(argv: Sequence[str] | None = None) -> int:
 
 
 def _record_parser() -> ArgumentParser:
+    from recorder.config import RecordConfig
+
     parser = ArgumentParser(
         prog="vt-record",
         description="Record trials as MCAP logs (one file per trial) from the simulated rig "
@@ -51,57 +55,16 @@ def _record_parser() -> ArgumentParser:
         "disk failed (the trial so far is kept); 130: interrupted by Ctrl-C (the trial is closed, "
         "marked interrupted).",
     )
-    parser.add_argument("--rig", choices=("sim", "hardware"), default="sim", help="default: sim")
-    parser.add_argument("--config", type=Path, metavar="RIG.toml", help="rig config (TOML)")
-    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="batch folder")
-    parser.add_argument("--trials", type=int, metavar="N", help="trials in the batch (default 1)")
-    parser.add_argument("--seed", type=int, metavar="S", help="batch seed (default 0)")
-    parser.add_argument(
-        "--volume",
-        type=float,
-        metavar="ML",
-        help="pre-measured volume of every trial (static) "
-        "or the start volume (fill); default: drawn per trial (static), 0 (fill)",
-    )
-    parser.add_argument(
-        "--fill-to", type=float, metavar="ML", help="fill trials: pump to this volume (open loop)"
-    )
-    parser.add_argument("--flow", type=float, metavar="ML_S", help="pump flow of fill trials")
-    parser.add_argument(
-        "--grip-force",
-        type=float,
-        metavar="N",
-        help="commanded grip force of every trial, N (default: the rig's, perturbed per trial "
-        "on the simulated rig)",
-    )
-    parser.add_argument("--hold", type=float, metavar="S", help="hold time, s (default 5)")
-    parser.add_argument(
-        "--realtime", action="store_true", help="pace the simulated rig to the wall clock"
-    )
-    parser.add_argument(
-        "--no-camera",
-        action="store_true",
-        help="simulated rig without a camera, for tactile-only evaluation: no frames are drawn, "
-        "encoded or logged; every other stream is that of the rig with a camera",
-    )
-    parser.add_argument(
-        "--resume", action="store_true", help="continue the batch in DIR (never overwrites)"
-    )
-    parser.add_argument(
-        "--flush-interval",
-        type=float,
-        default=0.25,
-        metavar="S",
-        help="fsync at least this often; the most a crash loses (default 0.25 s)",
-    )
+    add_options(parser, RecordConfig)
+    # ``--rerun`` alone spawns a viewer: an optional value, which no settings field describes
     parser.add_argument(
         "--rerun",
         nargs="?",
         const="spawn",
         metavar="DEST",
-        help="live view in Rerun: a viewer (no value), FILE.rrd, or a rerun+http:// URL",
+        help="live view in Rerun: a viewer (no value), FILE.rrd, or a rerun+http:// URL "
+        "(default: off)",
     )
-    parser.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     return parser
 
 
@@ -110,24 +73,7 @@ def _record(argv: Sequence[str] | None) -> int:
     from recorder.config import RecordConfig
 
     args = _record_parser().parse_args(argv)
-    cfg = RecordConfig(
-        out=args.out,
-        rig=args.rig,
-        config_path=args.config,
-        trials=args.trials,
-        seed=args.seed,
-        volume_ml=args.volume,
-        fill_to_ml=args.fill_to,
-        flow_ml_s=args.flow,
-        grip_force_n=args.grip_force,
-        hold_s=args.hold,
-        realtime=args.realtime,
-        camera=False if args.no_camera else None,
-        resume=args.resume,
-        flush_interval_s=args.flush_interval,
-        rerun=args.rerun,
-        quiet=args.quiet,
-    )
+    cfg = RecordConfig(**option_values(RecordConfig, args), rerun=args.rerun)
     result = run_batch(cfg)
     if result.interrupted:
         last = result.results[-1] if result.results else None

@@ -10,6 +10,7 @@ from rigs.factory import RigKind
 from schemas.errors import ConfigError
 from schemas.files import FileReadError, open_regular
 from schemas.metadata import MAX_VOLUME_ML
+from schemas.settings import setting
 
 MAX_SETTINGS_FILE_BYTES = 1024 * 1024
 """``batch.json`` and a rig config are a few hundred bytes; a larger file is not one."""
@@ -17,42 +18,84 @@ MAX_SETTINGS_FILE_BYTES = 1024 * 1024
 
 @dataclass(slots=True)
 class RecordConfig:
-    """What ``vt-record`` was asked to do. Options left None take the batch's recorded value on
-    ``--resume`` (or the default for a new batch)."""
+    """What ``vt-record`` was asked to do: one field per option (the options are generated from
+    the fields). Options left None take the batch's recorded value on ``--resume`` (or the
+    default for a new batch)."""
 
-    out: Path
+    out: Path = setting(metavar="DIR", help="batch folder")  # noqa: RUF009 - a field with metadata
     """The batch folder; created if missing."""
-    rig: RigKind = "sim"
-    config_path: Path | None = None
+    rig: RigKind = setting("sim", help="the simulated rig or real devices")  # noqa: RUF009
+    config_path: Path | None = setting(  # noqa: RUF009 - a field with metadata
+        None, option="--config", metavar="RIG.toml", help="rig config (TOML)"
+    )
     """TOML rig config (required for ``hardware``; optional ``[sim]`` settings for ``sim``)."""
-    trials: int | None = None
+    trials: int | None = setting(None, metavar="N", help="trials in the batch (default 1)")
     """Trials the batch should hold in total (default 1)."""
-    seed: int | None = None
+    seed: int | None = setting(None, metavar="S", help="batch seed (default 0)")
     """Batch seed; per-trial seeds derive from it (default 0)."""
-    volume_ml: float | None = None
+    volume_ml: float | None = setting(
+        None,
+        option="--volume",
+        metavar="ML",
+        unit="ml",
+        help="pre-measured volume of every trial (static) or the start volume (fill); "
+        "default: drawn per trial (static), 0 (fill)",
+    )
     """Static trials: every trial holds this volume (default: the rig draws one per trial).
     Fill trials: the start volume (default 0)."""
-    fill_to_ml: float | None = None
+    fill_to_ml: float | None = setting(
+        None,
+        option="--fill-to",
+        metavar="ML",
+        unit="ml",
+        help="fill trials: pump to this volume (open loop)",
+    )
     """Run fill trials to this volume under open-loop pump control."""
-    flow_ml_s: float | None = None
+    flow_ml_s: float | None = setting(
+        None,
+        option="--flow",
+        metavar="ML_S",
+        unit="ml/s",
+        help="pump flow of fill trials (default: the protocol's)",
+    )
     """Pump flow of fill trials (default: the protocol's)."""
-    grip_force_n: float | None = None
+    grip_force_n: float | None = setting(
+        None,
+        option="--grip-force",
+        metavar="N",
+        unit="N",
+        help="commanded grip force of every trial (default: the rig's, perturbed per trial "
+        "on the simulated rig)",
+    )
     """Commanded grip force of every trial, N (default: the rig's nominal force, which the
     simulated rig perturbs per trial). Training data for a closed loop whose grasp controller
     changes the grip should cover the forces it commands."""
-    hold_s: float | None = None
+    hold_s: float | None = setting(
+        None, option="--hold", metavar="S", unit="s", help="hold time (default 5)"
+    )
     """Hold duration, s (default 5; fill trials: the settling hold after the fill)."""
-    realtime: bool = False
+    realtime: bool = setting(False, help="pace the simulated rig to the wall clock")
     """Pace the simulated rig to the wall clock (hardware always runs in real time)."""
-    camera: bool | None = None
+    camera: bool | None = setting(
+        None,
+        option="--no-camera",
+        help="simulated rig without a camera, for tactile-only evaluation: no frames are drawn, "
+        "encoded or logged; every other stream is that of the rig with a camera",
+    )
     """False (``--no-camera``): a camera-free simulated rig, for tactile-only evaluation (no
     frames drawn, encoded or logged). None: the batch's setting on ``--resume``, else what the
     sim config says (a camera by default). Hardware rigs always record their camera."""
-    resume: bool = False
-    flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S
-    rerun: str | None = None
+    resume: bool = setting(False, help="continue the batch in DIR (never overwrites)")
+    flush_interval_s: float = setting(
+        DEFAULT_FLUSH_INTERVAL_S,
+        option="--flush-interval",
+        metavar="S",
+        unit="s",
+        help="fsync at least this often; the most a crash loses",
+    )
+    rerun: str | None = setting(None, cli=False)
     """Live view: "spawn" (a viewer), a path ending .rrd, or a rerun+http:// URL; None = off."""
-    quiet: bool = False
+    quiet: bool = setting(False, flags=("-q",), help="no progress display")
 
     def validate(self) -> None:
         if self.rig not in ("sim", "hardware"):

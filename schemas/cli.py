@@ -65,21 +65,19 @@ def option_name(s: Setting) -> str:
 
 
 def option_help(s: Setting) -> str:
-    """The field's help with its unit and default (unless the text already gives a default)."""
-    text = s.help.rstrip(".")
-    if "default" in text.lower():
-        return f"{text} ({s.limits.unit})" if s.limits.unit else text
+    """The field's help with its unit in brackets and its default (unless the text already
+    says what the default is)."""
+    text = s.help.rstrip(".") + (f" [{s.limits.unit}]" if s.limits.unit else "")
     shown = s.default
-    if shown is dataclasses.MISSING:
-        return text
+    if "default" in text.lower() or shown is dataclasses.MISSING:
+        return text.replace("%", "%%")
     if strip_none(s.kind) is bool:
         value = "off"  # a flag: given, it sets the other value
     elif shown is None:
         value = "none"
     else:
         value = f"{shown:g}" if isinstance(shown, float) else str(shown)
-    unit = f" {s.limits.unit}" if s.limits.unit and shown is not None else ""
-    return f"{text} (default {value}{unit})".replace("%", "%%")
+    return f"{text} (default {value})".replace("%", "%%")
 
 
 def add_options(
@@ -122,7 +120,7 @@ def add_options(
         if not name:
             parser.add_argument(s.name, **kwargs)
         else:
-            parser.add_argument(name, *s.limits.flags, dest=s.name, **kwargs)
+            parser.add_argument(*s.limits.flags, name, dest=s.name, **kwargs)
 
 
 def option_values(cls: type, args: argparse.Namespace, *, skip: Sequence[str] = ()) -> dict:
