@@ -198,15 +198,8 @@ def record_trial(
     end_status, outcome_path, end_error = _finish(rig, pipe, observers, status, reason)
     if end_error is not None:
         error = end_error
-    return TrialResult(
-        path=outcome_path,
-        status=end_status.status,
-        outcome=end_status,
-        metadata=meta,
-        protocol=result,
-        error=error,
-        wall_s=time.monotonic() - t0,
-    )
+    wall_s = time.monotonic() - t0
+    return TrialResult(outcome_path, end_status.status, end_status, meta, result, error, wall_s)
 
 
 _METADATA_KEYS = frozenset(

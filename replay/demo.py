@@ -40,27 +40,11 @@ class DemoSize:
 
 
 SIZES = {
-    "full": DemoSize(
-        static_trials=40,
-        fill_trials=4,
-        grip_fill_trials=2,
-        hold_s=5.0,
-        fills=4,
-        modalities="all",
-        epochs=None,
-        folds=3,
-    ),
-    # The end-to-end test: every stage, as small as still means something.
-    "tiny": DemoSize(
-        static_trials=6,
-        fill_trials=1,
-        grip_fill_trials=1,
-        hold_s=1.5,
-        fills=1,
-        modalities="fused",
-        epochs=1,
-        folds=2,
-    ),
+    # static trials, open-loop fills (nominal grip, each other grip), hold s, closed-loop fills,
+    # modalities, epochs (None: the preset's), folds
+    "full": DemoSize(40, 4, 2, 5.0, 4, "all", None, 3),  # what ``make demo`` runs
+    # the end-to-end test: every stage, as small as still means something
+    "tiny": DemoSize(6, 1, 1, 1.5, 1, "fused", 1, 2),
 }
 
 

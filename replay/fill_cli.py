@@ -18,14 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from replay.cli_common import (
-    STOP_RULE_HELP,
-    check_finite,
-    check_interval,
-    check_stop_rule,
-    fmt,
-    write_json_new,
-)
+from replay import cli_common
+from replay.cli_common import STOP_RULE_HELP, fmt
 from schemas.cli import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, ArgumentParser, run
 from schemas.errors import ConfigError, OutputExistsError
 from schemas.metadata import MAX_VOLUME_ML
@@ -99,9 +93,9 @@ class FillConfig:
                 "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
             )
         if self.stop_rule is not None:
-            check_stop_rule(self.stop_rule)
-        check_finite(self.target_ml, "--target")
-        check_finite(self.start_ml, "--start-ml")
+            cli_common.check_stop_rule(self.stop_rule)
+        cli_common.check_finite(self.target_ml, "--target")
+        cli_common.check_finite(self.start_ml, "--start-ml")
         if self.target_ml is None and not self.resume:
             raise ConfigError("--target ML is required (unless --resume continues a batch)")
         if self.target_ml is not None and not (
@@ -229,7 +223,7 @@ def _fill(argv: Sequence[str] | None) -> int:
 
         grasp_table = load_rig_config(cfg.config).grasp or None
     estimator = Estimator.load(cfg.model, threads=cfg.threads)
-    check_interval(cfg.stop_rule, estimator)
+    cli_common.check_interval(cfg.stop_rule, estimator)
     camera = cfg.camera
     if cfg.rig == "sim" and camera is None:
         camera = estimator.uses_image
@@ -268,7 +262,7 @@ def _fill(argv: Sequence[str] | None) -> int:
             resume=cfg.resume,
         )
     if cfg.json is not None:
-        write_json_new(cfg.json, summary)
+        cli_common.write_json_new(cfg.json, summary)
     print(_fill_lines(summary))
     stopped = summary["stopped"]
     if stopped is None:

@@ -86,9 +86,13 @@ def test_recovered_log_passes_rerun_mcap_check(
     assert res.returncode == 0, res.stdout + res.stderr
 
 
-@settings(
+CUTS = settings(
     max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
+"""Hypothesis settings of the cut tests: 25 cuts each, sharing the function-scoped fixture."""
+
+
+@CUTS
 @given(fraction=st.floats(min_value=0.0, max_value=1.0))
 def test_any_cut_keeps_exactly_the_complete_chunks(
     cut_log: tuple[Path, list[tuple[str, int]]], tmp_path: Path, fraction: float
@@ -190,9 +194,7 @@ def test_missing_file_via_the_console_script(tmp_path: Path) -> None:
 # -- sealing in place (the recorder's answer to a full disk) -------------------------------------
 
 
-@settings(
-    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
+@CUTS
 @given(fraction=st.floats(min_value=0.02, max_value=1.0))
 def test_sealing_in_place_keeps_exactly_the_complete_chunks(
     cut_log: tuple[Path, list[tuple[str, int]]], tmp_path: Path, fraction: float
