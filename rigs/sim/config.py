@@ -12,9 +12,10 @@ table and the key. The rules that relate keys to each other are :func:`_validate
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from rigs.sim.config_sections import (
     ContactConfig,
@@ -94,126 +95,51 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _validate(c: SimConfig, source: str, table: str) -> None:
-    """The rules that relate one key to another (each key's own range is in its metadata)."""
+ORDER: Final = (
+    # (section, key, relation, other section, other key): a key against another key
+    ("cup", "bottom_diameter_mm", "<=", "cup", "top_diameter_mm"),
+    ("cup", "grasp_height_mm", "<", "cup", "height_mm"),
+    ("pump", "min_flow_ml_s", "<=", "pump", "nominal_flow_ml_s"),
+    ("pump", "nominal_flow_ml_s", "<=", "pump", "max_flow_ml_s"),
+    ("pump", "nozzle_height_mm", ">", "cup", "height_mm"),
+    ("gripper", "stroke_mm", ">", "cup", "top_diameter_mm"),
+    ("gripper", "min_speed_m_s", "<=", "gripper", "max_speed_m_s"),
+    ("gripper", "nominal_force_n", "<=", "gripper", "max_force_n"),
+    ("contact", "mu_kinetic", "<=", "contact", "mu_static"),
+    ("skin", "pad_size_mm", "<", "cup", "height_mm"),
+    ("camera", "jpeg_quality_min", "<=", "camera", "jpeg_quality_max"),
+    ("camera", "clutter_min", "<=", "camera", "clutter_max"),
+)
+"""The rules that relate one key to another (each key's own range is in its metadata): the
+cup fits the gripper and sits under the nozzle, minimum <= nominal <= maximum."""
+_RELATIONS: Final = {"<": operator.lt, "<=": operator.le, ">": operator.gt}
 
-    def rule(ok: bool, section: str, key: str, problem: str, value: object) -> None:
-        if not ok:
-            where = ".".join(p for p in (table, section) if p)
-            raise fail(source, where, key, f"must be {problem}", value)
+
+def _validate(c: SimConfig, source: str, table: str) -> None:
+    """Check :data:`ORDER` and the rules that are not a plain comparison."""
+
+    def where(section: str) -> str:
+        return ".".join(p for p in (table, section) if p)
+
+    for section, key, relation, other_section, other_key in ORDER:
+        value = getattr(getattr(c, section), key)
+        limit = getattr(getattr(c, other_section), other_key)
+        if not _RELATIONS[relation](value, limit):
+            other = other_key if other_section == section else f"{other_section}.{other_key}"
+            problem = f"must be {relation} {other} ({limit})"
+            raise fail(source, where(section), key, problem, value)
 
     rate = c.physics_rate_hz
-    rule(
-        rate % c.geometry_rate_hz == 0,
-        "",
-        "geometry_rate_hz",
-        f"> 0 and divide physics_rate_hz ({rate})",
-        c.geometry_rate_hz,
-    )
-    for section, key, hz in (("camera", "fps", c.camera.fps), ("skin", "rate_hz", c.skin.rate_hz)):
-        steps = rate / hz
-        rule(
-            abs(steps - round(steps)) < 1e-9,
-            section,
-            key,
-            f"> 0 and divide physics_rate_hz ({rate})",
-            hz,
-        )
-
-    cup = c.cup
-    rule(
-        cup.top_diameter_mm >= cup.bottom_diameter_mm,
-        "cup",
-        "top_diameter_mm",
-        f">= bottom_diameter_mm ({cup.bottom_diameter_mm})",
-        cup.top_diameter_mm,
-    )
-    rule(
-        cup.grasp_height_mm < cup.height_mm,
-        "cup",
-        "grasp_height_mm",
-        f"inside the cup (0-{cup.height_mm})",
-        cup.grasp_height_mm,
-    )
-
-    pump = c.pump
-    rule(
-        pump.min_flow_ml_s <= pump.nominal_flow_ml_s <= pump.max_flow_ml_s,
-        "pump",
-        "nominal_flow_ml_s",
-        f"within [{pump.min_flow_ml_s}, {pump.max_flow_ml_s}] (min_flow_ml_s, max_flow_ml_s)",
-        pump.nominal_flow_ml_s,
-    )
-    rule(
-        pump.nozzle_height_mm > cup.height_mm,
-        "pump",
-        "nozzle_height_mm",
-        f"above the cup ({cup.height_mm} mm)",
-        pump.nozzle_height_mm,
-    )
-
-    g = c.gripper
-    rule(
-        g.stroke_mm > cup.top_diameter_mm,
-        "gripper",
-        "stroke_mm",
-        f"wider than the cup ({cup.top_diameter_mm} mm)",
-        g.stroke_mm,
-    )
-    rule(
-        g.min_speed_m_s <= g.max_speed_m_s,
-        "gripper",
-        "min_speed_m_s",
-        f"<= max_speed_m_s ({g.max_speed_m_s})",
-        g.min_speed_m_s,
-    )
-    rule(
-        g.nominal_force_n <= g.max_force_n,
-        "gripper",
-        "nominal_force_n",
-        f"<= max_force_n ({g.max_force_n})",
-        g.nominal_force_n,
-    )
-
-    ct = c.contact
-    rule(
-        ct.mu_kinetic <= ct.mu_static,
-        "contact",
-        "mu_kinetic",
-        f"<= mu_static ({ct.mu_static})",
-        ct.mu_kinetic,
-    )
-
+    divides = f"must be > 0 and divide physics_rate_hz ({rate})"
+    for section, key in (("", "geometry_rate_hz"), ("camera", "fps"), ("skin", "rate_hz")):
+        hz = getattr(getattr(c, section) if section else c, key)
+        if abs(rate / hz - round(rate / hz)) > 1e-9:
+            raise fail(source, where(section), key, divides, hz)
     s = c.skin
-    rule(
-        3 * s.taxel_pitch_mm <= s.pad_size_mm + 1e-9,
-        "skin",
-        "taxel_pitch_mm",
-        f"<= pad_size_mm / 3 ({s.pad_size_mm / 3:g})",
-        s.taxel_pitch_mm,
-    )
-    rule(
-        s.pad_size_mm < cup.height_mm,
-        "skin",
-        "pad_size_mm",
-        f"< cup.height_mm ({cup.height_mm})",
-        s.pad_size_mm,
-    )
-
+    if 3 * s.taxel_pitch_mm > s.pad_size_mm + 1e-9:
+        problem = f"must be <= pad_size_mm / 3 ({s.pad_size_mm / 3:g}): 3 x 3 taxels on the pad"
+        raise fail(source, where("skin"), "taxel_pitch_mm", problem, s.taxel_pitch_mm)
     cam = c.camera
-    rule(
-        cam.jpeg_quality_min <= cam.jpeg_quality_max,
-        "camera",
-        "jpeg_quality_min",
-        f"<= jpeg_quality_max ({cam.jpeg_quality_max})",
-        cam.jpeg_quality_min,
-    )
-    rule(
-        cam.clutter_min <= cam.clutter_max,
-        "camera",
-        "clutter_max",
-        f">= clutter_min ({cam.clutter_min})",
-        cam.clutter_max,
-    )
-    dist = math.dist(cam.position_mm, cam.look_at_mm)
-    rule(dist > 50, "camera", "look_at_mm", "at least 50 mm from position_mm", list(cam.look_at_mm))
+    if math.dist(cam.position_mm, cam.look_at_mm) <= 50:
+        problem = "must be at least 50 mm from position_mm"
+        raise fail(source, where("camera"), "look_at_mm", problem, list(cam.look_at_mm))

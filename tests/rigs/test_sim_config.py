@@ -81,8 +81,14 @@ def test_integers_are_accepted_for_float_keys() -> None:
         ({"camera": {"fps": 7}}, r"\[camera\] fps must be > 0 and divide physics_rate_hz"),
         ({"geometry_rate_hz": 7}, r"geometry_rate_hz must be > 0 and divide physics_rate_hz"),
         ({"skin": {"rate_hz": 0}}, r"\[skin\] rate_hz must be above 0"),
-        ({"cup": {"grasp_height_mm": 95}}, r"\[cup\] grasp_height_mm must be inside the cup"),
-        ({"pump": {"nominal_flow_ml_s": 30}}, r"\[pump\] nominal_flow_ml_s must be within"),
+        (
+            {"cup": {"grasp_height_mm": 95}},
+            r"\[cup\] grasp_height_mm must be < height_mm \(90\.0\), got 95\.0",
+        ),
+        (
+            {"pump": {"nominal_flow_ml_s": 30}},
+            r"\[pump\] nominal_flow_ml_s must be <= max_flow_ml_s \(15\.0\)",
+        ),
         ({"liquid": {"opacity": 1.5}}, r"\[liquid\] opacity must be from 0 to 1"),
         (
             {"camera": {"jpeg_quality_min": 99, "jpeg_quality_max": 80}},
