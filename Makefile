@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 FIND_LINKS := $(if $(wildcard /opt/wheels),--find-links /opt/wheels,)
 PACKAGES := schemas rigs recorder labeling training replay
 
-.PHONY: venv test demo lint bench schemas clean-demo results
+.PHONY: venv test test-fast demo lint bench schemas clean-demo results
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ venv: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/pytest -q
+
+# The edit loop's subset: everything but the tests marked slow (end to end, many iterations).
+test-fast: $(STAMP)
+	$(VENV)/bin/pytest -q -m "not slow"
 
 demo: $(STAMP)
 	$(PY) -m replay.demo $(DEMO_ARGS)

@@ -60,6 +60,7 @@ def test_two_batches_race_the_loser_of_a_resume_exits_2_and_keeps_the_partial(
     assert live.read_bytes() == b"\x89MCAP0\r\n"
 
 
+@pytest.mark.slow
 def test_two_batches_race_into_one_new_folder_one_records_the_other_exits_2(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -50,6 +50,7 @@ def _phases(path: Path) -> list[str]:
     return [m.message.phase for m in log.messages([T.EVENTS]) if m.message.kind == TrialEvent.PHASE]
 
 
+@pytest.mark.slow
 def test_fill_trial_from_emulated_devices(bench: EmulatedBench, tmp_path: Path) -> None:
     out = tmp_path / "raw"
     assert _record(bench, out, "--fill-to", "2", "--flow", "5") == 0

@@ -239,15 +239,25 @@ def test_a_sim_rig_config_sets_the_simulator(
     assert record_main(["--config", str(config), "--out", str(out), *QUICK]) == 0
     meta = open_log(out / "trial_0000.mcap").metadata
     assert meta.rig == "sim" and "bench-sim" in meta.rig_name
-    # A config for one kind of rig with --rig naming the other is refused.
-    assert record_main(["--rig", "hardware", "--config", str(config), "--out", str(out) + "2"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "describes a sim rig" in err
-    assert not Path(str(out) + "2").exists(), "a refused start leaves no folder"
     config.write_text('[rig]\nkind = "sim"\n\n[sim]\nphysics_rate_hz = -5\n', encoding="utf-8")
     assert record_main(["--config", str(config), "--out", str(tmp_path / "raw3"), "-q"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "physics_rate_hz" in err
+
+
+def test_a_rig_refused_at_start_leaves_no_batch_folder_created_before_the_rig_opened(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The batch folder was once created before the rig was opened: a rig that could not start
+    # left an empty batch behind, which the next run refused to overwrite.
+    config = tmp_path / "sim.toml"
+    config.write_text('[rig]\nkind = "sim"\n', encoding="utf-8")
+    out = tmp_path / "raw"
+    # A config for one kind of rig with --rig naming the other is refused.
+    assert record_main(["--rig", "hardware", "--config", str(config), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "describes a sim rig" in err
+    assert not out.exists(), "a refused start leaves no folder"
 
 
 def test_no_camera_records_the_same_fill_without_frames(

@@ -139,6 +139,7 @@ def test_nuisances_vary_between_trials() -> None:
     assert np.abs(a.mean(axis=(0, 1)) - b.mean(axis=(0, 1))).max() > 2.0
 
 
+@pytest.mark.slow
 def test_the_camera_region_holds_the_cup_its_water_and_the_jet_over_many_seeds() -> None:
     # Rendered frames (raw, before JPEG) of 24 trials: static and fill, empty to full, nominal
     # grips, 2 N, 20 N and 0.4 N (slipping); the cup standing, grasped, lifting, lifted, filling

@@ -99,6 +99,7 @@ def weight_trials() -> list[tuple[float, float]]:
     return out
 
 
+@pytest.mark.slow
 def test_mean_bx_tracks_carried_weight(weight_trials: list[tuple[float, float]]) -> None:
     w, bx = np.array(weight_trials).T
     slope, _ = np.polyfit(w, bx, 1)

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from recorder.protocol import run_trial
 from rigs.rig import Rig, TrialSpec
 from rigs.sim import SIM_EPOCH_NS, SimConfig, SimRig, sub_seeds
 from schemas import topics
@@ -97,6 +98,30 @@ def test_batch_index_moves_the_clock_by_hours() -> None:
     assert rig.clock.now_ns() == md["start_time_ns"]
     rig.wait(0.25)
     assert rig.clock.now_ns() == md["start_time_ns"] + 250_000_000
+
+
+def test_a_wait_under_half_a_physics_step_still_moves_the_clock_so_an_open_loop_fill_ends() -> None:
+    # A wait once rounded to whole physics steps, so a remainder under half a step let no time
+    # pass: the open-loop fill, waiting out its last remainder, never ended.
+    rig = new_rig()
+    rig.begin_trial(TrialSpec(trial_id="h", volume_ml=10.0, seed=1))
+    step_ns = 1_000_000_000 // rig.config.physics_rate_hz
+    before = rig.clock.now_ns()
+    rig.wait(0.1 / rig.config.physics_rate_hz)
+    assert rig.clock.now_ns() - before == step_ns
+    rig.wait(0.0)
+    assert rig.clock.now_ns() - before == step_ns  # no time asked, none passes
+    rig.end_trial()
+    # 5 ml at 3 ml/s: 1.666... s of pumping, not a whole number of steps
+    spec = TrialSpec(
+        trial_id="f", scenario="fill", volume_ml=10.0, target_ml=15.0, flow_ml_s=3.0, hold_s=0.0
+    )
+    info = rig.begin_trial(spec)
+    result = run_trial(rig, spec, trial_info=info)
+    rig.end_trial()
+    assert result.fill_stop == "open_loop"
+    # exact to the clock's resolution: at most one physics step of flow over
+    assert 5.0 <= result.pumped_ml <= 5.0 + 3.0 * step_ns * 1e-9 + 1e-9
 
 
 def test_wait_for_returns_the_next_sample_or_none_after_the_timeout() -> None:
