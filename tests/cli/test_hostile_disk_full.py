@@ -12,7 +12,6 @@ import contextlib
 import hashlib
 import json
 import subprocess
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,35 +19,8 @@ import pytest
 
 from recorder.batch import BATCH_FILE, LOCK_NAME
 from recorder.cli import record_main
+from tests.support.train_cli import fail_at_curves, limited_run, train_argv, write_tiny_preset
 from tests.support.training import write_dataset
-
-TINY_PRESET = """\
-base = "cpu"
-input_size = 16
-epochs = 2
-batch_size = 8
-frames_per_trial = 4
-eval_frames_per_trial = "all"
-bf16_cpu = false
-num_workers = 0
-"""
-
-
-def _limited(main: str, limit: int, *args: str | Path) -> subprocess.CompletedProcess[str]:
-    """Run the command's ``main`` in a child whose files may not grow past ``limit`` bytes."""
-    module, func = main.rsplit(".", 1)
-    code = (
-        "import resource, sys\n"
-        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))\n"
-        f"from {module} import {func}\n"
-        f"sys.exit({func}(sys.argv[1:]))\n"
-    )
-    return subprocess.run(
-        [sys.executable, "-c", code, *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
 
 
 def _one_line(code: int, err: str, *needles: str) -> None:
@@ -102,7 +74,7 @@ def test_disk_full_vt_record_with_0_bytes_free_writing_batch_json(
 
 def test_disk_full_vt_record_writing_batch_json_efbig(tmp_path: Path) -> None:
     out = tmp_path / "raw"
-    res = _limited("recorder.cli.record_main", 64, "--out", out, "-q", "--hold", "0")
+    res = limited_run("recorder.cli.record_main", 64, "--out", out, "-q", "--hold", "0")
     _one_line(res.returncode, res.stderr, str(out / BATCH_FILE), "File too large")
     assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]  # no batch.json, no temporary
 
@@ -111,7 +83,9 @@ def test_disk_full_vt_record_resume_keeps_the_recorded_trials(tmp_path: Path) ->
     out = tmp_path / "raw"
     assert record_main(["--out", str(out), "-q", "--hold", "0"]) == 0
     before = {p.name: _sha(p) for p in out.iterdir() if p.is_file()}
-    res = _limited("recorder.cli.record_main", 64, "--out", out, "-q", "--resume", "--trials", "2")
+    res = limited_run(
+        "recorder.cli.record_main", 64, "--out", out, "-q", "--resume", "--trials", "2"
+    )
     _one_line(res.returncode, res.stderr, str(out))
     after = {p.name: _sha(p) for p in out.iterdir() if p.is_file()}
     assert after == before, "a trial or batch.json changed, or something was left behind"
@@ -127,38 +101,11 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
 
 
-def train_argv(dataset: Path, run: Path, preset: Path, *extra: str) -> list[str]:
-    return [
-        str(dataset),
-        "--out",
-        str(run),
-        "--preset",
-        str(preset),
-        "--modality",
-        "tactile",
-        "--task",
-        "reg",
-        "--folds",
-        "2",
-        "--tactile",
-        "raw",
-        "--threads",
-        "1",
-        *extra,
-    ]
-
-
-def fail_at_curves(dataset: Path, run: Path, preset: Path) -> subprocess.CompletedProcess[str]:
-    """A vt-train whose files may not exceed 40 kB: every record, fold file and the tiny
-    tactile checkpoint fit, the training curves (~50 kB PNG) do not."""
-    return _limited("training.cli.main", 40_000, *train_argv(dataset, run, preset))
-
-
+@pytest.mark.slow
 def test_disk_full_vt_train_writing_curves_png(dataset: Path, tmp_path: Path) -> None:
     from training.cli import main as train_main
 
-    preset = tmp_path / "tiny.toml"
-    preset.write_text(TINY_PRESET)
+    preset = write_tiny_preset(tmp_path / "tiny.toml")
     run = tmp_path / "run"
     res = fail_at_curves(dataset, run, preset)
     _one_line(res.returncode, res.stderr, str(run / "tactile-reg" / "curves.png"), "too large")
