@@ -319,8 +319,11 @@ def _fill_lines(s: dict[str, Any]) -> str:
             "  camera off: the model reads no image, and the rig's tactile, gripper, pump and "
             "ground-truth streams are those it records with a camera"
         )
+    if s["skipped"]:
+        lines.append(f"  batch {s['batch_id']}: {s['skipped']} fills already recorded, skipped")
     for name, variant in s["variants"].items():
-        lines.append("  " + _variant_line(name, variant))
+        if variant["runs"]:
+            lines.append("  " + _variant_line(name, variant))
     return "\n".join(lines)
 
 
