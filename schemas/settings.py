@@ -418,6 +418,9 @@ def quoted(value: Any) -> str:
 
 
 def _num(value: float) -> str:
+    """A bound as people write it: ``12000000``, ``0.05``, ``1e-06``."""
+    if float(value).is_integer() and abs(value) < 1e15:
+        return str(int(value))
     return f"{value:g}"
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import re
 import types
 import typing
 from collections.abc import Sequence
@@ -22,11 +23,11 @@ from schemas.settings import Setting, quoted, settings_of
 def type_name(s: Setting) -> str:
     """The type as a docs table writes it: ``float``, ``"a" / "b"``, ``4 ints``, ..."""
     if s.limits.choices is not None:
-        text = " / ".join(quoted(c) for c in s.limits.choices)
+        text = " / ".join(f"`{quoted(c)}`" for c in s.limits.choices)
     else:
         text = _type_name(s.kind)
     if s.limits.none_word is not None:
-        text = f'"{s.limits.none_word}" or {text}'
+        text = f'`"{s.limits.none_word}"` or {text}'
     return text
 
 
@@ -36,7 +37,7 @@ def _type_name(kind: Any) -> str:
     if kind in names:
         return names[kind]
     if origin is Literal:
-        return " / ".join(quoted(c) for c in typing.get_args(kind))
+        return " / ".join(f"`{quoted(c)}`" for c in typing.get_args(kind))
     if origin is tuple:
         args = typing.get_args(kind)
         if len(args) == 2 and args[1] is Ellipsis:
@@ -69,25 +70,32 @@ def _toml(value: Any) -> str:
     return str(value)
 
 
+def markdown(text: str) -> str:
+    """A docstring's reST as markdown for a table cell: ``x`` and :role:`x` become `x`."""
+    text = re.sub(r":\w+:`~?([^`]+)`", r"`\1`", text).replace("``", "`")
+    return text.replace("|", "\\|")
+
+
 def settings_table(
-    cls: type, *, values: dict[str, Any] | None = None, skip: Sequence[str] = ()
+    cls: type, *, values: dict[str, Any] | None = None, only: Sequence[str] | None = None
 ) -> str:
     """A markdown table of ``cls``'s fields: key, type, default, unit, range, meaning.
 
     ``values`` (``{column: instance}``) replaces the default column by one column of values per
-    instance (e.g. one per preset). Fields not read from settings files are left out."""
+    instance (e.g. one per preset); ``only`` names the fields to show. Fields not read from
+    settings files, and nested tables, are left out."""
     columns = list(values) if values is not None else ["default"]
     head = ["key", "type", *columns, "unit", "range", "meaning"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in settings_of(cls):
-        if not s.limits.load or s.name in skip or s.nested is not None:
+        if not s.limits.load or s.nested is not None or (only is not None and s.name not in only):
             continue
         if values is None:
             cells = [format_value(s, s.default)]
         else:
             cells = [format_value(s, getattr(v, s.name)) for v in values.values()]
         row = [f"`{s.name}`", type_name(s), *cells, s.limits.unit, s.limits.range_text()]
-        row.append(s.help.replace("|", "\\|"))
+        row.append(markdown(s.help))
         lines.append("| " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -101,7 +109,8 @@ def refresh_doc_tables(text: str) -> str:
 
     A table is marked ``<!-- settings-table module:Class -->`` ... ``<!-- /settings-table -->``;
     ``<!-- settings-table module:Class values=module:a,module:b -->`` renders one column per
-    function ``a``, ``b`` returning an instance (e.g. the training presets)."""
+    function ``a``, ``b`` returning an instance (e.g. the training presets); ``only=k1,k2`` shows
+    those fields only."""
     out: list[str] = []
     rest = text
     while (start := rest.find(DOC_TABLE_START)) >= 0:
@@ -110,14 +119,16 @@ def refresh_doc_tables(text: str) -> str:
         spec = rest[start + len(DOC_TABLE_START) : head_end - 3].split()
         module, name = spec[0].split(":")
         cls = getattr(importlib.import_module(module), name)
-        values = None
+        values, only = None, None
         for option in spec[1:]:
+            if option.startswith("only="):
+                only = option.removeprefix("only=").split(",")
             if option.startswith("values="):
                 values = {}
                 for ref in option.removeprefix("values=").split(","):
                     mod, fn = ref.split(":")
                     values[fn] = getattr(importlib.import_module(mod), fn)()
-        out.append(rest[:head_end] + "\n" + settings_table(cls, values=values) + "\n")
+        out.append(rest[:head_end] + "\n" + settings_table(cls, values=values, only=only) + "\n")
         rest = rest[end:]
     return "".join(out) + rest
 

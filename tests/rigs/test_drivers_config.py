@@ -89,7 +89,10 @@ def _with(section: str, line: str) -> str:
             r"\[tactile\] unknown key 'baud'; did you mean 'baudrate'\?",
         ),
         (_with("camera", "fps = 0"), r"\[camera\] fps must be from 0.1 to 1000, got 0"),
-        (_with("camera", 'fps = "thirty"'), r"\[camera\] fps must be a number from 0.1 to 1000, got 'thirty'"),
+        (
+            _with("camera", 'fps = "thirty"'),
+            r"\[camera\] fps must be a number from 0.1 to 1000, got 'thirty'",
+        ),
         (_with("camera", "width = 640.5"), r"\[camera\] width must be a whole number"),
         (_with("camera", 'exposure = "dark"'), r"\[camera\] exposure must be \"auto\" or a number"),
         (_with("camera", 'fourcc = "MJPEG"'), r"\[camera\] fourcc must be four characters"),
@@ -150,3 +153,11 @@ def test_config_errors_are_one_line_and_name_the_key(text: str, match: str) -> N
 def test_missing_config_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"no such rig config file"):
         load_rig_config(tmp_path / "absent.toml")
+
+
+def test_the_hardware_docs_tables_are_the_config_fields() -> None:
+    from schemas.settings_docs import refresh_doc_tables
+
+    page = (ROOT / "docs" / "hardware.md").read_text(encoding="utf-8")
+    assert page.count("<!-- settings-table rigs.hardware.config:") == 7
+    assert refresh_doc_tables(page) == page, "run: python -m schemas.settings_docs docs/hardware.md"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ from schemas.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_TOML = REPO / "configs" / "sim_default.toml"
+SIMULATION_MD = REPO / "docs" / "simulation.md"
 
 
 def test_documented_default_file_is_the_built_in_default() -> None:
@@ -122,3 +124,84 @@ def test_toml_errors_name_the_file(tmp_path: Path) -> None:
         SimConfig.from_toml(unknown)
     with pytest.raises(ConfigError, match="no such sim config file"):
         SimConfig.from_toml(tmp_path / "missing.toml")
+
+
+# -- docs/simulation.md's parameter tables say what the code does ------------------------------
+
+
+def _split_top(cell: str) -> list[str]:
+    """``"(1, 2), 0.5"`` -> ``["(1, 2)", "0.5"]``: commas outside brackets separate values."""
+    out, depth, current = [], 0, ""
+    for ch in cell:
+        depth += 1 if ch in "([" else -1 if ch in ")]" else 0
+        if ch == "," and depth == 0:
+            out.append(current.strip())
+            current = ""
+        else:
+            current += ch
+    return [*out, current.strip()]
+
+
+def _documented(text: str) -> dict[str, str]:
+    """``{dotted key: default cell}`` of every ``| parameter | default | unit | source |`` row;
+    a row names a section's first key in full (``cup.mass_g``) and the rest by name."""
+    lines = [line.strip() for line in text.splitlines()]
+    out: dict[str, str] = {}
+    for i, line in enumerate(lines):
+        if not line.startswith("| parameter | default | unit | source |"):
+            continue
+        for row in lines[i + 2 :]:
+            if not row.startswith("|"):
+                break
+            name_cell, default_cell = (c.strip() for c in row.strip("|").split("|")[:2])
+            names = re.findall(r"`([^`]+)`", name_cell)
+            if not names:
+                continue  # a derived quantity (e.g. the wall thickness)
+            section = names[0].split(".")[0] if "." in names[0] else ""
+            keys = [n if "." in n or not section else f"{section}.{n}" for n in names]
+            values = _split_top(default_cell)
+            assert len(values) == len(keys), f"docs/simulation.md: {row}"
+            out.update(zip(keys, values, strict=True))
+    return out
+
+
+def _doc_value(cell: str) -> Any:
+    cell = cell.strip()
+    if cell.startswith("("):
+        return tuple(float(v) for v in cell.strip("()").split(","))
+    if cell in ("true", "false"):
+        return cell == "true"
+    if cell.startswith('"'):
+        return cell.strip('"')
+    return float(cell)
+
+
+def _defaults(obj: Any, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for fld in dataclasses.fields(obj):
+        value = getattr(obj, fld.name)
+        if dataclasses.is_dataclass(value):
+            out |= _defaults(value, f"{prefix}{fld.name}.")
+        else:
+            out[prefix + fld.name] = value
+    return out
+
+
+def test_the_simulation_docs_tables_give_every_default_the_code_has() -> None:
+    documented = _documented(SIMULATION_MD.read_text(encoding="utf-8"))
+    defaults = _defaults(SimConfig())
+    assert sorted(documented) == sorted(defaults)  # every key in a table, no stale key
+    wrong = {}
+    for key, cell in documented.items():
+        doc, code = _doc_value(cell), defaults[key]
+        same = doc == code if isinstance(code, bool | str) else doc == pytest.approx(code)
+        if not same:
+            wrong[key] = (cell, code)
+    assert wrong == {}, "docs/simulation.md differs from SimConfig (doc, code): " + repr(wrong)
+
+
+def test_a_drifted_simulation_docs_table_is_caught() -> None:
+    text = SIMULATION_MD.read_text(encoding="utf-8")
+    drifted = text.replace("| `cup.mass_g` | 10 |", "| `cup.mass_g` | 12 |")
+    assert drifted != text
+    assert _documented(drifted)["cup.mass_g"] == "12" != _documented(text)["cup.mass_g"]
