@@ -32,10 +32,7 @@ from labeling.contract import (
 )
 from schemas.errors import ConfigError, DatasetError
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
-from training.preprocess import (
-    TACTILE_INPUTS,
-    tactile_input,
-)
+from training.preprocess import TACTILE_INPUTS, tactile_input
 
 _COLUMNS = (
     "trial_id",

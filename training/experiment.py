@@ -14,17 +14,13 @@ Layout of RUN/::
     <variant>/curves.png      training curves
 
 A rerun of the same command on the same RUN resumes: finished folds are read back, an
-unfinished one continues from its ``last.pt``. ``run.json``'s ``status`` says how the run
-stands: ``running`` (while a vt-train holds ``RUN/.vt-train.lock``), ``finished``, ``failed``
-(with the one-line ``error``: a full disk, a bad frame) or ``interrupted`` (Ctrl-C). A RUN
-holding a finished run with another configuration is refused; one holding a run that did not
-finish (failed, interrupted, or ``running`` with its lock free: the process died) is moved
-aside to ``RUN.failed-N``, nothing in it lost, and the new run starts in RUN. A RUN another
-vt-train is writing is refused at once.
+unfinished one continues from its ``last.pt``; :mod:`training.run_folder` says what a RUN
+holding another run gets (``run.json``'s ``status``, the lock, ``RUN.failed-N``).
 
 Every run also cross-validates the closed-form reference estimators of
 :mod:`training.reference` on the same folds and held-out frames, and turns each variant's
-held-out errors into a split-conformal interval (:func:`training.metrics.interval_check`).
+held-out errors into a split-conformal interval (:func:`training.metrics.interval_check`);
+:mod:`training.run_tables` writes the tables.
 """
 
 from __future__ import annotations

@@ -216,6 +216,12 @@ class PenaltySearch:
 _DEFAULT_SEARCH: Final = PenaltySearch()
 
 
+def _solve(kind: str, x: np.ndarray, y: np.ndarray) -> tuple[Design, _Solution]:
+    """The design of ``kind`` fitted on the rows ``x`` and the ridge solutions of ``y`` on it."""
+    design = Design.fit(kind, x)
+    return design, _Solution.of(design.transform(x), y)
+
+
 @_on_one_blas_thread
 def choose_alpha(
     kind: str,
@@ -236,8 +242,7 @@ def choose_alpha(
     n = 0
     k = min(search.inner_folds, n_groups)
     for fold in grouped_folds(groups, y, k=k, seed=search.seed):
-        design = Design.fit(kind, x[fold.train])
-        sol = _Solution.of(design.transform(x[fold.train]), y[fold.train])
+        design, sol = _solve(kind, x[fold.train], y[fold.train])
         pred = design.transform(x[fold.test]) @ sol.weights(grid) + sol.y_mean
         abs_err += np.abs(_clip(pred, search.max_volume_ml) - y[fold.test][:, None]).sum(axis=0)
         n += len(fold.test)
@@ -260,8 +265,7 @@ def fit_reference(
     if x.ndim != 2 or len(x) != len(y) or len(x) == 0:
         raise ValueError(f"expected (n > 0, d) features and n volumes, got {x.shape}, {y.shape}")
     alpha, inner = choose_alpha(kind, x, y, np.asarray(groups), search)
-    design = Design.fit(kind, x)
-    sol = _Solution.of(design.transform(x), y)
+    design, sol = _solve(kind, x, y)
     weights = sol.weights(np.asarray([alpha]))[:, 0]
     return RidgeModel(design, weights, sol.y_mean, alpha, search.max_volume_ml), inner
 

@@ -11,10 +11,7 @@ import numpy as np
 
 from training.data import LoadedDataset
 from training.folds import Fold
-from training.held_out import (
-    VariantResult,
-    held_out_rows,
-)
+from training.held_out import VariantResult, held_out_rows
 from training.jsonfile import write_json, write_text
 from training.metrics import INTERVAL_LEVEL, IntervalCheck, interval_check
 from training.plan import ExperimentPlan
