@@ -8,6 +8,7 @@ Bx points along gravity (down), By along the finger's lateral axis, Bz normal to
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Final
 
 import numpy as np
@@ -65,6 +66,27 @@ def pre_contact_baseline(frames_ut: np.ndarray) -> np.ndarray:
     if len(frames) == 0:
         raise ValueError("no finite pre-contact tactile frame to take a baseline from")
     return np.median(frames, axis=0).astype(np.float32)
+
+
+def contact_time_ns(phase_events: Iterable[tuple[int, str]]) -> int | None:
+    """When the fingers start to close: the log time of the first phase event
+    (``(log_time_ns, phase)``) of a phase other than :data:`BASELINE_PHASE`; None without one."""
+    later = [t for t, phase in phase_events if phase != BASELINE_PHASE]
+    return min(later) if later else None
+
+
+def baseline_frames(
+    phases: np.ndarray, time_ns: np.ndarray, *, contact_ns: int | None
+) -> np.ndarray:
+    """Which tactile frames are the pre-contact baseline, as a bool mask: those whose current
+    phase (``phases``, one per frame) is :data:`BASELINE_PHASE` and logged before
+    ``contact_ns`` (:func:`contact_time_ns`; a frame logged at the very time of that event is
+    not pre-contact). The labeler applies it to a whole log, the replay's tracker to the frames
+    it collected once a later phase has begun; both then take :func:`pre_contact_baseline`."""
+    mask = np.asarray(phases, dtype=object) == BASELINE_PHASE
+    if contact_ns is not None:
+        mask &= np.asarray(time_ns, dtype=np.int64) < contact_ns
+    return np.asarray(mask, dtype=bool)
 
 
 # -- read glitches -----------------------------------------------------------------------------

@@ -65,12 +65,18 @@ def _step(i: int, frame: np.ndarray) -> Step:
     )  # fmt: skip
 
 
-def test_the_pipeline_estimates_from_the_cleaned_frame() -> None:
+def _pipeline_and_frames(jump_ut: float) -> tuple[_Recording, Pipeline, np.ndarray, np.ndarray]:
+    """A pipeline on a recording estimator, a flat frame and a copy with channel 0 moved."""
     est = _Recording()
     pipe = Pipeline(est, target_ml=80.0, plans=GraspPlans.around(4.0))  # type: ignore[arg-type]
     base = np.full(N_CHANNELS, 10.0, np.float32)
-    spiked = base.copy()
-    spiked[0] += 250.0
+    moved = base.copy()
+    moved[0] += jump_ut
+    return est, pipe, base, moved
+
+
+def test_the_pipeline_estimates_from_the_cleaned_frame() -> None:
+    est, pipe, base, spiked = _pipeline_and_frames(250.0)
     decisions = [pipe.step(_step(i, f)) for i, f in enumerate([base, spiked, base])]
     assert [float(s[0]) for s in est.seen] == [10.0, 10.0, 10.0]
     assert pipe.glitches == 1
@@ -78,11 +84,7 @@ def test_the_pipeline_estimates_from_the_cleaned_frame() -> None:
 
 
 def test_a_jump_that_persists_is_taken_one_frame_late() -> None:
-    est = _Recording()
-    pipe = Pipeline(est, target_ml=80.0, plans=GraspPlans.around(4.0))  # type: ignore[arg-type]
-    base = np.full(N_CHANNELS, 10.0, np.float32)
-    moved = base.copy()
-    moved[0] += 100.0
+    est, pipe, base, moved = _pipeline_and_frames(100.0)
     for i, f in enumerate([base, moved, moved, moved]):
         pipe.step(_step(i, f))
     assert [float(s[0]) for s in est.seen] == [10.0, 10.0, 110.0, 110.0]
