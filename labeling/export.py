@@ -86,7 +86,7 @@ class _Labeled:
 
 
 @dataclass(slots=True)
-class _Kept:
+class _KeptLog:
     index: int
     path: Path
     footer: Footer
@@ -244,7 +244,7 @@ def _relative(path: Path, root: Path) -> str:
     return Path(os.path.relpath(path, root.resolve())).as_posix()
 
 
-def _claim(kept: dict[str, _Kept], candidate: _Kept, report: RunReport) -> bool:
+def _claim(kept: dict[str, _KeptLog], candidate: _KeptLog, report: RunReport) -> bool:
     """Record ``candidate`` under its file name unless a log sorted earlier holds it."""
     name = candidate.footer.entry.file
     holder = kept.get(name)
@@ -307,7 +307,7 @@ def _run(
         ):
             existing.setdefault(footer.entry.sha256, footer)
 
-    kept: dict[str, _Kept] = {}
+    kept: dict[str, _KeptLog] = {}
     files = _Files(out)
     to_label: list[tuple[int, Path]] = []
     executor = _executor(config.jobs)
@@ -319,7 +319,7 @@ def _run(
             if h.error:
                 report.problems.append(f"skipped {h.error}")
             elif h.sha256 in existing:
-                _claim(kept, _Kept(h.index, h.path, existing[h.sha256], fresh=False), report)
+                _claim(kept, _KeptLog(h.index, h.path, existing[h.sha256], fresh=False), report)
             else:
                 to_label.append((h.index, h.path))
         tasks = [(i, p, out, config) for i, p in to_label]
@@ -346,7 +346,7 @@ def _run(
 
 def _commit(
     done: _Labeled,
-    kept: dict[str, _Kept],
+    kept: dict[str, _KeptLog],
     report: RunReport,
     *,
     files: _Files,
@@ -356,7 +356,7 @@ def _commit(
         report.problems.append(f"skipped {done.error or done.path}")
         return
     entry = done.footer.entry
-    if _claim(kept, _Kept(done.index, done.path, done.footer, fresh=True), report):
+    if _claim(kept, _KeptLog(done.index, done.path, done.footer, fresh=True), report):
         files.put(done.temp, entry.file)
         if entry.note:
             report.notes.append(f"{done.path}: {entry.status}: {entry.note}")
@@ -371,7 +371,7 @@ def _commit(
 
 
 def _manifest(
-    kept: dict[str, _Kept], *, out: Path, config: LabelConfig, report: RunReport
+    kept: dict[str, _KeptLog], *, out: Path, config: LabelConfig, report: RunReport
 ) -> Manifest:
     chosen = sorted(kept.values(), key=lambda k: (k.footer.entry.trial_id, k.footer.entry.file))
     entries = []

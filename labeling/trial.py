@@ -19,30 +19,31 @@ import pyarrow as pa
 from labeling.align import UNPAIRED, pair_nearest
 from labeling.config import LabelConfig
 from labeling.contract import ARROW_SCHEMA, TRIALS_DIR, TrialEntry, volume_to_label
-from labeling.filters import STABLE_PHASES, Event, near_events, stable_window
+from labeling.filters import near_events
 from labeling.groundtruth import GroundTruth, PumpTrace, Samples, ground_truth
 from labeling.images import reencode_jpeg
 from labeling.stats import ChannelStats
 from schemas import topics as T
 from schemas.errors import LogError
+from schemas.events import FLAG_KINDS, PHASE, EventMark, phase_events, stable_mask, stable_window
 from schemas.log import RawMessage, TrialLog, read_log
-from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES, N_CHANNELS, pre_contact_baseline
-from schemas.vt_liquid_pb2 import TrialEvent, VolumeSample
+from schemas.tactile import (
+    BASELINE_PHASE,
+    MIN_BASELINE_FRAMES,
+    N_CHANNELS,
+    baseline_frames,
+    contact_time_ns,
+    pre_contact_baseline,
+)
+from schemas.vt_liquid_pb2 import VolumeSample
 
-_EVENT_KINDS = {
-    TrialEvent.PHASE: "phase",
-    TrialEvent.ANNOTATION: "annotation",
-    TrialEvent.SLIP: "slip",
-    TrialEvent.DEFORMATION: "deformation",
-    TrialEvent.FAULT: "fault",
-    TrialEvent.INTERRUPTED: "interrupted",
-}
-FLAG_KINDS = ("slip", "deformation")
 _SAFE = re.compile(r"[^A-Za-z0-9._-]")
 
 
 @dataclass(slots=True)
-class TrialResult:
+class LabelledTrial:
+    """One trial's labeled pairs, its dataset-index entry and its tactile statistics."""
+
     table: pa.Table
     entry: TrialEntry
     stats: ChannelStats
@@ -63,7 +64,7 @@ class _Streams:
     camera: list[RawMessage] = field(default_factory=list)
     grip_ns: list[int] = field(default_factory=list)
     grip_force_n: list[float] = field(default_factory=list)
-    events: list[Event] = field(default_factory=list)
+    events: list[EventMark] = field(default_factory=list)
     volume: dict[int, tuple[list[int], list[float]]] = field(default_factory=dict)
     pump_ns: list[int] = field(default_factory=list)
     pump_on: list[bool] = field(default_factory=list)
@@ -111,9 +112,7 @@ def _read_streams(log: TrialLog) -> _Streams:
             s.grip_ns.append(raw.log_time_ns)
             s.grip_force_n.append(log.decode(raw).force_n)
         elif topic == T.EVENTS:
-            ev = log.decode(raw)
-            kind = _EVENT_KINDS.get(ev.kind, "")
-            s.events.append(Event(raw.log_time_ns, kind, ev.phase))
+            s.events.append(EventMark.of(raw.log_time_ns, log.decode(raw)))
         elif topic == T.GROUND_TRUTH:
             sample = log.decode(raw)
             if math.isfinite(sample.volume_ml):  # a sensor glitch is no ground truth
@@ -155,8 +154,8 @@ def _frame_table(s: _Streams) -> pl.DataFrame:
     )
     phases = pl.DataFrame(
         {
-            "log_time_ns": [e.log_time_ns for e in s.events if e.kind == "phase"],
-            "phase": [e.phase for e in s.events if e.kind == "phase"],
+            "log_time_ns": [e.log_time_ns for e in s.events if e.kind == PHASE],
+            "phase": [e.phase for e in s.events if e.kind == PHASE],
         },
         schema={"log_time_ns": pl.Int64, "phase": pl.String},
     )
@@ -191,13 +190,13 @@ class _Selection:
 
 def _select(
     time_ns: np.ndarray,
-    phase_ok: np.ndarray,
+    phases: np.ndarray,
     camera_ns: np.ndarray,
     s: _Streams,
     config: LabelConfig,
 ) -> _Selection:
     window = stable_window(s.events, settle_ns=config.settle_ns)
-    stable = phase_ok & (window.contains(time_ns) if window else np.zeros(time_ns.shape, bool))
+    stable = stable_mask(window, time_ns, phases)
     camera_index = np.full(time_ns.shape, UNPAIRED, dtype=np.int64)
     camera_index[stable] = pair_nearest(
         time_ns[stable], camera_ns, tolerance_ns=config.tolerance_ns
@@ -282,16 +281,6 @@ def _ground_truth(log: TrialLog, s: _Streams, time_ns: np.ndarray) -> GroundTrut
     )
 
 
-def _baseline_frames(s: _Streams, phases: np.ndarray, time_ns: np.ndarray) -> np.ndarray:
-    """Which tactile frames are pre-contact: logged in the baseline phase (``approach``) before
-    the first event of another phase (when the fingers start to close)."""
-    later = [e.log_time_ns for e in s.events if e.kind == "phase" and e.phase != BASELINE_PHASE]
-    mask = phases == BASELINE_PHASE
-    if later:
-        mask &= time_ns < min(later)
-    return np.asarray(mask, dtype=bool)
-
-
 def _notes(
     log: TrialLog,
     *,
@@ -329,7 +318,7 @@ def _notes(
     return "; ".join(notes)
 
 
-def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult:
+def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTrial:
     """Label one opened trial log (see docs/dataset.md for every rule applied)."""
     meta = log.metadata
     roi_px = _camera_roi(log, config)
@@ -337,7 +326,10 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
     frames = _frame_table(s)
     time_ns = frames["log_time_ns"].to_numpy()
     all_tactile = np.asarray(s.tactile, dtype=np.float32).reshape(-1, N_CHANNELS)
-    pre_contact = _baseline_frames(s, frames["phase"].to_numpy(), time_ns)
+    phases = frames["phase"].to_numpy()
+    pre_contact = baseline_frames(
+        phases, time_ns, contact_ns=contact_time_ns(phase_events(s.events))
+    )
     n_baseline = int(pre_contact.sum())
     baseline = (
         pre_contact_baseline(all_tactile[pre_contact])
@@ -345,8 +337,7 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
         else np.full(N_CHANNELS, np.nan, dtype=np.float32)
     )
     camera_ns = np.array([m.log_time_ns for m in s.camera], dtype=np.int64)
-    phase_ok = frames["phase"].is_in(list(STABLE_PHASES)).to_numpy()
-    sel = _select(time_ns, phase_ok, camera_ns, s, config)
+    sel = _select(time_ns, phases, camera_ns, s, config)
 
     flags = [",".join(k for k in FLAG_KINDS if sel.flagged[k][i]) for i in range(len(time_ns))]
     kept = frames.with_columns(
@@ -441,10 +432,10 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> TrialResult
         image_roi_px=roi_px,
     )
     tared = ChannelStats.of(tactile - baseline) if has_baseline else ChannelStats.empty()
-    return TrialResult(table, entry, ChannelStats.of(tactile), tared)
+    return LabelledTrial(table, entry, ChannelStats.of(tactile), tared)
 
 
-def label_bytes(data: bytes, *, path: Path, sha256: str, config: LabelConfig) -> TrialResult:
+def label_bytes(data: bytes, *, path: Path, sha256: str, config: LabelConfig) -> LabelledTrial:
     """Open a log held in memory (truncated logs allowed) and label it.
 
     Raises the :class:`schemas.errors.LogError` family for foreign, corrupt or unlabelable logs.

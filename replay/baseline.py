@@ -3,13 +3,14 @@
 A model trained on the ``tared`` tactile input (``training.checkpoint.ModelInfo.tactile_input``)
 reads the 27 skin values minus the grasp's pre-contact baseline. The labeler takes that baseline,
 for every trial, as :func:`schemas.tactile.pre_contact_baseline` (the per-channel median) of the
-tactile frames logged in :data:`schemas.tactile.BASELINE_PHASE` (``approach``: the gripper open,
-nothing touching the skin) before the first event of another phase, in log time (a frame logged
-at the very time of the close event is not one of them). :class:`BaselineTracker` applies that
-rule step by step, causally: it collects the frames of the steps whose phase is the baseline
-phase; the first step of another phase closes it, leaving out any frame logged at or after that
-phase's event, and from then on its baseline is fixed and equal to the labeler's. Only a step
-after the fingers closed uses it (the estimator runs once the cup is held). A replay feeds it the log's steps (:func:`replay.player.play`); a
+frames :func:`schemas.tactile.baseline_frames` picks: those logged in
+:data:`schemas.tactile.BASELINE_PHASE` (``approach``: the gripper open, nothing touching the
+skin) before the first event of another phase, in log time (a frame logged at the very time of
+the close event is not one of them). :class:`BaselineTracker` applies that rule step by step,
+causally: it collects the frames of the steps whose phase is the baseline phase; the first step
+of another phase closes it, keeping the frames the rule picks, and from then on its baseline is
+fixed and equal to the labeler's. Only a step after the fingers closed uses it (the estimator
+runs once the cup is held). A replay feeds it the log's steps (:func:`replay.player.play`); a
 closed-loop fill feeds it the frames the rig publishes during the approach, classified by log
 time as the player does (:class:`replay.fill.ClosedLoop`). The tracker only collects; the
 subtraction is :func:`training.preprocess.tactile_input`, inside the estimator's call to
@@ -26,7 +27,13 @@ from replay.player import Step, play
 from schemas import topics as T
 from schemas.errors import VtError
 from schemas.log import TrialLog
-from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES, N_CHANNELS, pre_contact_baseline
+from schemas.tactile import (
+    BASELINE_PHASE,
+    MIN_BASELINE_FRAMES,
+    N_CHANNELS,
+    baseline_frames,
+    pre_contact_baseline,
+)
 
 
 class NoBaselineError(VtError):
@@ -43,6 +50,7 @@ class BaselineTracker:
     def __init__(self) -> None:
         self._frames: list[np.ndarray] = []
         self._times: list[int] = []
+        self._phases: list[str] = []
         self._closed = False
         self._baseline: np.ndarray | None = None
         self._lock = threading.Lock()
@@ -57,18 +65,24 @@ class BaselineTracker:
                 if np.isfinite(frame).all():  # as pre_contact_baseline: a glitch is dropped
                     self._frames.append(frame.copy())
                     self._times.append(step.time_ns)
+                    self._phases.append(step.phase)
                     self._baseline = None
             elif step.phase:
-                # The fingers began to close: the baseline is final. A frame logged at the time
-                # of that phase's event (after it in file order) is not pre-contact.
+                # The fingers began to close: the baseline is final. The labeler's rule picks
+                # the frames (one logged at the time of that phase's event is not pre-contact).
                 self._closed = True
-                since = step.phase_since_ns
-                if since is not None:
-                    keep = [i for i, t in enumerate(self._times) if t < since]
-                    if len(keep) < len(self._frames):
-                        self._frames = [self._frames[i] for i in keep]
-                        self._times = [self._times[i] for i in keep]
-                        self._baseline = None
+                keep = np.flatnonzero(
+                    baseline_frames(
+                        np.asarray(self._phases, dtype=object),
+                        np.asarray(self._times, dtype=np.int64),
+                        contact_ns=step.phase_since_ns,
+                    )
+                )
+                if len(keep) < len(self._frames):
+                    self._frames = [self._frames[i] for i in keep]
+                    self._times = [self._times[i] for i in keep]
+                    self._phases = [self._phases[i] for i in keep]
+                    self._baseline = None
 
     @property
     def frames(self) -> int:

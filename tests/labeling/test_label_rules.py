@@ -13,10 +13,11 @@ from hypothesis import strategies as st
 from labeling.align import UNPAIRED, pair_nearest
 from labeling.config import LabelConfig
 from labeling.contract import fit_image, label_to_centre_ml, n_classes, volume_to_label
-from labeling.filters import Event, near_events, stable_window
+from labeling.filters import near_events
 from labeling.groundtruth import PumpTrace, Samples, ground_truth, pump_added_ml
 from labeling.stats import ChannelStats, merge_all
 from schemas.errors import ConfigError, LogError
+from schemas.events import EventMark, stable_window
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -223,8 +224,8 @@ def test_fill_scale_samples_preferred_over_pump() -> None:
 # -- filters ----------------------------------------------------------------------------------
 
 
-def _phases(*names_at: tuple[str, int]) -> list[Event]:
-    return [Event(t, "phase", name) for name, t in names_at]
+def _phases(*names_at: tuple[str, int]) -> list[EventMark]:
+    return [EventMark(t, "phase", name) for name, t in names_at]
 
 
 def test_stable_window_from_hold_plus_settle_to_release() -> None:
@@ -236,7 +237,7 @@ def test_stable_window_from_hold_plus_settle_to_release() -> None:
 
 
 def test_stable_window_closed_by_fault_or_open_when_cut_short() -> None:
-    events = [*_phases(("hold", 0)), Event(3 * S, "fault")]
+    events = [*_phases(("hold", 0)), EventMark(3 * S, "fault")]
     w = stable_window(events, settle_ns=0)
     assert w is not None and w.end_ns == 3 * S
     w = stable_window(_phases(("lift", 0), ("hold", S)), settle_ns=0)
@@ -245,7 +246,7 @@ def test_stable_window_closed_by_fault_or_open_when_cut_short() -> None:
 
 
 def test_near_events_inclusive_window() -> None:
-    events = [Event(10 * S, "slip"), Event(0, "deformation")]
+    events = [EventMark(10 * S, "slip"), EventMark(0, "deformation")]
     times = np.array([9 * S, 9 * S + 1, 10 * S, 11 * S, 11 * S + 1])
     got = near_events(times, events, kind="slip", window_ns=S)
     assert got.tolist() == [True, True, True, True, False]
