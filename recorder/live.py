@@ -1,10 +1,14 @@
 """The optional live view of a recording in Rerun (``vt-record --rerun``).
 
+It is the trial view of :mod:`recorder.view` (the same application id, entities, ``trial_time``
+timeline and blueprint as ``vt-replay``'s), fed with the raw topics as the rig publishes them.
+
 It can never slow or crash the recording: its sink only offers each sample to a bounded queue
 and drops it (counted) when the queue is full; one worker thread logs to Rerun; any error in
 Rerun (no viewer, a closed connection, a bad frame) disables the view with one warning on
 stderr and the recording goes on. Rerun logging costs ~70 us per image and ~40 us per scalar
-row (docs/benchmarks.md), so the worker also skips camera frames when it falls behind.
+row (docs/benchmarks.md), so the worker also skips camera frames when it falls behind, and the
+traces go out as columns every :data:`FLUSH_EVERY_NS` of log time.
 """
 
 from __future__ import annotations
@@ -12,21 +16,26 @@ from __future__ import annotations
 import contextlib
 import queue
 import threading
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, TextIO
 
 from google.protobuf.message import Message
 
-from schemas.topics import CAMERA, EVENTS, GRIPPER_STATE, GROUND_TRUTH, PUMP_STATE, TACTILE
+from schemas.topics import CAMERA
+
+if TYPE_CHECKING:
+    from recorder.view import TrialView
 
 _QUEUE_SIZE = 256
 _SENTINEL = None
+FLUSH_EVERY_NS = 100_000_000
+"""The live traces are sent every 0.1 s of log time: the viewer lags the rig by about that."""
 
 
 class LiveView:
-    """A Rerun recording fed from a worker thread. Build with :meth:`start`."""
+    """A Rerun trial view fed from a worker thread. Build with :meth:`start`."""
 
-    def __init__(self, recording: Any, *, stderr: TextIO) -> None:
-        self._rec = recording
+    def __init__(self, view: TrialView, *, stderr: TextIO) -> None:
+        self._view = view
         self._stderr = stderr
         self._queue: queue.Queue[tuple[str, int, Message] | None] = queue.Queue(_QUEUE_SIZE)
         self.dropped = 0
@@ -38,20 +47,33 @@ class LiveView:
     def start(cls, destination: str, *, stderr: TextIO) -> LiveView | None:
         """``destination``: "spawn" (start a viewer), a path ending ``.rrd``, or a
         ``rerun+http://`` URL of a running viewer. Returns None (with a warning) on failure."""
+        live: LiveView | None = None
         try:
-            import rerun as rr
+            # Imported here: vt-record without --rerun never loads the Rerun SDK.
+            from recorder.view import TrialView, default_blueprint, open_stream
 
-            rec = rr.RecordingStream("vt_liquid_record")
+            def stopped(text: str) -> None:
+                if live is not None:
+                    live.failed = True
+                _warn(stderr, f"live view stopped: {text}")
+
+            # Strict while it is set up: a failure then is "disabled", not "stopped".
+            view = TrialView(strict=True, flush_every_ns=FLUSH_EVERY_NS, on_failure=stopped)
+            rec = open_stream("vt-record live view")
+            blueprint = default_blueprint()
             if destination == "spawn":
-                rec.spawn()
+                rec.spawn(default_blueprint=blueprint)
             elif destination.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-                rec.connect_grpc(destination)
+                rec.connect_grpc(destination, default_blueprint=blueprint)
             else:
-                rec.save(destination)
+                rec.save(destination, default_blueprint=blueprint)
+            view.attach(rec)
+            view.strict = False
         except Exception as exc:
             _warn(stderr, f"live view disabled: {exc}")
             return None
-        return cls(rec, stderr=stderr)
+        live = cls(view, stderr=stderr)
+        return live
 
     def sink(self, topic: str, log_time_ns: int, publish_time_ns: int, message: Message) -> None:
         """A rig sink: never blocks, never raises."""
@@ -63,52 +85,35 @@ class LiveView:
             self.dropped += 1
 
     def close(self) -> None:
-        """Flush what is queued (briefly) and stop the worker."""
+        """Flush what is queued (briefly), stop the worker and finish the sink (an .rrd gets
+        its footer: ``rerun rrd verify`` passes)."""
         with contextlib.suppress(queue.Full):
             self._queue.put(_SENTINEL, timeout=1.0)
         self._thread.join(timeout=5.0)
-        with contextlib.suppress(Exception):
-            self._rec.flush()
+        rec = self._view.rec
+        if rec is not None:
+            with contextlib.suppress(Exception):
+                rec.flush()
+                rec.disconnect()
 
     def _run(self) -> None:
+        view = self._view
         while True:
             item = self._queue.get()
             if item is None:
+                view.flush_columns()
                 return
-            if self.failed:
+            if self.failed or not view.active:
                 continue
             topic, log_time_ns, message = item
             if topic == CAMERA and self._queue.qsize() > _QUEUE_SIZE // 2:
                 self.dropped += 1
                 continue
             try:
-                self._log(topic, log_time_ns, message)
-            except Exception as exc:
+                view.raw(topic, log_time_ns, message)
+            except Exception as exc:  # a malformed message: the view stops, not the recording
                 self.failed = True
                 _warn(self._stderr, f"live view stopped: {exc}")
-
-    def _log(self, topic: str, log_time_ns: int, message: Any) -> None:
-        import rerun as rr
-
-        rec = self._rec
-        rec.set_time("log_time", timestamp=log_time_ns * 1e-9)
-        if topic == CAMERA:
-            rec.log("camera", rr.EncodedImage(contents=message.data, media_type="image/jpeg"))
-        elif topic == TACTILE:
-            values = list(message.flux_ut)
-            rec.log("tactile/bx", rr.Scalars(values[0::3]))
-            rec.log("tactile/bz", rr.Scalars(values[2::3]))
-        elif topic == GRIPPER_STATE:
-            rec.log("gripper/force_n", rr.Scalars([message.force_n]))
-            rec.log("gripper/position_m", rr.Scalars([message.position_m]))
-        elif topic == PUMP_STATE:
-            flow = message.commanded_flow_ml_s if message.on else 0.0
-            rec.log("pump/flow_ml_s", rr.Scalars([flow]))
-        elif topic == GROUND_TRUTH:
-            rec.log("volume/ground_truth_ml", rr.Scalars([message.volume_ml]))
-        elif topic == EVENTS:
-            text = message.phase or message.text
-            rec.log("events", rr.TextLog(f"{message.Kind.Name(message.kind)}: {text}"))
 
 
 def _warn(stderr: TextIO, text: str) -> None:

@@ -6,8 +6,9 @@ estimate log (``--out``), and returns a :class:`ReplayResult` whose :meth:`Repla
 is what ``vt-replay`` prints:
 
 - MAE of the estimate (and of the filtered volume) against ground truth over the stable part of
-  the grasp, as the dataset defines it (:func:`labeling.filters.stable_window`: from 0.5 s after
-  the first hold/fill phase to release);
+  the grasp, as the dataset defines it (:func:`schemas.events.stable_window` and
+  :func:`schemas.events.stable_mask`: from :data:`schemas.events.SETTLE_S` after the first
+  hold/fill phase to release, in a hold or fill phase);
 - when the pump controller would have stopped the pump, the volume it acted on then (and the
   checkpoint's interval around it), the ground-truth volume then, against the target;
 - the grasp-plan changes;
@@ -23,26 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from labeling.filters import Event, stable_window
 from recorder.writer import TrialWriter
 from replay.pipeline import Decision, Pipeline
 from replay.player import Step, ground_truth_at, ground_truth_series, play
 from replay.views import ReplayView
 from schemas import topics as T
-from schemas.log import LogMessage, TrialLog
-from schemas.messages import TrialEvent, VolumeEstimate
-
-SETTLE_NS = 500_000_000
-"""The stable part starts this long after the first hold/fill phase (as vt-label's default)."""
-
-_EVENT_KINDS = {
-    TrialEvent.PHASE: "phase",
-    TrialEvent.ANNOTATION: "annotation",
-    TrialEvent.SLIP: "slip",
-    TrialEvent.DEFORMATION: "deformation",
-    TrialEvent.FAULT: "fault",
-    TrialEvent.INTERRUPTED: "interrupted",
-}
+from schemas.events import SETTLE_NS, EventMark, stable_mask, stable_window
+from schemas.log import TrialLog
+from schemas.messages import VolumeEstimate
 
 
 def estimate_message(decision: Decision, *, model_id: str) -> VolumeEstimate:
@@ -55,17 +44,6 @@ def estimate_message(decision: Decision, *, model_id: str) -> VolumeEstimate:
         class_probabilities=[] if est.class_probabilities is None else est.class_probabilities,
         model_id=model_id,
         latency_ns=est.latency_ns,
-    )
-
-
-def event_text(msg: TrialEvent) -> tuple[str, str]:
-    """(text, Rerun level) of a trial event."""
-    kind = _EVENT_KINDS.get(msg.kind, "event")
-    if msg.kind == TrialEvent.PHASE:
-        return f"phase {msg.phase}", "INFO"
-    text = f"{kind}: {msg.text}" if msg.text else kind
-    return text, "WARN" if kind in ("slip", "deformation") else (
-        "ERROR" if kind in ("fault", "interrupted") else "INFO"
     )
 
 
@@ -169,30 +147,8 @@ class ReplayResult:
         }
 
 
-def _events(log: TrialLog) -> list[Event]:
-    return [
-        Event(m.log_time_ns, _EVENT_KINDS.get(m.message.kind, "annotation"), m.message.phase)
-        for m in log.messages([T.EVENTS])
-    ]
-
-
-def _show_message(view: ReplayView, item: LogMessage, volume_now_ml: float) -> None:
-    msg = item.message
-    if item.topic == T.CAMERA:
-        view.camera(item.log_time_ns, bytes(msg.data))
-    elif item.topic == T.TACTILE:
-        view.tactile(item.log_time_ns, np.asarray(msg.flux_ut))
-    elif item.topic == T.GROUND_TRUTH:
-        view.scalar("/volume/ground_truth", item.log_time_ns, msg.volume_ml)
-    elif item.topic == T.PUMP_STATE:
-        view.scalar("/commands/pump_logged", item.log_time_ns, 1.0 if msg.on else 0.0)
-    elif item.topic == T.GRIPPER_COMMAND:
-        view.scalar("/commands/grip_force_logged", item.log_time_ns, msg.force_n)
-    elif item.topic == T.ESTIMATE:
-        view.scalar("/volume/estimate_logged", item.log_time_ns, msg.volume_ml)
-    elif item.topic == T.EVENTS:
-        text, level = event_text(msg)
-        view.event(item.log_time_ns, text, level=level, at_ml=volume_now_ml)
+def _events(log: TrialLog) -> list[EventMark]:
+    return [EventMark.of(m.log_time_ns, m.message) for m in log.messages([T.EVENTS])]
 
 
 def show_decision(view: ReplayView, decision: Decision, *, target_ml: float | None) -> None:
@@ -230,9 +186,11 @@ def replay_log(
     model_id = pipeline.estimator.model_id
     last_ml = 0.0
     wall0 = time.perf_counter()
+    if view is not None:
+        view.set_origin(log.start_time_ns)
     for item, step in play(log, realtime=realtime):
         if view is not None:
-            _show_message(view, item, last_ml)
+            view.raw(item.topic, item.log_time_ns, item.message, at_ml=last_ml)
         if step is None:
             continue
         decision = pipeline.step(step)
@@ -254,10 +212,8 @@ def replay_log(
 
     times = np.asarray([s.time_ns for s in steps], dtype=np.int64)
     gt_t, gt_ml = ground_truth_series(log)
-    window = stable_window(_events(log), settle_ns=SETTLE_NS)
-    stable = np.zeros(times.shape, dtype=bool) if window is None else window.contains(times)
-    phases = np.asarray([s.phase for s in steps])
-    stable &= np.isin(phases, ("hold", "fill")) if phases.size else stable
+    phases = np.asarray([s.phase for s in steps], dtype=object)
+    stable = stable_mask(stable_window(_events(log), settle_ns=SETTLE_NS), times, phases)
     pump = pipeline.pump
     est = pipeline.estimator
     changes = [
