@@ -90,7 +90,7 @@ def test_a_vt_record_batch_is_not_resumed_as_fills(
     work: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     ckpt = sim_tactile_checkpoint(work)
-    out = work / "sim-tactile" / "raw"  # the checkpoint's vt-record batch
+    out = ckpt.parent / "raw"  # the vt-record batch the checkpoint was trained on
     assert fill_main(_argv(ckpt, out, "--target", "20", "--resume")) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "batch settings" in err, err
