@@ -99,7 +99,8 @@ def default_batch_id(settings: BatchSettings) -> str:
     """Simulated batches are named by what makes them reproducible (scenario and seed);
     hardware batches by the UTC time they started, since a rig never records the same trial twice.
     A camera-free simulated batch ends in ``-nocam``: its trials have the tactile streams of the
-    batch with a camera and the same seed, but no frames."""
+    batch with a camera and the same seed, but no frames. The scheme is
+    :func:`recorder.batch_folder.batch_id`, which vt-fill's batches follow too."""
     variant = "" if settings.camera or settings.rig != "sim" else "-nocam"
     return batch_id(rig=settings.rig, kind=settings.scenario, seed=settings.seed, variant=variant)
 
@@ -138,20 +139,20 @@ def plan_batch(cfg: RecordConfig) -> BatchPlan:
     out = cfg.out
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} is a file, not a folder")
-    recorded = _recorded(out)
+    held = _recorded(out)
     batch_file = out / BATCH_FILE
-    require_resume(out, logs=len(recorded), resume=cfg.resume, what="trial logs")
+    require_resume(out, logs=len(held), resume=cfg.resume, what="trial logs")
     given = _given_settings(cfg)
     if cfg.resume and batch_file.exists():
         settings = _resume_settings(batch_file, given)
-    elif cfg.resume and recorded:
+    elif cfg.resume and held:
         raise ConfigError(f"{out} holds trial logs but no {BATCH_FILE}; cannot resume it")
     else:
         settings = BatchSettings(**{k: v for k, v in given.items() if v is not None})
         settings = replace(settings, batch_id=default_batch_id(settings))
-    trials = cfg.trials if cfg.trials is not None else max(1, len(recorded))
-    existing = sorted(i for i in recorded if i < trials)
-    pending = [i for i in range(trials) if i not in set(recorded)]
+    trials = cfg.trials if cfg.trials is not None else max(1, len(held))
+    existing = sorted(i for i in held if i < trials)
+    pending = [i for i in range(trials) if i not in set(held)]
     for i in pending:
         check_partial(trial_path(out, i))
     return BatchPlan(settings=settings, trials=trials, pending=pending, existing=existing)
