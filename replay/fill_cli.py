@@ -216,7 +216,9 @@ def _fill(argv: Sequence[str] | None) -> int:
 
     stored = read_fill_settings(given.out) if given.resume else None
     cfg = given.resolved(stored)
-    assert cfg.target_ml is not None and cfg.rig is not None and cfg.stop_rule is not None
+    if cfg.target_ml is None:
+        raise ConfigError(f"--target ML is required: {cfg.out} holds no fill batch to resume")
+    assert cfg.rig is not None and cfg.stop_rule is not None
     grasp_table = None
     if cfg.config is not None:
         from rigs.hardware.config import load_rig_config

@@ -95,3 +95,13 @@ def test_a_vt_record_batch_is_not_resumed_as_fills(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "batch settings" in err, err
     assert not list(out.glob("fill_*"))
+
+
+def test_resume_without_a_batch_needs_the_target(
+    work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--model", str(work / "none.ckpt"), "--out", str(work / "empty"), "--resume"]
+    assert fill_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--target ML is required" in err, err
+    assert not (work / "empty").exists()
