@@ -9,7 +9,6 @@ import os
 import pickle
 import struct
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,11 +18,11 @@ import torch
 from replay.cli import replay_main
 from tests.support.logs import write_trial_log
 from tests.support.training import write_dataset
+from tests.training.tiny import tiny_spec
 from training.checkpoint import DIGEST_KEY, save_checkpoint
 from training.data import load_dataset
-from training.model import ModelConfig, build_model
-from training.presets import cpu
-from training.train import FitSpec, make_info
+from training.model import build_model
+from training.train import make_info
 
 
 @pytest.fixture(scope="module")
@@ -31,14 +30,7 @@ def good(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A valid tactile-only checkpoint, saved by the real API."""
     root = tmp_path_factory.mktemp("hostile-ckpt")
     data = load_dataset(write_dataset(root / "ds", n_trials=3, pairs_per_trial=3, image_size=24))
-    spec = FitSpec(
-        variant="tactile-reg",
-        config=ModelConfig("tactile", "reg", data.manifest.n_classes),
-        preset=replace(cpu(), input_size=16),
-        seed=0,
-        device=torch.device("cpu"),
-        autocast=False,
-    )
+    spec = tiny_spec(data)
     torch.manual_seed(0)
     model = build_model(spec.config).eval()
     path = root / "model.ckpt"

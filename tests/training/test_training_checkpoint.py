@@ -18,6 +18,7 @@ import torch
 from labeling.contract import fit_image
 from schemas.errors import CheckpointError
 from tests.support.training import draw_frame, write_dataset
+from tests.training.tiny import tiny_spec
 from training.checkpoint import (
     CHECKPOINT_FORMAT_VERSION,
     DIGEST_KEY,
@@ -30,8 +31,7 @@ from training.checkpoint import (
 )
 from training.data import LoadedDataset, load_dataset
 from training.inference import predict, predict_batch
-from training.model import ModelConfig, build_model
-from training.presets import cpu
+from training.model import build_model
 from training.tensorfile import read_tensor_file
 from training.train import FitSpec, make_info
 
@@ -48,16 +48,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> LoadedDataset:
 def _info(
     data: LoadedDataset, modality: str = "fused", task: str = "multi"
 ) -> tuple[torch.nn.Module, ModelInfo]:
-    from dataclasses import replace
-
-    spec = FitSpec(
-        variant=f"{modality}-{task}",
-        config=ModelConfig(modality, task, data.manifest.n_classes),  # type: ignore[arg-type]
-        preset=replace(cpu(), input_size=16),
-        seed=0,
-        device=torch.device("cpu"),
-        autocast=False,
-    )
+    spec = tiny_spec(data, modality, task)
     torch.manual_seed(0)
     model = build_model(spec.config)
     # non-trivial BatchNorm statistics, so the round trip covers buffers too
@@ -65,6 +56,14 @@ def _info(
     with torch.no_grad():
         model(torch.randn(4, 3, 16, 16) if spec.config.uses_image else None, torch.randn(4, 27))
     return model.eval(), make_info(data, np.arange(len(data.pairs)), spec)
+
+
+def _saved(
+    data: LoadedDataset, path: Path, modality: str = "tactile", task: str = "reg"
+) -> tuple[torch.nn.Module, ModelInfo]:
+    """:func:`_info`'s model saved at ``path``; returns it and the saved info (with its id)."""
+    model, info = _info(data, modality, task)
+    return model, save_checkpoint(path, model, info)  # type: ignore[arg-type]
 
 
 def test_a_checkpoint_round_trips_to_identical_predictions(
@@ -169,9 +168,8 @@ def _rewrite_metadata(src: Path, dst: Path, **changes: str) -> Path:
 def test_another_format_version_or_a_foreign_file_is_refused(
     data: LoadedDataset, tmp_path: Path
 ) -> None:
-    model, info = _info(data, "tactile", "cls")
     good = tmp_path / "model.ckpt"
-    save_checkpoint(good, model, info)  # type: ignore[arg-type]
+    _saved(data, good, "tactile", "cls")
     newer = _rewrite_metadata(
         good, tmp_path / "v2.ckpt", format_version=str(CHECKPOINT_FORMAT_VERSION + 1)
     )
@@ -208,9 +206,8 @@ def _header(path: Path) -> bytes:
 def test_a_valid_checkpoint_whose_header_length_starts_with_0x80_is_not_refused_as_a_pickle(
     data: LoadedDataset, tmp_path: Path
 ) -> None:
-    model, info = _info(data, "tactile", "reg")
     good = tmp_path / "model.ckpt"
-    save_checkpoint(good, model, info)  # type: ignore[arg-type]
+    model, info = _saved(data, good, "tactile", "reg")
     # pad the info until the 8-byte header length starts with 0x80, a pickle's protocol mark
     for pad in range(0, 256, 8):
         odd = _rewrite_metadata(good, tmp_path / "odd.ckpt", padding=" " * pad)
@@ -227,9 +224,8 @@ def test_a_checkpoint_is_a_plain_safetensors_file_other_tools_open(
 ) -> None:
     from safetensors import safe_open
 
-    model, info = _info(data, "tactile", "multi")
     path = tmp_path / "model.ckpt"
-    saved = save_checkpoint(path, model, info)  # type: ignore[arg-type]
+    model, saved = _saved(data, path, "tactile", "multi")
     with safe_open(str(path), framework="pt") as f:
         meta = f.metadata()
         keys = set(f.keys())
@@ -298,16 +294,7 @@ def _spec_with(spec: FitSpec, **changes: object) -> Any:
 
 
 def _tared_info(data: LoadedDataset, modality: str = "tactile") -> tuple[Any, ModelInfo, Any]:
-    from dataclasses import replace
-
-    spec = FitSpec(
-        variant=f"{modality}-reg",
-        config=ModelConfig(modality, "reg", data.manifest.n_classes),  # type: ignore[arg-type]
-        preset=replace(cpu(), input_size=16),
-        seed=0,
-        device=torch.device("cpu"),
-        autocast=False,
-    )
+    spec = tiny_spec(data, modality, "reg")
     torch.manual_seed(1)
     model = build_model(spec.config).eval()
     rows = np.arange(len(data.pairs))
@@ -384,9 +371,8 @@ def test_predict_cuts_a_raw_frame_to_the_checkpoints_camera_region(data: LoadedD
 def test_a_checkpoint_with_an_unknown_input_is_refused(
     data: LoadedDataset, tmp_path: Path, field: str, value: object, message: str
 ) -> None:
-    model, info = _info(data, "tactile", "reg")
     good = tmp_path / "model.ckpt"
-    save_checkpoint(good, model, info)  # type: ignore[arg-type]
+    _saved(data, good, "tactile", "reg")
     raw = json.loads(json.loads(_header(good))["__metadata__"]["info"])
     raw[field] = value
     bad = _rewrite_metadata(good, tmp_path / "bad.ckpt", info=json.dumps(raw))

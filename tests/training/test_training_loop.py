@@ -12,11 +12,12 @@ import torch
 
 from labeling.contract import volume_to_label
 from tests.support.training import write_dataset
+from tests.training.tiny import tiny_preset, tiny_spec
 from training.data import LoadedDataset, load_dataset
 from training.ddp import DistContext
 from training.inference import predict_batch
-from training.model import MODALITIES, TASKS, ModelConfig
-from training.presets import Preset, cpu
+from training.model import MODALITIES, TASKS
+from training.presets import Preset
 from training.train import FitSpec, error_sums, fit, predict_rows
 
 
@@ -26,30 +27,13 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> LoadedDataset:
     return load_dataset(write_dataset(root, n_trials=6, pairs_per_trial=4, image_size=24))
 
 
-def tiny_preset(**changes: object) -> Preset:
-    """One step per epoch on the 16 training rows: ResNet-34's cost is its 21M parameters, so
-    tests keep the number of optimizer steps small."""
-    base = replace(
-        cpu(),
-        epochs=4,
-        batch_size=16,
-        input_size=16,
-        frames_per_trial=None,
-        eval_frames_per_trial=None,
-        bf16_cpu=False,
-        num_workers=0,
-        milestones=(),
-    )
-    return replace(base, **changes)  # type: ignore[arg-type]
-
-
 def spec_for(modality: str, task: str, preset: Preset, data: LoadedDataset) -> FitSpec:
-    return FitSpec(
-        variant=f"{modality}-{task}",
-        config=ModelConfig(modality, task, data.manifest.n_classes),  # type: ignore[arg-type]
-        preset=preset,
+    return tiny_spec(
+        data,
+        modality,
+        task,
+        preset,
         seed=7,
-        device=torch.device("cpu"),
         autocast=preset.bf16_cpu,
         show_progress=False,
         state_every_s=0.0,

@@ -14,6 +14,7 @@ import torch
 
 from schemas.errors import ConfigError
 from tests.support.training import write_dataset
+from tests.training.tiny import tiny_preset
 from training import reference
 from training.checkpoint import load_checkpoint
 from training.data import load_dataset
@@ -24,7 +25,6 @@ from training.held_out import held_out_rows
 from training.metrics import FoldMetrics, conformal_quantile, interval_check
 from training.model import MODALITIES
 from training.plan import ExperimentPlan
-from training.presets import cpu
 from training.reference import (
     Design,
     PenaltySearch,
@@ -197,16 +197,10 @@ def test_exchangeable_errors_are_covered_at_the_level() -> None:
 
 
 def _plan(dataset: Path, out: Path, **changes: object) -> ExperimentPlan:
-    preset = replace(
-        cpu(),
+    preset = tiny_preset(
         epochs=3,
         batch_size=8,
-        input_size=16,
-        frames_per_trial=None,
         eval_frames_per_trial=4,
-        bf16_cpu=False,
-        num_workers=0,
-        milestones=(),
         tactile_branch="fc",  # the paper's branch: no ridge warm start, a quicker test
         grip_force_input=False,
     )
