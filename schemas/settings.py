@@ -64,6 +64,8 @@ class Limits:
     """Replaces the generated description of the accepted type in messages."""
     example: str = ""
     """Shown with the message for a missing required key, e.g. ``port = "/dev/ttyUSB0"``."""
+    nonblank: str = ""
+    """A string that must not be empty or blank: the problem to report (``must name ...``)."""
     option: str | None = None
     """The command-line option of the field (default: ``--`` and the name with dashes)."""
     flags: tuple[str, ...] = ()
@@ -113,48 +115,19 @@ class Limits:
 
 
 def setting(
-    default: Any = dataclasses.MISSING,
-    *,
-    factory: Any = dataclasses.MISSING,
-    unit: str = "",
-    low: float | None = None,
-    high: float | None = None,
-    above: float | None = None,
-    below: float | None = None,
-    choices: Sequence[Any] | None = None,
-    help: str = "",
-    none_word: str | None = None,
-    expect: str = "",
-    example: str = "",
-    option: str | None = None,
-    flags: tuple[str, ...] = (),
-    metavar: str | None = None,
-    cli: bool = True,
-    load: bool = True,
+    default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING, **limits: Any
 ) -> Any:
-    """A dataclass field with its unit, accepted range or choices and help in the metadata.
+    """A dataclass field whose metadata holds its :class:`Limits` (the keywords: ``unit``,
+    ``low``, ``high``, ``above``, ``below``, ``choices``, ``help``, ``none_word``, ...; a
+    misspelt one is a TypeError when the class is defined).
 
     No ``default`` (and no ``factory``): a required key."""
-    limits = Limits(
-        unit=unit,
-        low=low,
-        high=high,
-        above=above,
-        below=below,
-        choices=tuple(choices) if choices is not None else None,
-        help=help,
-        none_word=none_word,
-        expect=expect,
-        example=example,
-        option=option,
-        flags=flags,
-        metavar=metavar,
-        cli=cli,
-        load=load,
-    )
+    if limits.get("choices") is not None:
+        limits["choices"] = tuple(limits["choices"])
+    metadata = {_KEY: Limits(**limits)}
     if factory is not dataclasses.MISSING:
-        return dataclasses.field(default_factory=factory, metadata={_KEY: limits})
-    return dataclasses.field(default=default, metadata={_KEY: limits})
+        return dataclasses.field(default_factory=factory, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
 
 
 @dataclasses.dataclass(frozen=True, slots=True)
@@ -298,6 +271,8 @@ def _value(s: Setting, value: Any, source: str, table: str) -> Any:
         if rng and not s.limits.expect and s.limits.choices is None:
             accepted += f" {rng}" if rng.startswith("from") else f" ({rng})"
         raise fail(source, table, s.name, f"must be {accepted}", value) from None
+    if s.limits.nonblank and isinstance(out, str) and not out.strip():
+        raise fail(source, table, s.name, s.limits.nonblank, value)
     problem = check_limits(s, out)
     if problem:
         raise fail(source, table, s.name, problem, value)
@@ -364,43 +339,70 @@ def _coerce(kind: Any, value: Any) -> Any:
     raise _Mismatch
 
 
-def describe(s: Setting) -> str:
-    """What the key accepts, in words: ``a number``, ``one of "a", "b"``, ``"auto" or ...``."""
-    if s.limits.expect:
-        return s.limits.expect
-    if s.limits.choices is not None:
-        return f"one of {', '.join(quoted(c) for c in s.limits.choices)}"
-    text = _describe(s.kind)
-    if s.limits.none_word is not None:
-        text = f'"{s.limits.none_word}" or {text}'
-    return text
+@dataclasses.dataclass(frozen=True, slots=True)
+class Words:
+    """How types are written: in messages (:data:`PROSE`) or in docs tables (``TABLE``)."""
 
-
-def _describe(kind: Any) -> str:
-    origin = typing.get_origin(kind)
-    simple = {bool: "true or false", int: "a whole number", float: "a number"}
-    if kind in simple:
-        return simple[kind]
-    if kind is str or kind is Path:
-        return "a string (in quotes)"
-    if origin is Literal:
-        return f"one of {', '.join(quoted(c) for c in typing.get_args(kind))}"
-    if origin is tuple:
-        args = typing.get_args(kind)
-        if len(args) == 2 and args[1] is Ellipsis:
-            one = _describe(args[0])
-            return f"{one} or a list of {_plural(one)}"
-        return f"a list of {len(args)} {_plural(_describe(args[0]))}"
-    if origin in (typing.Union, types.UnionType):
-        members = [a for a in typing.get_args(kind) if a is not _NONE_TYPE]
-        return " or ".join(_describe(a) for a in members)
-    if origin is dict:
-        return "a table"
-    return getattr(kind, "__name__", str(kind))
+    simple: dict[Any, str]
+    choices: Any
+    """``(values) -> text``."""
+    many: Any
+    """``(one element's text) -> text`` for a list of any length (or one value)."""
+    fixed: Any
+    """``(length, one element's text) -> text``."""
+    word: Any
+    """``(none_word) -> text``."""
 
 
 def _plural(phrase: str) -> str:
     return {"a whole number": "whole numbers", "a number": "numbers"}.get(phrase, "values")
+
+
+PROSE: Final = Words(
+    simple={
+        bool: "true or false",
+        int: "a whole number",
+        float: "a number",
+        str: "a string (in quotes)",
+        Path: "a string (in quotes)",
+    },
+    choices=lambda values: "one of " + ", ".join(quoted(c) for c in values),
+    many=lambda one: f"{one} or a list of {_plural(one)}",
+    fixed=lambda n, one: f"a list of {n} {_plural(one)}",
+    word=lambda word: f'"{word}"',
+)
+
+
+def describe(s: Setting, words: Words = PROSE) -> str:
+    """What the key accepts: ``a number``, ``one of "a", "b"``, ``"auto" or a number``, ...
+    (``words`` = :data:`PROSE`: as messages say it, where ``expect`` replaces it)."""
+    if s.limits.expect and words is PROSE:
+        return s.limits.expect
+    if s.limits.choices is not None:
+        text = words.choices(s.limits.choices)
+    else:
+        text = kind_text(s.kind, words)
+    if s.limits.none_word is not None:
+        text = f"{words.word(s.limits.none_word)} or {text}"
+    return text
+
+
+def kind_text(kind: Any, words: Words) -> str:
+    """A type annotation in ``words``."""
+    origin = typing.get_origin(kind)
+    if kind in words.simple:
+        return words.simple[kind]
+    if origin is Literal:
+        return str(words.choices(typing.get_args(kind)))
+    if origin is tuple:
+        args = typing.get_args(kind)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return str(words.many(kind_text(args[0], words)))
+        return str(words.fixed(len(args), kind_text(args[0], words)))
+    if origin in (typing.Union, types.UnionType):
+        members = [a for a in typing.get_args(kind) if a is not _NONE_TYPE]
+        return " or ".join(kind_text(a, words) for a in members)
+    return "a table" if origin is dict else getattr(kind, "__name__", str(kind))
 
 
 def strip_none(kind: Any) -> Any:

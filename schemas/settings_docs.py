@@ -11,42 +11,25 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import re
-import types
-import typing
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Final, Literal
+from typing import Any, Final
 
-from schemas.settings import Setting, quoted, settings_of
+from schemas.settings import Setting, Words, describe, quoted, settings_of
+
+TABLE: Final = Words(
+    simple={bool: "bool", int: "int", float: "float", str: "string", Path: "path"},
+    choices=lambda values: " / ".join(f"`{quoted(c)}`" for c in values),
+    many=lambda one: f"{one} or list",
+    fixed=lambda n, one: f"{n} {one}s",
+    word=lambda word: f'`"{word}"`',
+)
+"""Types as the docs tables write them: ``float``, ``"a" / "b"``, ``4 ints``, ..."""
 
 
 def type_name(s: Setting) -> str:
-    """The type as a docs table writes it: ``float``, ``"a" / "b"``, ``4 ints``, ..."""
-    if s.limits.choices is not None:
-        text = " / ".join(f"`{quoted(c)}`" for c in s.limits.choices)
-    else:
-        text = _type_name(s.kind)
-    if s.limits.none_word is not None:
-        text = f'`"{s.limits.none_word}"` or {text}'
-    return text
-
-
-def _type_name(kind: Any) -> str:
-    origin = typing.get_origin(kind)
-    names = {bool: "bool", int: "int", float: "float", str: "string", Path: "path"}
-    if kind in names:
-        return names[kind]
-    if origin is Literal:
-        return " / ".join(f"`{quoted(c)}`" for c in typing.get_args(kind))
-    if origin is tuple:
-        args = typing.get_args(kind)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return f"{_type_name(args[0])} or list"
-        return f"{len(args)} {_type_name(args[0])}s"
-    if origin in (typing.Union, types.UnionType):
-        members = [a for a in typing.get_args(kind) if a is not type(None)]
-        return " or ".join(_type_name(a) for a in members)
-    return getattr(kind, "__name__", str(kind))
+    """The type column of a docs table."""
+    return describe(s, TABLE)
 
 
 def format_value(s: Setting, value: Any) -> str:

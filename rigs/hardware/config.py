@@ -44,7 +44,11 @@ def _baud(default: int) -> Any:
 
 def _port(what: str = "serial device, e.g. /dev/ttyUSB0") -> Any:
     """The required serial device of a device on a serial line."""
-    return setting(example='port = "/dev/ttyUSB0"', help=what)
+    return setting(
+        example='port = "/dev/ttyUSB0"',
+        help=what,
+        nonblank="must name the serial device (e.g. /dev/ttyUSB0)",
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +57,7 @@ class CameraConfig:
 
     source: int | str = setting(
         expect="a device index (integer) or a path/URL (string)",
+        nonblank="must not be empty",
         example='source = 0  or  source = "/dev/video0"',
         help="device index (0 = /dev/video0), a device path, a stream URL, or a video file "
         "(dry run)",
@@ -164,7 +169,11 @@ class PumpConfig:
 class ArmConfig:
     """``[arm]``: a Universal Robots arm over RTDE (``pip install 'vt-liquid[ur]'``)."""
 
-    host: str = setting(example='host = "192.168.1.10"', help="the arm's IP address or host name")
+    host: str = setting(
+        example='host = "192.168.1.10"',
+        help="the arm's IP address or host name",
+        nonblank="must be the arm's IP address or host name",
+    )
     speed_m_s: float = setting(0.05, unit="m/s", low=0.001, high=1.0, help="moveL tool speed")
     accel_m_s2: float = setting(
         0.25, unit="m/s^2", low=0.001, high=5.0, help="moveL tool acceleration"
@@ -181,7 +190,7 @@ class ScaleConfig:
 
     port: str = _port()
     baudrate: int = _baud(9600)
-    command: str = setting("Q")
+    command: str = setting("Q", nonblank='must be the scale\'s print command (A&D: "Q")')
     """Sent (with CR LF) to request one reading (A&D: "Q")."""
     timeout_s: float = setting(1.0, unit="s", low=0.01, high=30.0)
     """How long to wait for each reply."""
@@ -268,7 +277,8 @@ def rig_config_from_dict(data: dict[str, Any], *, source: str = "<rig config>") 
                 f"skin and a gripper (see configs/paper_rig.toml)"
             )
     for section, cfg in sections.items():
-        _CHECKS[section](cfg, source)
+        if section in _CHECKS:
+            _CHECKS[section](cfg, source)
     return replace(
         rig,
         sim=dict(data.get("sim", {})),
@@ -285,16 +295,9 @@ _MIN_ROI_PX: Final = 8
 """Smallest region side the labeler accepts (``labeling.contract.clip_roi``), px."""
 
 
-def _text(source: str, table: str, key: str, value: str, problem: str) -> None:
-    if not value.strip():
-        raise fail(source, table, key, problem, value)
-
-
 def _camera(cfg: CameraConfig, source: str) -> None:
     if isinstance(cfg.source, int) and cfg.source < 0:
         raise fail(source, "camera", "source", "must be a device index >= 0", cfg.source)
-    if isinstance(cfg.source, str):
-        _text(source, "camera", "source", cfg.source, "must not be empty")
     if cfg.fourcc and len(cfg.fourcc) != 4:
         raise fail(
             source, "camera", "fourcc", 'must be four characters (e.g. "MJPG") or empty', cfg.fourcc
@@ -317,7 +320,6 @@ def _camera(cfg: CameraConfig, source: str) -> None:
 
 
 def _tactile(cfg: TactileConfig, source: str) -> None:
-    _text(source, "tactile", "port", cfg.port, "must name the serial device (e.g. /dev/ttyUSB0)")
     scale = cfg.scale_ut_per_count
     if len(scale) not in (1, N_CHANNELS):
         raise fail(
@@ -333,36 +335,15 @@ def _tactile(cfg: TactileConfig, source: str) -> None:
 
 
 def _gripper(cfg: GripperConfig, source: str) -> None:
-    _text(source, "gripper", "port", cfg.port, "must name the serial device (e.g. /dev/ttyUSB0)")
     if cfg.closed_counts <= cfg.open_counts:
-        raise fail(
-            source,
-            "gripper",
-            "closed_counts",
-            f"must be above open_counts ({cfg.open_counts}): 0 is open, 255 closed",
-            cfg.closed_counts,
-        )
+        problem = f"must be above open_counts ({cfg.open_counts}): 0 is open, 255 closed"
+        raise fail(source, "gripper", "closed_counts", problem, cfg.closed_counts)
 
 
 def _pump(cfg: PumpConfig, source: str) -> None:
-    _text(source, "pump", "port", cfg.port, "must name the serial device (e.g. /dev/ttyUSB0)")
     if cfg.default_flow_ml_s > cfg.max_flow_ml_s:
-        raise fail(
-            source,
-            "pump",
-            "default_flow_ml_s",
-            f"must be from 0 to {cfg.max_flow_ml_s:g} (max_flow_ml_s)",
-            cfg.default_flow_ml_s,
-        )
-
-
-def _arm(cfg: ArmConfig, source: str) -> None:
-    _text(source, "arm", "host", cfg.host, "must be the arm's IP address or host name")
-
-
-def _scale(cfg: ScaleConfig, source: str) -> None:
-    _text(source, "scale", "port", cfg.port, "must name the serial device (e.g. /dev/ttyUSB0)")
-    _text(source, "scale", "command", cfg.command, 'must be the scale\'s print command (A&D: "Q")')
+        problem = f"must be from 0 to {cfg.max_flow_ml_s:g} (max_flow_ml_s)"
+        raise fail(source, "pump", "default_flow_ml_s", problem, cfg.default_flow_ml_s)
 
 
 _CHECKS: Final[dict[str, Any]] = {
@@ -370,9 +351,8 @@ _CHECKS: Final[dict[str, Any]] = {
     "tactile": _tactile,
     "gripper": _gripper,
     "pump": _pump,
-    "arm": _arm,
-    "scale": _scale,
 }
+"""The rules beyond each key's type, range and non-blankness (those are in the fields)."""
 
 
 def _drop_none(value: Any) -> Any:

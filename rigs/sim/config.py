@@ -135,11 +135,14 @@ def _validate(c: SimConfig, source: str, table: str) -> None:
         hz = getattr(getattr(c, section) if section else c, key)
         if abs(rate / hz - round(rate / hz)) > 1e-9:
             raise fail(source, where(section), key, divides, hz)
-    s = c.skin
-    if 3 * s.taxel_pitch_mm > s.pad_size_mm + 1e-9:
-        problem = f"must be <= pad_size_mm / 3 ({s.pad_size_mm / 3:g}): 3 x 3 taxels on the pad"
-        raise fail(source, where("skin"), "taxel_pitch_mm", problem, s.taxel_pitch_mm)
-    cam = c.camera
-    if math.dist(cam.position_mm, cam.look_at_mm) <= 50:
-        problem = "must be at least 50 mm from position_mm"
-        raise fail(source, where("camera"), "look_at_mm", problem, list(cam.look_at_mm))
+    s, cam = c.skin, c.camera
+    rules = (
+        (3 * s.taxel_pitch_mm <= s.pad_size_mm + 1e-9, "skin", "taxel_pitch_mm",
+         f"must be <= pad_size_mm / 3 ({s.pad_size_mm / 3:g}): 3 x 3 taxels on the pad"),
+        (math.dist(cam.position_mm, cam.look_at_mm) > 50, "camera", "look_at_mm",
+         "must be at least 50 mm from position_mm"),
+    )  # fmt: skip
+    for ok, section, key, problem in rules:
+        if not ok:
+            value = getattr(getattr(c, section), key)
+            raise fail(source, where(section), key, problem, value)
