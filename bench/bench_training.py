@@ -121,6 +121,18 @@ class _Step:
         forward_batch(self.model, self.info, images, tactile)
 
 
+def _fed_rate(
+    step: _Step, data: LoadedDataset, preset: Preset, *, workers: int, n_images: int, seed: int = 1
+) -> float:
+    """Images/s of training steps fed by the loader with ``workers`` processes."""
+    t0 = time.perf_counter()
+    n = 0
+    for b in _loader(data, preset, workers=workers, n_images=n_images, seed=seed):
+        step(*b)
+        n += len(b[0])
+    return n / (time.perf_counter() - t0)
+
+
 def model_rates(
     data: LoadedDataset, preset: Preset, *, autocast: bool, steps: int, workers: int
 ) -> dict[str, float]:
@@ -132,18 +144,10 @@ def model_rates(
     for i in range(steps):
         step(*batches[i % len(batches)])
     alone = steps * preset.batch_size / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    n = 0
-    for b in _loader(data, preset, workers=workers, n_images=steps * preset.batch_size, seed=1):
-        step(*b)
-        n += len(b[0])
-    together = n / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    n = 0
-    for b in _loader(data, preset, workers=0, n_images=steps * preset.batch_size, seed=2):
-        step(*b)
-        n += len(b[0])
-    together_0 = n / (time.perf_counter() - t0)
+    together = _fed_rate(step, data, preset, workers=workers, n_images=steps * preset.batch_size)
+    together_0 = _fed_rate(
+        step, data, preset, workers=0, n_images=steps * preset.batch_size, seed=2
+    )
     t0 = time.perf_counter()
     with torch.inference_mode():
         for i in range(steps):
