@@ -22,23 +22,13 @@ EVENT_MODES: Final = ("mark", "exclude")
 class LabelConfig:
     """Every setting of ``vt-label``; the options are generated from the fields."""
 
-    tolerance_ms: float = setting(
-        50.0, metavar="MS", unit="ms", help="largest tactile-camera time offset in a pair"
-    )
+    tolerance_ms: float = setting(50.0, metavar="MS", unit="ms")
     """A tactile frame pairs with the nearest camera frame at most this far away in log time."""
-    settle_s: float = setting(
-        0.5, metavar="S", unit="s", help="skip this long after the hold/fill phase starts"
-    )
+    settle_s: float = setting(0.5, metavar="S", unit="s")
     """The stable part of a grasp starts this long after the first hold/fill phase begins."""
-    event_window_s: float = setting(
-        0.5, metavar="S", unit="s", help="flag pairs this close to a slip/deformation"
-    )
+    event_window_s: float = setting(0.5, metavar="S", unit="s")
     """Pairs within this many seconds of a slip or deformation event are flagged."""
-    events: str = setting(
-        "mark",
-        choices=EVENT_MODES,
-        help="mark flagged pairs in the flags column, or exclude them",
-    )
+    events: str = setting("mark", choices=EVENT_MODES)
     """"mark": flagged pairs stay, named in ``flags``; "exclude": they are left out."""
     max_volume_ml: float | None = setting(
         None,
@@ -49,22 +39,13 @@ class LabelConfig:
     """Labelled range for the class count; None: each trial's own metadata."""
     image_size: tuple[int, int] = setting(IMAGE_SIZE, cli=False)
     """(height, width) of the stored JPEGs."""
-    image_fit: str = setting(
-        "squash",
-        choices=IMAGE_FITS,
-        help="resize the whole frame to the square (squash) or centre-crop it first (crop)",
-    )
+    image_fit: str = setting("squash", choices=IMAGE_FITS)
     """"squash" (whole frame resized, aspect ignored) or "crop" (centred square, resized)."""
-    image_roi: str = setting(
-        "log",
-        choices=IMAGE_ROIS,
-        help="cut frames to the log's camera region before fitting them (log; logs without one "
-        "keep the whole frame) or never (none: the paper's whole-frame dataset)",
-    )
+    image_roi: str = setting("log", choices=IMAGE_ROIS)
     """"log": cut each frame to the log's ``camera_roi_px`` (where the grasped cup sits) before
     fitting it, when the log has one; "none": always the whole frame (the paper's dataset)."""
     jpeg_quality: int = setting(JPEG_QUALITY, cli=False)
-    jobs: int = setting(1, flags=("-j",), metavar="N", help="worker processes")
+    jobs: int = setting(1, flags=("-j",), metavar="N")
     """Worker processes, one log each at a time (does not change the output)."""
     row_group_rows: int = setting(256, cli=False)
     """Rows per Parquet row group (fixed, so the bytes do not depend on the machine)."""

@@ -22,59 +22,31 @@ class RecordConfig:
     the fields). Options left None take the batch's recorded value on ``--resume`` (or the
     default for a new batch)."""
 
-    out: Path = setting(metavar="DIR", help="batch folder")  # noqa: RUF009 - a field with metadata
+    out: Path = setting(metavar="DIR")  # noqa: RUF009 - a field with metadata
     """The batch folder; created if missing."""
     rig: RigKind = setting("sim", help="the simulated rig or real devices")  # noqa: RUF009
     config_path: Path | None = setting(  # noqa: RUF009 - a field with metadata
-        None, option="--config", metavar="RIG.toml", help="rig config (TOML)"
+        None, option="--config", metavar="RIG.toml"
     )
     """TOML rig config (required for ``hardware``; optional ``[sim]`` settings for ``sim``)."""
-    trials: int | None = setting(None, metavar="N", help="trials in the batch (default 1)")
+    trials: int | None = setting(None, metavar="N")
     """Trials the batch should hold in total (default 1)."""
-    seed: int | None = setting(None, metavar="S", help="batch seed (default 0)")
+    seed: int | None = setting(None, metavar="S")
     """Batch seed; per-trial seeds derive from it (default 0)."""
-    volume_ml: float | None = setting(
-        None,
-        option="--volume",
-        metavar="ML",
-        unit="ml",
-        help="pre-measured volume of every trial (static) or the start volume (fill); "
-        "default: drawn per trial (static), 0 (fill)",
-    )
+    volume_ml: float | None = setting(None, option="--volume", metavar="ML", unit="ml")
     """Static trials: every trial holds this volume (default: the rig draws one per trial).
     Fill trials: the start volume (default 0)."""
-    fill_to_ml: float | None = setting(
-        None,
-        option="--fill-to",
-        metavar="ML",
-        unit="ml",
-        help="fill trials: pump to this volume (open loop)",
-    )
+    fill_to_ml: float | None = setting(None, option="--fill-to", metavar="ML", unit="ml")
     """Run fill trials to this volume under open-loop pump control."""
-    flow_ml_s: float | None = setting(
-        None,
-        option="--flow",
-        metavar="ML_S",
-        unit="ml/s",
-        help="pump flow of fill trials (default: the protocol's)",
-    )
+    flow_ml_s: float | None = setting(None, option="--flow", metavar="ML_S", unit="ml/s")
     """Pump flow of fill trials (default: the protocol's)."""
-    grip_force_n: float | None = setting(
-        None,
-        option="--grip-force",
-        metavar="N",
-        unit="N",
-        help="commanded grip force of every trial (default: the rig's, perturbed per trial "
-        "on the simulated rig)",
-    )
+    grip_force_n: float | None = setting(None, option="--grip-force", metavar="N", unit="N")
     """Commanded grip force of every trial, N (default: the rig's nominal force, which the
     simulated rig perturbs per trial). Training data for a closed loop whose grasp controller
     changes the grip should cover the forces it commands."""
-    hold_s: float | None = setting(
-        None, option="--hold", metavar="S", unit="s", help="hold time (default 5)"
-    )
+    hold_s: float | None = setting(None, option="--hold", metavar="S", unit="s")
     """Hold duration, s (default 5; fill trials: the settling hold after the fill)."""
-    realtime: bool = setting(False, help="pace the simulated rig to the wall clock")
+    realtime: bool = setting(False)
     """Pace the simulated rig to the wall clock (hardware always runs in real time)."""
     camera: bool | None = setting(
         None,

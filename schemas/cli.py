@@ -67,7 +67,7 @@ def option_name(s: Setting) -> str:
 def option_help(s: Setting) -> str:
     """The field's help with its unit in brackets and its default (unless the text already
     says what the default is)."""
-    text = s.help.rstrip(".") + (f" [{s.limits.unit}]" if s.limits.unit else "")
+    text = s.help.replace("``", "").rstrip(".") + (f" [{s.limits.unit}]" if s.limits.unit else "")
     shown = s.default
     if "default" in text.lower() or shown is dataclasses.MISSING:
         return text.replace("%", "%%")

@@ -95,23 +95,23 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-ORDER: Final = (
-    # (section, key, relation, other section, other key): a key against another key
-    ("cup", "bottom_diameter_mm", "<=", "cup", "top_diameter_mm"),
-    ("cup", "grasp_height_mm", "<", "cup", "height_mm"),
-    ("pump", "min_flow_ml_s", "<=", "pump", "nominal_flow_ml_s"),
-    ("pump", "nominal_flow_ml_s", "<=", "pump", "max_flow_ml_s"),
-    ("pump", "nozzle_height_mm", ">", "cup", "height_mm"),
-    ("gripper", "stroke_mm", ">", "cup", "top_diameter_mm"),
-    ("gripper", "min_speed_m_s", "<=", "gripper", "max_speed_m_s"),
-    ("gripper", "nominal_force_n", "<=", "gripper", "max_force_n"),
-    ("contact", "mu_kinetic", "<=", "contact", "mu_static"),
-    ("skin", "pad_size_mm", "<", "cup", "height_mm"),
-    ("camera", "jpeg_quality_min", "<=", "camera", "jpeg_quality_max"),
-    ("camera", "clutter_min", "<=", "camera", "clutter_max"),
-)
-"""The rules that relate one key to another (each key's own range is in its metadata): the
-cup fits the gripper and sits under the nozzle, minimum <= nominal <= maximum."""
+ORDER: Final = """
+cup.bottom_diameter_mm <= cup.top_diameter_mm
+cup.grasp_height_mm < cup.height_mm
+pump.min_flow_ml_s <= pump.nominal_flow_ml_s
+pump.nominal_flow_ml_s <= pump.max_flow_ml_s
+pump.nozzle_height_mm > cup.height_mm
+gripper.stroke_mm > cup.top_diameter_mm
+gripper.min_speed_m_s <= gripper.max_speed_m_s
+gripper.nominal_force_n <= gripper.max_force_n
+contact.mu_kinetic <= contact.mu_static
+skin.pad_size_mm < cup.height_mm
+camera.jpeg_quality_min <= camera.jpeg_quality_max
+camera.clutter_min <= camera.clutter_max
+"""
+"""The rules that relate one key to another, one ``section.key RELATION section.key`` a line
+(each key's own range is in its metadata): the cup fits the gripper and sits under the
+nozzle, minimum <= nominal <= maximum."""
 _RELATIONS: Final = {"<": operator.lt, "<=": operator.le, ">": operator.gt}
 
 
@@ -121,7 +121,9 @@ def _validate(c: SimConfig, source: str, table: str) -> None:
     def where(section: str) -> str:
         return ".".join(p for p in (table, section) if p)
 
-    for section, key, relation, other_section, other_key in ORDER:
+    for rule in ORDER.strip().splitlines():
+        left, relation, right = rule.split()
+        (section, key), (other_section, other_key) = left.split("."), right.split(".")
         value = getattr(getattr(c, section), key)
         limit = getattr(getattr(c, other_section), other_key)
         if not _RELATIONS[relation](value, limit):
