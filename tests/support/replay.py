@@ -13,6 +13,7 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,29 +41,53 @@ def tiny_checkpoint(
 
     folder = root / f"{modality}-{task}-{input_size}"
     dataset = write_dataset(folder / "dataset", n_trials=6, pairs_per_trial=6, image_size=24)
-    data = load_dataset(dataset)
-    preset = replace(
-        cpu(),
+    return _fit_and_save(
+        key,
+        dataset,
+        folder,
+        modality=modality,
+        task=task,
+        seed=3,
+        label="replay-test",
         epochs=1,
         batch_size=12,
         input_size=input_size,
-        frames_per_trial=None,
-        eval_frames_per_trial=None,
-        bf16_cpu=False,
-        channels_last=False,
-        num_workers=0,
     )
+
+
+def _fit_and_save(
+    key: tuple[str, str, int],
+    dataset: Path,
+    folder: Path,
+    *,
+    modality: str,
+    task: str,
+    seed: int,
+    label: str,
+    **preset: Any,
+) -> Path:
+    """Fit ``modality-task`` on every pair of ``dataset`` on the CPU (the CPU preset with
+    ``preset``'s changes, no frame sampling), save ``folder/model.ckpt`` and cache it."""
+    data = load_dataset(dataset)
     spec = FitSpec(
         variant=f"{modality}-{task}",
         config=ModelConfig(modality, task, n_classes(data.manifest.max_volume_ml)),  # type: ignore[arg-type]
-        preset=preset,
-        seed=3,
+        preset=replace(
+            cpu(),
+            frames_per_trial=None,
+            eval_frames_per_trial=None,
+            bf16_cpu=False,
+            channels_last=False,
+            num_workers=0,
+            **preset,
+        ),
+        seed=seed,
         device=torch.device("cpu"),
         autocast=False,
         show_progress=False,
     )
     rows = np.arange(len(data.pairs))
-    model, info, _ = fit(data, rows, None, spec=spec, label="replay-test", ctx=DistContext())
+    model, info, _ = fit(data, rows, None, spec=spec, label=label, ctx=DistContext())
     path = folder / "model.ckpt"
     save_checkpoint(path, model, info)
     _CACHE[key] = path
@@ -132,34 +157,19 @@ def sim_tactile_checkpoint(root: Path) -> Path:
         )
     )  # fmt: skip
     assert label_main([str(raw), "--out", str(folder / "dataset"), "-q"]) == 0
-    data = load_dataset(folder / "dataset")
-    preset = replace(
-        cpu(),
+    return _fit_and_save(
+        key,
+        folder / "dataset",
+        folder,
+        modality="tactile",
+        task="reg",
+        seed=5,
+        label="replay-sim",
         epochs=40,
         batch_size=16,
         lr=0.01,
         milestones=(),
-        frames_per_trial=None,
-        eval_frames_per_trial=None,
-        bf16_cpu=False,
-        channels_last=False,
-        num_workers=0,
     )
-    spec = FitSpec(
-        variant="tactile-reg",
-        config=ModelConfig("tactile", "reg", n_classes(data.manifest.max_volume_ml)),
-        preset=preset,
-        seed=5,
-        device=torch.device("cpu"),
-        autocast=False,
-        show_progress=False,
-    )
-    rows = np.arange(len(data.pairs))
-    model, info, _ = fit(data, rows, None, spec=spec, label="replay-sim", ctx=DistContext())
-    path = folder / "model.ckpt"
-    save_checkpoint(path, model, info)
-    _CACHE[key] = path
-    return path
 
 
 def tared_checkpoint(src: Path, dataset: Path, dst: Path) -> Path:
