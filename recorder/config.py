@@ -8,12 +8,13 @@ from pathlib import Path
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S
 from rigs.factory import RigKind
 from schemas.errors import ConfigError
-from schemas.files import FileReadError, open_regular
+from schemas.files import CONFIG_FILE_LIMIT, FileReadError, open_regular
 from schemas.metadata import MAX_VOLUME_ML
 from schemas.settings import setting
 
-MAX_SETTINGS_FILE_BYTES = 1024 * 1024
-"""``batch.json`` and a rig config are a few hundred bytes; a larger file is not one."""
+MAX_SETTINGS_FILE_BYTES = CONFIG_FILE_LIMIT
+"""``batch.json`` and a rig config are a few hundred bytes; a larger file is not one (the
+limit of every settings file, :data:`schemas.files.CONFIG_FILE_LIMIT`)."""
 
 
 @dataclass(slots=True)
