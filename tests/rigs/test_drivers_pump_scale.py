@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 
 import pytest
 
@@ -151,44 +152,44 @@ def test_pump_that_never_answers_fails_connect() -> None:
 # -- balance ---------------------------------------------------------------------------------------
 
 
-def test_scale_waits_for_a_stable_reading_and_converts_to_volume(pty: PtyDevice) -> None:
-    emu = ScaleEmulator(pty, grams=123.45, unstable_replies=2)
-    scale = SerialScale(ScaleConfig(port=pty.path, tare_g=23.45, timeout_s=0.3))
+@contextmanager
+def _scale(
+    pty: PtyDevice, *, grams: float, unstable_replies: int = 0, **config: float
+) -> Iterator[tuple[SerialScale, ScaleEmulator]]:
+    """A connected balance driver and its emulator on ``pty``; both stopped on exit."""
+    emu = ScaleEmulator(pty, grams=grams, unstable_replies=unstable_replies)
+    scale = SerialScale(ScaleConfig(port=pty.path, **config))  # type: ignore[arg-type]
     scale.connect()
     try:
-        grams = scale.read_g()
-        assert grams == pytest.approx(123.45)
-        assert scale.volume_ml(grams) == pytest.approx(100.0)
-        assert emu.requests == ["Q", "Q", "Q"]
+        yield scale, emu
     finally:
         scale.close()
         emu.stop()
 
 
+def test_scale_waits_for_a_stable_reading_and_converts_to_volume(pty: PtyDevice) -> None:
+    with _scale(pty, grams=123.45, unstable_replies=2, tare_g=23.45, timeout_s=0.3) as (scale, emu):
+        grams = scale.read_g()
+        assert grams == pytest.approx(123.45)
+        assert scale.volume_ml(grams) == pytest.approx(100.0)
+        assert emu.requests == ["Q", "Q", "Q"]
+
+
 def test_scale_refuses_other_units_and_reports_silence(pty: PtyDevice) -> None:
-    emu = ScaleEmulator(pty, grams=5.0)
-    scale = SerialScale(ScaleConfig(port=pty.path, timeout_s=0.2))
-    scale.connect()
-    try:
+    with _scale(pty, grams=5.0, timeout_s=0.2) as (scale, emu):
         emu.unit = "oz"
         with pytest.raises(DeviceError, match=r"reports in 'oz'; set the balance to grams"):
             scale.read_g()
         emu.silent = True
         with pytest.raises(DeviceError, match=r"scale on .*: no answer to 'Q' within 0.2 s"):
             scale.read_g()
-    finally:
-        scale.close()
-        emu.stop()
 
 
 def test_scale_that_never_settles_times_out(pty: PtyDevice) -> None:
-    emu = ScaleEmulator(pty, grams=50.0, unstable_replies=1000)
-    scale = SerialScale(ScaleConfig(port=pty.path, timeout_s=0.2, settle_timeout_s=0.3))
-    scale.connect()
-    try:
+    with _scale(pty, grams=50.0, unstable_replies=1000, timeout_s=0.2, settle_timeout_s=0.3) as (
+        scale,
+        _emu,
+    ):
         with pytest.raises(DeviceError, match=r"no stable reading within 0.3 s \(last 50 g, US\)"):
             scale.read_g()
         assert scale.read_any_g() == pytest.approx(50.0)
-    finally:
-        scale.close()
-        emu.stop()

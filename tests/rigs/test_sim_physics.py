@@ -109,6 +109,7 @@ def test_mean_bx_tracks_carried_weight(weight_trials: list[tuple[float, float]])
     assert bx[-1] - bx[0] > 30.0
 
 
+@pytest.mark.slow
 def test_mean_bz_tracks_grip_force() -> None:
     bz = []
     reported = []

@@ -32,6 +32,7 @@ def test_is_a_rig_with_the_protocol_devices() -> None:
     assert rig.ground_truth_ml() is None
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_bytes_and_other_seeds_differ() -> None:
     a = drive_trial(new_rig(), volume_ml=None, seed=42, hold_s=0.5)
     b = drive_trial(new_rig(), volume_ml=None, seed=42, hold_s=0.5)
