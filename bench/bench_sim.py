@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -29,9 +30,13 @@ from pathlib import Path
 
 import cv2
 
-from recorder.session import record_trial
-from rigs.rig import TrialSpec
-from rigs.sim import SimRig
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # the grasp-and-lift helper lives with the tests (tests.support)
+
+from recorder.session import record_trial  # noqa: E402
+from rigs.rig import TrialSpec  # noqa: E402
+from rigs.sim import SimRig  # noqa: E402
+from tests.support.sim import grasp_and_lift  # noqa: E402
 
 TARGET_RATIO = 20.0
 
@@ -45,15 +50,9 @@ def _cpu(fn: Callable[[], object], n: int) -> float:
 
 
 def _ready_trial(rig: SimRig, seed: int, *, fill: bool) -> None:
-    md = rig.begin_trial(
-        TrialSpec(
-            trial_id="bench", scenario="fill" if fill else "static", volume_ml=60.0, seed=seed
-        )
-    )
-    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=md["grip_force_n"])
-    rig.wait(1.0)
-    rig.arm.lift(0.05)
-    rig.wait(1.0)
+    """The cup grasped and lifted (and, for a fill, the pump running for 0.5 s)."""
+    scenario = "fill" if fill else "static"
+    grasp_and_lift(rig, TrialSpec(trial_id="bench", scenario=scenario, volume_ml=60.0, seed=seed))
     if fill:
         rig.pump.set(on=True, flow_ml_s=5.0)
         rig.wait(0.5)

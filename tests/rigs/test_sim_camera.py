@@ -13,7 +13,7 @@ from rigs.rig import TrialSpec
 from rigs.sim import SimConfig, SimRig
 from rigs.sim.roi import camera_roi_px, pinhole
 from schemas import topics
-from tests.support.sim import cup_pixels, drive_trial, new_rig
+from tests.support.sim import cup_pixels, drive_trial, grasp_and_lift, new_rig
 
 
 def _decode(data: bytes) -> np.ndarray:
@@ -31,12 +31,7 @@ def _frame_at(rig: SimRig, seconds: float, **trial: Any) -> np.ndarray:
             frames[t] = msg.data
 
     rig.subscribe(sink)
-    md = rig.begin_trial(TrialSpec(trial_id="cam", **trial))
-    rig.wait(0.2)
-    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=md["grip_force_n"])
-    rig.wait(1.0)
-    rig.arm.lift(0.05)
-    rig.wait(seconds - 1.2)
+    grasp_and_lift(rig, TrialSpec(trial_id="cam", **trial), open_s=0.2, lift_s=seconds - 1.2)
     rig.end_trial()
     rig.unsubscribe(sink)
     return _decode(frames[max(frames)])
@@ -110,11 +105,7 @@ def test_pump_stream_falls_from_the_nozzle_to_the_cup() -> None:
         rig.subscribe(
             lambda topic, t, p, m: frames.append(m.data) if topic == topics.CAMERA else None
         )
-        md = rig.begin_trial(TrialSpec(trial_id="s", scenario="fill", volume_ml=40.0, seed=12))
-        rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=md["grip_force_n"])
-        rig.wait(1.0)
-        rig.arm.lift(0.05)
-        rig.wait(1.0)
+        grasp_and_lift(rig, TrialSpec(trial_id="s", scenario="fill", volume_ml=40.0, seed=12))
         if pump:
             rig.pump.set(on=True, flow_ml_s=8.0)
         rig.wait(0.6)

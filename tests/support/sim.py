@@ -10,7 +10,7 @@ import numpy as np
 from google.protobuf.message import Message
 
 from recorder.protocol import ProtocolResult, run_trial
-from rigs.rig import Rig, TrialSpec
+from rigs.rig import LIFT_HEIGHT_M, Rig, TrialSpec
 from rigs.sim import SimConfig, SimRig
 from schemas import topics
 from schemas.messages import TactileFrame, TrialEvent
@@ -121,6 +121,22 @@ def drive_trial(
     return rec
 
 
+def grasp_and_lift(
+    rig: SimRig, spec: TrialSpec, *, open_s: float = 0.0, close_s: float = 1.0, lift_s: float = 1.0
+) -> dict[str, Any]:
+    """Begin the trial, then (in simulated seconds) wait ``open_s`` with the jaws open, close
+    on the cup at the rig's grip force for ``close_s``, lift it by the protocol's height and
+    wait ``lift_s``: a trial held in the air, for looking at frames or timing the rig. Returns
+    the trial info."""
+    info = rig.begin_trial(spec)
+    rig.wait(open_s)
+    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=info["grip_force_n"])
+    rig.wait(close_s)
+    rig.arm.lift(LIFT_HEIGHT_M)
+    rig.wait(lift_s)
+    return info
+
+
 @dataclass
 class CupPixels:
     """Where the cup, its water and the jet are drawn in one rendered frame (raw BGR, before
@@ -210,4 +226,13 @@ def new_rig(config: SimConfig | None = None) -> SimRig:
     return rig
 
 
-__all__ = ["BX", "BZ", "CupPixels", "Recording", "cup_pixels", "drive_trial", "new_rig"]
+__all__ = [
+    "BX",
+    "BZ",
+    "CupPixels",
+    "Recording",
+    "cup_pixels",
+    "drive_trial",
+    "grasp_and_lift",
+    "new_rig",
+]
