@@ -22,7 +22,7 @@ from schemas import topics as T
 from schemas.messages import TactileFrame, TrialEvent
 from schemas.metadata import TrialMetadata
 from tests.labeling.expect import expected_pairs, snapshot, write_dataset_logs
-from tests.support.labels import Synth, write_trial, write_trials
+from tests.support.labels import write_trial, write_trials
 
 BIN = Path(sys.executable).parent
 
@@ -31,8 +31,10 @@ BIN = Path(sys.executable).parent
 
 
 @pytest.fixture(scope="module")
-def logs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Synth]]:
-    return write_dataset_logs(tmp_path_factory.mktemp("raw"))
+def raw(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The folder of :func:`write_dataset_logs`'s logs."""
+    folder, _ = write_dataset_logs(tmp_path_factory.mktemp("raw"))
+    return folder
 
 
 # -- damaged and unusable inputs --------------------------------------------------------------------
@@ -69,9 +71,8 @@ def test_truncated_log_labeled_from_what_it_holds(
 
 
 def test_foreign_and_corrupt_logs_skipped_rest_exported(
-    logs: tuple[Path, dict[str, Synth]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    raw: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    raw, _ = logs
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "notes.mcap").write_text("not a log\n")
@@ -115,14 +116,13 @@ def test_same_trial_twice_keeps_the_first(
     ],
 )
 def test_bad_out_or_options_one_line_exit_2(
-    logs: tuple[Path, dict[str, Synth]],
+    raw: Path,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
     setup: str,
     args: list[str],
     message: str,
 ) -> None:
-    raw, _ = logs
     out = tmp_path / "out"
     if setup == "file":
         out.write_text("x")
@@ -136,9 +136,8 @@ def test_bad_out_or_options_one_line_exit_2(
 
 
 def test_dataset_of_another_version_refused(
-    logs: tuple[Path, dict[str, Synth]], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    raw: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    raw, _ = logs
     out = tmp_path / "ds"
     out.mkdir()
     (out / "manifest.json").write_text('{"dataset_version": "9.0"}')
