@@ -26,8 +26,8 @@ from schemas.messages import (
     VolumeSample,
 )
 from schemas.metadata import TrialMetadata, TrialOutcome
+from tests.support.logs import START_NS
 
-START_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z
 MS = 1_000_000
 S = 1_000_000_000
 
