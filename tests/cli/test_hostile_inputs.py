@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -62,6 +63,56 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
 
 
+@dataclass(frozen=True)
+class _Refusal:
+    """A command given an endless input where it expects a file."""
+
+    where: str
+    """The input's path under the test's folder."""
+    main: Callable[[list[str]], int]
+    argv: Callable[[Path, Path], list[str]]
+    """(the input, the test's folder) -> the command line."""
+    leaves_no: str = ""
+    """A path under the test's folder that the refused command must not create."""
+
+
+REFUSALS: dict[str, _Refusal] = {
+    "log_refused_by_vt_recover": _Refusal(
+        ".trial_0000.mcap.partial", recover_main, lambda path, _tmp: [str(path)]
+    ),
+    "log_refused_by_vt_replay": _Refusal(
+        "trial_0000.mcap",
+        replay_main,
+        lambda path, tmp: [str(path), "--model", str(tmp / "model.ckpt")],
+    ),
+    "rig_config_refused_by_vt_record": _Refusal(
+        "rig.toml",
+        record_main,
+        lambda path, tmp: ["--rig", "sim", "--config", str(path), "--out", str(tmp / "raw")],
+        leaves_no="raw",
+    ),
+    "batch_file_refused_by_vt_record_resume": _Refusal(
+        f"raw/{BATCH_FILE}",
+        record_main,
+        lambda path, _tmp: ["--out", str(path.parent), "--resume", "-q"],
+    ),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(ENDLESS))
+@pytest.mark.parametrize("case", sorted(REFUSALS))
+def test_endless_input(
+    case: str, kind: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    refusal = REFUSALS[case]
+    path = tmp_path / refusal.where
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ENDLESS[kind](path)
+    _one_line(refusal.main(refusal.argv(path, tmp_path)), capsys.readouterr().err, path)
+    if refusal.leaves_no:
+        assert not (tmp_path / refusal.leaves_no).exists()
+
+
 # -- trial logs ---------------------------------------------------------------------------------
 
 
@@ -76,26 +127,6 @@ def test_endless_input_log_refused_by_vt_check(
     assert code == 2 and "Traceback" not in out.out + out.err
     lines = out.out.strip().splitlines()
     assert len(lines) == 1 and "UNREADABLE" in lines[0] and "not a regular file" in lines[0]
-
-
-@pytest.mark.parametrize("kind", sorted(ENDLESS))
-def test_endless_input_log_refused_by_vt_recover(
-    kind: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    path = tmp_path / ".trial_0000.mcap.partial"
-    ENDLESS[kind](path)
-    code = recover_main([str(path)])
-    _one_line(code, capsys.readouterr().err, path)
-
-
-@pytest.mark.parametrize("kind", sorted(ENDLESS))
-def test_endless_input_log_refused_by_vt_replay(
-    kind: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    path = tmp_path / "trial_0000.mcap"
-    ENDLESS[kind](path)
-    code = replay_main([str(path), "--model", str(tmp_path / "model.ckpt")])
-    _one_line(code, capsys.readouterr().err, path)
 
 
 @pytest.mark.parametrize("kind", ["fifo", "symlink_to_dev_zero"])
@@ -168,28 +199,6 @@ def test_endless_input_run_record_refused_by_vt_train(
 
 
 # -- recording ----------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("kind", sorted(ENDLESS))
-def test_endless_input_rig_config_refused_by_vt_record(
-    kind: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    config = tmp_path / "rig.toml"
-    ENDLESS[kind](config)
-    code = record_main(["--rig", "sim", "--config", str(config), "--out", str(tmp_path / "raw")])
-    _one_line(code, capsys.readouterr().err, config)
-    assert not (tmp_path / "raw").exists()
-
-
-@pytest.mark.parametrize("kind", sorted(ENDLESS))
-def test_endless_input_batch_file_refused_by_vt_record_resume(
-    kind: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    out = tmp_path / "raw"
-    out.mkdir()
-    ENDLESS[kind](out / BATCH_FILE)
-    code = record_main(["--out", str(out), "--resume", "-q"])
-    _one_line(code, capsys.readouterr().err, out / BATCH_FILE)
 
 
 @pytest.mark.parametrize(
