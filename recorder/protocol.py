@@ -242,6 +242,13 @@ def command_gripper(
     plan: str = "",
 ) -> None:
     """Publish a ``GripperCommand`` (log time now) on GRIPPER_COMMAND, then send it."""
+    _publish_command(rig, position_m, speed_m_s, force_n, source, plan)
+    rig.gripper.command(position_m=position_m, speed_m_s=speed_m_s, force_n=force_n)
+
+
+def _publish_command(
+    rig: Rig, position_m: float, speed_m_s: float, force_n: float, source: str, plan: str
+) -> None:
     now = rig.clock.now_ns()
     msg = GripperCommand(
         command_time_ns=now,
@@ -252,7 +259,6 @@ def command_gripper(
         plan=plan,
     )
     rig.publish(GRIPPER_COMMAND, now, now, msg)
-    rig.gripper.command(position_m=position_m, speed_m_s=speed_m_s, force_n=force_n)
 
 
 def set_pump(rig: Rig, *, on: bool, flow_ml_s: float | None = None, source: str) -> None:
@@ -287,17 +293,8 @@ def _enter(rig: Rig, result: ProtocolResult, phase: str) -> None:
 def _open_gripper(rig: Rig, cfg: ProtocolConfig) -> None:
     # The open command has no set point of its own (each gripper opens fully); it is logged as a
     # command with the gripper's largest opening where the gripper states it, else NaN.
-    now = rig.clock.now_ns()
-    opening = getattr(rig.gripper, "max_opening_m", math.nan)
-    msg = GripperCommand(
-        command_time_ns=now,
-        position_m=float(opening),
-        speed_m_s=cfg.close_speed_m_s,
-        force_n=0.0,
-        source=PROTOCOL_SOURCE,
-        plan="open",
-    )
-    rig.publish(GRIPPER_COMMAND, now, now, msg)
+    opening = float(getattr(rig.gripper, "max_opening_m", math.nan))
+    _publish_command(rig, opening, cfg.close_speed_m_s, 0.0, PROTOCOL_SOURCE, "open")
     rig.gripper.open()
 
 

@@ -240,9 +240,14 @@ def test_a_sim_rig_config_sets_the_simulator(
     meta = open_log(out / "trial_0000.mcap").metadata
     assert meta.rig == "sim" and "bench-sim" in meta.rig_name
     config.write_text('[rig]\nkind = "sim"\n\n[sim]\nphysics_rate_hz = -5\n', encoding="utf-8")
-    assert record_main(["--config", str(config), "--out", str(tmp_path / "raw3"), "-q"]) == 2
+    argv = ["--config", str(config), "--out", str(tmp_path / "raw3"), "-q"]
+    _refused_in_one_line(argv, "physics_rate_hz", capsys)
+
+
+def _refused_in_one_line(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert record_main(argv) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "physics_rate_hz" in err
+    assert err.count("\n") == 1 and needle in err, err
 
 
 def test_a_rig_refused_at_start_leaves_no_batch_folder_created_before_the_rig_opened(
@@ -254,9 +259,8 @@ def test_a_rig_refused_at_start_leaves_no_batch_folder_created_before_the_rig_op
     config.write_text('[rig]\nkind = "sim"\n', encoding="utf-8")
     out = tmp_path / "raw"
     # A config for one kind of rig with --rig naming the other is refused.
-    assert record_main(["--rig", "hardware", "--config", str(config), "--out", str(out)]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "describes a sim rig" in err
+    argv = ["--rig", "hardware", "--config", str(config), "--out", str(out)]
+    _refused_in_one_line(argv, "describes a sim rig", capsys)
     assert not out.exists(), "a refused start leaves no folder"
 
 
