@@ -233,15 +233,21 @@ def test_live_view_to_a_file_and_a_broken_one_never_stop_the_recording(
 def test_a_sim_rig_config_sets_the_simulator(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    config = tmp_path / "sim.toml"
-    config.write_text('[rig]\nkind = "sim"\n\n[sim]\nname = "bench-sim"\n', encoding="utf-8")
+    config = _sim_config(tmp_path, '[sim]\nname = "bench-sim"\n')
     out = tmp_path / "raw"
     assert record_main(["--config", str(config), "--out", str(out), *QUICK]) == 0
     meta = open_log(out / "trial_0000.mcap").metadata
     assert meta.rig == "sim" and "bench-sim" in meta.rig_name
-    config.write_text('[rig]\nkind = "sim"\n\n[sim]\nphysics_rate_hz = -5\n', encoding="utf-8")
+    config = _sim_config(tmp_path, "[sim]\nphysics_rate_hz = -5\n")
     argv = ["--config", str(config), "--out", str(tmp_path / "raw3"), "-q"]
     _refused_in_one_line(argv, "physics_rate_hz", capsys)
+
+
+def _sim_config(folder: Path, tables: str = "") -> Path:
+    """A rig config of kind "sim" in ``folder`` with further TOML ``tables``."""
+    config = folder / "sim.toml"
+    config.write_text(f'[rig]\nkind = "sim"\n\n{tables}', encoding="utf-8")
+    return config
 
 
 def _refused_in_one_line(argv: list[str], needle: str, capsys: pytest.CaptureFixture[str]) -> None:
@@ -255,11 +261,9 @@ def test_a_rig_refused_at_start_leaves_no_batch_folder_created_before_the_rig_op
 ) -> None:
     # The batch folder was once created before the rig was opened: a rig that could not start
     # left an empty batch behind, which the next run refused to overwrite.
-    config = tmp_path / "sim.toml"
-    config.write_text('[rig]\nkind = "sim"\n', encoding="utf-8")
     out = tmp_path / "raw"
     # A config for one kind of rig with --rig naming the other is refused.
-    argv = ["--rig", "hardware", "--config", str(config), "--out", str(out)]
+    argv = ["--rig", "hardware", "--config", str(_sim_config(tmp_path)), "--out", str(out)]
     _refused_in_one_line(argv, "describes a sim rig", capsys)
     assert not out.exists(), "a refused start leaves no folder"
 
