@@ -161,16 +161,26 @@ def cup_pixels(
 ) -> list[CupPixels]:
     """Render a trial's frames at the moments the protocol holds the cup: standing (jaws
     open), grasped, lifting (moving: shake x3, motion blur), lifted, filling (the jet, sloshing),
-    lowering. The physics runs on a camera-free rig; two renderers draw the same world."""
+    lowering. The trial is run by the recorder's protocol on a camera-free rig (a fill: open
+    loop at 10 ml/s, 25 ml); the shots are taken as its phases begin and on the tactile frames
+    after them, by three renderers drawing the same world."""
     from rigs.sim.camera import CameraRenderer
     from rigs.sim.rig import sub_seeds
 
     rig = SimRig(camera=False)
     rig.connect()
-    scenario = "fill" if fill else "static"
-    md = rig.begin_trial(
-        TrialSpec(trial_id=f"roi{seed}", scenario=scenario, volume_ml=volume_ml, seed=seed)
+    spec = TrialSpec(
+        trial_id=f"roi{seed}",
+        scenario="fill" if fill else "static",
+        volume_ml=volume_ml,
+        target_ml=volume_ml + 25.0 if fill else None,
+        flow_ml_s=10.0 if fill else None,
+        hold_s=0.0 if fill else 0.5,
+        seed=seed,
     )
+    info = rig.begin_trial(spec)
+    if force_n is not None:
+        info["grip_force_n"] = force_n
     world = rig.world
     assert world is not None
     seeds = sub_seeds(seed)
@@ -197,25 +207,31 @@ def cup_pixels(
         mask = np.abs(frames[1] - frames[2]).max(axis=2) > threshold
         out.append(CupPixels(what, mask, frames[0].astype(np.uint8)))
 
-    shot("approach")
-    force = md["grip_force_n"] if force_n is None else force_n
-    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=force)
-    rig.wait(1.0)
-    shot("grasped")
-    rig.arm.lift(0.05)
-    for _ in range(3):
-        rig.wait(0.1)
-        shot("lifting")
-    rig.wait(0.6)
-    shot("lifted")
-    if fill:
-        rig.pump.set(on=True, flow_ml_s=10.0)
-        for _ in range(4):
-            rig.wait(0.5)
-            shot("fill")
-    rig.arm.lower()
-    rig.wait(0.15)
-    shot("lowering")
+    # phase -> what a shot at its start shows; then (what, tactile frames into the phase)
+    at_start = {"approach": "approach", "lift": "grasped", "fill": "lifted", "hold": "lifted"}
+    during = {
+        "lift": [("lifting", 1), ("lifting", 2), ("lifting", 3)],
+        "fill": [("fill", 5), ("fill", 10), ("fill", 15), ("fill", 20)],
+        "release": [("lowering", 2)],
+    }
+    phase = [""]
+    frames_into = [0]
+
+    def sink(topic: str, _log_ns: int, _pub_ns: int, msg: Message) -> None:
+        if topic == topics.EVENTS and msg.kind == TrialEvent.PHASE:
+            if msg.phase == "hold" and phase[0] == "fill":
+                return  # the cup stays lifted: already shot as the fill began
+            phase[0], frames_into[0] = msg.phase, 0
+            if msg.phase in at_start:
+                shot(at_start[msg.phase])
+        elif topic == topics.TACTILE:
+            frames_into[0] += 1
+            for what, n in during.get(phase[0], []):
+                if n == frames_into[0]:
+                    shot(what)
+
+    rig.subscribe(sink)
+    run_trial(rig, spec, trial_info=info)
     rig.end_trial()
     return out
 
