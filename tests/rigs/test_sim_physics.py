@@ -19,7 +19,7 @@ from rigs.sim.cup import G_M_S2, CupGeometry, level_mm, slosh_omega_rad_s
 from rigs.sim.world import Draws, World
 from schemas import vt_liquid_pb2 as pb
 from schemas.tactile import BX, BZ
-from tests.support.sim import Recording, drive_trial, new_rig
+from tests.support.sim import Recording, drive_trial, grasp_and_lift, new_rig
 
 
 def _weight_n(rec: Recording, rig: SimRig) -> float:
@@ -206,11 +206,7 @@ def test_excessive_grip_deforms_the_cup() -> None:
 
 def test_slosh_rings_at_the_cylinder_frequency_and_decays() -> None:
     rig = new_rig()
-    md = rig.begin_trial(TrialSpec(trial_id="s", volume_ml=100.0, seed=4))
-    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=md["grip_force_n"])
-    rig.wait(1.0)
-    rig.arm.lift(0.05)
-    rig.wait(1.0)
+    grasp_and_lift(rig, TrialSpec(trial_id="s", volume_ml=100.0, seed=4))
     rig.arm.move(dy_m=0.04)
     rig.wait(0.6)  # the move itself
     world = rig.world
@@ -264,11 +260,9 @@ def test_the_liquid_geometry_is_refreshed_by_the_physics_alone() -> None:
 
 def test_ground_truth_is_the_exact_integral_of_the_delivered_flow() -> None:
     rig = new_rig()
-    md = rig.begin_trial(TrialSpec(trial_id="f", scenario="fill", volume_ml=20.0, seed=8))
-    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=md["grip_force_n"])
-    rig.wait(1.0)
-    rig.arm.lift(0.05)
-    rig.wait(0.8)
+    md = grasp_and_lift(
+        rig, TrialSpec(trial_id="f", scenario="fill", volume_ml=20.0, seed=8), lift_s=0.8
+    )
     world = rig.world
     assert world is not None
     start = world.volume_ml
