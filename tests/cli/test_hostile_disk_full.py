@@ -19,18 +19,19 @@ import pytest
 
 from recorder.batch import BATCH_FILE, LOCK_NAME
 from recorder.cli import record_main
+from tests.support.errors import assert_one_line_error
 from tests.support.train_cli import fail_at_curves, limited_run, train_argv, write_tiny_preset
 from tests.support.training import write_dataset
 
 
-def _one_line(code: int, err: str, *needles: str) -> None:
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = [line for line in err.strip().splitlines() if " epoch " not in line]
-    lines = [line for line in lines if not line.startswith("reference ")]
-    assert len(lines) == 1, lines
-    for needle in needles:
-        assert needle in lines[0], lines
+def _one_line(code: int, err: str, *needles: object) -> None:
+    """vt-train prints its epochs and reference scores on stderr too: those lines do not count."""
+    assert_one_line_error(
+        code,
+        err,
+        *needles,
+        keep=lambda line: " epoch " not in line and not line.startswith("reference "),
+    )
 
 
 def _sha(path: Path) -> str:

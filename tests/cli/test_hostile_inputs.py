@@ -18,6 +18,7 @@ from labeling.cli import main as label_main
 from recorder.batch import BATCH_FILE
 from recorder.cli import check_main, record_main, recover_main
 from replay.cli import replay_main
+from tests.support.errors import assert_one_line_error
 from tests.support.logs import write_trial_log
 from tests.support.training import one_thread, write_dataset  # noqa: F401 (autouse fixture)
 from training.cli import main as train_main
@@ -40,13 +41,6 @@ ENDLESS: dict[str, Callable[[Path], None]] = {
     "symlink_to_dev_zero": _dev_zero,
     "directory": _directory,
 }
-
-
-def _one_line(code: int, err: str, name: object) -> None:
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and str(name) in lines[0], lines
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +102,7 @@ def test_endless_input(
     path = tmp_path / refusal.where
     path.parent.mkdir(parents=True, exist_ok=True)
     ENDLESS[kind](path)
-    _one_line(refusal.main(refusal.argv(path, tmp_path)), capsys.readouterr().err, path)
+    assert_one_line_error(refusal.main(refusal.argv(path, tmp_path)), capsys.readouterr().err, path)
     if refusal.leaves_no:
         assert not (tmp_path / refusal.leaves_no).exists()
 
@@ -136,7 +130,7 @@ def test_endless_input_log_named_to_vt_label_is_refused(
     path = tmp_path / "trial_0000.mcap"
     ENDLESS[kind](path)
     code = label_main([str(path), "--out", str(tmp_path / "ds"), "-q"])
-    _one_line(code, capsys.readouterr().err, path)
+    assert_one_line_error(code, capsys.readouterr().err, path)
     assert not (tmp_path / "ds").exists()
 
 
@@ -166,7 +160,7 @@ def test_endless_input_dataset_manifest_refused_by_vt_train(
     (ds / "manifest.json").unlink()
     ENDLESS[kind](ds / "manifest.json")
     code = train_main([str(ds), "--out", str(tmp_path / "run"), "--tactile", "raw"])
-    _one_line(code, capsys.readouterr().err, ds / "manifest.json")
+    assert_one_line_error(code, capsys.readouterr().err, ds / "manifest.json")
     assert not (tmp_path / "run").exists()
 
 
@@ -181,7 +175,7 @@ def test_endless_input_dataset_trial_file_refused_by_vt_train(
     ENDLESS[kind](victim)
     code = train_main([str(ds), "--out", str(tmp_path / "run"), "--tactile", "raw"])
     err = capsys.readouterr().err
-    _one_line(code, err, victim.name)
+    assert_one_line_error(code, err, victim.name)
     # a FIFO is refused as such; the symlink already as pointing out of the dataset folder
     assert "not a regular file" in err or "not a file inside the dataset folder" in err
 
@@ -195,7 +189,7 @@ def test_endless_input_run_record_refused_by_vt_train(
     ENDLESS[kind](run / "run.json")
     argv = [str(dataset), "--out", str(run), "--tactile", "raw", "--threads", "1"]
     code = train_main([*argv, "--modality", "tactile", "--task", "reg", "--folds", "2"])
-    _one_line(code, capsys.readouterr().err, run)
+    assert_one_line_error(code, capsys.readouterr().err, run)
 
 
 # -- recording ----------------------------------------------------------------------------------
@@ -206,11 +200,11 @@ def test_endless_input_run_record_refused_by_vt_train(
     ["[1, 2]", '"a string"', "{not json", '{"seed": 1, "volume": 3}', "\udcff"],
     ids=["a_list", "a_string", "not_json", "unknown_key", "not_utf8"],
 )
-def test_a_damaged_batch_file_is_one_line(
+def test_a_damaged_batch_file_isassert_one_line_error(
     content: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "raw"
     out.mkdir()
     (out / BATCH_FILE).write_bytes(content.encode("utf-8", "surrogateescape"))
     code = record_main(["--out", str(out), "--resume", "-q"])
-    _one_line(code, capsys.readouterr().err, out / BATCH_FILE)
+    assert_one_line_error(code, capsys.readouterr().err, out / BATCH_FILE)

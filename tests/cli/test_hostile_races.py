@@ -15,15 +15,9 @@ import pytest
 
 from recorder.batch import BATCH_FILE, LOCK_NAME
 from recorder.cli import check_main, record_main
+from tests.support.errors import assert_one_line_error
 
 BIN = Path(sys.executable).parent
-
-
-def _one_line(code: int, err: str, needle: str) -> None:
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and needle in lines[0], lines
 
 
 def _held(path: Path) -> IO[str]:
@@ -41,7 +35,7 @@ def test_two_batches_race_the_loser_of_an_existing_folder_exits_2_at_once(
         t0 = time.monotonic()
         code = record_main(["--out", str(out), "-q", "--hold", "0"])
         assert time.monotonic() - t0 < 5.0, "the loser waited"
-    _one_line(code, capsys.readouterr().err, "another vt-record is writing this batch")
+    assert_one_line_error(code, capsys.readouterr().err, "another vt-record is writing this batch")
     assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]
 
 
@@ -56,7 +50,7 @@ def test_two_batches_race_the_loser_of_a_resume_exits_2_and_keeps_the_partial(
     live.write_bytes(b"\x89MCAP0\r\n")
     with _held(out / LOCK_NAME):
         code = record_main(["--out", str(out), "-q", "--resume", "--trials", "2"])
-    _one_line(code, capsys.readouterr().err, "another vt-record is writing this batch")
+    assert_one_line_error(code, capsys.readouterr().err, "another vt-record is writing this batch")
     assert live.read_bytes() == b"\x89MCAP0\r\n"
 
 
