@@ -228,9 +228,10 @@ def test_slosh_rings_at_the_cylinder_frequency_and_decays() -> None:
     assert second < first  # damped
 
 
-def test_the_liquid_geometry_is_refreshed_by_the_physics_alone() -> None:
-    # A bare World, stepped without a rig or a renderer: the level and the sloshing mode still
-    # follow the volume, refreshed every geometry period on the physics path.
+def test_the_liquid_geometry_is_refreshed_by_the_physics_alone_not_by_the_camera() -> None:
+    # The level and the sloshing mode were once refreshed only when the camera drew a frame, so a
+    # camera-free rig's physics differed. A bare World, stepped without a rig or a renderer: they
+    # still follow the volume, refreshed every geometry period on the physics path.
     cfg = SimConfig()
     geo = CupGeometry.from_config(cfg.cup)
     draws = Draws(
