@@ -52,9 +52,8 @@ def test_same_seed_gives_identical_bytes_and_other_seeds_differ() -> None:
     assert all(x != y for x, y in zip(tact_a, tact_c, strict=True))
 
 
-def test_streams_rates_order_and_clock() -> None:
-    rig = new_rig()
-    rec = drive_trial(rig, volume_ml=50.0, seed=1, hold_s=0.5)
+def test_streams_rates_order_and_clock(short_sim_trial: Recording) -> None:
+    rec = short_sim_trial  # static, 50 ml, seed 1
     start = SIM_EPOCH_NS
     assert rec.metadata["start_time_ns"] == start
     times = [t for _n, t, _p, _m in rec.messages]
