@@ -255,8 +255,9 @@ def run_fill_batch(
         results: dict[str, list[FillRun]] = {name: [] for name, _, _ in settings.variants()}
         stop = StopSignal()
         with sigint_stops(stop):
-            if lock.create():  # planned again under the lock
+            if lock.create():  # planned again under the lock: another batch may have started
                 plan = plan_fills(out, given, runs=runs, resume=resume)
+                settings = plan.settings
             clean_stale(out, plan.existing, prefix=FILL_PREFIX)
             if plan.pending:
                 write_settings_file(out / BATCH_FILE, settings.to_json())
