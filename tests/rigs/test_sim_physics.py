@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from recorder.protocol import ProtocolConfig
 from rigs.rig import TrialSpec
 from rigs.sim import SimConfig, SimRig
 from rigs.sim.cup import G_M_S2, CupGeometry, level_mm, slosh_omega_rad_s
@@ -131,7 +132,9 @@ def test_lift_shows_in_bx() -> None:
     rec = drive_trial(rig, volume_ml=120.0, seed=3, hold_s=1.0)
     t, x = rec.tactile()
     bx = x[:, list(BX)].mean(axis=1)
-    before = bx[(t > rec.phases["close"] + 0.6) & (t < rec.phases["lift"])].mean()
+    # the protocol's settle: the cup grasped on the table, after contact and before the lift
+    settled = t >= rec.phases["lift"] - ProtocolConfig().settle_s
+    before = bx[settled & (t < rec.phases["lift"])].mean()
     lifted = bx[(t >= rec.phases["lift"]) & (t < rec.phases["lift"] + 0.4)].max()
     assert lifted - before > 20.0
 
