@@ -23,12 +23,10 @@ class RecordConfig:
     the fields). Options left None take the batch's recorded value on ``--resume`` (or the
     default for a new batch)."""
 
-    out: Path = setting(metavar="DIR")  # noqa: RUF009 - a field with metadata
+    out: Path = setting(metavar="DIR")
     """The batch folder; created if missing."""
-    rig: RigKind = setting("sim", help="the simulated rig or real devices")  # noqa: RUF009
-    config_path: Path | None = setting(  # noqa: RUF009 - a field with metadata
-        None, option="--config", metavar="RIG.toml"
-    )
+    rig: RigKind = setting("sim", help="the simulated rig or real devices")
+    config_path: Path | None = setting(None, option="--config", metavar="RIG.toml")
     """TOML rig config (required for ``hardware``; optional ``[sim]`` settings for ``sim``)."""
     trials: int | None = setting(None, metavar="N")
     """Trials the batch should hold in total (default 1)."""

@@ -48,9 +48,9 @@ def _plan_takes_tactile() -> bool:
 class TrainConfig:
     """Every ``vt-train`` option (one per field, generated), validated by :meth:`resolve`."""
 
-    dataset: Path = setting(option="", metavar="DATASET", help="vt-label output folder")  # noqa: RUF009
+    dataset: Path = setting(option="", metavar="DATASET", help="vt-label output folder")
     """A ``vt-label`` output folder (manifest.json + trials/)."""
-    out: Path = setting(metavar="RUN", help="run folder (created, or resumed)")  # noqa: RUF009
+    out: Path = setting(metavar="RUN", help="run folder (created, or resumed)")
     """The run folder; created, or resumed if it holds this same run."""
     preset: str = setting("cpu", help="paper, cpu or a preset .toml file")
     """``paper`` (Zhu et al., needs a GPU) or ``cpu`` (the demo-sized preset)."""
@@ -66,7 +66,7 @@ class TrainConfig:
         None, metavar="N", help="override the preset's epochs (default: the preset's)"
     )
     """Overrides the preset's epoch count (recorded as a difference from the paper)."""
-    pretrained: Path | None = setting(  # noqa: RUF009 - a field with metadata
+    pretrained: Path | None = setting(
         None, metavar="PATH", help="ImageNet resnet34 state dict (torchvision naming)"
     )
     """ImageNet ResNet-34 state dict in torchvision naming (.pth or .safetensors)."""

@@ -31,7 +31,7 @@ class Preset:
     """Training epochs per model."""
     batch_size: int = setting(low=2)
     """Global batch; split evenly over DDP processes."""
-    optimizer: Optimizer = setting()  # noqa: RUF009 - a field with metadata
+    optimizer: Optimizer = setting()
     """``sgd`` or ``adamw``."""
     lr: float = setting(above=0)
     """Learning rate at the start (after the warm-up)."""

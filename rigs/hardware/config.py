@@ -97,7 +97,7 @@ class TactileConfig:
 
     port: str = _port()
     baudrate: int = _baud(115200)
-    format: TactileFormat = setting("binary")  # noqa: RUF009 - a field with metadata
+    format: TactileFormat = setting("binary")
     """"ascii": 27 numbers per line; "binary": 0xAA 0x55, 27 float32 LE, CRC-16/CCITT-FALSE."""
     sensor_id: str = setting("skin0", help="written into each TactileFrame's sensor_id")
     rate_hz: float = setting(10.0, unit="Hz", low=0.1, high=10_000.0)
@@ -210,7 +210,7 @@ class RigConfig:
     """A whole rig config file, validated; ``kind``, ``name`` and ``container`` are the
     ``[rig]`` table."""
 
-    kind: RigKind = setting("hardware")  # noqa: RUF009 - a field with metadata
+    kind: RigKind = setting("hardware")
     """"sim": the simulated rig; its ``[sim]`` table is passed to it and no device table is
     needed."""
     name: str = setting("")
