@@ -9,6 +9,7 @@ from typing import Any, Final
 
 from labeling.contract import DATASET_VERSION, IMAGE_FITS, IMAGE_ROIS, IMAGE_SIZE, JPEG_QUALITY
 from schemas.errors import ConfigError
+from schemas.events import FLAG_KINDS, SETTLE_S
 from schemas.settings import setting
 
 LABELER_VERSION: Final = "2"
@@ -24,7 +25,7 @@ class LabelConfig:
 
     tolerance_ms: float = setting(50.0, metavar="MS", unit="ms")
     """A tactile frame pairs with the nearest camera frame at most this far away in log time."""
-    settle_s: float = setting(0.5, metavar="S", unit="s")
+    settle_s: float = setting(SETTLE_S, metavar="S", unit="s")
     """The stable part of a grasp starts this long after the first hold/fill phase begins."""
     event_window_s: float = setting(0.5, metavar="S", unit="s")
     """Pairs within this many seconds of a slip or deformation event are flagged."""
@@ -107,5 +108,5 @@ class LabelConfig:
             "settle_s": self.settle_s,
             "events": self.events,
             "event_window_s": self.event_window_s,
-            "event_kinds": ["slip", "deformation"],
+            "event_kinds": list(FLAG_KINDS),
         }

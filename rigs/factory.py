@@ -42,7 +42,9 @@ def make_rig(
 
         sim_config = None
         if rig_config is not None and rig_config.sim:
-            sim_config = SimConfig.from_dict(rig_config.sim)
+            sim_config = SimConfig.from_dict(
+                rig_config.sim, source=rig_config.source or str(config_path), table="sim"
+            )
         return SimRig(sim_config, realtime=realtime, camera=camera)
     if rig_config is None:
         raise ConfigError("a hardware rig needs a rig config (--config RIG.toml)")

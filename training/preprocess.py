@@ -13,7 +13,7 @@ The paper's pipeline: resize to 256x256, random 224x224 crops when training, the
 evaluating. With a smaller ``input_size`` the resize keeps the paper's ratio
 (``resize = round(input_size * 256 / 224)``). Images are handled as uint8 until they are on the
 compute device: shipping float32 batches between loader processes costs more than decoding
-(see MEASURED.md).
+(docs/benchmarks.md, the loader measurements).
 """
 
 from __future__ import annotations

@@ -114,8 +114,8 @@ def paper() -> Preset:
 
 
 def cpu() -> Preset:
-    """A model that is useful within minutes on 2 CPU cores (the demo), sized from MEASURED.md
-    and ``bench/bench_training.py``.
+    """A model that is useful within minutes on 2 CPU cores (the demo), sized from the training
+    speed measured in docs/benchmarks.md (``bench/bench_training.py``).
 
     Differences from ``paper``, each with its reason:
 
