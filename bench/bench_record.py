@@ -151,7 +151,10 @@ class ReplayRig(Rig):
         return None
 
 
-def _replay_protocol(seconds: float) -> Any:
+def _wait_protocol(seconds: float) -> Any:
+    """A trial protocol that only lets the rig run for ``seconds`` (its clock's seconds), so
+    that what is timed is the recording of the samples, not a grasp."""
+
     def protocol(rig: Rig, spec: TrialSpec, **_: Any) -> ProtocolResult:
         rig.wait(seconds)
         return ProtocolResult()
@@ -170,7 +173,7 @@ def bench_write_path(
         TrialSpec(trial_id="bench"),
         path,
         config=RecordingConfig(fsync=fsync),
-        protocol=_replay_protocol(seconds),
+        protocol=_wait_protocol(seconds),
     )
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0
@@ -278,20 +281,12 @@ def _sim_run(seconds: float, folder: Path | None, *, realtime: bool = False) -> 
         rig.end_trial()
     else:
         path = folder / f"sim_{time.monotonic_ns()}.mcap"
-        result = record_trial(rig, spec, path, protocol=_sim_protocol(seconds))
+        result = record_trial(rig, spec, path, protocol=_wait_protocol(seconds))
         assert result.status == "complete", result.message()
         path.unlink()
     out = {"cpu_s": time.process_time() - cpu0, "wall_s": time.perf_counter() - wall0}
     rig.disconnect()
     return out
-
-
-def _sim_protocol(seconds: float) -> Any:
-    def protocol(rig: Rig, spec: TrialSpec, **_: Any) -> ProtocolResult:
-        rig.wait(seconds)
-        return ProtocolResult()
-
-    return protocol
 
 
 def _bench_sim(*, quick: bool, folder: Path, repeats: int) -> None:
