@@ -392,20 +392,39 @@ def run_references(
     ``folds`` and scored on ``test_rows``."""
     x, names = reference_features(data, mode)
     return {
-        kind: cross_validate(
-            kind,
-            x,
-            data.pairs.volume_ml,
-            data.pairs.trial_id,
-            folds,
-            test_rows,
-            seed=seed,
-            max_volume_ml=float(data.manifest.max_volume_ml),
-            tactile_mode=mode,
-            features=names,
-        )
+        kind: _cross_validate_on(data, kind, x, names, folds, test_rows, seed=seed, mode=mode)
         for kind in kinds
     }
+
+
+def _cross_validate_on(
+    data: LoadedDataset,
+    kind: str,
+    x: np.ndarray,
+    names: list[str],
+    folds: list[Fold],
+    test_rows: list[np.ndarray],
+    *,
+    seed: int,
+    mode: str,
+    name: str | None = None,
+) -> ReferenceResult:
+    """:func:`cross_validate` of ``kind`` on the features ``x`` (named ``names``) of ``data``'s
+    rows, against their volumes, grouped by trial, clipped to the manifest's maximum volume;
+    ``mode`` is the input the result names (a tactile mode, or ``image``)."""
+    return cross_validate(
+        kind,
+        x,
+        data.pairs.volume_ml,
+        data.pairs.trial_id,
+        folds,
+        test_rows,
+        seed=seed,
+        max_volume_ml=float(data.manifest.max_volume_ml),
+        tactile_mode=mode,
+        features=names,
+        name=name,
+    )
 
 
 def image_features(data: LoadedDataset, side: int = IMAGE_GRID) -> np.ndarray:
@@ -431,16 +450,6 @@ def run_image_reference(
     x = image_features(data)
     side = IMAGE_GRID
     names = [f"px{r}_{c}_{ch}" for r in range(side) for c in range(side) for ch in "rgb"]
-    return cross_validate(
-        "ridge",
-        x,
-        data.pairs.volume_ml,
-        data.pairs.trial_id,
-        folds,
-        test_rows,
-        seed=seed,
-        max_volume_ml=float(data.manifest.max_volume_ml),
-        tactile_mode="image",
-        features=names,
-        name=IMAGE_REFERENCE,
+    return _cross_validate_on(
+        data, "ridge", x, names, folds, test_rows, seed=seed, mode="image", name=IMAGE_REFERENCE
     )
