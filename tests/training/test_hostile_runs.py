@@ -10,42 +10,29 @@ from pathlib import Path
 
 import pytest
 
-from tests.support.train_cli import fail_at_curves, train_argv, write_tiny_preset
-from tests.support.training import write_dataset
+from tests.support.errors import assert_one_line_error
+from tests.support.train_cli import fail_at_curves, train_argv
 from training.cli import main as train_main
 from training.run_folder import RUN_LOCK, run_status
 
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_dataset(
-        tmp_path_factory.mktemp("runs-ds") / "ds", n_trials=4, pairs_per_trial=4, image_size=24
-    )
-
-
-@pytest.fixture(scope="module")
-def preset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_tiny_preset(tmp_path_factory.mktemp("runs-preset") / "tiny.toml")
+pytestmark = pytest.mark.slow  # every test is a whole vt-train run or two
 
 
 def _one_line(capsys: pytest.CaptureFixture[str], code: int, needle: str) -> None:
     err = capsys.readouterr().err
-    assert code == 2, err
-    lines = [line for line in err.strip().splitlines() if line.startswith("vt-train:")]
-    assert len(lines) == 1 and needle in lines[0], err
-    assert "Traceback" not in err
+    assert_one_line_error(code, err, needle, keep=lambda line: line.startswith("vt-train:"))
 
 
 def test_a_failed_run_is_marked_and_the_corrected_command_replaces_it(
-    dataset: Path, preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_dataset: Path, tiny_preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
-    assert fail_at_curves(dataset, run, preset).returncode == 2
+    assert fail_at_curves(tiny_dataset, run, tiny_preset).returncode == 2
     old = json.loads((run / "run.json").read_text())
     assert run_status(old) == "failed" and old["error"]
     old_ckpt = (run / "tactile-reg" / "model.ckpt").read_bytes()
     # the corrected command, with another configuration: the failed run is moved aside
-    assert train_main(train_argv(dataset, run, preset, "--seed", "6")) == 0
+    assert train_main(train_argv(tiny_dataset, run, tiny_preset, "--seed", "6")) == 0
     err = capsys.readouterr().err
     aside = tmp_path / "run.failed-1"
     assert f"moved it to {aside}" in err
@@ -56,7 +43,7 @@ def test_a_failed_run_is_marked_and_the_corrected_command_replaces_it(
     # a finished run is still not replaced by another configuration
     _one_line(
         capsys,
-        train_main(train_argv(dataset, run, preset, "--seed", "7")),
+        train_main(train_argv(tiny_dataset, run, tiny_preset, "--seed", "7")),
         "finished run with another configuration",
     )
     assert json.loads((run / "run.json").read_text())["config"]["seed"] == 6
@@ -75,28 +62,28 @@ def _stopped_run(run: Path, dataset: Path, preset: Path, status: str) -> None:
 @pytest.mark.parametrize("status", ["interrupted", "running"])
 def test_a_run_that_stopped_without_finishing_is_replaced(
     status: str,
-    dataset: Path,
-    preset: Path,
+    tiny_dataset: Path,
+    tiny_preset: Path,
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     run = tmp_path / "run"
-    _stopped_run(run, dataset, preset, status)
+    _stopped_run(run, tiny_dataset, tiny_preset, status)
     capsys.readouterr()
-    assert train_main(train_argv(dataset, run, preset, "--seed", "6")) == 0
+    assert train_main(train_argv(tiny_dataset, run, tiny_preset, "--seed", "6")) == 0
     assert f"({status})" in capsys.readouterr().err
     assert (tmp_path / "run.failed-1" / "run.json").exists()
 
 
 def test_a_run_another_vt_train_is_writing_is_not_replaced(
-    dataset: Path, preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_dataset: Path, tiny_preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
-    _stopped_run(run, dataset, preset, "running")
+    _stopped_run(run, tiny_dataset, tiny_preset, "running")
     capsys.readouterr()
     with open(run / RUN_LOCK, "a", encoding="utf-8") as held:
         fcntl.flock(held.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        code = train_main(train_argv(dataset, run, preset, "--seed", "6"))
+        code = train_main(train_argv(tiny_dataset, run, tiny_preset, "--seed", "6"))
     _one_line(capsys, code, "another vt-train is running in it")
     assert not (tmp_path / "run.failed-1").exists()
 

@@ -12,55 +12,32 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tests.support.training import one_thread, write_dataset  # noqa: F401 (an autouse fixture)
+from tests.support.errors import assert_one_line_error
+from tests.support.training import write_dataset
 from training.checkpoint import load_checkpoint
 from training.cli import main
 from training.experiment import ExperimentPlan
 from training.train import FitSpec
 
-TINY_PRESET = """\
-base = "cpu"
-input_size = 16
-epochs = 2
-batch_size = 8
-frames_per_trial = 4
-eval_frames_per_trial = "all"
-bf16_cpu = false
-num_workers = 0
-"""
-
-
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_dataset(
-        tmp_path_factory.mktemp("cli") / "ds", n_trials=4, pairs_per_trial=4, image_size=24
-    )
-
-
-@pytest.fixture(scope="module")
-def preset(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("preset") / "tiny.toml"
-    path.write_text(TINY_PRESET)
-    return path
-
 
 def _one_line_error(capsys: pytest.CaptureFixture[str], argv: list[str], match: str) -> None:
-    assert main(argv) == 2
+    code = main(argv)
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("vt-train: error: "), err
-    assert match in err, err
+    line = assert_one_line_error(code, err, match)
+    assert err.count("\n") == 1 and line.startswith("vt-train: error: "), err
 
 
+@pytest.mark.slow
 def test_a_tiny_run_writes_table_records_checkpoints_and_resumes(
-    dataset: Path, preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_dataset: Path, tiny_preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
     argv = [
-        str(dataset),
+        str(tiny_dataset),
         "--out",
         str(run),
         "--preset",
-        str(preset),
+        str(tiny_preset),
         "--modality",
         "fused",
         "--task",
@@ -113,7 +90,7 @@ def test_a_tiny_run_writes_table_records_checkpoints_and_resumes(
 
 
 def test_bad_datasets_exit_2_with_one_line(
-    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = ["--out", str(tmp_path / "run")]
     _one_line_error(capsys, [str(tmp_path / "absent"), *out], "no such dataset folder")
@@ -138,9 +115,9 @@ def test_bad_datasets_exit_2_with_one_line(
 
 
 def test_bad_options_exit_2_with_one_line(
-    dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    base = [str(dataset), "--out", str(tmp_path / "run")]
+    base = [str(tiny_dataset), "--out", str(tmp_path / "run")]
     _one_line_error(capsys, [*base, "--modality", "sonar"], "--modality 'sonar'")
     _one_line_error(capsys, [*base, "--folds", "1"], "at least 2 folds")
     _one_line_error(capsys, [*base, "--folds", "9"], "4 trials cannot make 9 grouped folds")
@@ -154,11 +131,12 @@ def test_bad_options_exit_2_with_one_line(
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("mine")
     _one_line_error(
-        capsys, [str(dataset), "--out", str(tmp_path / "junk")], "holds no vt-train run"
+        capsys, [str(tiny_dataset), "--out", str(tmp_path / "junk")], "holds no vt-train run"
     )
     assert (tmp_path / "junk" / "notes.txt").read_text() == "mine"
 
 
+@pytest.mark.slow
 def test_the_console_script_exits_2_on_a_missing_dataset(tmp_path: Path) -> None:
     exe = Path(sys.executable).parent / "vt-train"
     res = subprocess.run(
@@ -231,12 +209,12 @@ needs_spec_input = pytest.mark.skipif(
 
 
 @needs_plan_inputs
-def test_tactile_option_chooses_the_inputs_to_train(dataset: Path, tmp_path: Path) -> None:
+def test_tactile_option_chooses_the_inputs_to_train(tiny_dataset: Path, tmp_path: Path) -> None:
     from training.cli import TrainConfig
     from training.ddp import DistContext
 
     def inputs(**kw: object) -> tuple[str, ...]:
-        cfg = TrainConfig(dataset=dataset, out=tmp_path / "run", **kw)  # type: ignore[arg-type]
+        cfg = TrainConfig(dataset=tiny_dataset, out=tmp_path / "run", **kw)  # type: ignore[arg-type]
         return cfg.resolve(DistContext()).tactile_inputs
 
     assert inputs() == ("tared",)  # the default
@@ -267,13 +245,22 @@ def test_tared_on_trials_without_a_baseline_is_refused_with_one_line(
     assert vision.resolve(DistContext()).modalities == ("vision",)
 
 
+@pytest.mark.slow
 @needs_plan_inputs
 @needs_spec_input
 def test_a_run_with_both_tactile_inputs_records_each_in_its_checkpoint(
-    dataset: Path, preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tiny_dataset: Path, tiny_preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
-    argv = [str(dataset), "--out", str(run), "--preset", str(preset), "--modality", "tactile"]
+    argv = [
+        str(tiny_dataset),
+        "--out",
+        str(run),
+        "--preset",
+        str(tiny_preset),
+        "--modality",
+        "tactile",
+    ]
     assert main([*argv, "--task", "reg", "--folds", "2", "--tactile", "all"]) == 0
     record = json.loads((run / "run.json").read_text())
     assert record["config"]["tactile_inputs"] == ["tared", "raw"]
