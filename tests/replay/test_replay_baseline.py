@@ -13,8 +13,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from labeling.cli import main as label_main
-from recorder.batch import run_batch
-from recorder.config import RecordConfig
 from recorder.writer import TrialWriter
 from replay import estimator as estimator_module
 from replay.baseline import BaselineTracker, log_baseline
@@ -28,7 +26,12 @@ from schemas.errors import CheckpointError
 from schemas.log import open_log
 from schemas.metadata import TrialOutcome
 from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES, pre_contact_baseline
-from tests.support.replay import sim_grip_checkpoint, sim_tactile_checkpoint, tared_checkpoint
+from tests.support.replay import (
+    record_sim_fill,
+    sim_grip_checkpoint,
+    sim_tactile_checkpoint,
+    tared_checkpoint,
+)
 from tests.support.training import one_thread  # noqa: F401  (one torch thread in this module)
 from training.inference import predict
 
@@ -41,12 +44,7 @@ def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def fill_log(work: Path) -> Path:
     """An open-loop fill to 40 ml on the simulated rig (with its camera, so it can be labeled)."""
-    out = work / "raw"
-    cfg = RecordConfig(
-        out=out, rig="sim", trials=1, seed=2, fill_to_ml=40, flow_ml_s=15, hold_s=0.5, quiet=True
-    )
-    assert not run_batch(cfg).error
-    return out / "trial_0000.mcap"
+    return record_sim_fill(work / "raw")
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.batch import run_batch
-from recorder.config import RecordConfig
 from recorder.writer import TrialWriter
 from replay.cli import replay_main
 from replay.filters import FilterConfig
@@ -19,6 +17,7 @@ from schemas import topics as T
 from schemas.log import open_log
 from schemas.metadata import TrialOutcome
 from tests.support.replay import (
+    record_sim_fill,
     rewrite_checkpoint,
     rrd_entities,
     run_cli,
@@ -40,12 +39,7 @@ def ckpt(work: Path) -> Path:
 @pytest.fixture(scope="module")
 def fill_log(work: Path) -> Path:
     """An open-loop fill to 40 ml on the simulated rig, recorded by vt-record's batch API."""
-    out = work / "raw"
-    cfg = RecordConfig(
-        out=out, rig="sim", trials=1, seed=2, fill_to_ml=40, flow_ml_s=15, hold_s=0.5, quiet=True
-    )
-    assert not run_batch(cfg).error
-    return out / "trial_0000.mcap"
+    return record_sim_fill(work / "raw")
 
 
 def _without(src: Path, dst: Path, topic: str) -> Path:
@@ -87,6 +81,7 @@ def replayed(fill_log: Path, ckpt: Path, work: Path) -> dict[str, Path]:
     return out
 
 
+@pytest.mark.slow
 def test_replay_writes_a_verified_rrd_with_every_view(
     replayed: dict[str, Path], fill_log: Path
 ) -> None:
@@ -126,6 +121,7 @@ def test_replay_writes_a_verified_rrd_with_every_view(
     assert Path(s["plot"]).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_replaying_twice_gives_identical_estimates(
     replayed: dict[str, Path], fill_log: Path, ckpt: Path, work: Path
 ) -> None:
@@ -143,6 +139,7 @@ def test_replaying_twice_gives_identical_estimates(
     assert all(len(p) == 15 for *_, p in first)
 
 
+@pytest.mark.slow
 def test_estimate_log_opens_in_rerun(replayed: dict[str, Path], work: Path) -> None:
     res = run_cli("rerun", "mcap", "convert", replayed["est"], "-o", work / "est.rrd")
     assert res.returncode == 0, res.stderr
@@ -245,6 +242,7 @@ def test_usage_errors_are_one_line(fill_log: Path, capsys: pytest.CaptureFixture
     assert capsys.readouterr().err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_the_interval_is_shown_and_summarised(fill_log: Path, ckpt: Path, work: Path) -> None:
     ckpt12 = with_interval(ckpt, work / "interval.ckpt", 12.0)
     rrd, summary = work / "interval.rrd", work / "interval.json"

@@ -8,15 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from recorder.batch import run_batch
-from recorder.config import RecordConfig
 from replay.controllers import GraspPlans
 from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman
 from replay.pipeline import FILL_PHASE, HELD_PHASES, Pipeline
 from replay.player import Step, play
 from schemas.log import open_log
-from tests.support.replay import tiny_checkpoint, with_interval
+from tests.support.replay import record_sim_fill, tiny_checkpoint, with_interval
 from tests.support.training import one_thread  # noqa: F401  (one torch thread in this module)
 
 PERIOD_NS = 100_000_000
@@ -29,13 +27,8 @@ def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def fill_log(work: Path) -> Path:
-    out = work / "raw"
-    cfg = RecordConfig(
-        out=out, rig="sim", trials=1, seed=3, fill_to_ml=30, flow_ml_s=15, hold_s=0.5,
-        quiet=True, camera=False,
-    )  # fmt: skip
-    assert not run_batch(cfg).error
-    return out / "trial_0000.mcap"
+    """An open-loop fill to 30 ml on the simulated rig, without its camera."""
+    return record_sim_fill(work / "raw", seed=3, fill_to_ml=30, camera=False)
 
 
 class _Counting:

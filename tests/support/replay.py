@@ -137,6 +137,23 @@ def rrd_entities(path: Path) -> dict[str, dict[str, int]]:
     return rows
 
 
+def record_sim_fill(
+    out: Path, *, seed: int = 2, fill_to_ml: float = 40, camera: bool = True
+) -> Path:
+    """One open-loop fill to ``fill_to_ml`` ml at 15 ml/s on the simulated rig, held 0.5 s,
+    recorded into the folder ``out`` by vt-record's batch API (with the camera by default, so
+    it can be labeled); returns the trial's log."""
+    from recorder.batch import run_batch
+    from recorder.config import RecordConfig
+
+    cfg = RecordConfig(
+        out=out, rig="sim", trials=1, seed=seed, fill_to_ml=fill_to_ml, flow_ml_s=15, hold_s=0.5,
+        quiet=True, camera=camera,
+    )  # fmt: skip
+    assert not run_batch(cfg).error
+    return out / "trial_0000.mcap"
+
+
 def sim_tactile_checkpoint(root: Path) -> Path:
     """A tactile-only regression model trained on two open-loop fills of the simulated rig (once
     per session): vt-record's batch API, vt-label, then :func:`training.train.fit`, 40 epochs in
