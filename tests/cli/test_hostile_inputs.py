@@ -6,7 +6,6 @@ exit code 2, never a traceback."""
 
 from __future__ import annotations
 
-import os
 import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,29 +17,10 @@ from labeling.cli import main as label_main
 from recorder.batch import BATCH_FILE
 from recorder.cli import check_main, record_main, recover_main
 from replay.cli import replay_main
-from tests.support.errors import assert_one_line_error
+from tests.support.errors import ENDLESS, assert_one_line_error, make_fifo
 from tests.support.logs import write_trial_log
 from tests.support.training import one_thread, write_dataset  # noqa: F401 (autouse fixture)
 from training.cli import main as train_main
-
-
-def _fifo(path: Path) -> None:
-    os.mkfifo(path)
-
-
-def _dev_zero(path: Path) -> None:
-    path.symlink_to("/dev/zero")
-
-
-def _directory(path: Path) -> None:
-    path.mkdir()
-
-
-ENDLESS: dict[str, Callable[[Path], None]] = {
-    "fifo": _fifo,
-    "symlink_to_dev_zero": _dev_zero,
-    "directory": _directory,
-}
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +120,7 @@ def test_endless_input_log_in_a_folder_is_not_read_by_vt_label(
     raw = tmp_path / "raw"
     raw.mkdir()
     shutil.copy(good_log, raw / "trial_0000.mcap")
-    os.mkfifo(raw / "trial_0001.mcap")
+    make_fifo(raw / "trial_0001.mcap")
     (raw / "trial_0002.mcap").symlink_to("/dev/zero")
     code = label_main([str(raw), "--out", str(tmp_path / "ds"), "-q"])
     out = capsys.readouterr()

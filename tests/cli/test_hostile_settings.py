@@ -3,7 +3,6 @@ line and exit 2 before anything reads them: rig configs, sim configs, training p
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -11,31 +10,13 @@ import pytest
 
 from recorder.cli import record_main
 from replay.cli import fill_main
+from tests.support.errors import make_dev_zero_link, make_directory, make_fifo
 from training.cli import main as train_main
 
-
-def _fifo(tmp: Path) -> Path:
-    path = tmp / "settings.toml"
-    os.mkfifo(path)
-    return path
-
-
-def _dev_zero(tmp: Path) -> Path:
-    path = tmp / "settings.toml"
-    path.symlink_to("/dev/zero")
-    return path
-
-
-def _folder(tmp: Path) -> Path:
-    path = tmp / "settings.toml"
-    path.mkdir()
-    return path
-
-
-KINDS: dict[str, Callable[[Path], Path]] = {
-    "fifo": _fifo,
-    "symlink_to_dev_zero": _dev_zero,
-    "folder": _folder,
+KINDS: dict[str, Callable[[Path], None]] = {
+    "fifo": make_fifo,
+    "symlink_to_dev_zero": make_dev_zero_link,
+    "folder": make_directory,
 }
 
 
@@ -60,7 +41,8 @@ MAINS = {"vt-record": record_main, "vt-fill": fill_main, "vt-train": train_main}
 def test_a_settings_file_that_is_not_a_regular_file_is_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], kind: str, command: str
 ) -> None:
-    settings = KINDS[kind](tmp_path)
+    settings = tmp_path / "settings.toml"
+    KINDS[kind](settings)
     argv = _commands(tmp_path, settings)[command]
     assert MAINS[command.split()[0]](argv) == 2
     err = capsys.readouterr().err

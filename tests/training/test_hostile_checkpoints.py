@@ -5,7 +5,6 @@ and never a model with other weights."""
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import struct
 from collections.abc import Callable
@@ -16,6 +15,12 @@ import pytest
 import torch
 
 from replay.cli import replay_main
+from tests.support.errors import (
+    assert_one_line_error,
+    make_dev_zero_link,
+    make_directory,
+    make_fifo,
+)
 from tests.support.logs import write_trial_log
 from tests.support.training import write_dataset
 from tests.training.tiny import tiny_spec
@@ -178,44 +183,29 @@ def test_a_broken_checkpoint_is_one_line_and_exit_2(
 ) -> None:
     bad = tmp_path / f"{case}.ckpt"
     bad.write_bytes(BROKEN[case](good.read_bytes()))
-    code, err = _replay(log, bad, capsys)
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and str(bad) in lines[0], lines
-
-
-def _fifo(path: Path) -> None:
-    os.mkfifo(path)
-
-
-def _dev_zero(path: Path) -> None:
-    path.symlink_to("/dev/zero")
+    assert_one_line_error(*_replay(log, bad, capsys), bad)
 
 
 def _directory(path: Path) -> None:
-    path.mkdir()
+    """A folder named like the checkpoint, with a checkpoint-named empty file inside."""
+    make_directory(path)
     (path / "model.ckpt").write_bytes(b"")
 
 
-ENDLESS: dict[str, Callable[[Path], None]] = {
-    "endless_input_checkpoint_is_a_fifo": _fifo,
-    "endless_input_checkpoint_is_a_symlink_to_dev_zero": _dev_zero,
+ENDLESS_CHECKPOINTS: dict[str, Callable[[Path], None]] = {
+    "endless_input_checkpoint_is_a_fifo": make_fifo,
+    "endless_input_checkpoint_is_a_symlink_to_dev_zero": make_dev_zero_link,
     "endless_input_checkpoint_is_a_directory": _directory,
 }
 
 
-@pytest.mark.parametrize("case", sorted(ENDLESS))
+@pytest.mark.parametrize("case", sorted(ENDLESS_CHECKPOINTS))
 def test_a_checkpoint_that_is_not_a_regular_file_is_refused_unread(
     case: str, log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     path = tmp_path / "model.ckpt"
-    ENDLESS[case](path)
-    code, err = _replay(log, path, capsys)
-    assert code == 2, err
-    assert "Traceback" not in err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and str(path) in lines[0], lines
+    ENDLESS_CHECKPOINTS[case](path)
+    assert_one_line_error(*_replay(log, path, capsys), path)
 
 
 def test_the_good_checkpoint_loads(good: Path) -> None:
