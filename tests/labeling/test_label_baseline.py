@@ -19,6 +19,7 @@ from labeling.contract import DATASET_VERSION, read_manifest, trial_files
 from labeling.store import FOOTER_KEY
 from labeling.trial import label_bytes, unique_tactile
 from schemas.tactile import MIN_BASELINE_FRAMES
+from tests.support.datasets import manifest_as_1_0
 from tests.support.labels import Synth, write_trial, write_trials
 
 S = 1_000_000_000
@@ -207,13 +208,7 @@ def _as_version_1_0(dataset: Path) -> None:
         meta[FOOTER_KEY] = json.dumps(footer).encode()
         table = table.drop_columns(["tactile_baseline_ut"]).replace_schema_metadata(meta)
         pq.write_table(table, path)
-    raw = json.loads((dataset / "manifest.json").read_text())
-    raw["dataset_version"] = "1.0"
-    for name in ("image_roi", "image_roi_px", "tactile_tared_mean", "tactile_tared_std"):
-        raw.pop(name)
-    for entry in raw["trials"]:
-        entry.pop("image_roi_px")
-    (dataset / "manifest.json").write_text(json.dumps(raw))
+    manifest_as_1_0(dataset)
 
 
 def test_a_1_0_dataset_reads_and_is_relabeled_in_place(

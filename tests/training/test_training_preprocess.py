@@ -3,7 +3,6 @@ input (raw or tared) and its statistics."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -18,6 +17,7 @@ from hypothesis import strategies as st
 from labeling.cli import main as label_main
 from labeling.contract import fit_image, trial_files
 from schemas.errors import ConfigError, DatasetError
+from tests.support.datasets import manifest_as_1_0
 from tests.support.labels import Synth, write_trial
 from tests.support.training import draw_frame, write_dataset
 from training.data import (
@@ -261,14 +261,7 @@ def test_a_dataset_1_0_without_the_baseline_column_still_reads(tmp_path: Path) -
     root = write_dataset(tmp_path / "ds", n_trials=3, pairs_per_trial=2)
     for path in (root / "trials").glob("*.parquet"):
         pq.write_table(pq.read_table(path).drop_columns(["tactile_baseline_ut"]), path)
-    raw = json.loads((root / "manifest.json").read_text())
-    raw["dataset_version"] = "1.0"
-    for name in ("image_roi", "image_roi_px", "tactile_tared_mean", "tactile_tared_std"):
-        raw.pop(name)
-    for entry in raw["trials"]:
-        entry.pop("image_roi_px")
-        entry["counts"] = {}
-    (root / "manifest.json").write_text(json.dumps(raw))
+    manifest_as_1_0(root, counts={})
     data = load_dataset(root)
     assert data.pairs.tactile_baseline_ut.shape == (6, 27)
     assert np.isnan(data.pairs.tactile_baseline_ut).all()
