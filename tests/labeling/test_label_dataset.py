@@ -236,6 +236,7 @@ def test_rerun_is_byte_identical_and_skips(
     assert snapshot(dataset) == before
 
 
+@pytest.mark.slow
 def test_parallel_run_matches_serial(logs: tuple[Path, dict[str, Synth]], dataset: Path) -> None:
     raw, _ = logs
     other = dataset.parent / "parallel"

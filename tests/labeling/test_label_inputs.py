@@ -158,6 +158,7 @@ def test_no_inputs_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
 # -- a crash mid-run -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_killed_run_then_rerun_equals_clean_run(tmp_path: Path) -> None:
     raw = tmp_path / "raw"
     write_trials(raw, 10, hold_s=4.0)

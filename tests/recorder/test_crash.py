@@ -294,6 +294,7 @@ def test_write_error_ends_the_trial_readable(tmp_path: Path) -> None:
     assert not (out / "trial_0001.mcap").exists()
 
 
+@pytest.mark.slow
 def test_ctrl_c_closes_the_trial_as_interrupted_and_exits_130(tmp_path: Path) -> None:
     out = tmp_path / "raw"
     cmd = [str(BIN / "vt-record"), "--out", str(out), "--trials", "2", "--seed", "2", "-q"]

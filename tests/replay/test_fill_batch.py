@@ -25,6 +25,7 @@ def _argv(ckpt: Path, out: Path, *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
+@pytest.mark.slow
 def test_fill_ids_name_the_batch_so_two_batches_never_collide(work: Path) -> None:
     ckpt = sim_tactile_checkpoint(work)
     a, b = work / "a", work / "b"

@@ -188,6 +188,7 @@ def test_camera_options_override_the_choice(work: Path, capsys: pytest.CaptureFi
     assert not (work / "nocam").exists()
 
 
+@pytest.mark.slow
 def test_fill_with_an_image_model_logs_estimates(work: Path) -> None:
     ckpt = tiny_checkpoint(work)
     out = work / "fused"
@@ -257,6 +258,7 @@ def _sigint_ignored() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+@pytest.mark.slow
 def test_ctrl_c_closes_the_fill_as_interrupted_and_stops_the_batch(work: Path) -> None:
     """Even in a process started with SIGINT ignored (a test suite run as a background job of a
     shell without job control passes that on; Python then installs no KeyboardInterrupt handler

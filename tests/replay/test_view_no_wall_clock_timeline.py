@@ -74,5 +74,6 @@ def replayed_rrd(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return rrd
 
 
+@pytest.mark.slow
 def test_replay_rrd_has_no_wall_clock_log_time_timeline(replayed_rrd: Path) -> None:
     _check(replayed_rrd)

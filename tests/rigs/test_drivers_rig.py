@@ -46,6 +46,7 @@ def _released(path: str) -> bool:
     return True
 
 
+@pytest.mark.slow
 def test_rig_records_every_stream_with_device_timestamps(emulated_bench: EmulatedBench) -> None:
     rig = HardwareRig(load_rig_config(emulated_bench.config))
     samples: list[Sample] = []

@@ -8,10 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.support.train_cli import write_tiny_preset
 from tests.support.training import write_dataset
 
 
+@pytest.mark.slow
 def test_torchrun_two_gloo_processes_train_in_step(tmp_path: Path) -> None:
     dataset = write_dataset(tmp_path / "ds", n_trials=4, pairs_per_trial=4, image_size=24)
     preset = write_tiny_preset(tmp_path / "tiny.toml")

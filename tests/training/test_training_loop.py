@@ -45,8 +45,16 @@ def split(data: LoadedDataset) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(trial % 3 != 1), np.flatnonzero(trial % 3 == 1)
 
 
-@pytest.mark.parametrize("task", TASKS)
-@pytest.mark.parametrize("modality", MODALITIES)
+def _variant(modality: str, task: str) -> object:
+    """A ResNet variant takes about a second: the fast subset keeps the one that has both
+    branches and both heads (fused-multi); the tactile-only ones take milliseconds."""
+    quick = modality == "tactile" or (modality, task) == ("fused", "multi")
+    return pytest.param(modality, task, marks=() if quick else pytest.mark.slow)
+
+
+@pytest.mark.parametrize(
+    ("modality", "task"), [_variant(modality, task) for modality in MODALITIES for task in TASKS]
+)
 def test_every_variant_trains_and_its_loss_falls(
     data: LoadedDataset, modality: str, task: str
 ) -> None:
@@ -84,6 +92,7 @@ class _Stop(Exception):
     pass
 
 
+@pytest.mark.slow
 def test_a_run_is_reproducible_and_an_interrupted_one_resumes_to_the_same_weights(
     data: LoadedDataset, tmp_path: Path
 ) -> None:
