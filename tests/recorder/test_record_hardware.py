@@ -84,6 +84,7 @@ def test_fill_trial_from_emulated_devices(bench: EmulatedBench, tmp_path: Path) 
     assert times == sorted(times) and abs(log.metadata.start_time_ns - times[0]) < 5e9
 
 
+@pytest.mark.slow
 def test_tactile_skin_unplugged_mid_trial_ends_it_incomplete(
     bench: EmulatedBench, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

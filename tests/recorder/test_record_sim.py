@@ -106,6 +106,7 @@ def test_trials_follow_the_protocol_and_describe_themselves(batch: Path) -> None
     assert len(set(volumes)) == 3, "each trial draws its own volume"
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_payloads(batch: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
     assert record_main(["--trials", "3", "--out", str(again), "--seed", "1", *QUICK]) == 0

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pytest
 
 from labeling.config import LabelConfig
 from labeling.trial import label_bytes
@@ -46,6 +47,7 @@ def test_every_event_kind_is_named_and_the_phases_are_the_protocols() -> None:
     assert slip == EventMark(7, "slip", "")
 
 
+@pytest.mark.slow
 def test_the_replay_scores_over_the_labelers_stable_part(tmp_path: Path) -> None:
     cfg = RecordConfig(
         out=tmp_path / "raw", rig="sim", trials=1, seed=2, fill_to_ml=40, flow_ml_s=15,

@@ -72,7 +72,13 @@ class ProtocolTrial:
         return [s for s in self.samples if s[0] == topic]
 
 
-@pytest.fixture(scope="module", params=sorted(RIGS))
+def _protocol_rig(name: str) -> object:
+    """The emulated bench's whole trial takes seconds (serial emulators, real waits): slow; its
+    drivers keep fast tests of their own (tests/rigs/test_drivers_*.py)."""
+    return pytest.param(name, marks=pytest.mark.slow if name == "hardware" else ())
+
+
+@pytest.fixture(scope="module", params=[_protocol_rig(name) for name in sorted(RIGS)])
 def protocol_trial(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[ProtocolTrial]:

@@ -235,6 +235,7 @@ def _errors(vdir: Path, k: int) -> np.ndarray:
         return np.abs(z["pred_ml"] - z["true_ml"])
 
 
+@pytest.mark.slow
 def test_a_run_scores_references_and_intervals_on_the_learned_models_frames(
     tiny: Path, tmp_path: Path
 ) -> None:
