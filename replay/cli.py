@@ -17,57 +17,71 @@ from typing import Any
 
 from replay.cli_common import (
     STOP_RULE_HELP,
-    check_finite,
+    STOP_RULES,
+    add_config_options,
+    check_config,
     check_interval,
-    check_stop_rule,
     fmt,
     write_json_new,
 )
 from replay.fill_cli import fill_main as fill_main  # the vt-fill entry point (pyproject.toml)
-from schemas.cli import EXIT_OK, ArgumentParser, run
+from schemas.cli import EXIT_OK, ArgumentParser, option_values, run
 from schemas.errors import ConfigError, OutputExistsError
+from schemas.settings import setting
 
 # -- vt-replay -----------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, slots=True)
 class ReplayConfig:
-    log: Path
+    """What ``vt-replay`` was asked to do: one field per option (generated, in this order)."""
+
+    log: Path = setting(option="", metavar="LOG", help="trial log (.mcap)")
     """The trial log to replay (.mcap)."""
-    model: Path
+    model: Path = setting(metavar="CKPT", help="vt-train model.ckpt")
     """A vt-train checkpoint (model.ckpt)."""
-    target_ml: float | None = None
+    target_ml: float | None = setting(
+        None,
+        option="--target",
+        metavar="ML",
+        unit="ml",
+        low=0.0,
+        help="pump target volume, by default the log's target",
+    )
     """Pump target; None: the log's metadata ``target_volume_ml`` (fill logs)."""
-    rerun: Path | None = None
+    rerun: Path | None = setting(None, metavar="OUT.rrd", help="write a Rerun recording")
     """Write the Rerun recording to this .rrd (must not exist)."""
-    spawn: bool = False
+    spawn: bool = setting(False, help="stream to a new Rerun viewer")
     """Stream to a spawned Rerun viewer."""
-    serve: bool = False
+    serve: bool = setting(False, help="serve to a web viewer (gRPC), until Ctrl-C")
     """Serve over gRPC with a web viewer; keeps serving until Ctrl-C."""
-    out: Path | None = None
+    out: Path | None = setting(None, metavar="EST.mcap", help="write the estimates as a log")
     """Write the estimates as an MCAP log (/estimate/volume) to this path (must not exist)."""
-    json: Path | None = None
+    json: Path | None = setting(None, metavar="SUMMARY.json", help="write the summary as JSON")
     """Write the summary as JSON to this path (must not exist)."""
-    plots: Path | None = None
+    plots: Path | None = setting(None, metavar="DIR", help="write a PNG of the replay here")
     """Write a PNG of the replay into this folder."""
-    filter: bool = False
+    filter: bool = setting(
+        False, help="causal Kalman filter on the estimates (default off: the paper's single step)"
+    )
     """Run the causal volume filter; the controllers act on its output."""
-    stop_rule: str = "estimate"
+    stop_rule: str = setting("estimate", choices=STOP_RULES, help=STOP_RULE_HELP)
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
-    realtime: bool = False
+    realtime: bool = setting(False, help="pace the replay to the log's clock")
     """Pace the replay to the log's clock instead of running as fast as possible."""
-    threads: int | None = None
-    """torch intra-op threads (default: torch's choice)."""
-    strict_view: bool = False
+    threads: int | None = setting(
+        None, metavar="N", low=1, help="torch threads, by default torch's choice"
+    )
+    """torch intra-op threads (None: torch's choice)."""
+    strict_view: bool = setting(False, help="raise on Rerun errors (testing)")
     """Raise on a Rerun error instead of warning (tests)."""
 
     def validate(self) -> ReplayConfig:
-        check_finite(self.target_ml, "--target")
-        check_stop_rule(self.stop_rule)
+        """The ranges and choices are the fields' metadata; the checks here join fields or
+        look at the paths."""
+        check_config(self)
         if sum((self.rerun is not None, self.spawn, self.serve)) > 1:
             raise ConfigError("give at most one of --rerun, --spawn, --serve")
-        if self.threads is not None and self.threads < 1:
-            raise ConfigError(f"--threads {self.threads}: give 1 or more")
         if self.rerun is not None and self.rerun.suffix != ".rrd":
             raise ConfigError(f"--rerun {self.rerun}: the recording file must end in .rrd")
         if self.out is not None and self.out.suffix != ".mcap":
@@ -84,41 +98,13 @@ def _replay_parser() -> ArgumentParser:
         description="Run the volume estimator and the pump and grasp controllers against a "
         "trial log, show it in Rerun and print a summary.",
     )
-    p.add_argument("log", type=Path, metavar="LOG", help="trial log (.mcap)")
-    p.add_argument("--model", type=Path, required=True, metavar="CKPT", help="vt-train model.ckpt")
-    p.add_argument(
-        "--target",
-        type=float,
-        metavar="ML",
-        dest="target_ml",
-        help="pump target volume (default: the log's target)",
-    )
-    view = p.add_mutually_exclusive_group()
-    view.add_argument("--rerun", type=Path, metavar="OUT.rrd", help="write a Rerun recording")
-    view.add_argument("--spawn", action="store_true", help="stream to a new Rerun viewer")
-    view.add_argument(
-        "--serve", action="store_true", help="serve to a web viewer (gRPC), until Ctrl-C"
-    )
-    p.add_argument("--out", type=Path, metavar="EST.mcap", help="write the estimates as a log")
-    p.add_argument("--json", type=Path, metavar="SUMMARY.json", help="write the summary as JSON")
-    p.add_argument("--plots", type=Path, metavar="DIR", help="write a PNG of the replay here")
-    p.add_argument(
-        "--filter",
-        action="store_true",
-        help="causal Kalman filter on the estimates (off: the paper's single step)",
-    )
-    p.add_argument(
-        "--stop-rule", choices=("estimate", "interval"), default="estimate", help=STOP_RULE_HELP
-    )
-    p.add_argument("--realtime", action="store_true", help="pace the replay to the log's clock")
-    p.add_argument("--threads", type=int, metavar="N", help="torch threads")
-    p.add_argument("--strict-view", action="store_true", help="raise on Rerun errors (testing)")
+    add_config_options(p, ReplayConfig, exclusive=("rerun", "spawn", "serve"))
     return p
 
 
 def _replay(argv: Sequence[str] | None) -> int:
-    args = vars(_replay_parser().parse_args(argv))
-    cfg = ReplayConfig(**args).validate()
+    args = _replay_parser().parse_args(argv)
+    cfg = ReplayConfig(**option_values(ReplayConfig, args)).validate()
     # Imported here so that --help and usage errors stay fast (torch, rerun).
     from recorder.writer import TrialWriter
     from replay.baseline import require_baseline

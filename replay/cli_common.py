@@ -1,15 +1,22 @@
-"""What ``vt-replay`` and ``vt-fill`` share: JSON outputs, number checks and formats, the
-stop-rule option."""
+"""What ``vt-replay`` and ``vt-fill`` share: JSON outputs, number formats, the stop-rule option,
+and options generated from a config dataclass and checked against its fields' metadata."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
+import types
+import typing
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
+from replay.controllers import STOP_RULES as STOP_RULES
+from schemas.cli import add_options, option_name
 from schemas.errors import ConfigError, OutputExistsError
+from schemas.settings import Setting, check_limits, settings_of
 
 
 def write_json_new(path: Path, obj: Any) -> None:
@@ -33,11 +40,6 @@ def json_default(value: Any) -> Any:
     raise TypeError(f"{type(value).__name__} is not JSON serialisable")
 
 
-def check_finite(value: float | None, name: str, *, low: float = 0.0) -> None:
-    if value is not None and (not math.isfinite(value) or value < low):
-        raise ConfigError(f"{name} {value}: give a finite number >= {low:g}")
-
-
 def fmt(value: float | None, unit: str = "", digits: int = 1) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}{unit}"
 
@@ -48,15 +50,75 @@ STOP_RULE_HELP = (
 )
 
 
-def check_stop_rule(rule: str) -> None:
-    from replay.controllers import STOP_RULES
-
-    if rule not in STOP_RULES:
-        raise ConfigError(f"--stop-rule {rule!r}: choose one of {', '.join(STOP_RULES)}")
-
-
 def check_interval(rule: str, estimator: Any) -> None:
     """Refuse the interval rule for a checkpoint without an interval (one line)."""
     from replay.controllers import require_interval
 
     require_interval(rule, model_id=estimator.model_id, interval_ml=estimator.interval_ml)
+
+
+# -- options generated from a config dataclass ---------------------------------------------------
+
+
+def add_config_options(
+    parser: argparse.ArgumentParser,
+    cls: type,
+    *,
+    exclusive: Sequence[str] = (),
+    by_hand: Mapping[str, Callable[[argparse.ArgumentParser], None]] | None = None,
+) -> None:
+    """The options of every field of ``cls``, in field order (:func:`schemas.cli.add_options`).
+
+    ``exclusive``: fields whose options form one mutually exclusive group (placed where the
+    first of them is). ``by_hand``: fields whose options a function adds instead (e.g. a pair of
+    flags for one field, which no setting describes). An option left out parses to None when
+    its field's type admits None, whatever the field's default: that default is the value a
+    later step puts in (``vt-fill --resume`` takes the batch's value instead), and the help
+    shows it."""
+    fields = [s for s in settings_of(cls) if s.limits.cli]
+    names = [s.name for s in fields]
+    group = None
+    for s in fields:
+        if by_hand and s.name in by_hand:
+            by_hand[s.name](parser)
+            continue
+        target = parser
+        if s.name in exclusive:
+            if group is None:
+                group = parser.add_mutually_exclusive_group()
+            # add_options only calls add_argument, which a group has too
+            target = cast(argparse.ArgumentParser, group)
+        add_options(target, cls, skip=[n for n in names if n != s.name])
+    parser.set_defaults(**{s.name: None for s in fields if _admits_none(s.kind)})
+
+
+def _admits_none(kind: Any) -> bool:
+    return typing.get_origin(kind) in (typing.Union, types.UnionType) and type(None) in (
+        typing.get_args(kind)
+    )
+
+
+def check_config(cfg: Any) -> None:
+    """Every field of the config dataclass ``cfg`` that is set (not None) against its metadata:
+    finite numbers, the range, the choices. The error names the option, the value and what it
+    accepts (the field's ``expect``, else the range and its unit)."""
+    for s in settings_of(type(cfg)):
+        value = getattr(cfg, s.name)
+        problem = _problem(s, value) if value is not None else ""
+        if problem:
+            shown = f"{value:g}" if isinstance(value, float) else str(value)
+            raise ConfigError(f"{option_name(s)} {shown}: {problem}")
+
+
+def _problem(s: Setting, value: Any) -> str:
+    lim = s.limits
+    infinite = isinstance(value, float) and not math.isfinite(value)
+    bad = check_limits(s, value)
+    if not (bad or infinite):
+        return ""
+    if lim.expect:
+        return f"must be {lim.expect}"
+    if lim.choices is not None:
+        return bad
+    words = ("a finite number" if infinite else "", lim.range_phrase(), lim.unit)
+    return "must be " + " ".join(w for w in words if w)

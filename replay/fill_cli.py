@@ -10,117 +10,125 @@ Ctrl-C stops at once. Every error is one line on stderr and exit code 2.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
-import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from replay import cli_common
-from replay.cli_common import STOP_RULE_HELP, fmt
-from schemas.cli import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, ArgumentParser, run
+from replay.cli_common import STOP_RULE_HELP, STOP_RULES, fmt
+from schemas.cli import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    ArgumentParser,
+    option_values,
+    run,
+)
 from schemas.errors import ConfigError, OutputExistsError
 from schemas.metadata import MAX_VOLUME_ML
+from schemas.settings import setting, settings_of
 
-_DEFAULTS: dict[str, Any] = {
-    "rig": "sim",
-    "start_ml": 0.0,
-    "hold_s": 2.0,
-    "seed": 0,
-    "filter": False,
-    "grasp": True,
-    "manipulation": False,
-    "grasp_eval": False,
-    "stop_rule": "estimate",
-}
-"""A new batch's values of the options left out (on ``--resume``: the batch's values)."""
+T = TypeVar("T")
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class FillConfig:
-    """What ``vt-fill`` was asked to do. Options left None take the batch's recorded value on
-    ``--resume`` (:meth:`resolved`), or the default for a new batch."""
+    """What ``vt-fill`` was asked to do: one field per option (the options are generated from
+    the fields, in this order). An option left out is None: on ``--resume`` it takes the batch's
+    recorded value, for a new batch the field's default (:meth:`resolved`)."""
 
-    model: Path
-    out: Path
-    """The batch folder (created; holding a batch, it needs ``--resume``)."""
-    rig: str | None = None
-    """"sim" (default) or "hardware"."""
-    target_ml: float | None = None
-    """Required for a new batch."""
-    config: Path | None = None
+    rig: str | None = setting("sim", choices=("sim", "hardware"), help="rig")
+    """"sim" (the simulated rig) or "hardware" (real devices, from ``--config``)."""
+    config: Path | None = setting(None, metavar="RIG.toml", help="rig config")
     """Rig config TOML (required for hardware; optional [sim] settings for sim)."""
-    runs: int | None = None
+    model: Path = setting(metavar="CKPT", help="vt-train model.ckpt")
+    target_ml: float | None = setting(
+        None,
+        option="--target",
+        metavar="ML",
+        unit="ml",
+        above=0.0,
+        high=MAX_VOLUME_ML,
+        help="volume to stop at, required by a new batch",
+    )
+    """The volume the pump stops at; required for a new batch (above ``start_ml``)."""
+    runs: int | None = setting(
+        None, metavar="N", low=1, help="runs in the batch (default 1; --resume: its runs)"
+    )
     """Runs the batch should hold in total (default 1; on ``--resume`` the runs it holds)."""
-    flow_ml_s: float | None = None
-    """Pump flow (default: the protocol's 5 ml/s)."""
-    start_ml: float | None = None
-    """Volume in the cup before the fill (default 0 ml)."""
-    hold_s: float | None = None
-    """Settling hold after the fill (default 2 s)."""
-    seed: int | None = None
-    """Batch seed (default 0); fill ``i``'s seed derives from it and ``i``."""
-    filter: bool | None = None
-    grasp: bool | None = None
-    """Send grasp-plan changes to the gripper (eq. 4.2; default on)."""
-    manipulation: bool | None = None
+    flow_ml_s: float | None = setting(
+        None,
+        metavar="F",
+        unit="ml/s",
+        above=0.0,
+        expect="a positive flow in ml/s",
+        help="pump flow, by default the protocol's 5",
+    )
+    """Pump flow (None: the protocol's 5 ml/s)."""
+    start_ml: float | None = setting(0.0, metavar="V", unit="ml", low=0.0, help="volume before")
+    """Volume in the cup before the fill."""
+    hold_s: float | None = setting(
+        2.0, metavar="S", unit="s", low=0.0, high=3600.0, help="hold after the fill"
+    )
+    """Settling hold after the fill."""
+    out: Path = setting(metavar="DIR", help="batch folder")
+    """The batch folder (created; holding a batch, it needs ``--resume``)."""
+    seed: int | None = setting(
+        0,
+        low=0,
+        below=2**63,
+        expect="a non-negative integer below 2**63",
+        help="batch seed",
+    )
+    """Batch seed; fill ``i``'s seed derives from it and ``i``."""
+    filter: bool | None = setting(False, help="causal Kalman filter on the estimates")
+    grasp: bool | None = setting(True, option="--no-grasp", help="no grasp changes")
+    """Send grasp-plan changes to the gripper (eq. 4.2)."""
+    manipulation: bool | None = setting(False, help="carry the cup after the fill")
     """Carry the cup after the fill (the manipulation move of the grasp evaluation)."""
-    grasp_eval: bool | None = None
+    grasp_eval: bool | None = setting(
+        False, help="every run twice, with and without the grasp controller, with the carry move"
+    )
     """Run every fill twice, with and without the grasp controller, each with the carry move."""
-    grip_force_n: float | None = None
-    """Nominal grip force of every trial, N (default: the rig's); the plans scale around it."""
-    json: Path | None = None
-    threads: int | None = None
-    realtime: bool = False
-    stop_rule: str | None = None
-    """The pump law: ``estimate`` (eq. 4.1, default) or ``interval`` (the interval's lower end)."""
-    camera: bool | None = None
+    grip_force_n: float | None = setting(
+        None, metavar="F", unit="N", above=0.0, help="nominal grip force, by default the rig's"
+    )
+    """Nominal grip force of every trial (None: the rig's); the plans scale around it."""
+    stop_rule: str | None = setting("estimate", choices=STOP_RULES, help=STOP_RULE_HELP)
+    """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
+    camera: bool | None = setting(None)
     """The simulated rig's camera: None: off for a model that reads no image (nothing it uses
     is lost, and fills run several times faster), on otherwise; ``--camera`` / ``--no-camera``
-    force it."""
-    resume: bool = False
+    force it (two flags for one field: :func:`_camera_options`)."""
+    json: Path | None = setting(None, metavar="SUMMARY.json", help="write the summary as JSON")
+    threads: int | None = setting(
+        None, metavar="N", low=1, help="torch threads, by default torch's choice"
+    )
+    realtime: bool = setting(False, help="pace the simulated rig to the clock")
+    resume: bool = setting(False, help="continue the batch in --out (never overwrites)")
 
     def validate(self) -> FillConfig:
-        """Check the options as given (before anything is loaded), then a new batch's folder."""
-        if self.rig not in (None, "sim", "hardware"):
-            raise ConfigError(f"--rig must be 'sim' or 'hardware', got {self.rig!r}")
+        """Check the options as given (before anything is loaded), then a new batch's folder.
+        The ranges and choices are the fields' metadata; the checks here join fields."""
+        cli_common.check_config(self)
         if self.rig == "hardware" and self.config is None:
             raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
         if self.rig == "hardware" and self.camera is False:
             raise ConfigError(
                 "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
             )
-        if self.stop_rule is not None:
-            cli_common.check_stop_rule(self.stop_rule)
-        cli_common.check_finite(self.target_ml, "--target")
-        cli_common.check_finite(self.start_ml, "--start-ml")
         if self.target_ml is None and not self.resume:
             raise ConfigError("--target ML is required (unless --resume continues a batch)")
-        if self.target_ml is not None and not (
-            (self.start_ml or 0.0) < self.target_ml <= MAX_VOLUME_ML
-        ):
+        start = _known(self.resolved(None).start_ml)
+        if self.target_ml is not None and not start < self.target_ml <= MAX_VOLUME_ML:
             raise ConfigError(
                 f"--target {self.target_ml:g} must lie above the start volume "
-                f"({self.start_ml or 0.0:g} ml) and at most {MAX_VOLUME_ML:g} ml"
+                f"({start:g} ml) and at most {MAX_VOLUME_ML:g} ml"
             )
-        if self.runs is not None and self.runs < 1:
-            raise ConfigError(f"--runs {self.runs}: give 1 or more")
-        if self.flow_ml_s is not None and not (
-            math.isfinite(self.flow_ml_s) and self.flow_ml_s > 0
-        ):
-            raise ConfigError(f"--flow-ml-s {self.flow_ml_s}: give a positive flow")
-        if self.grip_force_n is not None and not (
-            math.isfinite(self.grip_force_n) and self.grip_force_n > 0
-        ):
-            raise ConfigError(f"--grip-force-n {self.grip_force_n}: give a positive force")
-        if self.hold_s is not None and not 0 <= self.hold_s <= 3600:
-            raise ConfigError(f"--hold-s {self.hold_s}: give 0 to 3600 s")
-        if self.seed is not None and not 0 <= self.seed < 2**63:
-            raise ConfigError(f"--seed {self.seed}: give a non-negative integer below 2**63")
-        if self.threads is not None and self.threads < 1:
-            raise ConfigError(f"--threads {self.threads}: give 1 or more")
         from replay.fill_batch import refuse_unless_resume
 
         refuse_unless_resume(self.out, resume=self.resume)
@@ -130,19 +138,44 @@ class FillConfig:
 
     def resolved(self, stored: Any | None) -> FillConfig:
         """Every option left None: the resumed batch's value (``stored``, its
-        :class:`replay.fill.FillSettings`), else the default of a new batch."""
-        values: dict[str, Any] = {}
-        for key in (*_DEFAULTS, "target_ml", "flow_ml_s", "grip_force_n", "camera"):
-            if getattr(self, key) is not None:
-                continue
-            if stored is not None:
-                values[key] = getattr(stored, key)
-            elif key in _DEFAULTS:
-                values[key] = _DEFAULTS[key]
+        :class:`replay.fill.FillSettings`, which records every field the two share), else the
+        field's default (a new batch's; None for the target and the camera, which are decided
+        later)."""
+        recorded = {f.name for f in dataclasses.fields(stored)} if stored is not None else set()
+        values = {
+            s.name: getattr(stored, s.name) if s.name in recorded else s.default
+            for s in settings_of(FillConfig)
+            if getattr(self, s.name) is None
+        }
         resolved = dataclasses.replace(self, **values)
         if stored is not None and resolved.rig == "hardware" and self.config is None:
             raise ConfigError("--resume of a hardware batch needs --config RIG.toml")
         return resolved
+
+
+def _known(value: T | None) -> T:
+    """A value :meth:`FillConfig.resolved` has filled in."""
+    assert value is not None
+    return value
+
+
+def _camera_options(parser: argparse.ArgumentParser) -> None:
+    """``--camera`` / ``--no-camera``: the two values :attr:`FillConfig.camera` can be forced
+    to, one excluding the other (left out: None, decided by the model)."""
+    camera = parser.add_mutually_exclusive_group()
+    camera.add_argument(
+        "--camera",
+        dest="camera",
+        action="store_true",
+        help="simulated rig: record camera frames even for a model that reads none (default: "
+        "frames only for a model that reads images)",
+    )
+    camera.add_argument(
+        "--no-camera",
+        dest="camera",
+        action="store_false",
+        help="simulated rig: no camera frames (the default for a model that reads no image)",
+    )
 
 
 def _fill_parser() -> ArgumentParser:
@@ -154,62 +187,12 @@ def _fill_parser() -> ArgumentParser:
         "take its values, options given must match them. Ctrl-C closes the current fill as "
         "interrupted and stops the batch (exit 130).",
     )
-    p.add_argument("--rig", choices=("sim", "hardware"), help="rig (default sim)")
-    p.add_argument("--config", type=Path, metavar="RIG.toml", help="rig config")
-    p.add_argument("--model", type=Path, required=True, metavar="CKPT", help="vt-train model.ckpt")
-    p.add_argument("--target", type=float, metavar="ML", dest="target_ml", help="volume to stop at")
-    p.add_argument(
-        "--runs", type=int, metavar="N", help="runs in the batch (default 1; --resume: its runs)"
-    )
-    p.add_argument("--flow-ml-s", type=float, metavar="F", help="pump flow (default 5 ml/s)")
-    p.add_argument("--start-ml", type=float, metavar="V", help="volume before (default 0)")
-    p.add_argument("--hold-s", type=float, metavar="S", help="hold after the fill (default 2)")
-    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="batch folder")
-    p.add_argument("--seed", type=int, help="batch seed (default 0)")
-    p.add_argument(
-        "--filter", action="store_true", default=None, help="causal Kalman filter on the estimates"
-    )
-    p.add_argument(
-        "--no-grasp", dest="grasp", action="store_false", default=None, help="no grasp changes"
-    )
-    p.add_argument(
-        "--manipulation", action="store_true", default=None, help="carry the cup after the fill"
-    )
-    p.add_argument(
-        "--grasp-eval",
-        action="store_true",
-        default=None,
-        help="every run twice, with and without the grasp controller, with the carry move",
-    )
-    p.add_argument(
-        "--grip-force-n", type=float, metavar="F", help="nominal grip force (default: the rig's)"
-    )
-    p.add_argument("--stop-rule", choices=("estimate", "interval"), help=STOP_RULE_HELP)
-    camera = p.add_mutually_exclusive_group()
-    camera.add_argument(
-        "--camera",
-        dest="camera",
-        action="store_true",
-        default=None,
-        help="simulated rig: record camera frames even for a model that reads none",
-    )
-    camera.add_argument(
-        "--no-camera",
-        dest="camera",
-        action="store_false",
-        help="simulated rig: no camera frames (the default for a model that reads no image)",
-    )
-    p.add_argument("--json", type=Path, metavar="SUMMARY.json")
-    p.add_argument("--threads", type=int, metavar="N", help="torch threads")
-    p.add_argument("--realtime", action="store_true", help="pace the simulated rig to the clock")
-    p.add_argument(
-        "--resume", action="store_true", help="continue the batch in --out (never overwrites)"
-    )
+    cli_common.add_config_options(p, FillConfig, by_hand={"camera": _camera_options})
     return p
 
 
 def _fill(argv: Sequence[str] | None) -> int:
-    given = FillConfig(**vars(_fill_parser().parse_args(argv))).validate()
+    given = FillConfig(**option_values(FillConfig, _fill_parser().parse_args(argv))).validate()
     from replay.estimator import Estimator
     from replay.fill import read_fill_settings, run_fill_batch
     from replay.filters import FilterConfig
@@ -218,14 +201,14 @@ def _fill(argv: Sequence[str] | None) -> int:
     cfg = given.resolved(stored)
     if cfg.target_ml is None:
         raise ConfigError(f"--target ML is required: {cfg.out} holds no fill batch to resume")
-    assert cfg.rig is not None and cfg.stop_rule is not None
     grasp_table = None
     if cfg.config is not None:
         from rigs.hardware.config import load_rig_config
 
         grasp_table = load_rig_config(cfg.config).grasp or None
     estimator = Estimator.load(cfg.model, threads=cfg.threads)
-    cli_common.check_interval(cfg.stop_rule, estimator)
+    stop_rule = _known(cfg.stop_rule)
+    cli_common.check_interval(stop_rule, estimator)
     camera = cfg.camera
     if cfg.rig == "sim" and camera is None:
         camera = estimator.uses_image
@@ -237,7 +220,7 @@ def _fill(argv: Sequence[str] | None) -> int:
     from rigs.factory import make_rig
 
     rig = make_rig(
-        cfg.rig,  # type: ignore[arg-type]
+        _known(cfg.rig),  # type: ignore[arg-type]
         cfg.config,
         realtime=cfg.realtime,
         camera=camera if cfg.rig == "sim" else None,
@@ -249,18 +232,18 @@ def _fill(argv: Sequence[str] | None) -> int:
             out=cfg.out,
             target_ml=cfg.target_ml,
             runs=cfg.runs,
-            seed=int(cfg.seed or 0),
+            seed=_known(cfg.seed),
             flow_ml_s=cfg.flow_ml_s,
-            start_ml=float(cfg.start_ml or 0.0),
-            hold_s=float(cfg.hold_s if cfg.hold_s is not None else 2.0),
+            start_ml=_known(cfg.start_ml),
+            hold_s=_known(cfg.hold_s),
             filter_config=FilterConfig() if cfg.filter else None,
-            grasp=bool(cfg.grasp),
-            manipulation=bool(cfg.manipulation),
-            grasp_eval=bool(cfg.grasp_eval),
+            grasp=_known(cfg.grasp),
+            manipulation=_known(cfg.manipulation),
+            grasp_eval=_known(cfg.grasp_eval),
             grip_force_n=cfg.grip_force_n,
             grasp_table=grasp_table,
             report=lambda line: print(line, flush=True),
-            stop_rule=cfg.stop_rule,
+            stop_rule=stop_rule,
             resume=cfg.resume,
         )
     if cfg.json is not None:
