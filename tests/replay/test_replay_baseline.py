@@ -26,12 +26,7 @@ from schemas.errors import CheckpointError
 from schemas.log import open_log
 from schemas.metadata import TrialOutcome
 from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES, pre_contact_baseline
-from tests.support.replay import (
-    record_sim_fill,
-    sim_grip_checkpoint,
-    sim_tactile_checkpoint,
-    tared_checkpoint,
-)
+from tests.support.replay import sim_grip_checkpoint, sim_tactile_checkpoint, tared_checkpoint
 from tests.support.training import one_thread  # noqa: F401  (one torch thread in this module)
 from training.inference import predict
 
@@ -39,12 +34,6 @@ from training.inference import predict
 @pytest.fixture(scope="module")
 def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("baseline")
-
-
-@pytest.fixture(scope="module")
-def fill_log(work: Path) -> Path:
-    """An open-loop fill to 40 ml on the simulated rig (with its camera, so it can be labeled)."""
-    return record_sim_fill(work / "raw")
 
 
 @pytest.fixture(scope="module")

@@ -17,7 +17,6 @@ from schemas import topics as T
 from schemas.log import open_log
 from schemas.metadata import TrialOutcome
 from tests.support.replay import (
-    record_sim_fill,
     rewrite_checkpoint,
     rrd_entities,
     run_cli,
@@ -34,12 +33,6 @@ def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="module")
 def ckpt(work: Path) -> Path:
     return tiny_checkpoint(work)
-
-
-@pytest.fixture(scope="module")
-def fill_log(work: Path) -> Path:
-    """An open-loop fill to 40 ml on the simulated rig, recorded by vt-record's batch API."""
-    return record_sim_fill(work / "raw")
 
 
 def _without(src: Path, dst: Path, topic: str) -> Path:
