@@ -251,16 +251,8 @@ def test_tared_on_trials_without_a_baseline_is_refused_with_one_line(
 def test_a_run_with_both_tactile_inputs_records_each_in_its_checkpoint(
     tiny_dataset: Path, tiny_preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    run = tmp_path / "run"
-    argv = [
-        str(tiny_dataset),
-        "--out",
-        str(run),
-        "--preset",
-        str(tiny_preset),
-        "--modality",
-        "tactile",
-    ]
+    run, preset = tmp_path / "run", str(tiny_preset)
+    argv = [str(tiny_dataset), "--out", str(run), "--preset", preset, "--modality", "tactile"]
     assert main([*argv, "--task", "reg", "--folds", "2", "--tactile", "all"]) == 0
     record = json.loads((run / "run.json").read_text())
     assert record["config"]["tactile_inputs"] == ["tared", "raw"]
