@@ -15,12 +15,7 @@ import pytest
 import torch
 
 from replay.cli import replay_main
-from tests.support.errors import (
-    assert_one_line_error,
-    make_dev_zero_link,
-    make_directory,
-    make_fifo,
-)
+from tests.support.errors import ENDLESS, assert_one_line_error
 from tests.support.logs import write_trial_log
 from tests.support.training import write_dataset
 from tests.training.tiny import tiny_spec
@@ -188,14 +183,13 @@ def test_a_broken_checkpoint_is_one_line_and_exit_2(
 
 def _directory(path: Path) -> None:
     """A folder named like the checkpoint, with a checkpoint-named empty file inside."""
-    make_directory(path)
+    ENDLESS["directory"](path)
     (path / "model.ckpt").write_bytes(b"")
 
 
 ENDLESS_CHECKPOINTS: dict[str, Callable[[Path], None]] = {
-    "endless_input_checkpoint_is_a_fifo": make_fifo,
-    "endless_input_checkpoint_is_a_symlink_to_dev_zero": make_dev_zero_link,
-    "endless_input_checkpoint_is_a_directory": _directory,
+    f"endless_input_checkpoint_is_a_{kind}": _directory if kind == "directory" else make
+    for kind, make in ENDLESS.items()
 }
 
 
