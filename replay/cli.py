@@ -1,8 +1,10 @@
 """Console entry point ``vt-replay`` (and ``vt-fill``'s, :mod:`replay.fill_cli`).
 
-Each command has one config dataclass; its fields are the command-line options, validated in
-``validate()`` with errors that say how to fix the call. Every error becomes one line on stderr
-and exit code 2 (:func:`schemas.cli.run`).
+Each command has one config dataclass of :func:`schemas.settings.setting` fields; the
+command-line options are generated from them (:func:`replay.cli_common.add_config_options`), and
+``validate()`` checks each value against its field's range and choices
+(:func:`replay.cli_common.check_config`), then what joins fields, with errors that say how to fix
+the call. Every error becomes one line on stderr and exit code 2 (:func:`schemas.cli.run`).
 """
 
 from __future__ import annotations
@@ -16,8 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from replay.cli_common import (
-    STOP_RULE_HELP,
-    STOP_RULES,
+    JSON_OPTION,
+    MODEL_OPTION,
+    STOP_RULE_OPTION,
+    TARGET_OPTION,
+    THREADS_OPTION,
     add_config_options,
     check_config,
     check_interval,
@@ -38,15 +43,10 @@ class ReplayConfig:
 
     log: Path = setting(option="", metavar="LOG", help="trial log (.mcap)")
     """The trial log to replay (.mcap)."""
-    model: Path = setting(metavar="CKPT", help="vt-train model.ckpt")
+    model: Path = setting(**MODEL_OPTION)
     """A vt-train checkpoint (model.ckpt)."""
     target_ml: float | None = setting(
-        None,
-        option="--target",
-        metavar="ML",
-        unit="ml",
-        low=0.0,
-        help="pump target volume, by default the log's target",
+        None, **TARGET_OPTION, help="pump target volume, by default the log's target", low=0.0
     )
     """Pump target; None: the log's metadata ``target_volume_ml`` (fill logs)."""
     rerun: Path | None = setting(None, metavar="OUT.rrd", help="write a Rerun recording")
@@ -57,7 +57,7 @@ class ReplayConfig:
     """Serve over gRPC with a web viewer; keeps serving until Ctrl-C."""
     out: Path | None = setting(None, metavar="EST.mcap", help="write the estimates as a log")
     """Write the estimates as an MCAP log (/estimate/volume) to this path (must not exist)."""
-    json: Path | None = setting(None, metavar="SUMMARY.json", help="write the summary as JSON")
+    json: Path | None = setting(None, **JSON_OPTION)
     """Write the summary as JSON to this path (must not exist)."""
     plots: Path | None = setting(None, metavar="DIR", help="write a PNG of the replay here")
     """Write a PNG of the replay into this folder."""
@@ -65,13 +65,11 @@ class ReplayConfig:
         False, help="causal Kalman filter on the estimates (default off: the paper's single step)"
     )
     """Run the causal volume filter; the controllers act on its output."""
-    stop_rule: str = setting("estimate", choices=STOP_RULES, help=STOP_RULE_HELP)
+    stop_rule: str = setting("estimate", **STOP_RULE_OPTION)
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
     realtime: bool = setting(False, help="pace the replay to the log's clock")
     """Pace the replay to the log's clock instead of running as fast as possible."""
-    threads: int | None = setting(
-        None, metavar="N", low=1, help="torch threads, by default torch's choice"
-    )
+    threads: int | None = setting(None, **THREADS_OPTION)
     """torch intra-op threads (None: torch's choice)."""
     strict_view: bool = setting(False, help="raise on Rerun errors (testing)")
     """Raise on a Rerun error instead of warning (tests)."""

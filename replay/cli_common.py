@@ -11,7 +11,7 @@ import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Final, cast
 
 from replay.controllers import STOP_RULES as STOP_RULES
 from schemas.cli import add_options, option_name
@@ -48,6 +48,26 @@ STOP_RULE_HELP = (
     "pump law: 'estimate' stops when the estimate reaches the target (the paper), 'interval' "
     "when the lower end of the checkpoint's interval does"
 )
+
+
+# The options both commands have, as ``setting`` keywords: ``setting(default, **MODEL_OPTION)``.
+MODEL_OPTION: Final[dict[str, Any]] = {"metavar": "CKPT", "help": "vt-train model.ckpt"}
+"""``--model CKPT``: the vt-train checkpoint the command runs."""
+TARGET_OPTION: Final[dict[str, Any]] = {"option": "--target", "metavar": "ML", "unit": "ml"}
+"""``--target ML``: the volume the pump stops at, ml (add the range and the help)."""
+STOP_RULE_OPTION: Final[dict[str, Any]] = {"choices": STOP_RULES, "help": STOP_RULE_HELP}
+"""``--stop-rule``: one of :data:`replay.controllers.STOP_RULES`."""
+JSON_OPTION: Final[dict[str, Any]] = {
+    "metavar": "SUMMARY.json",
+    "help": "write the summary as JSON",
+}
+"""``--json SUMMARY.json``: the summary, written to a file that must not exist."""
+THREADS_OPTION: Final[dict[str, Any]] = {
+    "metavar": "N",
+    "low": 1,
+    "help": "torch threads, by default torch's choice",
+}
+"""``--threads N``: torch intra-op threads (None: torch's choice)."""
 
 
 def check_interval(rule: str, estimator: Any) -> None:

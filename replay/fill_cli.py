@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from replay import cli_common
-from replay.cli_common import STOP_RULE_HELP, STOP_RULES, fmt
+from replay.cli_common import fmt
 from schemas.cli import (
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
@@ -45,15 +45,13 @@ class FillConfig:
     """"sim" (the simulated rig) or "hardware" (real devices, from ``--config``)."""
     config: Path | None = setting(None, metavar="RIG.toml", help="rig config")
     """Rig config TOML (required for hardware; optional [sim] settings for sim)."""
-    model: Path = setting(metavar="CKPT", help="vt-train model.ckpt")
+    model: Path = setting(**cli_common.MODEL_OPTION)
     target_ml: float | None = setting(
         None,
-        option="--target",
-        metavar="ML",
-        unit="ml",
+        **cli_common.TARGET_OPTION,
+        help="volume to stop at, required by a new batch",
         above=0.0,
         high=MAX_VOLUME_ML,
-        help="volume to stop at, required by a new batch",
     )
     """The volume the pump stops at; required for a new batch (above ``start_ml``)."""
     runs: int | None = setting(
@@ -98,16 +96,14 @@ class FillConfig:
         None, metavar="F", unit="N", above=0.0, help="nominal grip force, by default the rig's"
     )
     """Nominal grip force of every trial (None: the rig's); the plans scale around it."""
-    stop_rule: str | None = setting("estimate", choices=STOP_RULES, help=STOP_RULE_HELP)
+    stop_rule: str | None = setting("estimate", **cli_common.STOP_RULE_OPTION)
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
     camera: bool | None = setting(None)
     """The simulated rig's camera: None: off for a model that reads no image (nothing it uses
     is lost, and fills run several times faster), on otherwise; ``--camera`` / ``--no-camera``
     force it (two flags for one field: :func:`_camera_options`)."""
-    json: Path | None = setting(None, metavar="SUMMARY.json", help="write the summary as JSON")
-    threads: int | None = setting(
-        None, metavar="N", low=1, help="torch threads, by default torch's choice"
-    )
+    json: Path | None = setting(None, **cli_common.JSON_OPTION)
+    threads: int | None = setting(None, **cli_common.THREADS_OPTION)
     realtime: bool = setting(False, help="pace the simulated rig to the clock")
     resume: bool = setting(False, help="continue the batch in --out (never overwrites)")
 
