@@ -25,13 +25,15 @@ def _parser() -> ArgumentParser:
         "volume and 10 ml class, and write a Parquet dataset with a manifest. Re-running "
         "skips logs already labeled with the same settings. Exit 0: every log labeled; 1: some "
         "logs skipped (one line each); 2: bad arguments or output folder.",
+        quiet_help="print only problems and the summary",
+        verbose_help="also print every trial's accounting (tactile frames = pairs + unpaired + "
+        "filtered)",
     )
     parser.add_argument("inputs", nargs="+", metavar="LOG_OR_DIR", help="trial logs or folders")
-    parser.add_argument("--out", required=True, type=Path, metavar="DATASET", help="dataset folder")
-    add_options(parser, LabelConfig)
     parser.add_argument(
-        "-q", "--quiet", action="store_true", help="print only problems and the summary"
+        "--out", required=True, type=Path, metavar="DATASET", help="dataset folder (required)"
     )
+    add_options(parser, LabelConfig)
     return parser
 
 
@@ -57,6 +59,12 @@ def _main(argv: Sequence[str] | None) -> int:
         summary += f", {len(report.removed)} stale trial files removed"
     if report.problems:
         summary += f", {len(report.problems)} problems"
+    if args.verbose:
+        for e in m.trials:
+            print(
+                f"  {e.trial_id} ({e.scenario}, {e.status}): {e.n_tactile} tactile frames = "
+                f"{e.n_pairs} pairs + {e.n_unpaired} unpaired + {e.n_filtered} filtered"
+            )
     print(summary + ")")
     return EXIT_PROBLEMS if report.problems else EXIT_OK
 

@@ -17,27 +17,32 @@ from schemas.cli import (
     run,
 )
 from schemas.errors import LogError
-from schemas.validate import check_log
+from schemas.validate import check_log, find_logs
 
 
 def _check(argv: Sequence[str] | None) -> int:
     parser = ArgumentParser(
         prog="vt-check",
-        description="Validate trial logs against the vt-liquid log format. "
-        "Exit 0: all clean; 1: problems found; 2: a file is unreadable.",
+        description="Validate logs against the vt-liquid log format: recorded trials (vt-record, "
+        "vt-fill) and estimate logs (vt-replay --out). A folder means every *.mcap under it, "
+        "recursively, hidden names (.NAME.partial) left out, as vt-label reads folders. "
+        "Exit 0: all clean; 1: problems found; 2: a file is unreadable or a path names no log.",
+        quiet_help="print only files with problems",
+        verbose_help="also print each file's messages per topic",
     )
-    parser.add_argument("logs", nargs="+", metavar="LOG", help="trial log files (.mcap)")
-    parser.add_argument("-q", "--quiet", action="store_true", help="print only files with problems")
+    parser.add_argument(
+        "logs", nargs="+", metavar="LOG_OR_DIR", help="logs (.mcap) or folders of logs"
+    )
     args = parser.parse_args(argv)
     worst = EXIT_OK
-    for path in args.logs:
+    for path in find_logs(args.logs):
         report = check_log(path)
         if not report.readable:
             worst = EXIT_BAD_INPUT
         elif not report.ok:
             worst = max(worst, EXIT_PROBLEMS)
         if not (args.quiet and report.ok):
-            print("\n".join(report.lines()))
+            print("\n".join(report.lines(verbose=args.verbose)))
     return worst
 
 
@@ -54,6 +59,7 @@ def _record_parser() -> ArgumentParser:
         "(default) or real devices. Exit 0: every trial complete; 2: bad input, a device or the "
         "disk failed (the trial so far is kept); 130: interrupted by Ctrl-C (the trial is closed, "
         "marked interrupted).",
+        verbose_help="after the batch, one line per trial written: its log, status and reason",
     )
     add_options(parser, RecordConfig)
     # ``--rerun`` alone spawns a viewer: an optional value, which no settings field describes
@@ -90,6 +96,10 @@ def _record(argv: Sequence[str] | None) -> int:
         return EXIT_BAD_INPUT
     if not result.results and not args.quiet:
         print(f"vt-record: nothing to do: {args.out} already holds the batch", file=sys.stderr)
+    if args.verbose:
+        for r in result.results:
+            reason = f" ({r.outcome.reason})" if r.outcome.reason else ""
+            print(f"{r.path}: {r.metadata.trial_id} {r.status}{reason}")
     return EXIT_OK
 
 
@@ -107,9 +117,17 @@ def _recover(argv: Sequence[str] | None) -> int:
         "rebuilds the summary, marks the trial recovered, and says how much was kept. The input "
         "is never changed. Default output: .NAME.partial -> NAME, X.mcap -> X.recovered.mcap. "
         "Exit 0: rebuilt (or already whole); 2: unreadable or nothing to keep.",
+        quiet_help="print only errors and what was kept (the default too: one line)",
+        verbose_help="also the messages kept per topic and vt-check's report of the output",
     )
     parser.add_argument("log", type=Path, metavar="LOG", help="the log to rebuild")
-    parser.add_argument("-o", "--output", type=Path, metavar="OUT", help="where to write it")
+    parser.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        metavar="OUT",
+        help="where to write it (default: .NAME.partial -> NAME, X.mcap -> X.recovered.mcap)",
+    )
     args = parser.parse_args(argv)
     try:
         log = open_log(args.log, allow_truncated=True)
@@ -120,6 +138,9 @@ def _recover(argv: Sequence[str] | None) -> int:
         return EXIT_OK
     report = recover_log(args.log, args.output or default_output(args.log))
     print(report.line())
+    if args.verbose:
+        print("\n".join(f"    {t}: {n} messages kept" for t, n in sorted(report.counts.items())))
+        print("\n".join(check_log(report.output).lines()))
     return EXIT_OK
 
 

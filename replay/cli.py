@@ -95,6 +95,8 @@ def _replay_parser() -> ArgumentParser:
         prog="vt-replay",
         description="Run the volume estimator and the pump and grasp controllers against a "
         "trial log, show it in Rerun and print a summary.",
+        quiet_help="print only errors and the summary's first two lines (model, MAE)",
+        verbose_help="also print every field of the summary (as --json writes it)",
     )
     add_config_options(p, ReplayConfig, exclusive=("rerun", "spawn", "serve"))
     return p
@@ -102,6 +104,7 @@ def _replay_parser() -> ArgumentParser:
 
 def _replay(argv: Sequence[str] | None) -> int:
     args = _replay_parser().parse_args(argv)
+    quiet, verbose = args.quiet, args.verbose
     cfg = ReplayConfig(**option_values(ReplayConfig, args)).validate()
     # Imported here so that --help and usage errors stay fast (torch, rerun).
     from recorder.writer import TrialWriter
@@ -170,7 +173,10 @@ def _replay(argv: Sequence[str] | None) -> int:
         summary["plot"] = str(plot_replay(result, cfg.plots))
     if cfg.json is not None:
         write_json_new(cfg.json, summary)
-    print(_replay_lines(summary))
+    lines = _replay_lines(summary).splitlines()
+    print("\n".join(lines[:2] if quiet else lines))
+    if verbose:
+        print("\n".join(f"  {k}: {v}" for k, v in sorted(summary.items())))
     if cfg.serve and view.server_url is not None:
         print(f"serving {view.server_url}; Ctrl-C to stop", flush=True)
         try:

@@ -182,13 +182,16 @@ def _fill_parser() -> ArgumentParser:
         "batch.json with the batch's settings). --resume continues a batch: options left out "
         "take its values, options given must match them. Ctrl-C closes the current fill as "
         "interrupted and stops the batch (exit 130).",
+        quiet_help="no line per fill: only errors and the batch's summary",
+        verbose_help="also each fill's log, how it ended and its grasp-plan changes",
     )
     cli_common.add_config_options(p, FillConfig, by_hand={"camera": _camera_options})
     return p
 
 
 def _fill(argv: Sequence[str] | None) -> int:
-    given = FillConfig(**option_values(FillConfig, _fill_parser().parse_args(argv))).validate()
+    args = _fill_parser().parse_args(argv)
+    given = FillConfig(**option_values(FillConfig, args)).validate()
     from replay.estimator import Estimator
     from replay.fill import read_fill_settings, run_fill_batch
     from replay.filters import FilterConfig
@@ -238,13 +241,15 @@ def _fill(argv: Sequence[str] | None) -> int:
             grasp_eval=_known(cfg.grasp_eval),
             grip_force_n=cfg.grip_force_n,
             grasp_table=grasp_table,
-            report=lambda line: print(line, flush=True),
+            report=None if args.quiet else (lambda line: print(line, flush=True)),
             stop_rule=stop_rule,
             resume=cfg.resume,
         )
     if cfg.json is not None:
         cli_common.write_json_new(cfg.json, summary)
     print(_fill_lines(summary))
+    if args.verbose:
+        print("\n".join(_run_lines(summary["runs_detail"])))
     stopped = summary["stopped"]
     if stopped is None:
         if not summary["runs_detail"]:
@@ -285,6 +290,15 @@ def _variant_line(name: str, v: dict[str, Any]) -> str:
         + f"\n    slips in {v['runs_with_slip']}, excessive deformation "
         f"in {v['runs_with_deformation']}; grasp success {100 * v['grasp_success_rate']:.0f}%"
     )
+
+
+def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
+    """``-v``: one line per fill of this invocation."""
+    return [
+        f"  {r['path']}: {r['status']}, stopped by {r['fill_stop'].replace('_', ' ')}, "
+        f"grasp plans: {', '.join(r['plan_changes']) or 'none'}"
+        for r in runs
+    ]
 
 
 def _fill_lines(s: dict[str, Any]) -> str:

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.metadata
 import sys
 import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Literal, NoReturn
+from typing import Any, Final, Literal, NoReturn
 
 from schemas.errors import VtError
 from schemas.settings import Setting, settings_of, strip_none
@@ -23,8 +24,113 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
 
+PACKAGE: Final = "vt-liquid"
+"""The distribution whose installed version ``--version`` prints."""
+
+RENAMED: Final[dict[str, str]] = {
+    "--volume": "--volume-ml",
+    "--start-ml": "--volume-ml",
+    "--fill-to": "--fill-to-ml",
+    "--flow": "--flow-ml-s",
+    "--grip-force": "--grip-force-n",
+    "--hold": "--hold-s",
+    "--flush-interval": "--flush-interval-s",
+    "--target": "--target-ml",
+}
+"""Old option spellings and their names in the one scheme (a quantity's option ends in its
+unit). :func:`add_options` gives a renamed field both; the old one still parses, so scripts
+keep working, but help, usage and docs/commands.md show only the new one."""
+
+QUIET_HELP: Final = "print only errors and the final result (no progress lines)"
+VERBOSE_HELP: Final = "print more detail"
+
+
+def package_version() -> str:
+    """The installed vt-liquid version ("unknown" when run from a tree never installed)."""
+    try:
+        return importlib.metadata.version(PACKAGE)
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def shown_option_strings(action: argparse.Action) -> list[str]:
+    """An option's spellings without its hidden old ones (:data:`RENAMED`)."""
+    strings = action.option_strings
+    return [o for o in strings if not (o in RENAMED and RENAMED[o] in strings)]
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, without the old spellings of renamed options."""
+
+    def _format_action_invocation(self, action: argparse.Action) -> str:
+        shown = shown_option_strings(action)
+        if shown == action.option_strings:
+            return super()._format_action_invocation(action)
+        copy = argparse.Action(shown, action.dest, nargs=action.nargs, metavar=action.metavar)
+        return super()._format_action_invocation(copy)
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: ``vt-<cmd> <version>`` on stdout, exit 0, before any required option is
+    looked for (the installed version is read only when asked)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: Any) -> None:
+        kwargs.update(nargs=0, default=argparse.SUPPRESS)
+        super().__init__(option_strings, dest=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, *_: Any) -> None:
+        parser.exit(EXIT_OK, f"{parser.prog} {package_version()}\n")
+
+
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with usage errors on one line and exit code 2."""
+    """argparse with what every command has: usage errors on one line and exit code 2,
+    ``--version``, and ``-q/--quiet`` / ``-v/--verbose`` (``quiet`` and ``verbose`` in the
+    parsed arguments; ``quiet_help`` / ``verbose_help`` say what they change for the command).
+    A command whose options already hold ``-q`` (a settings field) keeps its own."""
+
+    def __init__(
+        self,
+        *args: Any,
+        quiet_help: str = QUIET_HELP,
+        verbose_help: str = VERBOSE_HELP,
+        **kwargs: Any,
+    ) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+        self._verbosity_help = (quiet_help, verbose_help)
+        self._verbosity_added = False
+        self.add_argument(
+            "--version", action=_VersionAction, help="print the command's version and exit"
+        )
+
+    def add_verbosity(self) -> None:
+        """Add ``-q`` / ``-v`` (after the command's own options; once). Called before parsing
+        and formatting help, so that a command's own ``-q`` field comes first."""
+        if self._verbosity_added:
+            return
+        self._verbosity_added = True
+        quiet_help, verbose_help = self._verbosity_help
+        taken = self._option_string_actions
+        if "-q" not in taken and "--quiet" not in taken:
+            self.add_argument(
+                "-q", "--quiet", action="store_true", help=f"{quiet_help} (default off)"
+            )
+        if "-v" not in taken and "--verbose" not in taken:
+            self.add_argument(
+                "-v", "--verbose", action="store_true", help=f"{verbose_help} (default off)"
+            )
+
+    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+        self.add_verbosity()
+        return super().parse_known_args(args, namespace)
+
+    def format_help(self) -> str:
+        self.add_verbosity()
+        return super().format_help()
+
+    def format_usage(self) -> str:
+        self.add_verbosity()
+        return super().format_usage()
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
@@ -69,7 +175,9 @@ def option_help(s: Setting) -> str:
     says what the default is)."""
     text = s.help.replace("``", "").rstrip(".") + (f" [{s.limits.unit}]" if s.limits.unit else "")
     shown = s.default
-    if "default" in text.lower() or shown is dataclasses.MISSING:
+    if shown is dataclasses.MISSING:
+        return (text + ("" if not option_name(s) else " (required)")).replace("%", "%%")
+    if "default" in text.lower():
         return text.replace("%", "%%")
     if strip_none(s.kind) is bool:
         value = "off"  # a flag: given, it sets the other value
@@ -120,7 +228,9 @@ def add_options(
         if not name:
             parser.add_argument(s.name, **kwargs)
         else:
-            parser.add_argument(*s.limits.flags, name, dest=s.name, **kwargs)
+            # the new spelling first: usage and error messages show the first one
+            names = (RENAMED[name], name) if name in RENAMED else (name,)
+            parser.add_argument(*s.limits.flags, *names, dest=s.name, **kwargs)
 
 
 def option_values(cls: type, args: argparse.Namespace, *, skip: Sequence[str] = ()) -> dict:

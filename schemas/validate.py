@@ -1,7 +1,10 @@
-"""Validating a trial log against the format: what ``vt-check`` reports.
+"""Validating a log against the format: what ``vt-check`` reports.
 
-:func:`check_log` never raises for a bad file: an unreadable one gives a report with
-``readable = False`` and the typed error's one-line message.
+Two kinds of log are ours: a recorded trial (``vt-record``, ``vt-fill``: the required streams)
+and an estimate log (``vt-replay --out``: only ``/estimate/volume``, with the replayed trial's
+metadata), whose estimates are checked instead of a trial's streams. :func:`check_log` never
+raises for a bad file: an unreadable one gives a report with ``readable = False`` and the typed
+error's one-line message.
 """
 
 from __future__ import annotations
@@ -9,13 +12,17 @@ from __future__ import annotations
 import itertools
 import math
 import os
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
-from schemas.errors import LogError
+from schemas.errors import ConfigError, LogError
 from schemas.log import TrialLog, open_log
 from schemas.tactile import N_CHANNELS
-from schemas.topics import CAMERA, REQUIRED_TOPICS, TACTILE, TOPICS
+from schemas.topics import CAMERA, ESTIMATE, REQUIRED_TOPICS, TACTILE, TOPICS
+
+LogKind = Literal["trial", "estimates"]
 
 RATE_TOLERANCE = 0.2
 """A topic's mean rate may differ from nominal by this fraction."""
@@ -32,16 +39,49 @@ class CheckReport:
     status: str = ""
     problems: list[str] = field(default_factory=list)
     summary: str = ""
+    kind: LogKind = "trial"
+    counts: dict[str, int] = field(default_factory=dict)
+    """Messages per topic (``vt-check -v`` prints them)."""
 
     @property
     def ok(self) -> bool:
         return self.readable and not self.problems
 
-    def lines(self) -> list[str]:
+    def lines(self, *, verbose: bool = False) -> list[str]:
+        """The file's verdict, then one line per problem; ``verbose``: then its topics."""
         if not self.readable:
             return [f"{self.path}: UNREADABLE: {self.problems[0]}"]
         head = f"{self.path}: {'ok' if self.ok else 'PROBLEMS'} ({self.summary})"
-        return [head] + [f"  - {p}" for p in self.problems]
+        topics = [f"    {t}: {n} messages" for t, n in sorted(self.counts.items())]
+        return [head] + [f"  - {p}" for p in self.problems] + (topics if verbose else [])
+
+
+def find_logs(inputs: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """The logs named, a folder giving every ``*.mcap`` under it (recursively, in name order,
+    leaving out hidden names such as a recording's ``.NAME.partial``, as ``vt-label`` does).
+    Raises :class:`ConfigError` for a path that does not exist or a folder without logs."""
+    found: list[Path] = []
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            logs = [
+                p
+                for p in sorted(path.rglob("*.mcap"))
+                if p.is_file() and not any(x.startswith(".") for x in p.relative_to(path).parts)
+            ]
+            if not logs:
+                raise ConfigError(f"{path}: no logs (*.mcap) in this folder")
+            found.extend(logs)
+        elif path.exists() or path.is_symlink():
+            found.append(path)
+        else:
+            raise ConfigError(f"{path}: no such file or folder")
+    return found
+
+
+def log_kind(log: TrialLog) -> LogKind:
+    """``estimates`` for a log holding only model estimates (``vt-replay --out``)."""
+    return "estimates" if set(log.channels) == {ESTIMATE} else "trial"
 
 
 def check_log(path: str | os.PathLike[str]) -> CheckReport:
@@ -67,17 +107,22 @@ def check_log(path: str | os.PathLike[str]) -> CheckReport:
         problems.append(
             f"trial status {log.status}" + (f": {log.outcome.reason}" if log.outcome.reason else "")
         )
+    report.kind = log_kind(log)
     try:
         _check_metadata(log, problems)
-        _check_topics(log, problems)
+        if report.kind == "estimates":
+            _check_estimates(log, problems)
+        else:
+            _check_topics(log, problems)
         _check_times(log, problems)
         _check_tactile(log, problems)
     except LogError as exc:  # a payload that does not decode with its schema
         problems.append(exc.detail)
-    counts = log.counts()
+    report.counts = counts = log.counts()
     duration_s = (log.end_time_ns - log.start_time_ns) / 1e9
+    what = "estimates of trial" if report.kind == "estimates" else "trial"
     report.summary = (
-        f"trial {log.metadata.trial_id}, {log.status}, {duration_s:.1f} s, "
+        f"{what} {log.metadata.trial_id}, {log.status}, {duration_s:.1f} s, "
         f"{sum(counts.values())} messages on {len(counts)} topics"
     )
     return report
@@ -147,3 +192,35 @@ def _check_tactile(log: TrialLog, problems: list[str]) -> None:
         problems.append(f"{TACTILE}: {bad_len} frames without exactly {N_CHANNELS} values")
     if bad_value:
         problems.append(f"{TACTILE}: {bad_value} frames with non-finite values")
+
+
+def _check_estimates(log: TrialLog, problems: list[str]) -> None:
+    """An estimate log's own content: estimates there are, each with a finite volume, class
+    probabilities that sum to 1 (when the model has a classification head), a model id, a
+    non-negative latency, and input times that never go back."""
+    bad_volume = bad_probs = no_model = bad_latency = back = n = 0
+    last_input_ns = None
+    for m in log.messages([ESTIMATE]):
+        e = m.message
+        n += 1
+        bad_volume += not math.isfinite(e.volume_ml)
+        probs = list(e.class_probabilities)
+        bad_probs += bool(probs) and not (
+            all(math.isfinite(p) and p >= 0 for p in probs) and abs(sum(probs) - 1.0) < 1e-3
+        )
+        no_model += not e.model_id
+        bad_latency += e.latency_ns < 0
+        back += last_input_ns is not None and e.input_time_ns < last_input_ns
+        last_input_ns = e.input_time_ns
+    found = (
+        (bad_volume, "with a non-finite volume"),
+        (bad_probs, "whose class probabilities do not sum to 1"),
+        (no_model, "without a model id"),
+        (bad_latency, "with a negative latency"),
+        (back, "whose input time goes back"),
+    )
+    if n == 0:
+        problems.append(f"{ESTIMATE}: an estimate log without estimates")
+    for count, what in found:
+        if count:
+            problems.append(f"{ESTIMATE}: {count} estimates {what}")

@@ -193,19 +193,34 @@ def _device(name: str, ctx: ddp.DistContext) -> torch.device:
 
 def _parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
-        prog=PROG, description="Train and cross-validate the visuo-tactile volume model."
+        prog=PROG,
+        description="Train and cross-validate the visuo-tactile volume model.",
+        quiet_help="no progress lines (epoch bars, reference scores): only errors and the result",
+        verbose_help="also print the plan first: device, folds, preset, variants",
     )
     add_options(p, TrainConfig)
     return p
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    cfg = TrainConfig(**option_values(TrainConfig, _parser().parse_args(argv)))
+    args = _parser().parse_args(argv)
+    cfg = TrainConfig(**option_values(TrainConfig, args))
+    import dataclasses
+
     from training import ddp
     from training.experiment import run_experiment
 
     ctx = ddp.from_env()
     plan = cfg.resolve(ctx)
+    if args.quiet:
+        plan = dataclasses.replace(plan, show_progress=False)
+    if args.verbose and ctx.is_main:
+        names = ", ".join(v.name for v in plan.variants())
+        print(
+            f"{PROG}: {plan.folds} {plan.split} folds on {plan.device}, preset "
+            f"{plan.preset.name}, seed {plan.seed}; variants: {names}",
+            file=sys.stderr,
+        )
     ctx = ddp.init(ctx, plan.device)
     try:
         results = run_experiment(plan, ctx)
