@@ -9,13 +9,17 @@ Entities of the raw topics:
 
 =================================  ============================================================
 ``/camera/image``                  the camera frames (JPEG, ``EncodedImage``)
-``/tactile/bx``, ``/tactile/bz``   Bx and Bz of the nine taxels, one trace per taxel (uT)
+``/tactile/bx``, ``/by``, ``/bz``  Bx, By and Bz of the nine taxels, one trace per taxel (uT)
+``/tactile/skin``                  the 3x3 skin as a picture: each taxel's |B - B0| (below)
 ``/volume/ground_truth``           the log's ground truth (ml)
 ``/volume/estimate_logged``        estimates in the log (a closed-loop fill's, live)
+``/volume/filtered_logged``        their filtered volume, when the logging filter ran (ml)
+``/estimator/class_probs_logged``  their class probabilities, a bar chart over the 10 ml bins
 ``/volume/events``                 trial events as markers on the volume plot
 ``/commands/pump_logged``          what the pump did (1 on, 0 off)
 ``/commands/grip_force_logged``    grip-force commands sent to the gripper (N)
 ``/gripper/force_n``               the gripper's measured force (N)
+``/gripper/opening_mm``            the opening between the fingers (mm)
 ``/events``                        trial events as text (slips, deformations as warnings)
 =================================  ============================================================
 
@@ -29,7 +33,15 @@ rig measured them. (A space in the timeline's name leaves the .rrd without its m
 
 The traces go out as columns (``rr.send_columns``), buffered and flushed every
 ``flush_every_ns`` of log time, not one call per sample. The colours are chosen for the viewer's
-dark background: light ground truth, saturated but bright series.
+dark background: white ground truth, bright saturated series, nine distinct taxel colours
+(:data:`TAXEL_COLORS`) named "taxel 0".."taxel 8" (taxel ``k = 3 * row + col``). The pump and
+grip-force series are drawn as steps (``StepAfter``: a value holds until the next one), since
+they are states, not samples of a smooth signal.
+
+The skin picture is the 3x3 grid in the fingertip's layout (row 0 on top), each pixel the
+magnitude of the change of that taxel's field since the view's first tactile frame,
+``|B - B0|`` in uT, on a black-red-yellow-white ramp whose full scale is the largest change seen
+so far (at least :data:`SKIN_MIN_SCALE_UT`): contact lights the pressed taxels up.
 
 Visualisation must never take the host program down: every Rerun call goes through
 :meth:`TrialView._guard`, which turns an exception into :meth:`TrialView._failed` (a
@@ -39,6 +51,7 @@ run strict).
 
 from __future__ import annotations
 
+import math
 import uuid
 import warnings
 from collections.abc import Callable, Iterator
@@ -53,69 +66,115 @@ import rerun.blueprint as rrb
 from schemas import events as E
 from schemas import topics as T
 from schemas.messages import TrialEvent
-from schemas.tactile import BX, BZ, N_TAXELS
+from schemas.tactile import BX, BY, BZ, COLS, N_TAXELS, ROWS
 
 APPLICATION_ID = "vt-liquid"
 TIMELINE = "trial_time"
 TAXEL_NAMES = tuple(f"taxel {k}" for k in range(N_TAXELS))
+TAXEL_COLORS: tuple[tuple[int, int, int], ...] = (
+    (240, 80, 90),
+    (80, 200, 90),
+    (255, 225, 40),
+    (90, 150, 255),
+    (250, 145, 50),
+    (190, 110, 255),
+    (70, 215, 240),
+    (245, 80, 230),
+    (250, 200, 215),
+)
+"""Nine colours that read on the dark theme and apart from each other, one per taxel."""
+SKIN_MIN_SCALE_UT = 5.0
+"""The skin picture's full scale never drops below this change (uT): noise stays dark."""
 
 CAMERA_IMAGE = "/camera/image"
 TACTILE_BX = "/tactile/bx"
+TACTILE_BY = "/tactile/by"
 TACTILE_BZ = "/tactile/bz"
+TACTILE_SKIN = "/tactile/skin"
 GROUND_TRUTH = "/volume/ground_truth"
 ESTIMATE_LOGGED = "/volume/estimate_logged"
+FILTERED_LOGGED = "/volume/filtered_logged"
+CLASS_PROBS_LOGGED = "/estimator/class_probs_logged"
+CLASS_PROBS = "/estimator/class_probs"
+"""The replay's own class probabilities (:mod:`replay.views`); one bar chart view shows both."""
 VOLUME_EVENTS = "/volume/events"
 PUMP_LOGGED = "/commands/pump_logged"
 GRIP_FORCE_LOGGED = "/commands/grip_force_logged"
 GRIPPER_FORCE = "/gripper/force_n"
+GRIPPER_OPENING = "/gripper/opening_mm"
+PUMP = "/commands/pump"
+GRIP_FORCE = "/commands/grip_force"
+"""The replay's pump and grasp controllers' commands (:mod:`replay.views`)."""
 EVENTS = "/events"
 
 Style = tuple[str, tuple[int, int, int], float]
 """A series' (name, colour, line width)."""
 
 RAW_STYLES: dict[str, Style] = {
-    GROUND_TRUTH: ("ground truth", (235, 235, 235), 1.5),
-    ESTIMATE_LOGGED: ("logged estimate", (250, 170, 60), 1.0),
-    PUMP_LOGGED: ("logged pump", (175, 175, 175), 1.0),
-    GRIPPER_FORCE: ("measured force", (120, 200, 200), 1.0),
+    GROUND_TRUTH: ("ground truth", (255, 255, 255), 2.5),
+    ESTIMATE_LOGGED: ("logged estimate", (255, 170, 50), 1.5),
+    FILTERED_LOGGED: ("logged filtered", (255, 120, 200), 2.0),
+    PUMP_LOGGED: ("pump state (logged)", (230, 230, 230), 2.0),
+    GRIP_FORCE_LOGGED: ("force command (logged)", (240, 230, 110), 2.0),
+    GRIPPER_FORCE: ("measured force", (90, 220, 230), 1.5),
+    GRIPPER_OPENING: ("opening", (150, 230, 120), 2.0),
 }
-_EVENT_COLOR = (240, 180, 40)
+STEP_SERIES = frozenset({PUMP_LOGGED, GRIP_FORCE_LOGGED, PUMP, GRIP_FORCE})
+"""States drawn as steps: a value holds until the next one (no diagonal between them)."""
+_EVENT_COLOR = (255, 200, 40)
+_CLASS_LOGGED_COLOR = (255, 170, 50)
 
 
 class ViewWarning(UserWarning):
     """A Rerun call failed; the host program goes on without (further) visualisation."""
 
 
+def _series(name: str, origin: str, contents: list[str], **kw: Any) -> rrb.TimeSeriesView:
+    legend = rrb.PlotLegend(corner="LeftTop", visible=True)
+    return rrb.TimeSeriesView(origin=origin, contents=contents, name=name, plot_legend=legend, **kw)
+
+
 def default_blueprint() -> rrb.Blueprint:
-    """Camera and events on the left; volume, tactile traces and commands on the right."""
+    """Camera, skin picture and events on the left; on the right the volume on top, then the
+    tactile traces (Bx, By, Bz side by side), then pump state, grip force and gripper opening,
+    then the class probabilities and the estimator's latency. The side panels start collapsed:
+    the plots get the room."""
+    on_off = rrb.ScalarAxis(range=(-0.05, 1.05), zoom_lock=True)
+    tactile = [
+        _series(f"{axis} (uT)", path, [path])
+        for axis, path in (("Bx", TACTILE_BX), ("By", TACTILE_BY), ("Bz", TACTILE_BZ))
+    ]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(origin="/camera", name="camera"),
+                rrb.Spatial2DView(origin=TACTILE_SKIN, name="skin |B - B0| (3x3, row 0 on top)"),
                 rrb.TextLogView(origin=EVENTS, name="trial events"),
-                row_shares=[3, 1],
+                row_shares=[3, 2, 2],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/volume", name="volume (ml)"),
-                rrb.TimeSeriesView(origin=TACTILE_BX, name="Bx (uT)"),
-                rrb.TimeSeriesView(origin=TACTILE_BZ, name="Bz (uT)"),
-                rrb.TimeSeriesView(
-                    origin="/commands",
-                    contents=["/commands/pump", PUMP_LOGGED],
-                    name="pump command",
+                _series("volume (ml)", "/volume", ["/volume/**"]),
+                rrb.Horizontal(*tactile),
+                rrb.Horizontal(
+                    _series("pump (1 on, 0 off)", "/commands", [PUMP, PUMP_LOGGED], axis_y=on_off),
+                    _series("grip force (N)", "/", [GRIP_FORCE, GRIP_FORCE_LOGGED, GRIPPER_FORCE]),
+                    _series("gripper opening (mm)", "/gripper", [GRIPPER_OPENING]),
                 ),
-                rrb.TimeSeriesView(
-                    origin="/",
-                    contents=["/commands/grip_force", GRIP_FORCE_LOGGED, GRIPPER_FORCE],
-                    name="grip force (N)",
+                rrb.Horizontal(
+                    rrb.BarChartView(
+                        origin="/estimator",
+                        contents=[CLASS_PROBS, CLASS_PROBS_LOGGED],
+                        name="class probabilities (10 ml bins)",
+                    ),
+                    _series("estimator latency (ms)", "/estimator", ["/estimator/latency_ms"]),
                 ),
-                rrb.TimeSeriesView(origin="/estimator", name="estimator latency (ms)"),
-                row_shares=[3, 2, 2, 1, 1, 1],
+                row_shares=[4, 3, 2, 2],
             ),
-            column_shares=[2, 3],
+            column_shares=[2, 5],
         ),
-        rrb.TimePanel(timeline=TIMELINE),
-        collapse_panels=False,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=TIMELINE, state="expanded"),
     )
 
 
@@ -177,6 +236,11 @@ class TrialView:
         self._columns: dict[str, _Column] = {}
         self._last_flush_ns: int | None = None
         self._volume_ml = 0.0
+        self._skin_b0: np.ndarray | None = None
+        self._skin_scale_ut = SKIN_MIN_SCALE_UT
+        self.class_bin_ml: float | None = None
+        """Width of the estimator's volume bins (ml): the bar chart's abscissa is each bin's
+        centre; None: the class index."""
 
     def attach(self, rec: rr.RecordingStream) -> None:
         self.rec = rec
@@ -224,26 +288,25 @@ class TrialView:
         rec = self.rec
         assert rec is not None
         strict = self.strict
-        for path in (TACTILE_BX, TACTILE_BZ):
-            rec.log(path, rr.SeriesLines(names=list(TAXEL_NAMES)), static=True, strict=strict)
+        for path in (TACTILE_BX, TACTILE_BY, TACTILE_BZ):
+            taxels = rr.SeriesLines(names=list(TAXEL_NAMES), colors=list(TAXEL_COLORS), widths=1.5)
+            rec.log(path, taxels, static=True, strict=strict)
         for path, (name, color, width) in self._styles().items():
+            step = rr.components.InterpolationMode.StepAfter if path in STEP_SERIES else None
             rec.log(
                 path,
-                rr.SeriesLines(names=name, colors=[color], widths=width),
+                rr.SeriesLines(names=name, colors=[color], widths=width, interpolation_mode=step),
                 static=True,
                 strict=strict,
             )
-        points = {
-            GRIP_FORCE_LOGGED: ("logged command", (230, 230, 120), 4),
-            VOLUME_EVENTS: ("trial event", _EVENT_COLOR, 6),
-        }
-        for path, (name, color, size) in points.items():
-            rec.log(
-                path,
-                rr.SeriesPoints(names=name, colors=[color], markers="diamond", marker_sizes=size),
-                static=True,
-                strict=strict,
-            )
+        rec.log(
+            VOLUME_EVENTS,
+            rr.SeriesPoints(
+                names="trial event", colors=[_EVENT_COLOR], markers="diamond", marker_sizes=6
+            ),
+            static=True,
+            strict=strict,
+        )
 
     # -- time --------------------------------------------------------------------------------
 
@@ -276,7 +339,27 @@ class TrialView:
     def tactile(self, time_ns: int, flux_ut: np.ndarray) -> None:
         flux = np.asarray(flux_ut, dtype=np.float64)
         self._buffer(TACTILE_BX, time_ns, flux[list(BX)])
+        self._buffer(TACTILE_BY, time_ns, flux[list(BY)])
         self._buffer(TACTILE_BZ, time_ns, flux[list(BZ)])
+        if flux.shape == (3 * N_TAXELS,):
+            self._buffer(TACTILE_SKIN, time_ns, self._skin_picture(flux))
+
+    def _skin_picture(self, flux: np.ndarray) -> bytes:
+        """The 3x3 RGB picture of ``|B - B0|`` per taxel (see the module docstring)."""
+        vectors = flux.reshape(N_TAXELS, 3)
+        if self._skin_b0 is None:
+            self._skin_b0 = vectors.copy()
+        change = np.linalg.norm(vectors - self._skin_b0, axis=1)
+        finite = change[np.isfinite(change)]
+        if finite.size:
+            self._skin_scale_ut = max(self._skin_scale_ut, float(finite.max()))
+        return skin_rgb(np.nan_to_num(change) / self._skin_scale_ut).tobytes()
+
+    def class_probabilities(self, path: str, time_ns: int, probs: Any) -> None:
+        """One step's class probabilities (a bar chart; nothing when there are none)."""
+        values = np.asarray(probs, dtype=np.float64)
+        if values.size:
+            self._buffer(path, time_ns, values)
 
     def scalar(self, path: str, time_ns: int, value: float) -> None:
         """One sample of a single-valued series (``/volume/...``, ``/commands/...``)."""
@@ -313,8 +396,12 @@ class TrialView:
             self.scalar(GRIP_FORCE_LOGGED, time_ns, msg.force_n)
         elif topic == T.GRIPPER_STATE:
             self.scalar(GRIPPER_FORCE, time_ns, msg.force_n)
+            self.scalar(GRIPPER_OPENING, time_ns, msg.position_m * 1e3)
         elif topic == T.ESTIMATE:
             self.scalar(ESTIMATE_LOGGED, time_ns, msg.volume_ml)
+            if math.isfinite(msg.filtered_volume_ml):
+                self.scalar(FILTERED_LOGGED, time_ns, msg.filtered_volume_ml)
+            self.class_probabilities(CLASS_PROBS_LOGGED, time_ns, list(msg.class_probabilities))
         elif topic == T.EVENTS:
             text, level = event_text(msg)
             self.event(
@@ -337,10 +424,41 @@ class TrialView:
         rec = self.rec
         assert rec is not None
         index = [rr.TimeColumn(TIMELINE, duration=self._since_origin(times_ns))]
+        if path in (CLASS_PROBS, CLASS_PROBS_LOGGED):
+            self._send_bars(path, times_ns, values)
+            return
         if path == CAMERA_IMAGE:
             columns: Any = rr.EncodedImage.columns(
                 blob=values, media_type=["image/jpeg"] * len(values)
             )
+        elif path == TACTILE_SKIN:
+            columns = rr.Image.columns(buffer=values, format=[_SKIN_FORMAT] * len(values))
         else:
             columns = rr.Scalars.columns(scalars=np.asarray(values, dtype=np.float64))
         rec.send_columns(path, indexes=index, columns=columns, strict=self.strict)
+
+    def _send_bars(self, path: str, times_ns: np.ndarray, values: list[Any]) -> None:
+        """Bar charts one row at a time: ``BarChart.columns`` takes no batch of vectors."""
+        rec = self.rec
+        assert rec is not None
+        color = _CLASS_LOGGED_COLOR if path == CLASS_PROBS_LOGGED else _CLASS_COLOR
+        for t, probs in zip(self._since_origin(times_ns), values, strict=True):
+            k = np.arange(len(probs), dtype=np.float64)
+            x = k if self.class_bin_ml is None else (k + 0.5) * self.class_bin_ml
+            rec.set_time(TIMELINE, duration=t)
+            rec.log(path, rr.BarChart(probs, abscissa=x, color=color), strict=self.strict)
+
+
+_SKIN_FORMAT = rr.components.ImageFormat(
+    width=COLS, height=ROWS, color_model="RGB", channel_datatype="U8"
+)
+_CLASS_COLOR = (90, 160, 255)
+_RAMP = np.asarray([(0.0, 0, 0, 0), (0.4, 200, 30, 30), (0.75, 255, 200, 40), (1.0, 255, 255, 255)])
+"""The skin picture's colour ramp: (level, r, g, b) stops, black to red to yellow to white."""
+
+
+def skin_rgb(level: np.ndarray) -> np.ndarray:
+    """``(ROWS, COLS, 3)`` uint8 colours of nine levels in [0, 1] (taxel order, row-major)."""
+    x = np.clip(np.asarray(level, dtype=np.float64), 0.0, 1.0)
+    rgb = np.stack([np.interp(x, _RAMP[:, 0], _RAMP[:, c]) for c in (1, 2, 3)], axis=-1)
+    return rgb.round().astype(np.uint8).reshape(ROWS, COLS, 3)

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from recorder.view import CLASS_PROBS, GRIP_FORCE, PUMP
 from recorder.writer import TrialWriter
 from replay.pipeline import Decision, Pipeline
 from replay.player import Step, ground_truth_at, ground_truth_series, play
@@ -165,9 +166,11 @@ def show_decision(view: ReplayView, decision: Decision, *, target_ml: float | No
     if target_ml is not None:
         view.scalar("/volume/target", t, target_ml)
     if decision.pump_command is not None:
-        view.scalar("/commands/pump", t, 1.0 if decision.pump_command else 0.0)
+        view.scalar(PUMP, t, 1.0 if decision.pump_command else 0.0)
     if decision.plan is not None:
-        view.scalar("/commands/grip_force", t, decision.plan.force_n)
+        view.scalar(GRIP_FORCE, t, decision.plan.force_n)
+    if est.class_probabilities is not None:
+        view.class_probabilities(CLASS_PROBS, t, est.class_probabilities)
     if decision.estimate.latency_ns:
         view.scalar("/estimator/latency_ms", t, decision.estimate.latency_ns / 1e6)
 

@@ -12,6 +12,8 @@ the failure policy) with what only a replay (or a closed-loop fill) has:
 ``/volume/target``                 the pump controller's target (ml)
 ``/commands/pump``                 the pump controller's command (1 on, 0 off) during the fill
 ``/commands/grip_force``           the grasp controller's grip-force command (N)
+``/estimator/class_probs``         the estimator's class probabilities (a bar chart over the
+                                   :data:`labeling.contract.BIN_WIDTH_ML` bins), when it has them
 ``/estimator/latency_ms``          preprocessing + inference time per step
 =================================  ============================================================
 
@@ -27,7 +29,10 @@ from pathlib import Path
 
 import rerun as rr
 
+from labeling.contract import BIN_WIDTH_ML
 from recorder.view import (
+    GRIP_FORCE,
+    PUMP,
     RAW_STYLES,
     Style,
     TrialView,
@@ -39,19 +44,19 @@ from schemas.errors import OutputExistsError
 
 __all__ = ["REPLAY_STYLES", "ReplayView", "ViewTarget", "ViewWarning"]
 
-_ESTIMATE_COLOR = (80, 160, 255)
-_INTERVAL_COLOR = (150, 200, 255)
+_ESTIMATE_COLOR = (70, 170, 255)
+_INTERVAL_COLOR = (150, 210, 255)
 """A lighter tint of the estimate's blue: the interval reads as belonging to it."""
 
 REPLAY_STYLES: dict[str, Style] = {
     "/volume/estimate": ("estimate", _ESTIMATE_COLOR, 2.0),
     "/volume/interval_low": ("interval, low", _INTERVAL_COLOR, 1.0),
     "/volume/interval_high": ("interval, high", _INTERVAL_COLOR, 1.0),
-    "/volume/filtered": ("filtered", (80, 220, 130), 2.5),
-    "/volume/target": ("target", (250, 90, 90), 1.0),
-    "/commands/pump": ("pump command", (250, 90, 90), 2.0),
-    "/commands/grip_force": ("grasp controller", (200, 140, 250), 2.0),
-    "/estimator/latency_ms": ("latency", (175, 175, 175), 1.0),
+    "/volume/filtered": ("filtered", (90, 235, 140), 2.5),
+    "/volume/target": ("target", (255, 80, 80), 1.5),
+    PUMP: ("pump command", (255, 80, 80), 2.0),
+    GRIP_FORCE: ("grasp controller", (200, 140, 255), 2.0),
+    "/estimator/latency_ms": ("latency", (200, 200, 200), 1.0),
 }
 
 
@@ -83,6 +88,7 @@ class ReplayView(TrialView):
         recording_id: str | None = None,
     ) -> None:
         super().__init__(strict=strict, flush_every_ns=flush_every_ns)
+        self.class_bin_ml = BIN_WIDTH_ML
         self.target = target
         self.server_url: str | None = None
         self._partial: Path | None = None
