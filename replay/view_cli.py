@@ -83,6 +83,8 @@ def _parser() -> ArgumentParser:
         prog=PROG,
         description="Show trial logs (raw, vt-fill or vt-replay estimates) in Rerun with the "
         "project's blueprint; no model needed.",
+        quiet_help="print only errors",
+        verbose_help="also print each log's messages per topic",
     )
 
     def logs(parser: argparse.ArgumentParser) -> None:
@@ -114,8 +116,10 @@ def _main(argv: Sequence[str] | None) -> int:
         target = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve)
         urls = [show_log(log, target, strict=cfg.strict_view) for log in logs]
         shown = f"{cfg.rerun} (open with: rerun {cfg.rerun})" if cfg.rerun else "the viewer"
-    for log in logs:
+    for log in [] if args.quiet else logs:
         print(f"{log.metadata.trial_id}: {len(log.raw)} messages, {_span_s(log):.1f} s -> {shown}")
+        if args.verbose:
+            print("\n".join(f"  {t}: {n}" for t, n in sorted(log.counts().items())))
     if cfg.serve and urls and urls[0] is not None:
         print(f"serving {urls[0]}; Ctrl-C to stop", flush=True)
         try:

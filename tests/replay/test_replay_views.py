@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from recorder.view import CLASS_PROBS, TAXEL_COLORS, TAXEL_NAMES, skin_rgb
 from replay.views import ReplayView, ViewTarget, ViewWarning
 from schemas.errors import OutputExistsError
 from tests.support.replay import rrd_entities, run_cli
@@ -64,3 +65,27 @@ def test_a_failed_replay_leaves_no_partial_recording(tmp_path: Path) -> None:
         _ = 1 / 0
     assert not path.exists()
     assert not list(tmp_path.iterdir())
+
+
+def test_the_skin_picture_by_and_class_probabilities_are_logged(tmp_path: Path) -> None:
+    path = tmp_path / "x.rrd"
+    view = ReplayView(ViewTarget(rrd=path), recording_name="t", strict=True)
+    for k in range(4):
+        frame = np.zeros(27)
+        frame[2] = 10.0 * k  # taxel 0's Bz rises: its pixel brightens
+        view.tactile(k * 100_000_000, frame)
+        view.class_probabilities(CLASS_PROBS, k * 100_000_000, [0.5, 0.5])
+    view.class_probabilities(CLASS_PROBS, 5, [])  # no class head: nothing
+    assert view.close() == path
+    assert run_cli("rerun", "rrd", "verify", path).returncode == 0
+    rows = rrd_entities(path)
+    assert rows["/tactile/by"]["Scalars:scalars"] == 4
+    assert rows["/tactile/skin"]["Image:buffer"] == 4
+    assert rows[CLASS_PROBS]["BarChart:values"] == 4
+
+
+def test_skin_colours_run_from_black_to_white() -> None:
+    rgb = skin_rgb(np.linspace(0.0, 1.0, 9))
+    assert rgb.shape == (3, 3, 3) and rgb.dtype == np.uint8
+    assert rgb[0, 0].tolist() == [0, 0, 0] and rgb[2, 2].tolist() == [255, 255, 255]
+    assert len({tuple(c) for c in TAXEL_COLORS}) == len(TAXEL_NAMES) == 9
