@@ -1,4 +1,7 @@
-"""Training curves: one PNG per variant (loss and MAE per epoch, every fold and the final model)."""
+"""Training curves: one PNG per variant (loss and MAE per epoch, every fold and the final model).
+
+Every epoch is a marker as well as a point of the line, so a one-epoch run still shows its
+values."""
 
 from __future__ import annotations
 
@@ -19,16 +22,20 @@ def plot_curves(path: Path, variant: str, histories: dict[str, list[dict[str, An
         if not hist:
             continue
         epochs = [h["epoch"] + 1 for h in hist]
-        line = ax_loss.plot(epochs, [h["train_loss"] for h in hist], label=name)[0]
-        ax_mae.plot(epochs, [h["train_mae_ml"] for h in hist], color=line.get_color(), ls="--")
+        # a line through one point draws nothing: a marker on every epoch keeps short runs visible
+        style = {"marker": "o", "markersize": 3 if len(hist) > 1 else 5}
+        line = ax_loss.plot(epochs, [h["train_loss"] for h in hist], label=name, **style)[0]
+        color = line.get_color()
+        ax_mae.plot(epochs, [h["train_mae_ml"] for h in hist], color=color, ls="--", **style)
         val = [(h["epoch"] + 1, h["val_mae_ml"]) for h in hist if h.get("val_mae_ml") is not None]
         if val:
-            ax_mae.plot(*zip(*val, strict=True), color=line.get_color(), label=f"{name} held out")
+            ax_mae.plot(*zip(*val, strict=True), color=color, label=f"{name} held out", **style)
     ax_loss.set(title=f"{variant}: training loss", xlabel="epoch", ylabel="loss")
     ax_loss.set_yscale("log")
     ax_mae.set(title="MAE (dashed: training, running)", xlabel="epoch", ylabel="ml")
-    ax_loss.legend(fontsize=7)
-    ax_mae.legend(fontsize=7)
+    for ax in (ax_loss, ax_mae):
+        if ax.get_legend_handles_labels()[0]:  # no empty legend (matplotlib warns of one)
+            ax.legend(fontsize=7)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
     try:
         fig.savefig(tmp, dpi=100)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,7 @@ from training.metrics import FoldMetrics, IntervalCheck
 from training.model import ModelConfig
 from training.plan import ExperimentPlan, Variant
 from training.preprocess import TACTILE_INPUTS
+from training.progress import JobProgress, model_kind
 from training.reference import ReferenceResult
 from training.run_folder import (
     RUN_RECORD,
@@ -78,6 +80,7 @@ def _run_variant(
     variant: Variant,
     folds: list[Fold],
     signature_base: dict[str, Any],
+    job: JobProgress,
 ) -> VariantResult:
     vdir = plan.out / variant.name
     spec = FitSpec(
@@ -101,14 +104,16 @@ def _run_variant(
     result = VariantResult()
     histories: dict[str, list[dict[str, Any]]] = {}
     for fold in folds:
-        done = _run_fold(plan, data, ctx, spec, fold, vdir, signature_base)
+        done = _run_fold(plan, data, ctx, spec, fold, vdir, signature_base, job)
+        _model_done(plan, ctx, job)
         result.folds.append(done)
         histories[f"fold {fold.index}"] = done.history
     result.interval = variant_interval(result)
     if plan.final_models:
         histories["final"] = _final_model(
-            plan, data, ctx, spec, vdir, signature_base, result.interval
+            plan, data, ctx, spec, vdir, signature_base, job, result.interval
         )
+        _model_done(plan, ctx, job)
     if ctx.is_main:
         try:
             plot_curves(vdir / "curves.png", variant.name, histories)
@@ -125,11 +130,13 @@ def _run_fold(
     fold: Fold,
     vdir: Path,
     signature_base: dict[str, Any],
+    job: JobProgress,
 ) -> FoldResult:
     """One cross-validation fold: read back if finished, else train (resuming) and evaluate."""
     fdir = vdir / f"fold{fold.index}"
     done = read_fold_metrics(fdir / "metrics.json")
     if done is not None:
+        job.skip(model_kind(spec.config.modality), plan.preset.epochs)
         return FoldResult(*done, held_out=HeldOut.load(fdir / PREDICTIONS))
     if ctx.is_main:
         fdir.mkdir(parents=True, exist_ok=True)
@@ -146,6 +153,7 @@ def _run_fold(
         ctx=ctx,
         state_path=fdir / "last.pt",
         signature=signature,
+        job=job,
     )
     rows = held_out_rows(data, fold, plan.preset.eval_frames_per_trial)
     pred, correct = predict_rows(
@@ -176,6 +184,7 @@ def _final_model(
     spec: FitSpec,
     vdir: Path,
     signature_base: dict[str, Any],
+    job: JobProgress,
     interval: IntervalCheck | None = None,
 ) -> list[dict[str, Any]]:
     """The variant trained on all data, saved as ``<variant>/model.ckpt`` with the
@@ -186,6 +195,7 @@ def _final_model(
     done = read_fold_metrics(fdir / "metrics.json")
     if done is not None and ckpt.exists():
         read_info(ckpt)  # a damaged checkpoint raises rather than being reported as done
+        job.skip(model_kind(spec.config.modality), plan.preset.epochs)
         return done[1]
     if ctx.is_main:
         fdir.mkdir(parents=True, exist_ok=True)
@@ -203,6 +213,7 @@ def _final_model(
         ctx=ctx,
         state_path=fdir / "last.pt",
         signature=signature,
+        job=job,
     )
     if interval is not None and math.isfinite(interval.half_width_ml):
         info.interval_ml = float(interval.half_width_ml)
@@ -229,6 +240,19 @@ def _final_model(
         (fdir / "last.pt").unlink(missing_ok=True)
     ctx.barrier()
     return history
+
+
+def job_progress(plan: ExperimentPlan, n_folds: int) -> JobProgress:
+    """The epochs of the whole run: every variant x fold, plus its final model."""
+    per_variant = n_folds + (1 if plan.final_models else 0)
+    return JobProgress(
+        [(model_kind(v.modality), plan.preset.epochs) for v in plan.variants()] * per_variant
+    )
+
+
+def _model_done(plan: ExperimentPlan, ctx: DistContext, job: JobProgress) -> None:
+    if job.model_done() and plan.show_progress and ctx.is_main:
+        print(job.line(), file=sys.stderr, flush=True)
 
 
 def _cpu_times() -> tuple[int, int]:
@@ -347,8 +371,9 @@ def _run_all(
         print_references(refs)
     signature_base = {"config": record["config"], "dataset": data.manifest_sha256}
     results: dict[str, VariantResult] = {}
+    job = job_progress(plan, len(folds))
     for variant in plan.variants():
-        results[variant.name] = _run_variant(plan, data, ctx, variant, folds, signature_base)
+        results[variant.name] = _run_variant(plan, data, ctx, variant, folds, signature_base, job)
     if ctx.is_main:
         write_tables(plan, data, results, refs)
     return results

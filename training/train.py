@@ -41,7 +41,7 @@ from training.preprocess import (
     tactile_stats,
 )
 from training.presets import Preset
-from training.progress import EpochProgress
+from training.progress import EpochProgress, JobProgress, model_kind
 
 
 @dataclass(frozen=True, slots=True)
@@ -347,12 +347,14 @@ def fit(
     state_path: Path | None = None,
     signature: str = "",
     on_epoch_end: Callable[[int], None] | None = None,
+    job: JobProgress | None = None,
 ) -> tuple[VisuoTactileNet, ModelInfo, list[dict[str, Any]]]:
     """Train one model on ``train_rows``; evaluate on ``val_rows`` after every epoch if given.
 
     Returns the trained model (eval mode), its :class:`ModelInfo` (tactile statistics from
     ``train_rows`` only) and the per-epoch history. ``label`` names the model in progress lines
-    and salts its seeds (e.g. ``fused-multi fold 1``).
+    and salts its seeds (e.g. ``fused-multi fold 1``). ``job`` counts the epochs in the ETA of
+    the whole run (epochs a resumed state already holds count as done).
     """
     preset, cfg, device = spec.preset, spec.config, spec.device
     info = make_info(data, train_rows, spec)
@@ -367,6 +369,9 @@ def fit(
         model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     optimizer = _optimizer(model, preset, device)
     start, history = _resume(state_path, signature, model, optimizer)
+    kind = model_kind(cfg.modality)
+    if job is not None:
+        job.skip(kind, start)
     net = wrap(model, ctx, device)
     groups = data.rows_by_trial(train_rows)
     val = (
@@ -387,6 +392,9 @@ def fit(
         bar = EpochProgress(
             f"{label} epoch {epoch + 1}/{preset.epochs}",
             len(loader),
+            unit="img" if cfg.uses_image else "pairs",
+            job=job,
+            kind=kind,
             enabled=spec.show_progress and ctx.is_main,
         )
         model.train()
@@ -399,7 +407,7 @@ def fit(
             loss_sum += loss * len(volume)
             sums.add(pred, volume)
             bar.update(
-                step, loss=loss_sum / sums.n, mae_ml=sums.mae, images=int(sums.n) * ctx.world_size
+                step, loss=loss_sum / sums.n, mae_ml=sums.mae, samples=int(sums.n) * ctx.world_size
             )
         loss_sum, *rest = ctx.all_sum([loss_sum, *sums.as_list()])
         sums = ErrorSums.from_list(rest)
@@ -444,7 +452,9 @@ def fit(
         extra = (
             "" if record["val_mae_ml"] is None else f"held-out mae {record['val_mae_ml']:.2f} ml"
         )
-        bar.close(loss=record["train_loss"], mae_ml=sums.mae, images=int(sums.n), extra=extra)
+        if job is not None:
+            job.epoch_done(kind, record["seconds"])
+        bar.close(loss=record["train_loss"], mae_ml=sums.mae, samples=int(sums.n), extra=extra)
         if on_epoch_end is not None:
             on_epoch_end(epoch)
     return model.eval(), info, history
