@@ -22,6 +22,7 @@ import contextlib
 import json
 import os
 import signal
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ from typing import Any
 
 import cv2
 
+from labeling.card import write_card
 from labeling.config import LabelConfig
 from labeling.contract import MANIFEST_NAME, TRIALS_DIR, Manifest, n_classes, read_manifest
 from labeling.stats import merge_all
@@ -240,6 +242,35 @@ class _Files:
         (self.out / name).unlink()
 
 
+class LabelProgress:
+    """``[n/N]`` and the rate and time left of a labeling run, for its per-trial lines.
+
+    ``N`` counts the logs that are labeled in this run (unchanged ones are not); the rate is
+    pairs written per second since the first of them started, and the ETA extrapolates the
+    seconds per finished trial (skipped logs count as finished: they took their time too).
+    """
+
+    def __init__(self, total: int, *, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.total = total
+        self.clock = clock
+        self.start = clock()
+        self.done = 0
+        self.pairs = 0
+
+    def finished(self, n_pairs: int = 0) -> None:
+        self.done += 1
+        self.pairs += n_pairs
+
+    def prefix(self) -> str:
+        return f"[{self.done}/{self.total}]"
+
+    def suffix(self) -> str:
+        elapsed = max(self.clock() - self.start, 1e-9)
+        left = round(elapsed / max(self.done, 1) * (self.total - self.done))
+        eta = f"{left}s" if left < 60 else f"{left // 60}m{left % 60:02d}s"
+        return f"{self.pairs / elapsed:.0f} pairs/s, ETA {eta}"
+
+
 def _relative(path: Path, root: Path) -> str:
     return Path(os.path.relpath(path, root.resolve())).as_posix()
 
@@ -323,8 +354,9 @@ def _run(
             else:
                 to_label.append((h.index, h.path))
         tasks = [(i, p, out, config) for i, p in to_label]
+        progress = LabelProgress(len(tasks))
         for done in _results(executor, _label_task, tasks):
-            _commit(done, kept, report, files=files, on_trial=on_trial)
+            _commit(done, kept, report, files=files, on_trial=on_trial, progress=progress)
     finally:
         if executor is not None:
             executor.shutdown(wait=True, cancel_futures=True)
@@ -339,6 +371,7 @@ def _run(
             report.removed.append(name)
     report.manifest = _manifest(kept, out=out, config=config, report=report)
     write_text_atomic(out / MANIFEST_NAME, report.manifest.to_json())
+    write_card(out, report.manifest)
     fsync_dir(trials_dir)
     fsync_dir(out)
     return report
@@ -351,20 +384,24 @@ def _commit(
     *,
     files: _Files,
     on_trial: Callable[[str], None] | None,
+    progress: LabelProgress,
 ) -> None:
     if done.error or done.footer is None or done.temp is None:
+        progress.finished()
         report.problems.append(f"skipped {done.error or done.path}")
         return
     entry = done.footer.entry
+    progress.finished(entry.n_pairs)
     if _claim(kept, _KeptLog(done.index, done.path, done.footer, fresh=True), report):
         files.put(done.temp, entry.file)
         if entry.note:
             report.notes.append(f"{done.path}: {entry.status}: {entry.note}")
         if on_trial is not None:
             on_trial(
-                f"{entry.trial_id}: {entry.n_pairs} pairs ({entry.status}, "
+                f"{progress.prefix()} {entry.trial_id}: {entry.n_pairs} pairs ({entry.status}, "
                 f"{entry.pairing_rate:.0%} paired, {entry.n_unpaired} unpaired, "
-                f"{entry.n_filtered} filtered, volume from {entry.volume_source})"
+                f"{entry.n_filtered} filtered, volume from {entry.volume_source}); "
+                f"{progress.suffix()}"
             )
     else:
         done.temp.unlink()
