@@ -18,7 +18,7 @@ from schemas.cli import EXIT_OK, EXIT_PROBLEMS, ArgumentParser, add_options, opt
 PROG = "vt-label"
 
 
-def _parser() -> ArgumentParser:
+def label_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog=PROG,
         description="Pair tactile frames with camera frames, give each pair its ground-truth "
@@ -38,7 +38,7 @@ def _parser() -> ArgumentParser:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    args = _parser().parse_args(argv)
+    args = label_parser().parse_args(argv)
     config = LabelConfig(**option_values(LabelConfig, args)).validate()
     report = label_dataset(
         args.inputs,

@@ -20,7 +20,7 @@ from schemas.errors import LogError
 from schemas.validate import check_log, find_logs
 
 
-def _check(argv: Sequence[str] | None) -> int:
+def check_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog="vt-check",
         description="Validate logs against the vt-liquid log format: recorded trials (vt-record, "
@@ -33,7 +33,11 @@ def _check(argv: Sequence[str] | None) -> int:
     parser.add_argument(
         "logs", nargs="+", metavar="LOG_OR_DIR", help="logs (.mcap) or folders of logs"
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _check(argv: Sequence[str] | None) -> int:
+    args = check_parser().parse_args(argv)
     worst = EXIT_OK
     for path in find_logs(args.logs):
         report = check_log(path)
@@ -50,7 +54,7 @@ def check_main(argv: Sequence[str] | None = None) -> int:
     return run("vt-check", _check, argv)
 
 
-def _record_parser() -> ArgumentParser:
+def record_parser() -> ArgumentParser:
     from recorder.config import RecordConfig
 
     parser = ArgumentParser(
@@ -78,7 +82,7 @@ def _record(argv: Sequence[str] | None) -> int:
     from recorder.batch import run_batch
     from recorder.config import RecordConfig
 
-    args = _record_parser().parse_args(argv)
+    args = record_parser().parse_args(argv)
     cfg = RecordConfig(**option_values(RecordConfig, args), rerun=args.rerun)
     result = run_batch(cfg)
     if result.interrupted:
@@ -107,10 +111,7 @@ def record_main(argv: Sequence[str] | None = None) -> int:
     return run("vt-record", _record, argv)
 
 
-def _recover(argv: Sequence[str] | None) -> int:
-    from recorder.recover import default_output, needs_recovery, recover_log
-    from schemas.log import open_log
-
+def recover_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog="vt-recover",
         description="Rebuild a trial log cut short by a crash: keeps every complete chunk, "
@@ -123,12 +124,21 @@ def _recover(argv: Sequence[str] | None) -> int:
     parser.add_argument("log", type=Path, metavar="LOG", help="the log to rebuild")
     parser.add_argument(
         "-o",
+        "--out",
         "--output",
+        dest="output",
         type=Path,
         metavar="OUT",
         help="where to write it (default: .NAME.partial -> NAME, X.mcap -> X.recovered.mcap)",
     )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _recover(argv: Sequence[str] | None) -> int:
+    from recorder.recover import default_output, needs_recovery, recover_log
+    from schemas.log import open_log
+
+    args = recover_parser().parse_args(argv)
     try:
         log = open_log(args.log, allow_truncated=True)
     except LogError as exc:

@@ -46,7 +46,7 @@ class ReplayConfig:
     model: Path = setting(**MODEL_OPTION)
     """A vt-train checkpoint (model.ckpt)."""
     target_ml: float | None = setting(
-        None, **TARGET_OPTION, help="pump target volume, by default the log's target", low=0.0
+        None, **TARGET_OPTION, help="pump target volume (default: the log's target)", low=0.0
     )
     """Pump target; None: the log's metadata ``target_volume_ml`` (fill logs)."""
     rerun: Path | None = setting(None, metavar="OUT.rrd", help="write a Rerun recording")
@@ -90,7 +90,7 @@ class ReplayConfig:
         return self
 
 
-def _replay_parser() -> ArgumentParser:
+def replay_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="vt-replay",
         description="Run the volume estimator and the pump and grasp controllers against a "
@@ -103,7 +103,7 @@ def _replay_parser() -> ArgumentParser:
 
 
 def _replay(argv: Sequence[str] | None) -> int:
-    args = _replay_parser().parse_args(argv)
+    args = replay_parser().parse_args(argv)
     quiet, verbose = args.quiet, args.verbose
     cfg = ReplayConfig(**option_values(ReplayConfig, args)).validate()
     # Imported here so that --help and usage errors stay fast (torch, rerun).

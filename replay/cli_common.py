@@ -65,7 +65,7 @@ JSON_OPTION: Final[dict[str, Any]] = {
 THREADS_OPTION: Final[dict[str, Any]] = {
     "metavar": "N",
     "low": 1,
-    "help": "torch threads, by default torch's choice",
+    "help": "torch threads (default: torch's choice)",
 }
 """``--threads N``: torch intra-op threads (None: torch's choice)."""
 

@@ -49,13 +49,13 @@ class FillConfig:
     target_ml: float | None = setting(
         None,
         **cli_common.TARGET_OPTION,
-        help="volume to stop at, required by a new batch",
+        help="volume to stop at (default: none, which a new batch refuses; --resume: the batch's)",
         above=0.0,
         high=MAX_VOLUME_ML,
     )
     """The volume the pump stops at; required for a new batch (above ``start_ml``)."""
     runs: int | None = setting(
-        None, metavar="N", low=1, help="runs in the batch (default 1; --resume: its runs)"
+        None, metavar="N", low=1, help="runs in the batch (default: 1; --resume: its runs)"
     )
     """Runs the batch should hold in total (default 1; on ``--resume`` the runs it holds)."""
     flow_ml_s: float | None = setting(
@@ -64,7 +64,7 @@ class FillConfig:
         unit="ml/s",
         above=0.0,
         expect="a positive flow in ml/s",
-        help="pump flow, by default the protocol's 5",
+        help="pump flow (default: the protocol's 5)",
     )
     """Pump flow (None: the protocol's 5 ml/s)."""
     start_ml: float | None = setting(0.0, metavar="V", unit="ml", low=0.0, help="volume before")
@@ -93,7 +93,7 @@ class FillConfig:
     )
     """Run every fill twice, with and without the grasp controller, each with the carry move."""
     grip_force_n: float | None = setting(
-        None, metavar="F", unit="N", above=0.0, help="nominal grip force, by default the rig's"
+        None, metavar="F", unit="N", above=0.0, help="nominal grip force (default: the rig's)"
     )
     """Nominal grip force of every trial (None: the rig's); the plans scale around it."""
     stop_rule: str | None = setting("estimate", **cli_common.STOP_RULE_OPTION)
@@ -174,7 +174,7 @@ def _camera_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _fill_parser() -> ArgumentParser:
+def fill_parser() -> ArgumentParser:
     p = ArgumentParser(
         prog="vt-fill",
         description="Closed-loop fills: the estimator stops the pump at the target and adjusts "
@@ -190,7 +190,7 @@ def _fill_parser() -> ArgumentParser:
 
 
 def _fill(argv: Sequence[str] | None) -> int:
-    args = _fill_parser().parse_args(argv)
+    args = fill_parser().parse_args(argv)
     given = FillConfig(**option_values(FillConfig, args)).validate()
     from replay.estimator import Estimator
     from replay.fill import read_fill_settings, run_fill_batch

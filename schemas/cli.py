@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import importlib.metadata
+import re
 import sys
 import typing
 from collections.abc import Callable, Sequence
@@ -36,6 +38,7 @@ RENAMED: Final[dict[str, str]] = {
     "--hold": "--hold-s",
     "--flush-interval": "--flush-interval-s",
     "--target": "--target-ml",
+    "--output": "--out",
 }
 """Old option spellings and their names in the one scheme (a quantity's option ends in its
 unit). :func:`add_options` gives a renamed field both; the old one still parses, so scripts
@@ -79,7 +82,8 @@ class _VersionAction(argparse.Action):
         super().__init__(option_strings, dest=argparse.SUPPRESS, **kwargs)
 
     def __call__(self, parser: argparse.ArgumentParser, *_: Any) -> None:
-        parser.exit(EXIT_OK, f"{parser.prog} {package_version()}\n")
+        parser._print_message(f"{parser.prog} {package_version()}\n", sys.stdout)
+        parser.exit(EXIT_OK)
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -240,3 +244,88 @@ def option_values(cls: type, args: argparse.Namespace, *, skip: Sequence[str] = 
         for s in settings_of(cls)
         if s.limits.cli and s.name not in skip
     }
+
+
+# -- the options tables of docs/commands.md, rendered from the parsers -------------------------
+
+OPTIONS_TABLE_START: Final = "<!-- options-table "
+OPTIONS_TABLE_END: Final = "<!-- /options-table -->"
+_UNIT = re.compile(r" \[([^\]]+)\]")
+_DEFAULT = re.compile(r"\s*\(default:? ([^()]*)\)")
+
+
+def _cell(text: str) -> str:
+    return " ".join(text.replace("%%", "%").replace("|", "\\|").split())
+
+
+def option_rows(parser: argparse.ArgumentParser) -> list[tuple[str, str, str, str, str, str]]:
+    """One row per option of ``parser`` as its help shows it: (option, value, unit, default,
+    meaning, old spellings still accepted). The unit is the help's ``[unit]``, the default its
+    ``(default ...)`` (else "required", "off" for a flag, or the parsed default)."""
+    if isinstance(parser, ArgumentParser):  # before help shows them, -q/-v are added
+        parser.add_verbosity()
+    rows = []
+    for action in parser._actions:
+        if isinstance(action, argparse._HelpAction) or action.help == argparse.SUPPRESS:
+            continue
+        text = action.help or ""
+        shown = shown_option_strings(action)
+        hidden = [o for o in action.option_strings if o not in shown]
+        name = ", ".join(f"`{o}`" for o in shown) if shown else f"`{action.metavar or action.dest}`"
+        if action.choices is not None:
+            value = "|".join(str(c) for c in action.choices)
+        elif action.nargs == 0 or not action.option_strings:
+            value = ""
+        else:
+            value = str(action.metavar or action.dest.upper())
+        unit = m.group(1) if (m := _UNIT.search(text)) else ""
+        text = _UNIT.sub("", text)
+        if m := _DEFAULT.search(text):
+            default, text = m.group(1), _DEFAULT.sub("", text, count=1)
+        elif "(required)" in text or (action.required and action.option_strings):
+            default, text = "required", text.replace(" (required)", "")
+        elif not action.option_strings or isinstance(action, _VersionAction):
+            default = ""
+        elif action.nargs == 0:
+            default = "off"
+        else:
+            default = "none" if action.default is None else str(action.default)
+        old = ", ".join(f"`{o}`" for o in hidden)
+        rows.append((name, _cell(value), unit, _cell(default), _cell(text), old))
+    return rows
+
+
+def options_table(parser: argparse.ArgumentParser) -> str:
+    """``parser``'s options as a markdown table (:func:`option_rows`)."""
+    lines = [
+        "| option | value | unit | default | meaning | old spelling (still accepted) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in option_rows(parser):
+        lines.append("| " + " | ".join(row) + " |")
+    return "\n".join(lines)
+
+
+def refresh_options_tables(text: str) -> str:
+    """``text`` (a markdown page) with every marked table rendered again from its parser:
+    ``<!-- options-table module:function -->`` ... ``<!-- /options-table -->``, where
+    ``function()`` returns the command's parser."""
+    out: list[str] = []
+    rest = text
+    while (start := rest.find(OPTIONS_TABLE_START)) >= 0:
+        head_end = rest.index("-->", start) + 3
+        end = rest.index(OPTIONS_TABLE_END, head_end)
+        module, name = rest[start + len(OPTIONS_TABLE_START) : head_end - 3].strip().split(":")
+        parser = getattr(importlib.import_module(module), name)()
+        out.append(rest[:head_end] + "\n" + options_table(parser) + "\n")
+        rest = rest[end:]
+    return "".join(out) + rest
+
+
+if __name__ == "__main__":  # python -m schemas.cli docs/commands.md: rewrite its tables
+    # the commands' parsers are schemas.cli's classes, not this __main__ module's
+    from schemas.cli import refresh_options_tables as refresh
+
+    for page in sys.argv[1:]:
+        doc = Path(page)
+        doc.write_text(refresh(doc.read_text(encoding="utf-8")), encoding="utf-8")

@@ -59,11 +59,13 @@ class CheckReport:
 def find_logs(inputs: Iterable[str | os.PathLike[str]]) -> list[Path]:
     """The logs named, a folder giving every ``*.mcap`` under it (recursively, in name order,
     leaving out hidden names such as a recording's ``.NAME.partial``, as ``vt-label`` does).
-    Raises :class:`ConfigError` for a path that does not exist or a folder without logs."""
+    A path named ``*.mcap`` is a log whatever it is (a folder so named is reported as not a
+    regular file). Raises :class:`ConfigError` for a path that does not exist or a folder
+    without logs."""
     found: list[Path] = []
     for item in inputs:
         path = Path(item)
-        if path.is_dir():
+        if path.is_dir() and path.suffix != ".mcap":
             logs = [
                 p
                 for p in sorted(path.rglob("*.mcap"))

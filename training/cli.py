@@ -87,8 +87,9 @@ class TrainConfig:
     tactile: str | None = setting(
         None,
         metavar="raw|tared|all",
-        help="tactile input: tared (minus the grasp's pre-contact baseline; default), raw (as "
-        "logged, the paper) or all (both, as separate variants: tactile-multi, tactile-multi-raw)",
+        help="tactile input: tared (minus the grasp's pre-contact baseline), raw (as logged, the "
+        "paper) or all (both, as separate variants: tactile-multi, tactile-multi-raw) "
+        "(default: tared)",
     )
     """The tactile input of the models that use the skin: ``tared`` (minus each trial's
     pre-contact baseline; the default), ``raw`` (as logged, the paper) or ``all`` (both)."""
@@ -191,7 +192,7 @@ def _device(name: str, ctx: ddp.DistContext) -> torch.device:
     raise ConfigError(f"--device {name!r}: choose auto, cpu or cuda")
 
 
-def _parser() -> argparse.ArgumentParser:
+def train_parser() -> argparse.ArgumentParser:
     p = ArgumentParser(
         prog=PROG,
         description="Train and cross-validate the visuo-tactile volume model.",
@@ -203,7 +204,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    args = _parser().parse_args(argv)
+    args = train_parser().parse_args(argv)
     cfg = TrainConfig(**option_values(TrainConfig, args))
     import dataclasses
 
