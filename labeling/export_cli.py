@@ -1,0 +1,60 @@
+"""Console entry point ``vt-export``: a vt-liquid dataset in another dataset format.
+
+Exit codes: 0 exported; 1 exported, but some trials were left out (one line each on stderr);
+2 bad arguments, an unreadable dataset or an ``--out`` that exists (one line, nothing written).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from labeling.lerobot import CODEBASE_VERSION, export_lerobot
+from schemas.cli import EXIT_OK, EXIT_PROBLEMS, ArgumentParser, run
+
+PROG = "vt-export"
+FORMATS = ("lerobot",)
+
+
+def _parser() -> ArgumentParser:
+    parser = ArgumentParser(
+        prog=PROG,
+        description="Write a vt-label dataset in another format: --format lerobot gives a "
+        f"LeRobot dataset (format {CODEBASE_VERSION}: one episode per trial, one frame per "
+        "image/tactile pair) with a dataset card. Never overwrites: --out must not exist. "
+        "Exit 0: exported; 1: some trials left out (one line each); 2: bad arguments.",
+    )
+    parser.add_argument("dataset", type=Path, metavar="DATASET", help="a vt-label dataset folder")
+    parser.add_argument("--format", required=True, choices=FORMATS, help="the output format")
+    parser.add_argument(
+        "--out", required=True, type=Path, metavar="DIR", help="the new folder to write"
+    )
+    parser.add_argument(
+        "--robot-type",
+        metavar="NAME",
+        help="info.json's robot_type (default vt_liquid_ and the trials' rig kinds)",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", help="print only problems")
+    return parser
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    args = _parser().parse_args(argv)
+    report = export_lerobot(args.dataset, args.out, robot_type=args.robot_type)
+    for line in report.skipped:
+        print(f"{PROG}: left out {line}", file=sys.stderr)
+    if not args.quiet:
+        print(
+            f"{report.episodes} episodes, {report.frames} frames, {len(report.tasks)} tasks, "
+            f"{report.data_files} data files -> {args.out} (LeRobot {CODEBASE_VERSION})"
+        )
+    return EXIT_PROBLEMS if report.skipped else EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run(PROG, _main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
