@@ -7,10 +7,12 @@ classification head (one logit per 10 ml bin) and a regression head (volume / ma
 Vision-only and tactile-only variants drop the other branch; single-task variants drop the other
 head.
 
-The ResNet is written here (no torchvision dependency) with parameter names identical to
-``torchvision.models.resnet34``, so an ImageNet state dict in torchvision's naming loads into
-:attr:`VisuoTactileNet.backbone` unchanged (see :func:`load_pretrained`). The layout follows
-torchvision's ``resnet.py``: tiny helpers, the block, the network, a builder.
+The ResNet is written here with parameter names identical to ``torchvision.models.resnet34``,
+so an ImageNet state dict in torchvision's naming loads into :attr:`VisuoTactileNet.backbone`
+unchanged (see :func:`load_pretrained`). The layout follows torchvision's ``resnet.py``: tiny
+helpers, the block, the network, a builder. torchvision itself is no dependency: the wheel built
+for torch 2.13 (0.28) links torch's CUDA libraries and does not import on the CPU build pinned
+here, and its ``resnet34`` is this same network (same parameters, same cost; docs/training.md).
 """
 
 from __future__ import annotations

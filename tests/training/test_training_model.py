@@ -60,6 +60,21 @@ def test_resnet34_has_torchvisions_names_and_shapes() -> None:
     )
 
 
+def test_resnet34_computes_what_torchvisions_does_where_it_imports() -> None:
+    """Where torchvision imports (a CUDA build of torch; not the pinned CPU build, against which
+    its wheel's extension cannot load), its resnet34 holding our weights gives our outputs."""
+    try:
+        from torchvision.models import resnet34 as tv_resnet34
+    except Exception as exc:  # absent, or present and failing to load its extension
+        pytest.skip(f"torchvision does not import here ({type(exc).__name__})")
+    ours = resnet34().eval()
+    theirs = tv_resnet34(weights=None).eval()
+    theirs.load_state_dict(ours.state_dict(), strict=True)
+    x = torch.randn(2, 3, 64, 64, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        torch.testing.assert_close(theirs(x), ours(x))
+
+
 def _imagenet_like_state() -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(1)
     return {
