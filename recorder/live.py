@@ -1,7 +1,8 @@
 """The optional live view of a recording in Rerun (``vt-record --rerun``).
 
 It is the trial view of :mod:`recorder.view` (the same application id, entities, ``trial_time``
-timeline and blueprint as ``vt-replay``'s), fed with the raw topics as the rig publishes them.
+timeline and blueprint as ``vt-replay``'s, without the estimator's panels: a recording has no
+estimates), fed with the raw topics as the rig publishes them.
 
 It can never slow or crash the recording: its sink only offers each sample to a bounded queue
 and drops it (counted) when the queue is full; one worker thread logs to Rerun; any error in
@@ -60,7 +61,7 @@ class LiveView:
             # Strict while it is set up: a failure then is "disabled", not "stopped".
             view = TrialView(strict=True, flush_every_ns=FLUSH_EVERY_NS, on_failure=stopped)
             rec = open_stream("vt-record live view")
-            blueprint = default_blueprint()
+            blueprint = default_blueprint(estimates=False)  # the rig logs no estimates
             if destination == "spawn":
                 rec.spawn(default_blueprint=blueprint)
             elif destination.startswith(("rerun://", "rerun+http://", "rerun+https://")):

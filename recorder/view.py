@@ -130,20 +130,38 @@ class ViewWarning(UserWarning):
 
 
 def _series(name: str, origin: str, contents: list[str], **kw: Any) -> rrb.TimeSeriesView:
-    legend = rrb.PlotLegend(corner="LeftTop", visible=True)
-    return rrb.TimeSeriesView(origin=origin, contents=contents, name=name, plot_legend=legend, **kw)
+    """A plot with its legend top left, its time axis linked to every other plot's."""
+    return rrb.TimeSeriesView(
+        origin=origin,
+        contents=contents,
+        name=name,
+        plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True),
+        axis_x=rrb.TimeAxis(link="LinkToGlobal"),
+        **kw,
+    )
 
 
-def default_blueprint() -> rrb.Blueprint:
+def default_blueprint(*, estimates: bool = True) -> rrb.Blueprint:
     """Camera, skin picture and events on the left; on the right the volume on top, then the
     tactile traces (Bx, By, Bz side by side), then pump state, grip force and gripper opening,
-    then the class probabilities and the estimator's latency. The side panels start collapsed:
-    the plots get the room."""
+    then (``estimates``: a replay, or a log with estimates) the class probabilities and the
+    estimator's latency. The side panels and the time panel (down to its time bar) start
+    collapsed: the plots get the room."""
     on_off = rrb.ScalarAxis(range=(-0.05, 1.05), zoom_lock=True)
     tactile = [
         _series(f"{axis} (uT)", path, [path])
         for axis, path in (("Bx", TACTILE_BX), ("By", TACTILE_BY), ("Bz", TACTILE_BZ))
     ]
+    estimator = [
+        rrb.Horizontal(
+            rrb.BarChartView(
+                origin="/estimator",
+                contents=[CLASS_PROBS, CLASS_PROBS_LOGGED],
+                name="class probabilities (10 ml bins)",
+            ),
+            _series("estimator latency (ms)", "/estimator", ["/estimator/latency_ms"]),
+        )
+    ][: int(estimates)]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -160,21 +178,14 @@ def default_blueprint() -> rrb.Blueprint:
                     _series("grip force (N)", "/", [GRIP_FORCE, GRIP_FORCE_LOGGED, GRIPPER_FORCE]),
                     _series("gripper opening (mm)", "/gripper", [GRIPPER_OPENING]),
                 ),
-                rrb.Horizontal(
-                    rrb.BarChartView(
-                        origin="/estimator",
-                        contents=[CLASS_PROBS, CLASS_PROBS_LOGGED],
-                        name="class probabilities (10 ml bins)",
-                    ),
-                    _series("estimator latency (ms)", "/estimator", ["/estimator/latency_ms"]),
-                ),
-                row_shares=[4, 3, 2, 2],
+                *estimator,
+                row_shares=[3, 4, 2, 2][: 3 + len(estimator)],
             ),
             column_shares=[2, 5],
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline=TIMELINE, state="expanded"),
+        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
     )
 
 
@@ -238,6 +249,7 @@ class TrialView:
         self._volume_ml = 0.0
         self._skin_b0: np.ndarray | None = None
         self._skin_scale_ut = SKIN_MIN_SCALE_UT
+        self._states: dict[str, float] = {}
         self.class_bin_ml: float | None = None
         """Width of the estimator's volume bins (ml): the bar chart's abscissa is each bin's
         centre; None: the class index."""
@@ -363,7 +375,18 @@ class TrialView:
 
     def scalar(self, path: str, time_ns: int, value: float) -> None:
         """One sample of a single-valued series (``/volume/...``, ``/commands/...``)."""
+        if path in STEP_SERIES:
+            self._states[path] = float(value)
         self._buffer(path, time_ns, float(value))
+
+    def hold_states(self, time_ns: int) -> None:
+        """Repeat each state's (:data:`STEP_SERIES`) last value at ``time_ns`` (the trial's
+        end): its step then reaches the end of the plot instead of stopping at its last
+        change."""
+        for path, value in self._states.items():
+            last = self._columns.get(path)
+            if last is None or not last.times_ns or last.times_ns[-1] < time_ns:
+                self._buffer(path, time_ns, value)
 
     def event(self, time_ns: int, text: str, *, level: str = "INFO", at_ml: float = 0.0) -> None:
         """A trial event: a text line and a marker on the volume plot at ``at_ml``."""

@@ -210,6 +210,7 @@ def replay_log(
                 log_time_ns=step.time_ns,
             )
     if view is not None:
+        view.hold_states(log.end_time_ns)
         view.flush_columns()
     wall_s = time.perf_counter() - wall0
 

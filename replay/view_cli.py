@@ -133,11 +133,16 @@ def _main(argv: Sequence[str] | None) -> int:
 def show_log(log: TrialLog, target: ViewTarget, *, strict: bool = False) -> str | None:
     """One log as one recording named by its trial id; returns the server URL when serving."""
     from replay.views import ReplayView
+    from schemas.topics import ESTIMATE
 
-    with ReplayView(target, recording_name=log.metadata.trial_id, strict=strict) as view:
+    estimates = ESTIMATE in log.counts()
+    with ReplayView(
+        target, recording_name=log.metadata.trial_id, strict=strict, estimates=estimates
+    ) as view:
         view.set_origin(log.start_time_ns)
         for m in log.messages():
             view.raw(m.topic, m.log_time_ns, m.message)
+        view.hold_states(log.end_time_ns)
     return view.server_url
 
 

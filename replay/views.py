@@ -86,7 +86,10 @@ class ReplayView(TrialView):
         strict: bool = False,
         flush_every_ns: int = 2_000_000_000,
         recording_id: str | None = None,
+        estimates: bool = True,
     ) -> None:
+        """``estimates``: the blueprint has the estimator's panels (class probabilities,
+        latency); False for a log shown without a model that holds no estimates."""
         super().__init__(strict=strict, flush_every_ns=flush_every_ns)
         self.class_bin_ml = BIN_WIDTH_ML
         self.target = target
@@ -100,7 +103,7 @@ class ReplayView(TrialView):
             return
         with self._guard("open the recording"):
             rec = open_stream(recording_name, recording_id=recording_id)
-            blueprint = default_blueprint()
+            blueprint = default_blueprint(estimates=estimates)
             if target.rrd is not None:
                 self._partial = target.rrd.with_name(f".{target.rrd.name}.partial")
                 self._partial.unlink(missing_ok=True)
