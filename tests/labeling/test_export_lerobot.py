@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -234,3 +235,30 @@ def test_hugging_face_datasets_reads_it_as_lerobot_does(exported: Path) -> None:
     assert isinstance(embedded.features[IMAGE_KEY], datasets.Image)
     tasks = pd.read_parquet(exported / "meta" / "tasks.parquet")
     assert tasks.iloc[0].name == TASKS["static"] and int(tasks.loc[TASKS["static"]].task_index) == 0
+
+
+def test_fill_trials_get_their_task_and_empty_trials_are_left_out(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    source = write_dataset(tmp_path / "ds", n_trials=3, pairs_per_trial=PAIRS)
+    manifest = read_manifest(source)
+    fill, empty = manifest.trials[1], manifest.trials[2]
+    table = pq.read_table(source / fill.file)
+    column = table.schema.get_field_index("scenario")
+    pq.write_table(
+        table.set_column(column, "scenario", pa.array(["fill"] * PAIRS)), source / fill.file
+    )
+    pq.write_table(pq.read_table(source / empty.file).slice(0, 0), source / empty.file)
+    fill.scenario, empty.n_pairs = "fill", 0
+    (source / "manifest.json").write_text(manifest.to_json())
+    out = tmp_path / "lerobot"
+    assert main([str(source), "--format", "lerobot", "--out", str(out), "-q"]) == 1
+    assert capsys.readouterr().err == f"vt-export: left out {empty.trial_id}: no pairs\n"
+    info = _info(out)
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (2, 2 * PAIRS, 2)
+    episodes = pl.read_parquet(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    assert episodes["tasks"].to_list() == [[TASKS["static"]], [TASKS["fill"]]]
+    frames = pl.read_parquet(out / "data" / "chunk-000" / "file-000.parquet")
+    assert frames["task_index"].to_list() == [0] * PAIRS + [1] * PAIRS
+    tasks = pq.read_table(out / "meta" / "tasks.parquet").to_pydict()
+    assert tasks == {"task_index": [0, 1], "task": [TASKS["static"], TASKS["fill"]]}
