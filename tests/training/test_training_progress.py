@@ -116,3 +116,22 @@ def test_curves_of_several_epochs(tmp_path: Path) -> None:
     plot_curves(tmp_path / "c.png", "tactile-reg", {"fold 0": hist})
     assert _coloured_pixels(tmp_path / "c.png") > 100
     assert np.isfinite(mpimg.imread(tmp_path / "c.png")).all()
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_on_a_terminal_the_line_redraws_with_the_jobs_eta() -> None:
+    stream = _Terminal()
+    job = JobProgress([("image", 2)])
+    job.epoch_done("image", 10.0)
+    bar = EpochProgress("v epoch 2/2", 4, job=job, kind="image", stream=stream)
+    bar.update(4, loss=1.0, mae_ml=2.0, samples=64)
+    drawn = stream.getvalue()
+    assert drawn.startswith("\r") and drawn.endswith("\x1b[K") and " img/s " in drawn
+    assert "job 1/2 epochs ETA 10s" in drawn
+    job.epoch_done("image", 10.0)
+    bar.close(loss=1.0, mae_ml=2.0, samples=64)
+    assert stream.getvalue().endswith("job 2/2 epochs ETA 0s\x1b[K\n")
