@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from replay.cli_common import (
     check_config,
     check_interval,
     fmt,
+    serve_until_interrupted,
     write_json_new,
 )
 from replay.fill_cli import fill_main as fill_main  # the vt-fill entry point (pyproject.toml)
@@ -178,12 +178,7 @@ def _replay(argv: Sequence[str] | None) -> int:
     if verbose:
         print("\n".join(f"  {k}: {v}" for k, v in sorted(summary.items())))
     if cfg.serve and view.server_url is not None:
-        print(f"serving {view.server_url}; Ctrl-C to stop", flush=True)
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
+        serve_until_interrupted(view.server_url)
     return EXIT_OK
 
 

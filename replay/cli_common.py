@@ -70,6 +70,19 @@ THREADS_OPTION: Final[dict[str, Any]] = {
 """``--threads N``: torch intra-op threads (None: torch's choice)."""
 
 
+def serve_until_interrupted(url: str) -> None:
+    """Say where the gRPC server is and keep the process (and so the server) alive until
+    Ctrl-C, which ends it normally (exit 0): serving is what was asked."""
+    import time
+
+    print(f"serving {url}; Ctrl-C to stop", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+
+
 def check_interval(rule: str, estimator: Any) -> None:
     """Refuse the interval rule for a checkpoint without an interval (one line)."""
     from replay.controllers import require_interval
