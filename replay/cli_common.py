@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Final, cast
 
 from replay.controllers import STOP_RULES as STOP_RULES
-from schemas.cli import add_options, option_name
+from schemas.cli import add_options, shown_option_name
 from schemas.errors import ConfigError, OutputExistsError
 from schemas.settings import Setting, check_limits, settings_of
 
@@ -140,7 +140,7 @@ def check_config(cfg: Any) -> None:
         problem = _problem(s, value) if value is not None else ""
         if problem:
             shown = f"{value:g}" if isinstance(value, float) else str(value)
-            raise ConfigError(f"{option_name(s)} {shown}: {problem}")
+            raise ConfigError(f"{shown_option_name(s)} {shown}: {problem}")
 
 
 def _problem(s: Setting, value: Any) -> str:

@@ -122,7 +122,7 @@ class FillConfig:
         start = _known(self.resolved(None).start_ml)
         if self.target_ml is not None and not start < self.target_ml <= MAX_VOLUME_ML:
             raise ConfigError(
-                f"--target {self.target_ml:g} must lie above the start volume "
+                f"--target-ml {self.target_ml:g} must lie above the start volume "
                 f"({start:g} ml) and at most {MAX_VOLUME_ML:g} ml"
             )
         from replay.fill_batch import refuse_unless_resume

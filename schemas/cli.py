@@ -174,6 +174,12 @@ def option_name(s: Setting) -> str:
     return s.limits.option if s.limits.option is not None else "--" + s.name.replace("_", "-")
 
 
+def shown_option_name(s: Setting) -> str:
+    """The field's option as help shows it: the new spelling of a renamed one (:data:`RENAMED`)."""
+    name = option_name(s)
+    return RENAMED.get(name, name)
+
+
 def option_help(s: Setting) -> str:
     """The field's help with its unit in brackets and its default (unless the text already
     says what the default is)."""

@@ -15,6 +15,7 @@ from labeling.cli import label_parser
 from recorder.cli import check_parser, record_main, record_parser, recover_parser
 from replay.cli import replay_parser
 from replay.fill_cli import fill_parser
+from replay.view_cli import _parser as view_parser
 from schemas.cli import RENAMED, ArgumentParser, options_table, refresh_options_tables
 from tests.support.replay import run_cli
 from training.cli import train_parser
@@ -28,6 +29,7 @@ PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "vt-train": train_parser,
     "vt-replay": replay_parser,
     "vt-fill": fill_parser,
+    "vt-view": view_parser,
 }
 VERSION = importlib.metadata.version("vt-liquid")
 
@@ -105,4 +107,4 @@ def test_the_commands_page_is_the_rendered_parsers() -> None:
         "docs/commands.md"
     )
     for name, factory in PARSERS.items():
-        assert f"## {name}\n" in text and f":{factory.__name__} -->" in text
+        assert f"## {name}\n" in text and f"{factory.__module__}:{factory.__name__} -->" in text
