@@ -114,7 +114,7 @@ RAW_STYLES: dict[str, Style] = {
     GROUND_TRUTH: ("ground truth", (255, 255, 255), 2.5),
     ESTIMATE_LOGGED: ("logged estimate", (255, 170, 50), 1.5),
     FILTERED_LOGGED: ("logged filtered", (255, 120, 200), 2.0),
-    PUMP_LOGGED: ("pump state (logged)", (230, 230, 230), 2.0),
+    PUMP_LOGGED: ("pump state (logged)", (230, 230, 230), 1.5),
     GRIP_FORCE_LOGGED: ("force command (logged)", (240, 230, 110), 2.0),
     GRIPPER_FORCE: ("measured force", (90, 220, 230), 1.5),
     GRIPPER_OPENING: ("opening", (150, 230, 120), 2.0),
@@ -146,7 +146,8 @@ def default_blueprint(*, estimates: bool = True) -> rrb.Blueprint:
     tactile traces (Bx, By, Bz side by side), then pump state, grip force and gripper opening,
     then (``estimates``: a replay, or a log with estimates) the class probabilities and the
     estimator's latency. The side panels and the time panel (down to its time bar) start
-    collapsed: the plots get the room."""
+    collapsed: the plots get the room. The time cursor follows the newest data: a live view
+    shows the present, a file opens at the trial's end with everything loaded."""
     on_off = rrb.ScalarAxis(range=(-0.05, 1.05), zoom_lock=True)
     tactile = [
         _series(f"{axis} (uT)", path, [path])
@@ -185,7 +186,7 @@ def default_blueprint(*, estimates: bool = True) -> rrb.Blueprint:
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(timeline=TIMELINE, state="collapsed"),
+        rrb.TimePanel(timeline=TIMELINE, state="collapsed", play_state="following"),
     )
 
 
@@ -252,7 +253,7 @@ class TrialView:
         self._states: dict[str, float] = {}
         self.class_bin_ml: float | None = None
         """Width of the estimator's volume bins (ml): the bar chart's abscissa is each bin's
-        centre; None: the class index."""
+        centre; None: the class index + 0.5."""
 
     def attach(self, rec: rr.RecordingStream) -> None:
         self.rec = rec
@@ -461,15 +462,19 @@ class TrialView:
         rec.send_columns(path, indexes=index, columns=columns, strict=self.strict)
 
     def _send_bars(self, path: str, times_ns: np.ndarray, values: list[Any]) -> None:
-        """Bar charts one row at a time: ``BarChart.columns`` takes no batch of vectors."""
+        """Bar charts one row at a time: ``BarChart.columns`` takes no batch of vectors. The
+        logged bars are half as wide as the replay's and drawn on them: both stay visible."""
         rec = self.rec
         assert rec is not None
-        color = _CLASS_LOGGED_COLOR if path == CLASS_PROBS_LOGGED else _CLASS_COLOR
+        logged = path == CLASS_PROBS_LOGGED
+        color = _CLASS_LOGGED_COLOR if logged else _CLASS_COLOR
+        step = 1.0 if self.class_bin_ml is None else self.class_bin_ml
+        width = step * (0.4 if logged else 0.8)
         for t, probs in zip(self._since_origin(times_ns), values, strict=True):
-            k = np.arange(len(probs), dtype=np.float64)
-            x = k if self.class_bin_ml is None else (k + 0.5) * self.class_bin_ml
+            x = (np.arange(len(probs), dtype=np.float64) + 0.5) * step
             rec.set_time(TIMELINE, duration=t)
-            rec.log(path, rr.BarChart(probs, abscissa=x, color=color), strict=self.strict)
+            bars = rr.BarChart(probs, abscissa=x, color=color, widths=[width] * len(probs))
+            rec.log(path, bars, strict=self.strict)
 
 
 _SKIN_FORMAT = rr.components.ImageFormat(

@@ -20,7 +20,6 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -105,6 +104,7 @@ def _main(argv: Sequence[str] | None) -> int:
     values = option_values(ViewConfig, args)
     cfg = ViewConfig(**{**values, "logs": tuple(values["logs"])}).validate()
     # Imported here so that --help and usage errors stay fast.
+    from replay.cli_common import serve_until_interrupted
     from replay.views import ViewTarget
 
     logs = [open_log(path) for path in cfg.logs]  # every log is read before anything is written
@@ -121,12 +121,7 @@ def _main(argv: Sequence[str] | None) -> int:
         if args.verbose:
             print("\n".join(f"  {t}: {n}" for t, n in sorted(log.counts().items())))
     if cfg.serve and urls and urls[0] is not None:
-        print(f"serving {urls[0]}; Ctrl-C to stop", flush=True)
-        try:
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
+        serve_until_interrupted(urls[0])
     return EXIT_OK
 
 

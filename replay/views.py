@@ -54,7 +54,7 @@ REPLAY_STYLES: dict[str, Style] = {
     "/volume/interval_high": ("interval, high", _INTERVAL_COLOR, 1.0),
     "/volume/filtered": ("filtered", (90, 235, 140), 2.5),
     "/volume/target": ("target", (255, 80, 80), 1.5),
-    PUMP: ("pump command", (255, 80, 80), 2.0),
+    PUMP: ("pump command", (255, 80, 80), 4.0),  # wider: the logged state shows on it
     GRIP_FORCE: ("grasp controller", (200, 140, 255), 2.0),
     "/estimator/latency_ms": ("latency", (200, 200, 200), 1.0),
 }
