@@ -10,7 +10,7 @@ from labeling.export import LabelProgress, label_dataset
 from tests.labeling.expect import write_dataset_logs
 
 
-class _Clock:
+class _SteppedClock:
     def __init__(self) -> None:
         self.now = 100.0
 
@@ -19,7 +19,7 @@ class _Clock:
 
 
 def test_rate_and_eta_from_a_clock() -> None:
-    clock = _Clock()
+    clock = _SteppedClock()
     progress = LabelProgress(4, clock=clock)
     clock.now += 10.0
     progress.finished(500)
