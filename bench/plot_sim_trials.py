@@ -11,7 +11,7 @@
 
 The trials are run by the recorder's protocol (``recorder.protocol.run_trial``, default
 ``ProtocolConfig``) on ``make_rig("sim")``; the phases shaded are those it entered. The fill is
-open loop, as ``vt-record --fill-to`` records it: the pump runs until its commanded volume
+open loop, as ``vt-record --fill-to-ml`` records it: the pump runs until its commanded volume
 reaches the target.
 """
 

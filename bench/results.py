@@ -167,7 +167,7 @@ def _rel(path: Path) -> str:
 
 def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
     """``(stage, argv, what it produces)`` in order; paths relative to the repository."""
-    hold = [] if size.hold_s is None else ["--hold", f"{size.hold_s:g}"]
+    hold = [] if size.hold_s is None else ["--hold-s", f"{size.hold_s:g}"]
     epochs = [] if size.epochs is None else ["--epochs", str(size.epochs)]
     # two lanes run side by side (Table 1; the closed loop), one core each
     folds = ["--folds", str(size.folds), "--seed", str(SEED), "--threads", "1", *epochs]
@@ -207,8 +207,8 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
     ]  # fmt: skip
     for flow, seed in zip(size.fill_flows, size.fill_seeds, strict=True):
         # fmt: off
-        argv = ["vt-record", "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to",
-                f"{size.fill_to_ml:g}", "--flow", f"{flow:g}", "--seed", str(seed), "--out",
+        argv = ["vt-record", "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to-ml",
+                f"{size.fill_to_ml:g}", "--flow-ml-s", f"{flow:g}", "--seed", str(seed), "--out",
                 _rel(p.fill_raw(flow)), *hold, "--resume", "-q"]
         # fmt: on
         out.append((f"record-fill{flow:g}", argv, p.fill_raw(flow)))
@@ -218,7 +218,7 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
         for flow, seed in zip(size.fill_flows, size.fill_seeds, strict=True):
             # fmt: off
             argv = ["vt-record", "--rig", "sim", "--trials", str(max(1, size.fill_trials // 2)),
-                    "--fill-to", f"{size.fill_to_ml:g}", "--flow", f"{flow:g}", "--grip-force",
+                    "--fill-to-ml", f"{size.fill_to_ml:g}", "--flow-ml-s", f"{flow:g}", "--grip-force-n",
                     f"{grip:g}", "--seed", str(seed + 10 * (k + 1)), "--out",
                     _rel(p.fill_raw(flow, grip)), *hold, "--resume", "-q"]
             # fmt: on

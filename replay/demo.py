@@ -92,11 +92,11 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
     # fmt: off
     stages.run("record-static", [
         _bin("vt-record"), "--rig", "sim", "--trials", str(size.static_trials), "--out", str(raw),
-        "--seed", str(seed), "--hold", str(size.hold_s), "--resume"], produces=raw)
+        "--seed", str(seed), "--hold-s", str(size.hold_s), "--resume"], produces=raw)
     # open-loop fills from empty to the top of the range: training data for what a fill shows
     # (the pouring stream, a moving level), every volume on the way with the exact ground truth
     stages.run("record-fill", [
-        _bin("vt-record"), "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to", f"{MAX_VOLUME_ML:g}",
+        _bin("vt-record"), "--rig", "sim", "--trials", str(size.fill_trials), "--fill-to-ml", f"{MAX_VOLUME_ML:g}",
         "--out", str(fills_raw), "--seed", str(seed + 1), "--resume"], produces=fills_raw)
     # and at the grasp controller's light and heavy grips (0.6 and 1.6 x the rig's 4 N), which
     # the closed-loop fills command below 50 and above 100 ml
@@ -105,7 +105,7 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
         grip_raw = out / f"raw_fill_grip{grip}"
         stages.run(f"record-fill-grip{grip}", [
             _bin("vt-record"), "--rig", "sim", "--trials", str(size.grip_fill_trials),
-            "--fill-to", f"{MAX_VOLUME_ML:g}", "--grip-force", grip, "--out", str(grip_raw),
+            "--fill-to-ml", f"{MAX_VOLUME_ML:g}", "--grip-force-n", grip, "--out", str(grip_raw),
             "--seed", str(seed + 10 * (k + 1)), "--resume"], produces=grip_raw)
         grip_raws.append(str(grip_raw))
     stages.run("label", [
@@ -120,7 +120,7 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
     stages.run("train", train_argv, produces=train / "metrics.json")
     model = train / "fused-multi" / "model.ckpt"
     stages.run("fill", [
-        _bin("vt-fill"), "--rig", "sim", "--model", str(model), "--target", "80",
+        _bin("vt-fill"), "--rig", "sim", "--model", str(model), "--target-ml", "80",
         "--runs", str(size.fills), "--out", str(fills), "--seed", str(seed + 2),
         "--json", str(out / "fills.json")], produces=out / "fills.json")
     rrd = out / "replay.rrd"

@@ -98,7 +98,7 @@ def zygote() -> Iterator[Zygote]:
 def earlier_batch(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A batch folder holding one finished trial (recorded before the runs that get killed)."""
     out = tmp_path_factory.mktemp("earlier") / "raw"
-    argv = ["--out", str(out), "--trials", "1", "--seed", str(SEED), "--hold", "1", "-q"]
+    argv = ["--out", str(out), "--trials", "1", "--seed", str(SEED), "--hold-s", "1", "-q"]
     assert record_main(argv) == 0
     return out
 
@@ -239,7 +239,7 @@ def test_full_disk_ends_the_trial_with_a_sealed_incomplete_log(tmp_path: Path) -
     mnt.mkdir()
     script = (
         f"mount -t tmpfs -o size=1536k tmpfs {mnt} || exit 99; "
-        f"{BIN / 'vt-record'} --rig sim --trials 3 --out {mnt}/raw --seed 1 --hold 1 -q; "
+        f"{BIN / 'vt-record'} --rig sim --trials 3 --out {mnt}/raw --seed 1 --hold-s 1 -q; "
         f"echo rc=$?; cp -a {mnt}/raw {kept}"
     )
     res = subprocess.run(
@@ -299,7 +299,7 @@ def test_ctrl_c_closes_the_trial_as_interrupted_and_exits_130(tmp_path: Path) ->
     out = tmp_path / "raw"
     cmd = [str(BIN / "vt-record"), "--out", str(out), "--trials", "2", "--seed", "2", "-q"]
     proc = subprocess.Popen(
-        [*cmd, "--realtime", "--hold", "5"],
+        [*cmd, "--realtime", "--hold-s", "5"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,

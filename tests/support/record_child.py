@@ -8,8 +8,8 @@ from stdin::
 
 followed, when the test is done signalling it, by a line ``reap``.
 
-The child records a batch (``vt-record --rig sim --out DIR --trials TRIALS --seed SEED --hold
-HOLD_S --flush-interval FLUSH_S --resume``, through the same ``run_batch`` the command calls) and,
+The child records a batch (``vt-record --rig sim --out DIR --trials TRIALS --seed SEED --hold-s
+HOLD_S --flush-interval-s FLUSH_S --resume``, through the same ``run_batch`` the command calls) and,
 after every message the writer thread has handed to the TrialWriter, appends 9 bytes to SIDE:
 the message's log time (int64, little endian) and its topic's index in ``schemas.topics.TOPICS``.
 Those appends are plain ``write`` calls, so they survive a SIGKILL of the child: SIDE is what
