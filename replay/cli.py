@@ -25,6 +25,7 @@ from replay.cli_common import (
     add_config_options,
     check_config,
     check_interval,
+    check_view_target,
     fmt,
     serve_until_interrupted,
     write_json_new,
@@ -78,13 +79,10 @@ class ReplayConfig:
         """The ranges and choices are the fields' metadata; the checks here join fields or
         look at the paths."""
         check_config(self)
-        if sum((self.rerun is not None, self.spawn, self.serve)) > 1:
-            raise ConfigError("give at most one of --rerun, --spawn, --serve")
-        if self.rerun is not None and self.rerun.suffix != ".rrd":
-            raise ConfigError(f"--rerun {self.rerun}: the recording file must end in .rrd")
+        check_view_target(self.rerun, spawn=self.spawn, serve=self.serve)
         if self.out is not None and self.out.suffix != ".mcap":
             raise ConfigError(f"--out {self.out}: the estimate log must end in .mcap")
-        for option, path in (("--rerun", self.rerun), ("--out", self.out), ("--json", self.json)):
+        for option, path in (("--out", self.out), ("--json", self.json)):
             if path is not None and path.exists():
                 raise OutputExistsError(path, f"pass another {option} path")
         return self

@@ -155,3 +155,13 @@ def _problem(s: Setting, value: Any) -> str:
         return bad
     words = ("a finite number" if infinite else "", lim.range_phrase(), lim.unit)
     return "must be " + " ".join(w for w in words if w)
+
+
+def check_view_target(rerun: Path | None, *, spawn: bool, serve: bool) -> None:
+    """At most one of ``--rerun``, ``--spawn``, ``--serve``; an .rrd path that does not exist."""
+    if sum((rerun is not None, spawn, serve)) > 1:
+        raise ConfigError("give at most one of --rerun, --spawn, --serve")
+    if rerun is not None and rerun.suffix != ".rrd":
+        raise ConfigError(f"--rerun {rerun}: the recording file must end in .rrd")
+    if rerun is not None and rerun.exists():
+        raise OutputExistsError(rerun, "pass another --rerun path")

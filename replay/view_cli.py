@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from replay import cli_common
 from schemas.cli import EXIT_OK, ArgumentParser, option_values, run
 from schemas.errors import ConfigError, OutputExistsError, VtError
 from schemas.log import TrialLog, open_log
@@ -52,7 +53,7 @@ class ViewConfig:
     """Raise on a Rerun error instead of warning (tests)."""
 
     def validate(self) -> ViewConfig:
-        check_view_target(self.rerun, spawn=self.spawn, serve=self.serve)
+        cli_common.check_view_target(self.rerun, spawn=self.spawn, serve=self.serve)
         if not (self.rerun is not None or self.spawn or self.serve):
             raise ConfigError("give one of --rerun OUT.rrd, --spawn, --serve")
         if self.serve and len(self.logs) > 1:
@@ -65,17 +66,7 @@ class ViewConfig:
         return self
 
 
-def check_view_target(rerun: Path | None, *, spawn: bool, serve: bool) -> None:
-    """At most one of ``--rerun``, ``--spawn``, ``--serve``; an .rrd path that does not exist."""
-    if sum((rerun is not None, spawn, serve)) > 1:
-        raise ConfigError("give at most one of --rerun, --spawn, --serve")
-    if rerun is not None and rerun.suffix != ".rrd":
-        raise ConfigError(f"--rerun {rerun}: the recording file must end in .rrd")
-    if rerun is not None and rerun.exists():
-        raise OutputExistsError(rerun, "pass another --rerun path")
-
-
-def _parser() -> ArgumentParser:
+def view_parser() -> ArgumentParser:
     from replay.cli_common import add_config_options
 
     p = ArgumentParser(
@@ -100,7 +91,7 @@ def _parser() -> ArgumentParser:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    args = _parser().parse_args(argv)
+    args = view_parser().parse_args(argv)
     values = option_values(ViewConfig, args)
     cfg = ViewConfig(**{**values, "logs": tuple(values["logs"])}).validate()
     # Imported here so that --help and usage errors stay fast.

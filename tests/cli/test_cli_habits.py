@@ -15,7 +15,7 @@ from labeling.cli import label_parser
 from recorder.cli import check_parser, record_main, record_parser, recover_parser
 from replay.cli import replay_parser
 from replay.fill_cli import fill_parser
-from replay.view_cli import _parser as view_parser
+from replay.view_cli import view_parser
 from schemas.cli import RENAMED, ArgumentParser, options_table, refresh_options_tables
 from tests.support.replay import run_cli
 from training.cli import train_parser

@@ -101,7 +101,9 @@ def test_replay_writes_a_verified_rrd_with_every_view(
     assert rows["/tactile/bx"]["SeriesLines:names"] == 1
     for entity in ("/commands/pump", "/commands/grip_force", "/volume/target"):
         assert rows[entity]["Scalars:scalars"] > 0, entity
-    assert rows["/commands/pump_logged"]["Scalars:scalars"] == counts[T.PUMP_STATE]
+    # each on/off state once, and the last held once more at the trial's end (a step series
+    # draws its last change only with a sample after it)
+    assert rows["/commands/pump_logged"]["Scalars:scalars"] == counts[T.PUMP_STATE] + 1
     assert rows["/events"]["TextLog:text"] == counts[T.EVENTS]
     assert rows["/volume/events"]["Scalars:scalars"] == counts[T.EVENTS]
     assert "ViewportBlueprint" in run_cli("rerun", "rrd", "print", rrd).stdout
