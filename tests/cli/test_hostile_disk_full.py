@@ -25,12 +25,13 @@ from tests.support.training import write_dataset
 
 
 def _one_line(code: int, err: str, *needles: object) -> None:
-    """vt-train prints its epochs and reference scores on stderr too: those lines do not count."""
+    """vt-train prints its progress (epochs, models done, reference scores) on stderr too: only
+    its own ``vt-train:`` lines count."""
     assert_one_line_error(
         code,
         err,
         *needles,
-        keep=lambda line: " epoch " not in line and not line.startswith("reference "),
+        keep=lambda line: line.startswith("vt-train:"),
     )
 
 
