@@ -25,13 +25,13 @@ from tests.support.training import write_dataset
 
 
 def _one_line(code: int, err: str, *needles: object) -> None:
-    """vt-train prints its progress (epochs, models done, reference scores) on stderr too: only
-    its own ``vt-train:`` lines count."""
+    """vt-train prints its progress on stderr too (epoch bars, reference scores, the models done
+    with the job's ETA): those lines do not count."""
     assert_one_line_error(
         code,
         err,
         *needles,
-        keep=lambda line: line.startswith("vt-train:"),
+        keep=lambda line: " epoch " not in line and not line.startswith(("reference ", "models ")),
     )
 
 
