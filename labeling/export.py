@@ -46,6 +46,7 @@ from labeling.store import (
     write_trial_temp,
 )
 from labeling.trial import label_bytes
+from schemas.cli import format_duration
 from schemas.errors import ConfigError, LogError, OutputExistsError
 from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
 from schemas.metadata import MAX_VOLUME_ML
@@ -267,8 +268,7 @@ class LabelProgress:
     def suffix(self) -> str:
         elapsed = max(self.clock() - self.start, 1e-9)
         left = round(elapsed / max(self.done, 1) * (self.total - self.done))
-        eta = f"{left}s" if left < 60 else f"{left // 60}m{left % 60:02d}s"
-        return f"{self.pairs / elapsed:.0f} pairs/s, ETA {eta}"
+        return f"{self.pairs / elapsed:.0f} pairs/s, ETA {format_duration(left)}"
 
 
 def _relative(path: Path, root: Path) -> str:

@@ -14,17 +14,11 @@ from typing import TextIO
 
 from recorder.session import TrialResult
 from recorder.writer_thread import StreamStats
+from schemas.cli import format_duration
 from schemas.topics import CAMERA, GRIPPER_STATE, TACTILE
 
 _SHOWN = ((CAMERA, "camera"), (TACTILE, "tactile"), (GRIPPER_STATE, "gripper"))
 _REDRAW_S = 0.5
-
-
-def _clock(seconds: float) -> str:
-    seconds = max(0, round(seconds))
-    h, rest = divmod(seconds, 3600)
-    m, s = divmod(rest, 60)
-    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
 
 
 class Progress:
@@ -97,8 +91,8 @@ class Progress:
         # Mid-trial, the current trial's elapsed time already counts against what is left.
         running = time.monotonic() - self._trial_t0 if self._ticking.is_set() else 0.0
         mean = self._done_wall_s / self._done if self._done else 0.0
-        remaining = f"~{_clock(max(0.0, mean * left - running))}" if self._done else "?"
-        return f"elapsed {_clock(elapsed)}, remaining {remaining}"
+        remaining = f"~{format_duration(mean * left - running)}" if self._done else "?"
+        return f"elapsed {format_duration(elapsed)}, remaining {remaining}"
 
     def _rates(self) -> str:
         stats = self._stats

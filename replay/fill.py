@@ -28,6 +28,7 @@ slipped nor deformed excessively from the start of the fill to the release.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,6 +59,7 @@ from replay.filters import FilterConfig
 from replay.pipeline import Pipeline
 from rigs.rig import Rig, TrialSpec
 from schemas import topics as T
+from schemas.cli import format_duration
 from schemas.errors import ConfigError
 from schemas.messages import TrialEvent
 
@@ -262,6 +264,8 @@ def run_fill_batch(
             if plan.pending:
                 write_settings_file(out / BATCH_FILE, settings.to_json())
 
+            started, done = time.monotonic(), []  # wall times of the fills finished so far
+
             def record(slot: tuple[int, str, bool, str]) -> FillRun:
                 index, name, with_grasp, suffix = slot
                 spec = fill_spec(settings, index, suffix)
@@ -280,7 +284,12 @@ def run_fill_batch(
                 )
                 results[name].append(run)
                 if report is not None:
-                    report(run_line(spec.trial_id, run))
+                    done.append(time.monotonic())
+                    n, total = len(done), len(plan.pending)
+                    eta = (done[-1] - started) / n * (total - n)
+                    report(
+                        f"[{n}/{total}] {run_line(spec.trial_id, run)}; ETA {format_duration(eta)}"
+                    )
                 return run
 
             batch = run_trials(plan.pending, record, status=lambda r: r.status, stop=stop)

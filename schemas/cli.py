@@ -335,3 +335,13 @@ if __name__ == "__main__":  # python -m schemas.cli docs/commands.md: rewrite it
     for page in sys.argv[1:]:
         doc = Path(page)
         doc.write_text(refresh(doc.read_text(encoding="utf-8")), encoding="utf-8")
+
+
+def format_duration(seconds: float) -> str:
+    """``42s``, ``3m05s``, ``2h07m``: short enough for a progress line."""
+    s = max(round(seconds), 0)
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"

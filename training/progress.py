@@ -18,21 +18,13 @@ import sys
 import time
 from typing import TextIO
 
+from schemas.cli import format_duration as format_duration
+
 
 def model_kind(modality: str) -> str:
     """``image`` (vision or fused) or ``tactile``: the two kinds of model whose epochs cost very
     differently, so the job's ETA is estimated per kind."""
     return "image" if modality in ("vision", "fused") else "tactile"
-
-
-def format_duration(seconds: float) -> str:
-    """``42s``, ``3m05s``, ``2h07m``: short enough for a progress line."""
-    s = max(round(seconds), 0)
-    if s < 60:
-        return f"{s}s"
-    if s < 3600:
-        return f"{s // 60}m{s % 60:02d}s"
-    return f"{s // 3600}h{s % 3600 // 60:02d}m"
 
 
 class JobProgress:

@@ -65,6 +65,9 @@ def test_resume_continues_the_batch_and_refuses_other_settings(
     # options left out take the batch's values
     argv = ["--model", str(ckpt), "--out", str(out), "--runs", "2", "--resume", "--threads", "1"]
     assert fill_main([*argv, "--json", str(work / "resumed.json")]) == 0
+    # the fill's line counts what this run does (the one pending fill) and gives the ETA
+    shown = capsys.readouterr().out
+    assert "[1/1] " in shown and "; ETA 0s" in shown, shown
     summary = json.loads((work / "resumed.json").read_text())
     assert summary["skipped"] == 1 and len(summary["runs_detail"]) == 1
     assert (out / "fill_0000.mcap").stat().st_mtime_ns == first
