@@ -46,7 +46,7 @@ from labeling.store import (
     write_trial_temp,
 )
 from labeling.trial import label_bytes
-from schemas.cli import format_duration
+from schemas.cli import CountProgress
 from schemas.errors import ConfigError, LogError, OutputExistsError
 from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
 from schemas.metadata import MAX_VOLUME_ML
@@ -243,7 +243,7 @@ class _Files:
         (self.out / name).unlink()
 
 
-class LabelProgress:
+class LabelProgress(CountProgress):
     """``[n/N]`` and the rate and time left of a labeling run, for its per-trial lines.
 
     ``N`` counts the logs that are labeled in this run (unchanged ones are not); the rate is
@@ -252,23 +252,15 @@ class LabelProgress:
     """
 
     def __init__(self, total: int, *, clock: Callable[[], float] = time.perf_counter) -> None:
-        self.total = total
-        self.clock = clock
-        self.start = clock()
-        self.done = 0
+        super().__init__(total, clock=clock)
         self.pairs = 0
 
     def finished(self, n_pairs: int = 0) -> None:
-        self.done += 1
+        super().finished()
         self.pairs += n_pairs
 
-    def prefix(self) -> str:
-        return f"[{self.done}/{self.total}]"
-
     def suffix(self) -> str:
-        elapsed = max(self.clock() - self.start, 1e-9)
-        left = round(elapsed / max(self.done, 1) * (self.total - self.done))
-        return f"{self.pairs / elapsed:.0f} pairs/s, ETA {format_duration(left)}"
+        return f"{self.pairs / self.elapsed_s():.0f} pairs/s, {self.eta()}"
 
 
 def _relative(path: Path, root: Path) -> str:

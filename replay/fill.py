@@ -28,7 +28,6 @@ slipped nor deformed excessively from the start of the fill to the release.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,7 +58,7 @@ from replay.filters import FilterConfig
 from replay.pipeline import Pipeline
 from rigs.rig import Rig, TrialSpec
 from schemas import topics as T
-from schemas.cli import format_duration
+from schemas.cli import CountProgress
 from schemas.errors import ConfigError
 from schemas.messages import TrialEvent
 
@@ -264,7 +263,7 @@ def run_fill_batch(
             if plan.pending:
                 write_settings_file(out / BATCH_FILE, settings.to_json())
 
-            started, done = time.monotonic(), []  # wall times of the fills finished so far
+            progress = CountProgress(len(plan.pending))
 
             def record(slot: tuple[int, str, bool, str]) -> FillRun:
                 index, name, with_grasp, suffix = slot
@@ -284,12 +283,8 @@ def run_fill_batch(
                 )
                 results[name].append(run)
                 if report is not None:
-                    done.append(time.monotonic())
-                    n, total = len(done), len(plan.pending)
-                    eta = (done[-1] - started) / n * (total - n)
-                    report(
-                        f"[{n}/{total}] {run_line(spec.trial_id, run)}; ETA {format_duration(eta)}"
-                    )
+                    progress.finished()
+                    report(f"{progress.prefix()} {run_line(spec.trial_id, run)}; {progress.eta()}")
                 return run
 
             batch = run_trials(plan.pending, record, status=lambda r: r.status, stop=stop)

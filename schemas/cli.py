@@ -12,6 +12,7 @@ import importlib
 import importlib.metadata
 import re
 import sys
+import time
 import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -345,3 +346,27 @@ def format_duration(seconds: float) -> str:
     if s < 3600:
         return f"{s // 60}m{s % 60:02d}s"
     return f"{s // 3600}h{s % 3600 // 60:02d}m"
+
+
+class CountProgress:
+    """``[n/N]`` and the time left of a job of ``N`` like items (trials, fills), for the line a
+    command prints as each one finishes: the ETA extrapolates the seconds per finished item."""
+
+    def __init__(self, total: int, *, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.total = total
+        self.clock = clock
+        self.start = clock()
+        self.done = 0
+
+    def finished(self) -> None:
+        self.done += 1
+
+    def prefix(self) -> str:
+        return f"[{self.done}/{self.total}]"
+
+    def elapsed_s(self) -> float:
+        return max(self.clock() - self.start, 1e-9)
+
+    def eta(self) -> str:
+        left = self.elapsed_s() / max(self.done, 1) * (self.total - self.done)
+        return f"ETA {format_duration(left)}"
