@@ -50,6 +50,7 @@ from schemas.cli import CountProgress
 from schemas.errors import ConfigError, LogError, OutputExistsError
 from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
 from schemas.metadata import MAX_VOLUME_ML
+from schemas.validate import logs_in_folder
 
 LOCK_NAME = ".vt-label.lock"
 
@@ -110,10 +111,9 @@ def discover_logs(inputs: Sequence[str | os.PathLike[str]], *, out: Path) -> lis
     for item in inputs:
         path = Path(item)
         if path.is_dir():
-            for p in sorted(path.rglob("*.mcap")):
+            for p in logs_in_folder(path):
                 resolved = p.resolve()
-                hidden = any(part.startswith(".") for part in p.relative_to(path).parts)
-                if not hidden and p.is_file() and not resolved.is_relative_to(out_resolved):
+                if not resolved.is_relative_to(out_resolved):
                     found.setdefault(resolved)
         elif path.is_file():
             found.setdefault(path.resolve())

@@ -56,6 +56,17 @@ class CheckReport:
         return [head] + [f"  - {p}" for p in self.problems] + (topics if verbose else [])
 
 
+def logs_in_folder(folder: Path) -> list[Path]:
+    """The log files under ``folder``: every ``*.mcap`` file, recursively, in name order,
+    leaving out hidden names (a recording's ``.NAME.partial``, a hidden folder). The folder rule
+    of every command that takes folders of logs (vt-check, vt-label)."""
+    return [
+        p
+        for p in sorted(folder.rglob("*.mcap"))
+        if p.is_file() and not any(x.startswith(".") for x in p.relative_to(folder).parts)
+    ]
+
+
 def find_logs(inputs: Iterable[str | os.PathLike[str]]) -> list[Path]:
     """The logs named, a folder giving every ``*.mcap`` under it (recursively, in name order,
     leaving out hidden names such as a recording's ``.NAME.partial``, as ``vt-label`` does).
@@ -66,11 +77,7 @@ def find_logs(inputs: Iterable[str | os.PathLike[str]]) -> list[Path]:
     for item in inputs:
         path = Path(item)
         if path.is_dir() and path.suffix != ".mcap":
-            logs = [
-                p
-                for p in sorted(path.rglob("*.mcap"))
-                if p.is_file() and not any(x.startswith(".") for x in p.relative_to(path).parts)
-            ]
+            logs = logs_in_folder(path)
             if not logs:
                 raise ConfigError(f"{path}: no logs (*.mcap) in this folder")
             found.extend(logs)
