@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S
-from rigs.factory import RigKind
+from rigs.factory import RigKind, check_rig_options
 from schemas.errors import ConfigError
 from schemas.files import CONFIG_FILE_LIMIT, FileReadError, open_regular
 from schemas.metadata import MAX_VOLUME_ML
@@ -71,14 +71,9 @@ class RecordConfig:
     def validate(self) -> None:
         if self.rig not in ("sim", "hardware"):
             raise ConfigError(f"--rig must be 'sim' or 'hardware', got {self.rig!r}")
-        if self.rig == "hardware" and self.config_path is None:
-            raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
         if self.config_path is not None:
             _check_regular(self.config_path, "--config", "rig config")
-        if self.rig == "hardware" and self.camera is False:
-            raise ConfigError(
-                "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
-            )
+        check_rig_options(self.rig, self.config_path, camera=self.camera)
         if self.trials is not None and self.trials < 1:
             raise ConfigError(f"--trials must be at least 1, got {self.trials}")
         if self.seed is not None and not 0 <= self.seed < 2**63:

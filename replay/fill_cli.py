@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 
 from replay import cli_common
 from replay.cli_common import fmt
+from rigs.factory import check_rig_options
 from schemas.cli import (
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
@@ -111,12 +112,7 @@ class FillConfig:
         """Check the options as given (before anything is loaded), then a new batch's folder.
         The ranges and choices are the fields' metadata; the checks here join fields."""
         cli_common.check_config(self)
-        if self.rig == "hardware" and self.config is None:
-            raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
-        if self.rig == "hardware" and self.camera is False:
-            raise ConfigError(
-                "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
-            )
+        check_rig_options(self.rig, self.config, camera=self.camera)
         if self.target_ml is None and not self.resume:
             raise ConfigError("--target ML is required (unless --resume continues a batch)")
         start = _known(self.resolved(None).start_ml)

@@ -12,6 +12,17 @@ RigKind = Literal["sim", "hardware"]
 RIG_KINDS: tuple[RigKind, ...] = ("sim", "hardware")
 
 
+def check_rig_options(kind: str | None, config_path: object, *, camera: bool | None) -> None:
+    """The rig options every command that builds a rig shares, checked before anything runs:
+    a hardware rig needs its config, and ``--no-camera`` is the simulator's alone."""
+    if kind == "hardware" and config_path is None:
+        raise ConfigError("--rig hardware needs --config RIG.toml (see docs/hardware.md)")
+    if kind == "hardware" and camera is False:
+        raise ConfigError(
+            "--no-camera applies to the simulated rig only (a hardware rig records its camera)"
+        )
+
+
 def make_rig(
     kind: RigKind,
     config_path: str | Path | None = None,
