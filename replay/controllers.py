@@ -7,7 +7,11 @@ applies the law once per tactile step; with ``latch=True`` (the closed-loop fill
 Its ``rule`` says which volume the law compares with the target: ``estimate`` (the paper) the
 volume itself, ``interval`` the lower end of the checkpoint's interval around it, so the pump
 stops once the interval says the target has been reached (a later stop, by up to the interval's
-half-width; see docs/replay.md for what it changes).
+half-width; see docs/replay.md for what it changes). Its ``lead_s`` (ours; 0, the paper's law, by
+default) stops the pump that many seconds of the commanded flow early: what still reaches the cup
+after an "off" (the pump's off latency, its spin-down, the liquid falling from the nozzle, and on
+average half a tactile period between the truth crossing the target and the step that sees it)
+is ``flow x dead time``, so the law compares ``estimate + flow_ml_s x lead_s`` with the target.
 
 Grasp plan (eq. 4.2): with thresholds ``theta1 = 50 ml`` and ``theta2 = 100 ml``, a volume below
 theta1 asks for less grip force (a light cup deforms under the nominal force), above theta2 for
@@ -34,6 +38,10 @@ THETA2_ML: Final = 100.0
 
 STOP_RULES: Final = ("estimate", "interval")
 """What the pump law compares with the target: the volume (eq. 4.1), or its interval's lower end."""
+
+
+MAX_LEAD_S: Final = 5.0
+"""The longest stop lead accepted, s (a dead time longer than this is a broken pump chain)."""
 
 
 def require_interval(rule: str, *, model_id: str, interval_ml: float | None) -> None:
@@ -68,11 +76,18 @@ class PumpController:
     stopped_at_low_ml: float | None = None
     stopped_at_high_ml: float | None = None
     stop_time_ns: int | None = None
+    lead_s: float = 0.0
+    """Dead time of the pump chain, s: the law adds ``flow_ml_s x lead_s`` to the volume it
+    compares (0: eq. 4.1 as the paper states it)."""
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.target_ml) or self.target_ml < 0:
             raise ConfigError(
                 f"target volume must be a finite number >= 0 ml, got {self.target_ml}"
+            )
+        if not (math.isfinite(self.lead_s) and 0.0 <= self.lead_s <= MAX_LEAD_S):
+            raise ConfigError(
+                f"stop lead must be between 0 and {MAX_LEAD_S:g} s, got {self.lead_s:g} s"
             )
         if self.rule not in STOP_RULES:
             raise ConfigError(f"stop rule {self.rule!r}: choose one of {', '.join(STOP_RULES)}")
@@ -88,12 +103,17 @@ class PumpController:
         time_ns: int,
         low_ml: float = math.nan,
         high_ml: float = math.nan,
+        flow_ml_s: float = 0.0,
     ) -> bool:
         """The pump command for this step: True = run. ``low_ml`` / ``high_ml``: the interval
-        around ``estimate_ml`` (the ``interval`` rule acts on ``low_ml``)."""
+        around ``estimate_ml`` (the ``interval`` rule acts on ``low_ml``). ``flow_ml_s``: the
+        commanded flow, which the lead multiplies (a NaN or negative flow adds nothing)."""
         if self.latch and self.stopped:
             return False
-        on = pump_on(self.target_ml, low_ml if self.rule == "interval" else estimate_ml)
+        volume = low_ml if self.rule == "interval" else estimate_ml
+        if self.lead_s > 0.0 and flow_ml_s > 0.0:
+            volume += flow_ml_s * self.lead_s
+        on = pump_on(self.target_ml, volume)
         if not on and not self.stopped:
             self.stopped_at_ml = estimate_ml
             self.stopped_at_low_ml = None if math.isnan(low_ml) else low_ml

@@ -75,11 +75,14 @@ class Pipeline:
         filter_config: FilterConfig | None = None,
         latch: bool = True,
         stop_rule: str = "estimate",
+        stop_lead_s: float = 0.0,
         grip_settle_s: float = GRIP_SETTLE_S,
     ) -> None:
         self.estimator = estimator
         self.pump = (
-            None if target_ml is None else PumpController(target_ml, latch=latch, rule=stop_rule)
+            None
+            if target_ml is None
+            else PumpController(target_ml, latch=latch, rule=stop_rule, lead_s=stop_lead_s)
         )
         self.grasp = GraspController(plans)
         self.filter_config = filter_config
@@ -148,7 +151,8 @@ class Pipeline:
                 pump_command = True  # the skin is settling to a new grip: no stop on it
             else:
                 pump_command = self.pump.step(
-                    control, time_ns=step.time_ns, low_ml=low, high_ml=high
+                    control, time_ns=step.time_ns, low_ml=low, high_ml=high,
+                    flow_ml_s=step.flow_ml_s,
                 )
         change = None
         if held and math.isfinite(control):
