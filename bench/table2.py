@@ -66,6 +66,7 @@ from bench.table2_plan import (  # noqa: E402
     VARIANTS,
     estimate_wall_s,
     plan_cells,
+    sim_stop_lead_s,
 )
 from bench.table2_tables import cell_runs, ended_text, fill_stats, mean_sd, render  # noqa: E402
 from training.jsonfile import write_json  # noqa: E402
@@ -178,6 +179,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="A,B",
         help="variants that also get rows with the interval stop rule (default none)",
     )
+    p.add_argument(
+        "--lead",
+        type=_csv,
+        default=(),
+        metavar="A,B",
+        help="variants that also get rows with the lead stop rule (eq. 4.1 with the simulated "
+        "pump chain's dead time as the pump law's lead; default none)",
+    )
     p.add_argument("--hold-s", type=float, default=1.0, metavar="S", help="hold after a fill (1)")
     p.add_argument("--seed", type=int, default=0, help="world seed of the fills (0; grasp: +1)")
     p.add_argument(
@@ -222,6 +231,7 @@ def _settings(args: argparse.Namespace, models: dict[str, Path]) -> dict[str, An
         "runs": args.runs,
         "runs_tactile": args.runs_tactile,
         "interval": list(args.interval),
+        **({"lead": list(args.lead), "stop_lead_s": sim_stop_lead_s()} if args.lead else {}),
         "hold_s": args.hold_s,
         "seed": args.seed,
         "grasp_variant": args.grasp_variant,
@@ -270,9 +280,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--targets: each in (0, {MAX_VOLUME_ML:g}] ml")
     if not args.flows or not all(f > 0 for f in args.flows):
         raise ConfigError("--flows: each above 0 ml/s")
-    unknown = [v for v in args.interval if v not in args.variants]
-    if unknown:
-        raise ConfigError(f"--interval {','.join(unknown)}: not among --variants")
+    for flag, chosen in (("--interval", args.interval), ("--lead", args.lead)):
+        unknown = [v for v in chosen if v not in args.variants]
+        if unknown:
+            raise ConfigError(f"{flag} {','.join(unknown)}: not among --variants")
     models = _find_models(args.run, [*args.variants, *([grasp_variant] if grasp_variant else [])])
     if args.out.exists() and not args.estimate and not args.resume:
         raise OutputExistsError(args.out, "pass another --out, or --resume")
@@ -298,6 +309,7 @@ def run(args: argparse.Namespace) -> int:
         targets=args.targets,
         flows=args.flows,
         interval=args.interval,
+        lead=args.lead,
         grasp_variant=grasp_variant,
         grasp_runs=args.grasp_runs,
         grasp_targets=args.grasp_targets,
@@ -343,7 +355,8 @@ def run(args: argparse.Namespace) -> int:
                 filter_config=FilterConfig() if cell.filter else None,
                 grasp_eval=cell.kind == "grasp",
                 grip_force_n=cell.grip_force_n,
-                stop_rule=cell.stop_rule,
+                stop_rule="estimate" if cell.stop_rule == "lead" else cell.stop_rule,
+                stop_lead_s=sim_stop_lead_s() if cell.stop_rule == "lead" else 0.0,
             )
             if summary.get("stopped"):
                 # as vt-record: a fill that did not complete ends the batch; its log is kept

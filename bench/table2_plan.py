@@ -6,6 +6,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
+from rigs.rig import LIFT_HEIGHT_M
+from rigs.sim.config import SimConfig
 from schemas.metadata import MAX_VOLUME_ML
 
 TARGETS_ML = (40.0, 80.0, 120.0, 140.0)
@@ -33,6 +35,22 @@ SIM_PER_WALL_CAMERA_FREE = 45.0
 """A tactile-only model on the camera-free rig."""
 
 
+G_M_S2 = 9.81
+
+
+def sim_stop_lead_s(cfg: SimConfig | None = None) -> float:
+    """The pump chain's dead time on the simulated rig, s, from its stated parameters
+    (docs/simulation.md, "Pump"): the off latency, the motor's spin-down time constant (a
+    first-order ramp delivers ``flow x tau`` after its target drops), the free fall from the
+    nozzle to a surface at the lifted cup's mid-height, and half a tactile period (on average
+    the truth crosses the target that long before the step that sees it)."""
+    cfg = cfg or SimConfig()
+    pump = cfg.pump
+    surface_m = LIFT_HEIGHT_M + cfg.cup.height_mm * 1e-3 / 2
+    fall_s = (2.0 * max(0.0, pump.nozzle_height_mm * 1e-3 - surface_m) / G_M_S2) ** 0.5
+    return pump.off_latency_s + pump.ramp_time_constant_s + fall_s + 0.5 / cfg.skin.rate_hz
+
+
 # -- the plan ------------------------------------------------------------------------------------
 
 
@@ -47,6 +65,8 @@ class Cell:
     flow_ml_s: float
     filter: bool
     stop_rule: str
+    """``estimate``, ``interval`` or ``lead`` (the estimate rule with the pump chain's dead
+    time as its lead, :func:`sim_stop_lead_s`)."""
     runs: int
     camera: bool
     grip_force_n: float | None = None
@@ -91,6 +111,7 @@ def plan_cells(
     targets: Sequence[float] = TARGETS_ML,
     flows: Sequence[float] = FLOWS_ML_S,
     interval: Sequence[str] = (),
+    lead: Sequence[str] = (),
     grasp_variant: str | None = "tactile-multi",
     grasp_runs: int = 50,
     grasp_targets: Sequence[float] = TARGETS_ML,
@@ -105,6 +126,7 @@ def plan_cells(
     for variant in variants:
         n = runs if cam[variant] else runs_tactile
         rules = ["estimate"] + (["interval"] if variant in interval else [])
+        rules += ["lead"] if variant in lead else []
         for rule in rules:
             for flow in flows:
                 for filt in (False, True):

@@ -245,7 +245,14 @@ def render_fills(record: dict[str, Any]) -> list[str]:
         "the cell, however it ended. Estimate error at the stop: abs(estimate - ground "
         "truth) at the frame that stopped the pump, over the fills the controller stopped "
         "(n= when fewer). Stop rule `estimate`: the paper's (the estimate reaches Ve); "
-        "`interval`: the lower end of the checkpoint's interval reaches Ve.",
+        "`interval`: the lower end of the checkpoint's interval reaches Ve"
+        + (
+            f"; `lead` (ours): the estimate plus the commanded flow times the pump chain's "
+            f"dead time ({s['stop_lead_s']:.2f} s: off latency, spin-down, free fall, half a "
+            "tactile period) reaches Ve."
+            if s.get("lead")
+            else "."
+        ),
         "",
         *fill_table(fills),
         "",

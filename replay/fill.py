@@ -111,13 +111,15 @@ def run_fill(
     move: CarryMove | None = None,
     recording: RecordingConfig | None = None,
     stop_rule: str = "estimate",
+    stop_lead_s: float = 0.0,
     stop: StopSignal | None = None,
 ) -> FillRun:
     """Record one closed-loop fill of ``spec`` (scenario ``fill``) into ``path``.
 
     ``plans_for(trial_info)``: the grasp plans for this trial (from the rig config and the
     trial's nominal grip force). ``move``: append the manipulation move after the fill.
-    ``stop_rule``: the pump law's ``estimate`` or ``interval`` rule. ``stop``: the batch's
+    ``stop_rule``: the pump law's ``estimate`` or ``interval`` rule, ``stop_lead_s`` its lead
+    (:class:`replay.controllers.PumpController`). ``stop``: the batch's
     stop signal (Ctrl-C ends the fill as ``interrupted``).
     """
     assert spec.target_ml is not None
@@ -131,6 +133,7 @@ def run_fill(
             plans=plans_for(kwargs.get("trial_info") or {}),
             filter_config=filter_config,
             stop_rule=stop_rule,
+            stop_lead_s=stop_lead_s,
         )
         loop = ClosedLoop(pipeline, grasp=grasp_controller)
         kwargs["fill_controller"] = loop
@@ -201,6 +204,7 @@ def run_fill_batch(
     recording: RecordingConfig | None = None,
     report: Callable[[str], None] | None = None,
     stop_rule: str = "estimate",
+    stop_lead_s: float = 0.0,
     resume: bool = False,
 ) -> dict[str, Any]:
     """``runs`` closed-loop fills of a connected ``rig`` into the batch folder ``out``
@@ -210,7 +214,8 @@ def run_fill_batch(
     move. ``grip_force_n``: the nominal grip force of every trial (default: the rig's).
     ``grasp_table``: the rig config's ``[grasp]`` table (default: the plans around the nominal
     force). ``stop_rule``: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end
-    reaches the target; needs a checkpoint with an interval). ``resume``: continue the batch in
+    reaches the target; needs a checkpoint with an interval); ``stop_lead_s``: the law's lead,
+    seconds of the commanded flow (0: eq. 4.1). ``resume``: continue the batch in
     ``out`` (``runs`` None: the runs it holds); its settings must match these.
 
     Returns the summary of the fills recorded by this call (``variants`` maps a variant name to
@@ -231,6 +236,7 @@ def run_fill_batch(
         grasp_eval=grasp_eval,
         grip_force_n=grip_force_n,
         stop_rule=stop_rule,
+        stop_lead_s=stop_lead_s,
         rig=rig.kind,
         camera=bool(getattr(rig, "camera_enabled", True)),
     )
@@ -279,6 +285,7 @@ def run_fill_batch(
                     move=move,
                     recording=recording,
                     stop_rule=stop_rule,
+                    stop_lead_s=settings.stop_lead_s,
                     stop=stop,
                 )
                 results[name].append(run)
@@ -304,6 +311,7 @@ def run_fill_batch(
         "start_ml": settings.start_ml,
         "filter": settings.filter,
         "stop_rule": settings.stop_rule,
+        "stop_lead_s": settings.stop_lead_s,
         "interval_ml": estimator.interval_ml,
         "interval_level": estimator.interval_level,
         "tactile_input": estimator.info.tactile_input if estimator.uses_tactile else None,

@@ -51,6 +51,8 @@ class FillSettings:
     grasp_eval: bool = False
     grip_force_n: float | None = None
     stop_rule: str = "estimate"
+    stop_lead_s: float = 0.0
+    """The pump law's lead, s (:class:`replay.controllers.PumpController`; 0: eq. 4.1)."""
     rig: str = "sim"
     camera: bool = True
     kind: str = KIND
@@ -74,6 +76,8 @@ def default_fill_batch_id(settings: FillSettings) -> str:
     """vt-record's scheme (:func:`recorder.batch_folder.batch_id`) with the kind ``closedloop``
     and a digest of every setting but the seed and the rig, which the id spells out."""
     rest = {k: v for k, v in asdict(settings).items() if k not in ("seed", "rig", "batch_id")}
+    if not settings.stop_lead_s:
+        del rest["stop_lead_s"]  # the ids of batches made before the lead existed stay theirs
     variant = f"-{settings_digest(rest)}"
     return batch_id(rig=settings.rig, kind=KIND, seed=settings.seed, variant=variant)
 
@@ -127,6 +131,7 @@ _FLAGS = {
     "grasp_eval": "--grasp-eval",
     "grip_force_n": "--grip-force-n",
     "stop_rule": "--stop-rule",
+    "stop_lead_s": "--stop-lead-s",
     "rig": "--rig",
     "camera": "--camera/--no-camera",
 }

@@ -84,6 +84,36 @@ def test_unlatched_pump_controller_follows_the_law_every_step() -> None:
     assert [ctl.step(v, time_ns=0) for v in (10, 60, 40, 50)] == [True, False, True, False]
 
 
+@given(
+    st.lists(volumes, min_size=1, max_size=40),
+    st.floats(min_value=0, max_value=300),
+    st.floats(min_value=0, max_value=2),
+    st.floats(min_value=0.5, max_value=20),
+)
+def test_the_lead_stops_when_the_estimate_plus_the_flow_in_the_dead_time_reaches_the_target(
+    estimates: list[float], target: float, lead_s: float, flow: float
+) -> None:
+    ctl = PumpController(target, lead_s=lead_s)
+    commands = [ctl.step(v, time_ns=i, flow_ml_s=flow) for i, v in enumerate(estimates)]
+    first_off = next((i for i, v in enumerate(estimates) if v + flow * lead_s >= target), None)
+    if first_off is None:
+        assert all(commands) and not ctl.stopped
+    else:
+        assert all(commands[:first_off]) and not any(commands[first_off:])
+        assert ctl.stopped_at_ml == estimates[first_off]  # the estimate, not estimate + lead
+
+
+def test_a_zero_lead_or_no_flow_is_the_papers_law_and_a_bad_lead_is_refused() -> None:
+    # 0.35 s at 15 ml/s is 5.25 ml: 75 ml stops for an 80 ml target only with the lead
+    assert PumpController(80.0, lead_s=0.35).step(75.0, time_ns=0, flow_ml_s=15.0) is False
+    assert PumpController(80.0, lead_s=0.35).step(75.0, time_ns=0, flow_ml_s=0.0) is True
+    assert PumpController(80.0, lead_s=0.35).step(75.0, time_ns=0, flow_ml_s=math.nan) is True
+    assert PumpController(80.0).step(79.9, time_ns=0, flow_ml_s=15.0) is True
+    for bad in (-0.1, math.nan, 6.0):
+        with pytest.raises(ConfigError, match="stop lead"):
+            PumpController(80.0, lead_s=bad)
+
+
 @pytest.mark.parametrize("target", [-1.0, math.nan, math.inf])
 def test_pump_controller_refuses_a_bad_target(target: float) -> None:
     with pytest.raises(ConfigError, match="target volume"):
