@@ -251,18 +251,48 @@ def grasp_plans_from_config(
     )
 
 
+GRASP_HYSTERESIS_ML: Final = 5.0
+"""How far past a threshold the volume must be before the plan changes from the current one, ml
+(ours): about the 90 % interval's half-width of the closed-loop models (docs/results.md), so one
+estimate's error does not flip the plan. Without it the plan chattered at a threshold: a tighter
+grip moves the skin's reading, the estimate falls back across the threshold, the grip relaxes,
+and every change restarts the pump's settling window (docs/replay.md)."""
+
+
 @dataclass(slots=True)
 class GraspController:
-    """Eq. 4.2 step by step; :meth:`step` returns a plan only when it changes."""
+    """Eq. 4.2 step by step, with hysteresis; :meth:`step` returns a plan only when it changes.
+
+    The first plan is eq. 4.2's for the first volume. After that a heavier plan is taken once
+    the volume minus ``hysteresis_ml`` asks for it, a lighter one once the volume plus
+    ``hysteresis_ml`` does (0: eq. 4.2 as the paper states it)."""
 
     plans: GraspPlans = field(default_factory=lambda: GraspPlans.around(DEFAULT_NOMINAL_FORCE_N))
     current: GraspPlan | None = None
     changes: list[tuple[int, GraspPlan]] = field(default_factory=list)
+    hysteresis_ml: float = GRASP_HYSTERESIS_ML
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.hysteresis_ml) and self.hysteresis_ml >= 0):
+            raise ConfigError(f"grasp hysteresis must be >= 0 ml, got {self.hysteresis_ml}")
+
+    def _level(self, plan: GraspPlan) -> int:
+        return (self.plans.light, self.plans.medium, self.plans.heavy).index(plan)
 
     def step(self, volume_ml: float, *, time_ns: int) -> GraspPlan | None:
         plan = self.plans.plan_for(volume_ml)
         if plan == self.current:
             return None
+        if self.current is not None:
+            level = self._level(self.current)
+            if self._level(plan) > level:
+                plan = self.plans.plan_for(volume_ml - self.hysteresis_ml)
+                if self._level(plan) <= level:
+                    return None
+            else:
+                plan = self.plans.plan_for(volume_ml + self.hysteresis_ml)
+                if self._level(plan) >= level:
+                    return None
         self.current = plan
         self.changes.append((time_ns, plan))
         return plan

@@ -172,8 +172,52 @@ def test_bad_grasp_tables_are_config_errors(table: dict, match: str) -> None:
 
 
 def test_grasp_controller_reports_only_changes() -> None:
-    ctl = GraspController(GraspPlans.around(4.0))
+    ctl = GraspController(GraspPlans.around(4.0), hysteresis_ml=0.0)
     seen = [ctl.step(v, time_ns=i) for i, v in enumerate([10, 20, 60, 70, 120, 130])]
     names = [None if p is None else p.name for p in seen]
     assert names == ["light", None, "medium", None, "heavy", None]
     assert [(t, p.name) for t, p in ctl.changes] == [(0, "light"), (2, "medium"), (4, "heavy")]
+
+
+def test_grasp_hysteresis_keeps_a_plan_until_the_volume_is_past_the_threshold_by_its_width() -> (
+    None
+):
+    # an estimate swinging around theta2 by less than the hysteresis keeps the plan
+    ctl = GraspController(GraspPlans.around(4.0), hysteresis_ml=5.0)
+    volumes = [90, 101, 98, 104, 99, 106, 101, 96, 94, 49, 46, 44, 20]
+    names = [getattr(ctl.step(v, time_ns=i), "name", None) for i, v in enumerate(volumes)]
+    assert names == [
+        "medium",
+        None,
+        None,
+        None,
+        None,
+        "heavy",
+        None,
+        None,
+        "medium",
+        None,
+        None,
+        "light",
+        None,
+    ]
+    # the paper's law, hysteresis 0, flips at every crossing
+    paper = GraspController(GraspPlans.around(4.0), hysteresis_ml=0.0)
+    flips = [paper.step(v, time_ns=i) for i, v in enumerate([99, 101, 99, 101])]
+    assert [p.name for p in flips if p] == ["medium", "heavy", "medium", "heavy"]
+    with pytest.raises(ConfigError, match="hysteresis"):
+        GraspController(hysteresis_ml=-1.0)
+
+
+@given(st.lists(volumes, min_size=2, max_size=60), st.floats(min_value=0.5, max_value=20))
+def test_grasp_hysteresis_changes_the_plan_only_past_a_threshold_by_its_width(
+    series: list[float], width: float
+) -> None:
+    ctl = GraspController(GraspPlans.around(4.0), hysteresis_ml=width)
+    for i, v in enumerate(series):
+        before = ctl.current
+        after = ctl.step(v, time_ns=i)
+        if before is None or after is None:
+            continue
+        up = ctl._level(after) > ctl._level(before)
+        assert ctl.plans.plan_for(v - width if up else v + width) == after
