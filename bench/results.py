@@ -93,7 +93,7 @@ SIZES = {
         tasks="all",
         # fills per cell of models that read the camera: 10, not the 20 asked for, so that the
         # whole page regenerates in about an hour on 2 cores (camera fills run at ~2x real time)
-        runs=10,
+        runs=20,
         runs_tactile=50,
         grasp_runs=50,
         targets=table2.TARGETS_ML,
@@ -129,6 +129,7 @@ grip_force_input = false
 """
 CLOSED_LOOP = ("tactile-multi", "fused-multi")
 INTERVAL_VARIANTS = ("tactile-multi",)
+LEAD_VARIANTS = CLOSED_LOOP
 SEED = 1
 """vt-train's seed (folds and initialisation)."""
 
@@ -247,7 +248,8 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
             "table2",
             [PYTHON, "bench/table2.py", "--run", _rel(p.cl_tactile), "--run",
              _rel(p.cl_fused), "--out", _rel(p.table2), "--variants", ",".join(CLOSED_LOOP),
-             "--interval", ",".join(INTERVAL_VARIANTS), "--runs", str(size.runs),
+             "--interval", ",".join(INTERVAL_VARIANTS), "--lead", ",".join(LEAD_VARIANTS),
+             "--runs", str(size.runs),
              "--runs-tactile", str(size.runs_tactile), "--grasp-runs", str(size.grasp_runs),
              "--targets", ",".join(f"{t:g}" for t in size.targets),
              "--flows", ",".join(f"{f:g}" for f in size.flows),
@@ -303,6 +305,7 @@ def estimate(size: Size) -> dict[str, float]:
         targets=size.targets,
         flows=size.flows,
         interval=INTERVAL_VARIANTS,
+        lead=LEAD_VARIANTS,
         grasp_runs=size.grasp_runs,
         grasp_targets=size.grasp_targets,
         grasp_flow_ml_s=size.flows[0],

@@ -8,7 +8,11 @@ image runs on a camera-free simulated rig (``SimRig(camera=False)``: the same ph
 tactile streams, no frames drawn), several times faster, so it gets more fills per cell
 (``--runs-tactile``, default 50) than a model that reads the camera (``--runs``, default 20).
 ``--interval VARIANTS`` adds rows with the interval stop rule (the pump stops when the lower end
-of the checkpoint's split-conformal interval reaches the target).
+of the checkpoint's split-conformal interval reaches the target), ``--lead VARIANTS`` rows with
+the lead rule (eq. 4.1 with the simulated pump chain's dead time as the pump law's lead).
+``--cells PATTERNS`` runs only the cells whose names match (shell patterns, comma-separated), so
+that two processes (one per core) can share one ``--out`` with disjoint patterns; the table is
+written once every planned cell has its file.
 
 The paper's error is ``E = |Ve - Vg|``: ``Ve`` the expected volume (the target), ``Vg`` the volume
 in the cup after the pump stopped (exact in the simulator), over every fill of the cell however
@@ -42,6 +46,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import contextlib
+import fnmatch
 import json
 import shutil
 import statistics
@@ -187,6 +192,13 @@ def _parser() -> argparse.ArgumentParser:
         help="variants that also get rows with the lead stop rule (eq. 4.1 with the simulated "
         "pump chain's dead time as the pump law's lead; default none)",
     )
+    p.add_argument(
+        "--cells",
+        type=_csv,
+        default=(),
+        metavar="PAT,..",
+        help="run only the cells whose names match one of these shell patterns (default all)",
+    )
     p.add_argument("--hold-s", type=float, default=1.0, metavar="S", help="hold after a fill (1)")
     p.add_argument("--seed", type=int, default=0, help="world seed of the fills (0; grasp: +1)")
     p.add_argument(
@@ -256,6 +268,10 @@ def _find_models(runs: Sequence[Path], variants: Iterable[str]) -> dict[str, Pat
             raise VtError(f"{v}: a checkpoint in several runs ({', '.join(map(str, found))})")
         models[v] = found[0]
     return models
+
+
+def _chosen(name: str, patterns: Sequence[str]) -> bool:
+    return not patterns or any(fnmatch.fnmatchcase(name, p) for p in patterns)
 
 
 def _fmt_s(s: float) -> str:
@@ -331,11 +347,14 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     spent: dict[bool, float] = {}
     spent_expected: dict[bool, float] = {}
+    chosen = [c for c in plan if _chosen(c.name, args.cells)]
     with contextlib.ExitStack() as stack:
         for i, cell in enumerate(plan):
             path = cells_dir / f"{cell.name}.json"
             if path.is_file():
                 done.append(json.loads(path.read_text("utf-8")))
+                continue
+            if cell not in chosen:
                 continue
             folder = args.out / "logs" / cell.name
             if folder.exists():  # a cell cut short: its fills are redone from its first run
@@ -380,6 +399,7 @@ def run(args: argparse.Namespace) -> int:
                 c.expected_wall_s(args.hold_s)
                 * (spent[c.camera] / spent_expected[c.camera] if c.camera in spent else 1.0)
                 for c in plan[i + 1 :]
+                if c in chosen
             )
             s = fill_stats(cell_runs(record, grasp=True if cell.kind == "grasp" else None))
             print(
@@ -388,6 +408,9 @@ def run(args: argparse.Namespace) -> int:
                 f"{ended_text(s['ended_by'])} ({seconds:.0f} s)",
                 flush=True,
             )
+    if len(done) < len(plan):
+        print(f"[table2] {len(plan) - len(done)} of {len(plan)} cells not run yet", flush=True)
+        return 0
     record = {
         "settings": settings,
         "seconds_fills": sum(c["seconds"] for c in done),
