@@ -191,3 +191,27 @@ def test_table1_block_has_each_column_once_and_the_fc27_column() -> None:
     assert multi == "| multi-task | - | 10.00 ± 1.00 | - | 12.00 ± 1.00 | 10.00 |"
     assert "| ridge | tactile, tared + grip force | 10.00 ± 1.00 |" in lines
     assert sum(line.startswith("| task") for line in lines) == 1
+
+
+def test_the_lead_rows_and_the_simulated_pump_chains_dead_time() -> None:
+    from dataclasses import replace
+
+    from rigs.sim.config import SimConfig
+
+    plan = _load("table2_plan")
+    cells = plan.plan_cells(
+        ["tactile-multi", "fused-multi"], lead=["fused-multi"], grasp_variant=None
+    )
+    rules = {(c.variant, c.stop_rule) for c in cells}
+    assert rules == {
+        ("tactile-multi", "estimate"),
+        ("fused-multi", "estimate"),
+        ("fused-multi", "lead"),
+    }
+    assert sum(c.stop_rule == "lead" for c in cells) == 16
+    cfg = SimConfig()
+    lead = plan.sim_stop_lead_s(cfg)
+    assert 0.30 < lead < 0.40  # 0.05 off latency + 0.10 spin-down + ~0.15 fall + 0.05
+    # each stated parameter counts once: a slower relay adds exactly its latency
+    slower = replace(cfg, pump=replace(cfg.pump, off_latency_s=cfg.pump.off_latency_s + 0.2))
+    assert plan.sim_stop_lead_s(slower) == pytest.approx(lead + 0.2)
