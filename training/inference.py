@@ -26,6 +26,7 @@ from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo
 from training.model import ModelConfig, VisuoTactileNet
 from training.preprocess import normalise_images, prepare_image, prepare_tactile
+from training.runtimes import Runner
 
 Baseline = Tensor | np.ndarray | Sequence[float] | Sequence[Sequence[float]]
 """A pre-contact baseline: ``(27,)`` for every observation or ``(N, 27)``, one per observation."""
@@ -68,6 +69,7 @@ def forward_batch(
     *,
     baseline_ut: Baseline | None = None,
     grip_force_n: Tensor | np.ndarray | Sequence[float] | float | None = None,
+    runner: Runner | None = None,
 ) -> dict[str, Tensor]:
     """Normalise a uint8 image batch and a raw tactile batch and run the model (no grad).
 
@@ -75,7 +77,9 @@ def forward_batch(
     (:func:`schemas.tactile.pre_contact_baseline`), needed by a model whose
     ``info.tactile_input`` is ``tared`` (:func:`training.preprocess.prepare_tactile`);
     ``grip_force_n`` the gripper's measured force (N) per observation, read by a model whose
-    ``config.tactile_inputs`` is 28 (ignored otherwise).
+    ``config.tactile_inputs`` is 28 (ignored otherwise). ``runner``: the runtime that executes
+    the forward pass (:func:`training.runtimes.build_runner`); None: the model itself, under
+    bf16 autocast when ``info.autocast_bf16`` says it was evaluated so.
     """
     device = next(model.parameters()).device
     cfg = info.config
@@ -83,7 +87,8 @@ def forward_batch(
     if cfg.uses_image:
         if images_u8 is None:
             raise ValueError(f"{info.variant} needs images")
-        image = normalise_images(images_u8.to(device), channels_last=info.channels_last)
+        layout = info.channels_last if runner is None else runner.channels_last
+        image = normalise_images(images_u8.to(device), channels_last=layout)
     tactile = None
     if cfg.uses_tactile:
         if tactile_ut is None:
@@ -97,6 +102,9 @@ def forward_batch(
             device=device,
             grip_force_n=_grip(info, grip_force_n),
         )
+    if runner is not None:
+        with torch.inference_mode():
+            return runner.forward(image, tactile)
     with torch.inference_mode(), autocast_context(device, enabled=info.autocast_bf16):
         return model(image, tactile)
 
@@ -109,6 +117,7 @@ def predict_batch(
     *,
     baseline_ut: Baseline | None = None,
     grip_force_n: np.ndarray | Sequence[float] | float | None = None,
+    runner: Runner | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Volumes (N,) in ml and class probabilities (N, n_classes) or None, for N observations.
 
@@ -118,6 +127,7 @@ def predict_batch(
     ``tactile_ut`` is ``(N, 27)`` microtesla in schemas.tactile order (ignored, may be None,
     for vision-only models); ``baseline_ut`` the grasp's pre-contact baseline, ``(27,)`` for
     all or ``(N, 27)``, required when ``info.tactile_input`` is ``tared`` (ValueError without).
+    ``runner``: the runtime of the forward pass (:func:`forward_batch`).
     """
     cfg = info.config
     images_u8 = None
@@ -139,7 +149,13 @@ def predict_batch(
         tactile = torch.as_tensor(np.asarray(tactile_ut, dtype=np.float32)).reshape(-1, 27)
     model.eval()
     out = forward_batch(
-        model, info, images_u8, tactile, baseline_ut=baseline_ut, grip_force_n=grip_force_n
+        model,
+        info,
+        images_u8,
+        tactile,
+        baseline_ut=baseline_ut,
+        grip_force_n=grip_force_n,
+        runner=runner,
     )
     volumes = volumes_from_outputs(
         out, config=cfg, max_volume_ml=info.max_volume_ml, bin_width_ml=info.bin_width_ml
@@ -156,10 +172,12 @@ def predict(
     *,
     baseline_ut: np.ndarray | Sequence[float] | None = None,
     grip_force_n: float | None = None,
+    runner: Runner | None = None,
 ) -> tuple[float, np.ndarray | None]:
     """One observation: ``(volume_ml, class_probs or None)``; see :func:`predict_batch`
     (``baseline_ut``: the grasp's ``(27,)`` pre-contact baseline, for a tared model;
-    ``grip_force_n``: the gripper's measured force, for a model that reads it)."""
+    ``grip_force_n``: the gripper's measured force, for a model that reads it; ``runner``: the
+    runtime of the forward pass)."""
     volumes, probs = predict_batch(
         model,
         info,
@@ -167,5 +185,6 @@ def predict(
         None if tactile_ut is None else np.asarray(tactile_ut, dtype=np.float32).reshape(1, -1),
         baseline_ut=baseline_ut,
         grip_force_n=None if grip_force_n is None else [grip_force_n],
+        runner=runner,
     )
     return float(volumes[0]), None if probs is None else probs[0]

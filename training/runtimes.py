@@ -1,0 +1,300 @@
+"""How a loaded model's forward pass is executed at serving time: the inference runtimes.
+
+Every runtime computes the same network on the same weights and the same preprocessed inputs
+(:func:`training.inference.forward_batch` normalises them); they differ in how the arithmetic is
+done, and so in latency and in the last digits of the result:
+
+- ``fp32``: eager PyTorch in float32 (the reference every other runtime is compared with);
+- ``bf16``: eager PyTorch under bf16 autocast, channels-last (AMX / avx512-bf16 kernels through
+  oneDNN; without them bf16 is emulated and slower than fp32);
+- ``jit``: ``torch.jit.trace`` + ``torch.jit.freeze`` in float32 (constant-folded batch-norms,
+  oneDNN convolutions), channels-last;
+- ``jit-bf16``: the same graph traced under bf16 autocast;
+- ``int8``: the image backbone statically quantised (FX graph mode, x86 backend) from a few
+  calibration images, the heads in float32;
+- ``onnx``: the model exported to ONNX and run by ONNX Runtime (the optional ``onnx`` extra:
+  ``pip install 'vt-liquid[onnx]'``).
+
+``auto`` (:func:`auto_runtime`) is the default: the runtime docs/benchmarks.md ("Estimator
+runtimes") measured fastest at the estimator's batch of one whose held-out error stays within
+0.1 ml of ``fp32``: ``bf16`` where the CPU has bf16 instructions (or the model runs on CUDA),
+``fp32`` elsewhere. A runtime is built once per loaded model (:func:`build_runner`); building a
+traced one costs a trace (seconds), an ONNX one an export.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import io
+import warnings
+from collections.abc import Callable, Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from training.checkpoint import ModelInfo
+from training.model import VisuoTactileNet
+from training.runtime_names import AUTO, CALIBRATED, RUNTIME_CHOICES
+
+Forward = Callable[[Tensor | None, Tensor | None], dict[str, Tensor]]
+"""``(image, tactile) -> {"logits": ..., "volume": ...}`` on normalised inputs, as
+:meth:`training.model.VisuoTactileNet.forward`."""
+
+
+@dataclass(frozen=True, slots=True)
+class Runner:
+    """A built runtime: call :attr:`forward` on normalised inputs (under ``inference_mode``)."""
+
+    name: str
+    """One of :data:`RUNTIMES`."""
+    forward: Forward
+    channels_last: bool
+    """Feed images in channels-last layout (speed only; same values)."""
+    threads: int
+    """torch intra-op threads when it was built (ONNX Runtime uses as many)."""
+
+
+def bf16_supported(device: torch.device) -> bool:
+    """The device runs bf16 natively: CUDA, or a CPU with avx512-bf16 / AMX (oneDNN's check)."""
+    if device.type == "cuda":
+        return True
+    if device.type != "cpu":
+        return False
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(check()) if check is not None else False
+
+
+def auto_runtime(device: torch.device) -> str:
+    """What ``auto`` stands for on ``device`` (see the module docstring)."""
+    return "bf16" if bf16_supported(device) else "fp32"
+
+
+def onnx_available() -> bool:
+    """``onnx`` and ``onnxruntime`` are installed (the optional ``onnx`` extra)."""
+    return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxruntime"))
+
+
+def check_runtime(name: str, *, calibrated: bool = False) -> str:
+    """``name`` if it is one of :data:`RUNTIME_CHOICES` (or of :data:`CALIBRATED` when
+    ``calibrated``), else ValueError (one line)."""
+    if name not in RUNTIME_CHOICES and not (calibrated and name in CALIBRATED):
+        raise ValueError(f"unknown runtime {name!r}; choose one of {', '.join(RUNTIME_CHOICES)}")
+    if name == "onnx" and not onnx_available():
+        raise ValueError("runtime onnx needs onnx and onnxruntime: pip install 'vt-liquid[onnx]'")
+    return name
+
+
+class _Positional(nn.Module):
+    """The model with positional inputs (only the branches it uses) and a tuple of outputs in
+    :attr:`keys` order: what tracing and ONNX export need."""
+
+    def __init__(self, model: VisuoTactileNet) -> None:
+        super().__init__()
+        self.model = model
+        cfg = model.config
+        self.uses_image, self.uses_tactile = cfg.uses_image, cfg.uses_tactile
+        self.keys = tuple(k for k, on in (("logits", cfg.has_cls), ("volume", cfg.has_reg)) if on)
+
+    def inputs(self, image: Tensor | None, tactile: Tensor | None) -> tuple[Tensor, ...]:
+        return tuple(
+            t
+            for t, used in ((image, self.uses_image), (tactile, self.uses_tactile))
+            if used and t is not None
+        )
+
+    def forward(self, *inputs: Tensor) -> tuple[Tensor, ...]:
+        it = iter(inputs)
+        image = next(it) if self.uses_image else None
+        tactile = next(it) if self.uses_tactile else None
+        out = self.model(image, tactile)
+        return tuple(out[k] for k in self.keys)
+
+
+def example_inputs(
+    info: ModelInfo, *, batch: int = 1, device: torch.device | None = None
+) -> tuple[Tensor | None, Tensor | None]:
+    """Normalised-looking inputs of the model's shapes (standard normal; a trace or an export
+    only needs the shapes)."""
+    g = torch.Generator().manual_seed(0)
+    cfg = info.config
+    side = info.input_size
+    image = torch.randn(batch, 3, side, side, generator=g) if cfg.uses_image else None
+    tactile = torch.randn(batch, cfg.tactile_inputs, generator=g) if cfg.uses_tactile else None
+    if device is not None:
+        image = None if image is None else image.to(device)
+        tactile = None if tactile is None else tactile.to(device)
+    if image is not None:
+        image = image.contiguous(memory_format=torch.channels_last)
+    return image, tactile
+
+
+def _autocast(device: torch.device, on: bool) -> Any:
+    if not on or device.type not in ("cpu", "cuda"):
+        return nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def _eager(model: VisuoTactileNet, *, bf16: bool) -> Forward:
+    device = next(model.parameters()).device
+
+    def forward(image: Tensor | None, tactile: Tensor | None) -> dict[str, Tensor]:
+        with _autocast(device, bf16):
+            return model(image, tactile)
+
+    return forward
+
+
+def _as_dict(wrapper: _Positional, call: Callable[..., Sequence[Tensor]]) -> Forward:
+    def forward(image: Tensor | None, tactile: Tensor | None) -> dict[str, Tensor]:
+        outputs = call(*wrapper.inputs(image, tactile))
+        return dict(zip(wrapper.keys, outputs, strict=True))
+
+    return forward
+
+
+def _traced(model: VisuoTactileNet, info: ModelInfo, *, bf16: bool) -> Forward:
+    device = next(model.parameters()).device
+    wrapper = _Positional(model).eval()
+    example = wrapper.inputs(*example_inputs(info, device=device))
+    ctx = (
+        torch.autocast(device_type=device.type, dtype=torch.bfloat16, cache_enabled=False)
+        if bf16
+        else nullcontext()
+    )
+    with torch.no_grad(), ctx, warnings.catch_warnings():
+        # deprecated in favour of torch.compile / torch.export, neither of which builds a
+        # faster batch-of-one CPU graph here (docs/benchmarks.md, "Estimator runtimes")
+        warnings.filterwarnings("ignore", message=r".*torch\.jit\.(trace|freeze).*deprecated")
+        traced = torch.jit.trace(wrapper, example, check_trace=False)
+        frozen = torch.jit.freeze(traced.eval())
+        for _ in range(2):  # the profiling executor optimises on the first runs
+            frozen(*example)
+    return _as_dict(wrapper, frozen)
+
+
+def _int8(model: VisuoTactileNet, calibration: Sequence[Tensor]) -> Forward:
+    """The backbone quantised to int8 (FX static, x86); everything after it in float32."""
+    with warnings.catch_warnings():
+        # torch.ao.quantization is deprecated for torchao (not a dependency); its observers
+        # warn about their own defaults
+        warnings.simplefilter("ignore")
+        return _int8_fx(model, calibration)
+
+
+def _int8_fx(model: VisuoTactileNet, calibration: Sequence[Tensor]) -> Forward:
+    from torch.ao.quantization import get_default_qconfig_mapping
+    from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+
+    if model.backbone is None:
+        return _eager(model, bf16=False)  # nothing to quantise: a tactile-only model
+    if not calibration:
+        raise ValueError("runtime int8 needs calibration images (normalised, (B, 3, H, W))")
+    torch.backends.quantized.engine = "x86"
+    example = (calibration[0][:1],)
+    prepared = prepare_fx(model.backbone.eval(), get_default_qconfig_mapping("x86"), example)
+    with torch.no_grad():
+        for batch in calibration:
+            prepared(batch)
+    backbone = convert_fx(prepared)
+    quantised = _BackboneSwapped(model, backbone).eval()
+    return _eager(quantised, bf16=False)  # type: ignore[arg-type]
+
+
+class _BackboneSwapped(nn.Module):
+    """``model`` with its backbone replaced (the int8 one); the rest is shared, not copied."""
+
+    def __init__(self, model: VisuoTactileNet, backbone: nn.Module) -> None:
+        super().__init__()
+        self.inner = model
+        self.backbone = backbone
+        self.config = model.config
+
+    def forward(self, image: Tensor | None, tactile: Tensor | None) -> dict[str, Tensor]:
+        m = self.inner
+        original = m.backbone
+        try:
+            m.backbone = self.backbone  # type: ignore[assignment]
+            return m(image, tactile)
+        finally:
+            m.backbone = original
+
+
+def _onnx(model: VisuoTactileNet, info: ModelInfo, threads: int) -> Forward:
+    import numpy as np
+    import onnxruntime as ort
+
+    wrapper = _Positional(model).eval()
+    example = wrapper.inputs(*example_inputs(info, device=torch.device("cpu")))
+    names = [
+        n for n, used in (("image", wrapper.uses_image), ("tactile", wrapper.uses_tactile)) if used
+    ]
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        # the TorchScript-based exporter, deprecated: the torch.export-based one needs
+        # onnxscript as well, and exports the same graph
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(
+            wrapper,
+            example,
+            buffer,  # type: ignore[arg-type]  # a file object is accepted too
+            input_names=names,
+            output_names=list(wrapper.keys),
+            dynamic_axes={n: {0: "batch"} for n in [*names, *wrapper.keys]},
+            dynamo=False,
+        )
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    session = ort.InferenceSession(buffer.getvalue(), options, providers=["CPUExecutionProvider"])
+
+    def forward(image: Tensor | None, tactile: Tensor | None) -> dict[str, Tensor]:
+        feed = {
+            n: np.ascontiguousarray(t.float().cpu().numpy())
+            for n, t in zip(names, wrapper.inputs(image, tactile), strict=True)
+        }
+        outputs = session.run(list(wrapper.keys), feed)
+        return {k: torch.from_numpy(v) for k, v in zip(wrapper.keys, outputs, strict=True)}
+
+    return forward
+
+
+def build_runner(
+    model: VisuoTactileNet,
+    info: ModelInfo,
+    runtime: str = AUTO,
+    *,
+    calibration: Sequence[Tensor] = (),
+) -> Runner:
+    """The runtime ``runtime`` (one of :data:`RUNTIME_CHOICES`) for an eval-mode ``model``.
+
+    ``calibration``: normalised image batches, which ``int8`` needs (ignored otherwise).
+    ValueError for an unknown runtime or one this installation lacks; ``onnx`` and ``int8`` run
+    on the CPU only.
+    """
+    name = check_runtime(runtime, calibrated=bool(calibration))
+    model.eval()
+    device = next(model.parameters()).device
+    if name == AUTO:
+        name = auto_runtime(device)
+    if name in ("onnx", "int8") and device.type != "cpu":
+        raise ValueError(f"runtime {name} runs on the CPU; the model is on {device}")
+    threads = torch.get_num_threads()
+    channels_last = name != "fp32" or info.channels_last
+    if channels_last:
+        model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    forward: Forward
+    if name == "fp32":
+        forward = _eager(model, bf16=False)
+    elif name == "bf16":
+        forward = _eager(model, bf16=True)
+    elif name in ("jit", "jit-bf16"):
+        forward = _traced(model, info, bf16=name == "jit-bf16")
+    elif name == "int8":
+        forward = _int8(model, calibration)
+    else:
+        forward = _onnx(model, info, threads)
+    return Runner(name=name, forward=forward, channels_last=channels_last, threads=threads)
