@@ -17,17 +17,15 @@ import math
 import cv2
 import numpy as np
 
+from rigs.sim.camera_points import STREAM_POINTS, FramePoints
 from rigs.sim.config import SimConfig
 from rigs.sim.scene import (
-    COS,
     DEFOCUS_MIN_PX,
     FACE_IDX,
     N_THETA,
     PAD,
     PEDESTAL,
-    SIN,
     Pinhole,
-    box_corners,
     draw_scene,
     lambert,
     light_direction,
@@ -40,17 +38,13 @@ from rigs.sim.world import World
 _NOISE_PAD = 16
 _CHROMA_NOISE = 0.3
 """Per-channel noise relative to the noise common to all channels."""
-_LEVEL_STEP_MM = 7.5
 _GAIN_STEP = 0.005
 """Exposure wander is applied to the static canvas in steps of this gain (cached canvases)."""
 _GAIN_STEPS_MAX = 16
-_BACK = np.concatenate(([N_THETA // 2], np.nonzero(SIN > 1e-9)[0][::-1], [0]))
-"""Ring indices from theta = pi to 0 through the far side (the upper arc in the image)."""
-_FRONT = np.concatenate(([N_THETA // 2], np.nonzero(SIN < -1e-9)[0], [0]))
-"""Ring indices from theta = pi to 2 pi through the near side (the lower arc)."""
-_PI_IDX = N_THETA // 2
 _SHIFT = 2
 """Fractional bits of the drawing coordinates (sub-pixel, anti-aliased)."""
+_ONE_ROW = np.array([0, 1 << _SHIFT], np.int32)
+"""One pixel down, in fixed-point coordinates."""
 
 
 def _sp(a: np.ndarray) -> np.ndarray:
@@ -62,20 +56,22 @@ def _blend(
     img: np.ndarray, polygons: list[tuple[np.ndarray, tuple[float, float, float]]], alpha: float
 ) -> None:
     """Alpha-blend filled polygons (fixed-point coordinates) into ``img``, working only inside
-    their bounding box."""
-    pts = np.concatenate([p for p, _c in polygons])
+    their bounding box (the polygons drawn there with OpenCV's offset, the same pixels as
+    shifted coordinates)."""
+    pts = np.concatenate([p for p, _c in polygons]) if len(polygons) > 1 else polygons[0][0]
+    bx, by, bw, bh = cv2.boundingRect(pts)
     h, w = img.shape[:2]
-    x0 = max(0, int(pts[:, 0].min()) >> _SHIFT)
-    y0 = max(0, int(pts[:, 1].min()) >> _SHIFT)
-    x1 = min(w, (int(pts[:, 0].max()) >> _SHIFT) + 2)
-    y1 = min(h, (int(pts[:, 1].max()) >> _SHIFT) + 2)
+    x0 = max(0, bx >> _SHIFT)
+    y0 = max(0, by >> _SHIFT)
+    x1 = min(w, ((bx + bw - 1) >> _SHIFT) + 2)
+    y1 = min(h, ((by + bh - 1) >> _SHIFT) + 2)
     if x1 <= x0 or y1 <= y0:
         return
     region = img[y0:y1, x0:x1]
     overlay = region.copy()
-    shift = np.array([x0 << _SHIFT, y0 << _SHIFT], dtype=np.int32)
+    offset = (-(x0 << _SHIFT), -(y0 << _SHIFT))
     for poly, colour in polygons:
-        cv2.fillPoly(overlay, [_sp(poly - shift)], colour, cv2.LINE_AA, _SHIFT)
+        cv2.fillPoly(overlay, [_sp(poly)], colour, cv2.LINE_AA, _SHIFT, offset)
     cv2.addWeighted(overlay, alpha, region, 1.0 - alpha, 0.0, region)
 
 
@@ -103,9 +99,11 @@ class CameraRenderer:
         self.light_azimuth = float(rng.uniform(0.0, 2 * math.pi))
         self.defocus = float(rng.uniform(0.0, cam.defocus_max_sigma_px))
         self.quality = int(rng.integers(cam.jpeg_quality_min, cam.jpeg_quality_max + 1))
-        self._spec_idx = int(rng.integers(N_THETA // 2 + 3, N_THETA - 3))
+        spec_idx = int(rng.integers(N_THETA // 2 + 3, N_THETA - 3))
         # the jet's wobble has its own stream, so pumping leaves the frame nuisances unchanged
-        self._jet_rng = np.random.default_rng(int(rng.integers(2**63)))
+        self._pts = FramePoints(
+            cfg, world, spec_idx, np.random.default_rng(int(rng.integers(2**63)))
+        )
         self._tone_k = tuple(float(v) for v in self.white_balance * self.exposure)
         self.sharp, blurred = draw_scene(
             cfg,
@@ -126,12 +124,6 @@ class CameraRenderer:
         self._flicker = 0.0
         self._frame_dt = 1.0 / cam.fps
         self._shade = lambert(light_direction(self.light_azimuth))
-        geo = world.geo
-        step = geo.z_grid[1] - geo.z_grid[0]
-        idx = np.round(np.arange(0.0, geo.height_mm + 1e-9, _LEVEL_STEP_MM) / step).astype(int)
-        idx = np.unique(np.append(np.clip(idx, 0, len(geo.z_grid) - 1), len(geo.z_grid) - 1))
-        self._levels = idx
-        self._z_levels_m = geo.z_grid[idx] * 1e-3
         liq = cfg.liquid
         self._col = {
             "cup": self._tone(cam.cup_color_bgr),
@@ -147,7 +139,6 @@ class CameraRenderer:
         dark = (45.0, 45.0, 48.0)
         self._palm_cols = [self._tone(dark, float(s)) for s in self._shade]
         self._finger_col = self._tone(dark, 1.25 * float(self._shade[1]))
-        self._buf = np.empty((4 * len(idx) + 3 * N_THETA + len(idx) + 24 + 2 * N_THETA + 12, 3))
         self._eye = (float(pos[0]), float(pos[1]), float(pos[2]))
         fwd = rot[2]
         self._eye_axis = (
@@ -158,8 +149,6 @@ class CameraRenderer:
             self._eye[2],
             float(fwd[2]),
         )
-        self._cup_rel: np.ndarray | None = None
-        self._cup_rel_src: np.ndarray | None = None
         self._roi_key: tuple[object, ...] | None = None
         self._prefix_key: tuple[object, ...] | None = None
         self._prefix = np.empty((0, 0, 3), np.uint8)
@@ -176,42 +165,6 @@ class CameraRenderer:
             min(255.0, max(0.0, bgr[2] * k[2] * shade - PEDESTAL)),
         )
 
-    def _cup_points(self, world: World) -> np.ndarray:
-        """The wall's silhouettes, rim, base and specular streak relative to the cup's origin
-        (m); recomputed only when the world recomputes the squeezed shape."""
-        if self._cup_rel is not None and self._cup_rel_src is world.semi_x:
-            return self._cup_rel
-        geo = world.geo
-        li = self._levels
-        nl = len(li)
-        ax = (world.semi_x[li] + geo.wall_mm) * 1e-3
-        by = (world.semi_y[li] + geo.wall_mm) * 1e-3
-        ax_in = world.semi_x[li] * 1e-3
-        zl = self._z_levels_m
-        k = self._spec_idx
-        rel = np.empty((5 * nl + 3 * N_THETA, 3))
-        o = 0
-        for sign, radius in ((-1.0, ax), (1.0, ax), (-1.0, ax_in), (1.0, ax_in)):  # silhouettes
-            rel[o : o + nl, 0] = sign * radius
-            rel[o : o + nl, 1] = 0.0
-            rel[o : o + nl, 2] = zl
-            o += nl
-        for ra, rb, z in (
-            (ax[-1], by[-1], zl[-1]),
-            (ax[0], by[0], zl[0]),
-            (ax_in[0], world.semi_y[li[0]] * 1e-3, zl[0]),
-        ):
-            rel[o : o + N_THETA, 0] = ra * COS  # rim, base, inner base
-            rel[o : o + N_THETA, 1] = rb * SIN
-            rel[o : o + N_THETA, 2] = z
-            o += N_THETA
-        rel[o : o + nl, 0] = ax * COS[k]  # a specular streak down the near wall
-        rel[o : o + nl, 1] = by * SIN[k]
-        rel[o : o + nl, 2] = zl
-        self._cup_rel = rel
-        self._cup_rel_src = world.semi_x
-        return rel
-
     def _canvas(self, step: int) -> np.ndarray:
         canvas = self._canvases.get(step)
         if canvas is None:
@@ -226,7 +179,6 @@ class CameraRenderer:
         cam = self.cam
         world = self.world
         rng = self.rng
-        geo = world.geo
         t = world.t
 
         # per-frame nuisances: shake, exposure wander, noise crop
@@ -249,71 +201,33 @@ class CameraRenderer:
         cv2.add(self._canvas(gstep)[PAD - sy : PAD - sy + h, PAD - sx : PAD - sx + w], noise, frame)
 
         # 3D points of everything dynamic, projected in one call
-        cx, cy, cz = world.cup_x_m, world.cup_y_m, world.cup_z_m
-        buf = self._buf
-        rel = self._cup_points(world)
-        o = len(rel)
-        np.add(rel, (cx, cy, cz), out=buf[:o])
-        zf = world.pad_z_m
-        ax_m = world.arm.x.state(t)[0]
-        q = world.gripper.q_mm * 1e-3
-        gcfg = self.cfg.gripper
-        fw = gcfg.finger_width_mm * 1e-3
-        ft = gcfg.finger_thickness_mm * 1e-3
-        y_front = (world.draws.contact_offset_along_finger_mm - 12.0) * 1e-3
-        boxes = [
-            box_corners(ax_m - q / 2 - ft, ax_m + q / 2 + ft, 0.055, 0.09, zf - 0.02, zf + 0.03),
-            box_corners(ax_m - q / 2 - ft, ax_m - q / 2, y_front, 0.06, zf - fw / 2, zf + fw / 2),
-            box_corners(ax_m + q / 2, ax_m + q / 2 + ft, y_front, 0.06, zf - fw / 2, zf + fw / 2),
-        ]
-        for b in boxes:
-            buf[o : o + 8] = b
-            o += 8
-        has_liquid = world.volume_ml > 0.3
-        zs = None
-        if has_liquid:
-            hl = world.level_mm
-            i = min(int(hl / (geo.z_grid[1] - geo.z_grid[0])), len(geo.z_grid) - 1)
-            a_l = float(world.semi_x[i]) * 1e-3
-            b_l = float(world.semi_y[i]) * 1e-3
-            zs = np.clip(
-                hl + (world.slope_x * a_l * 1e3) * COS + (world.slope_y * b_l * 1e3) * SIN,
-                0.0,
-                geo.height_mm,
-            )
-            for dz in (0.0, world.meniscus_mm):  # the free surface, then the contact line
-                buf[o : o + N_THETA, 0] = cx + a_l * COS
-                buf[o : o + N_THETA, 1] = cy + b_l * SIN
-                buf[o : o + N_THETA, 2] = cz + (zs + dz) * 1e-3
-                o += N_THETA
-        flow = world.nozzle_flow_ml_s
-        has_stream = flow > 0.05
-        if has_stream:
-            buf[o : o + 12] = self._stream_edges(world, flow)
-            o += 12
-        px = self.pin.project(buf[:o])
+        pts = self._pts
+        o, zs, has_stream = pts.fill(world)
+        px = self.pin.project(pts.buf[:o])
         px[:, 0] += sx
         px[:, 1] += sy
 
         # region of interest around the cup and gripper; the stream above it gets its own
-        n_body = o - (12 if has_stream else 0)
-        lo = px[:n_body].min(axis=0)
-        hi = px[:n_body].max(axis=0)
-        x0 = max(0, math.floor(lo[0]) - 4)
-        y0 = max(0, math.floor(lo[1]) - 4)
-        x1 = min(w, math.ceil(hi[0]) + 5)
-        y1 = min(h, math.ceil(hi[1]) + 5)
+        n_roi = o - (STREAM_POINTS if has_stream else 0)
+        body = px[:n_roi]
+        x0 = max(0, math.floor(body[:, 0].min()) - 4)
+        y0 = max(0, math.floor(body[:, 1].min()) - 4)
+        x1 = min(w, math.ceil(body[:, 0].max()) + 5)
+        y1 = min(h, math.ceil(body[:, 1].max()) + 5)
+        cx, cy, cz = world.cup_x_m, world.cup_y_m, world.cup_z_m
         ez = self._eye_axis
         depth = max((cx - ez[0]) * ez[1] + (cy - ez[2]) * ez[3] + (cz - ez[4]) * ez[5], 0.05)
         blur_px = round(abs(world.cup_vz) * self.pin.fx / depth * cam.exposure_time_s)
         if has_stream:
-            self._draw_stream_above(frame, px[n_body:o], y0, sx, sy, gain, noise)
+            self._draw_stream_above(frame, px[n_roi:o], y0, sx, sy, gain, noise)
         if x1 > x0 and y1 > y0:
-            fixed = np.round((px[:o] - (x0, y0)) * (1 << _SHIFT)).astype(np.int32)
+            rel = px[:o] - (x0, y0)
+            rel *= 1 << _SHIFT
+            fixed = np.rint(rel, out=rel).astype(np.int32)
             key = (x0 - sx, y0 - sy, x1 - x0, y1 - y0, blur_px, fixed.tobytes())
             if key != self._roi_key:
                 self._roi = self._draw_roi(
-                    fixed, zs, boxes, x0 - sx, y0 - sy, x1 - x0, y1 - y0, has_stream, blur_px
+                    fixed, zs, x0 - sx, y0 - sy, x1 - x0, y1 - y0, has_stream, blur_px
                 )
                 self._roi_key = key
             cv2.scaleAdd(self._roi, gain, noise[y0:y1, x0:x1], frame[y0:y1, x0:x1])
@@ -324,7 +238,6 @@ class CameraRenderer:
         self,
         px: np.ndarray,
         zs: np.ndarray | None,
-        boxes: list[np.ndarray],
         cx0: int,
         cy0: int,
         width: int,
@@ -333,67 +246,54 @@ class CameraRenderer:
         blur_px: int,
     ) -> np.ndarray:
         """Draw the cup, liquid and gripper over the sharp scene; ``px`` are fixed-point pixel
-        coordinates relative to the region's corner, whose canvas position is (cx0, cy0)."""
-        nl = len(self._levels)
-        one = 1 << _SHIFT
-        left, right, in_left, in_right = (px[j * nl : (j + 1) * nl] for j in range(4))
-        o = 4 * nl
-        rim, base, in_base = (px[o + j * N_THETA : o + (j + 1) * N_THETA] for j in range(3))
-        o += 3 * N_THETA
-        spec = px[o : o + nl]
-        o += nl
-        box_px = [px[o + 8 * j : o + 8 * (j + 1)] for j in range(3)]
-        o += 24
+        coordinates relative to the region's corner, whose canvas position is (cx0, cy0), in
+        the layout of :class:`FramePoints`."""
+        pts = self._pts
         col = self._col
         # the scene, the palm and the cup's body change only when the cup or the jaws move
-        prefix_key = (cx0, cy0, width, height, px[:o].tobytes())
+        prefix_key = (cx0, cy0, width, height, px[: pts.n_body].tobytes())
         if prefix_key != self._prefix_key:
             prefix = np.ascontiguousarray(
                 self.sharp[PAD + cy0 : PAD + cy0 + height, PAD + cx0 : PAD + cx0 + width]
             )
-            self._draw_box(prefix, boxes[0], box_px[0], self._palm_cols)
-            body = np.concatenate([left, rim[_BACK], right[::-1], base[_FRONT][::-1]])
-            _blend(prefix, [(body, col["cup"])], self.cam.cup_opacity)
+            palm = pts.boxes[0]
+            self._draw_box(prefix, pts.buf[palm], px[palm], self._palm_cols)
+            _blend(prefix, [(px[pts.body_idx], col["cup"])], self.cam.cup_opacity)
             self._prefix, self._prefix_key = prefix, prefix_key
         roi = self._prefix.copy()
 
         front = None
         layers: list[tuple[np.ndarray, tuple[float, float, float]]] = []
         if zs is not None:
-            surface, o = px[o : o + N_THETA], o + N_THETA
-            meniscus, o = px[o : o + N_THETA], o + N_THETA
-            below_l = self._z_levels_m * 1e3 < zs[_PI_IDX]
-            below_r = self._z_levels_m * 1e3 < zs[0]
-            liquid = np.concatenate(
-                [in_left[below_l], surface[_BACK], in_right[below_r][::-1], in_base[_FRONT][::-1]]
-            )
-            layers += [(liquid, col["liquid"]), (surface, col["surface"])]
-            front = meniscus[_FRONT]
+            layers += [(px[pts.liquid_idx(zs)], col["liquid"]), (px[pts.surface], col["surface"])]
+            front = px[pts.front_idx]
         if has_stream:
-            layers.append((px[o : o + 12], col["stream"]))
+            a, b = pts.stream if zs is not None else pts.stream_alone
+            layers.append((px[a:b], col["stream"]))
         if layers:
             _blend(roi, layers, self.cfg.liquid.opacity)
         if front is not None:
             cv2.polylines(roi, [_sp(front)], False, col["level"], 1, cv2.LINE_AA, _SHIFT)
-            glint = front.copy()
-            glint[:, 1] -= one
+            glint = front - _ONE_ROW
             cv2.polylines(roi, [_sp(glint)], False, col["glint"], 1, cv2.LINE_AA, _SHIFT)
 
         cv2.polylines(
             roi,
-            [_sp(left), _sp(right), _sp(base[_FRONT])],
+            [_sp(px[pts.left]), _sp(px[pts.right]), _sp(px[pts.base_front_idx])],
             False,
             col["edge"],
             1,
             cv2.LINE_AA,
             _SHIFT,
         )
-        rim_low = rim.copy()
-        rim_low[:, 1] += one
-        cv2.polylines(roi, [_sp(rim), _sp(rim_low)], True, col["rim"], 1, cv2.LINE_AA, _SHIFT)
-        cv2.polylines(roi, [_sp(spec[1:-1])], False, col["spec"], 1, cv2.LINE_AA, _SHIFT)
-        for finger in box_px[1:]:  # dark anodised jaws: their outline, one shade
-            cv2.fillConvexPoly(roi, cv2.convexHull(finger), self._finger_col, cv2.LINE_AA, _SHIFT)
+        rim = px[pts.rim]
+        cv2.polylines(
+            roi, [_sp(rim), _sp(rim + _ONE_ROW)], True, col["rim"], 1, cv2.LINE_AA, _SHIFT
+        )
+        cv2.polylines(roi, [_sp(px[pts.spec])], False, col["spec"], 1, cv2.LINE_AA, _SHIFT)
+        for jaw in pts.boxes[1:]:  # dark anodised jaws: their outline, one shade
+            hull = cv2.convexHull(px[jaw])
+            cv2.fillConvexPoly(roi, hull, self._finger_col, cv2.LINE_AA, _SHIFT)
         self._blur(roi, blur_px)
         return roi
 
@@ -432,27 +332,6 @@ class CameraRenderer:
             cv2.GaussianBlur(roi, (ksize, ksize), self.defocus, dst=roi)
         if motion_px >= 2:
             cv2.blur(roi, (1, motion_px), dst=roi)
-
-    def _stream_edges(self, world: World, flow_ml_s: float) -> np.ndarray:
-        """The falling jet's outline (12 points): radius from continuity, v^2 = v0^2 + 2 g dz."""
-        pc = self.cfg.pump
-        nx, nz = pc.nozzle_offset_mm * 1e-3, pc.nozzle_height_mm * 1e-3
-        under = math.hypot(world.cup_x_m - nx, world.cup_y_m) * 1e3 < world.geo.r_top_mm - 3.0
-        z_end = world.cup_z_m + (world.level_mm if under else 0.0) * 1e-3
-        r_n = pc.nozzle_diameter_mm * 0.5e-3
-        q = flow_ml_s * 1e-6
-        v0 = q / (math.pi * r_n * r_n)
-        wobble = float(self._jet_rng.normal(0.0, 0.0006))
-        span = max(nz - z_end, 1e-3)
-        left, right = [], []
-        for k in range(6):
-            z = nz + (z_end - nz) * k / 5
-            fall = nz - z
-            radius = max(math.sqrt(q / (math.pi * math.sqrt(v0 * v0 + 2 * 9.81 * fall))), 0.0006)
-            x = nx + wobble * fall / span
-            left.append((x - radius, 0.0, z))
-            right.append((x + radius, 0.0, z))
-        return np.array(left + right[::-1])
 
     def _draw_box(
         self,

@@ -96,13 +96,14 @@ def ipts(a: np.ndarray) -> np.ndarray:
     return np.round(a).astype(np.int32).reshape(-1, 1, 2)
 
 
-_CORNER_PATTERN = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=float)
+CORNER_PATTERN = np.array([[i & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], dtype=float)
+"""Corner ``i`` of a box takes the high side of x, y, z where bit 0, 1, 2 of ``i`` is set."""
 
 
 def box_corners(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float) -> np.ndarray:
     """The 8 corners of an axis-aligned box: index bits (x, y, z) pick the low or high side."""
     lo = np.array((x0, y0, z0))
-    return lo + _CORNER_PATTERN * (np.array((x1, y1, z1)) - lo)
+    return lo + CORNER_PATTERN * (np.array((x1, y1, z1)) - lo)
 
 
 def visible_faces(corners: np.ndarray, eye: np.ndarray | tuple[float, float, float]) -> list[int]:
