@@ -5,6 +5,13 @@ from a rig's newest samples by the closed-loop fill) and returns a :class:`Decis
 closed loop differ only in where steps come from and where decisions go, so what ``vt-replay``
 shows is what ``vt-fill`` does.
 
+A step goes through three stages: :meth:`Pipeline.prepare` (sequential and cheap: the despiked
+frame, the baseline, what the estimator is given, as :class:`StepInputs`),
+:meth:`Pipeline.estimate` (the model; an offline replay runs it on many prepared steps at once
+with :meth:`Pipeline.estimate_batch`, since there a step's inputs come from the log, never from
+an earlier decision) and :meth:`Pipeline.decide` (sequential: the filter and the controllers, in
+log order). :meth:`Pipeline.step` chains them for one step, as the closed loop runs it.
+
 Every step feeds the grasp's pre-contact baseline (:class:`replay.baseline.BaselineTracker`: the
 frames of the approach). The estimator runs only once the lift has succeeded, while the cup is
 held (``hold`` and ``fill``), as in the paper: before that a step's estimate is NaN and costs
@@ -18,8 +25,12 @@ both controllers act on the filtered volume; otherwise on the single-step estima
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import TypeVar
 
+import cv2
 import numpy as np
 
 from replay.baseline import BaselineTracker, NoBaselineError
@@ -28,6 +39,7 @@ from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman
 from replay.player import Step
 from schemas.tactile import BASELINE_PHASE, GLITCH_JUMP_UT, despike
+from training.inference import predict_batch
 
 FILL_PHASE = "fill"
 GRIP_SETTLE_S = 1.0
@@ -36,6 +48,31 @@ creeps towards the new grip (2 s time constant in the simulator) and the single-
 swings meanwhile; measured, without it unfiltered fills to 80 and 120 ml stopped at the 50 and
 100 ml plan changes (docs/replay.md)."""
 HELD_PHASES = ("hold", "fill")
+_T = TypeVar("_T")
+
+
+def _given(value: _T | None) -> _T:
+    """An input :meth:`Pipeline.prepare` set for a step the estimator runs at."""
+    assert value is not None
+    return value
+
+
+@dataclass(frozen=True, slots=True)
+class StepInputs:
+    """One step prepared for the estimator (:meth:`Pipeline.prepare`): the step as the
+    estimator and controllers see it and, where the estimator runs, exactly what it is given."""
+
+    step: Step
+    """The step, its tactile frame's read glitches replaced."""
+    runs: bool
+    """The estimator runs at this step: the cup is held and every input the model reads has
+    been logged (otherwise the step's estimate is NaN and costs nothing)."""
+    image: bytes | None = None
+    """The newest camera frame's JPEG bytes (None for a model without images)."""
+    tactile_ut: np.ndarray | None = None
+    """(27,) float32 microtesla (None for a model without tactile input)."""
+    baseline_ut: np.ndarray | None = None
+    """The grasp's ``(27,)`` pre-contact baseline, microtesla (a model on the tared input)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +133,7 @@ class Pipeline:
         self._held_since_ns: int | None = None
         self._settle_ns = round(grip_settle_s * 1e9)
         self._plan_changed_ns: int | None = None
+        self._last_decoded: list[tuple[bytes, bytes | np.ndarray]] = []
 
     @property
     def target_ml(self) -> float | None:
@@ -134,10 +172,121 @@ class Pipeline:
         return replace(step, tactile_ut=clean)
 
     def step(self, step: Step) -> Decision:
+        """One step through the three stages, as the closed loop runs them: :meth:`prepare`,
+        :meth:`estimate`, :meth:`decide`."""
+        inputs = self.prepare(step)
+        return self.decide(inputs, self.estimate(inputs))
+
+    def prepare(self, step: Step) -> StepInputs:
+        """What the estimator is given at ``step``: the one rule, applied in log order.
+
+        Sequential and cheap (no model call): the tactile frame is despiked, the approach's
+        frames feed the baseline, and the estimator runs once the cup is held and every input
+        the model reads has been logged. Raises :class:`NoBaselineError` at a held step of a
+        tared model whose grasp has no pre-contact baseline.
+        """
         step = self._despike(step)
         self.observe(step)
+        est = self.estimator
+        if step.phase not in HELD_PHASES:
+            return StepInputs(step, runs=False)
+        if est.uses_image and step.image is None:
+            return StepInputs(step, runs=False)
+        if est.reads_grip_force and not math.isfinite(step.grip_force_n):
+            return StepInputs(step, runs=False)
+        baseline = None
+        if est.needs_baseline:
+            baseline = self.baseline.baseline_ut()
+            if baseline is None:
+                raise NoBaselineError(
+                    f"{est.model_id} reads the tared tactile input, but this grasp has no "
+                    f"tactile frame in the {BASELINE_PHASE} phase before the gripper closed: no "
+                    "pre-contact baseline to subtract (use a model on the raw tactile input)"
+                )
+        return StepInputs(
+            step,
+            runs=True,
+            image=step.image if est.uses_image else None,
+            tactile_ut=step.tactile_ut if est.uses_tactile else None,
+            baseline_ut=baseline,
+        )
+
+    def estimate(self, inputs: StepInputs) -> Estimate:
+        """The single-step estimate of a prepared step (NaN, no model call, where the
+        estimator does not run)."""
+        step = inputs.step
+        if not inputs.runs:
+            return Estimate(math.nan, None, 0, step.time_ns)
+        return self.estimator.estimate(
+            inputs.image,
+            inputs.tactile_ut,
+            input_time_ns=step.time_ns,
+            baseline_ut=inputs.baseline_ut,
+            grip_force_n=step.grip_force_n,
+        )
+
+    def estimate_batch(self, inputs: Sequence[StepInputs]) -> list[Estimate]:
+        """:meth:`estimate` of several prepared steps with one network call (an offline replay,
+        where every step's inputs are known ahead): the same inputs through
+        :func:`training.inference.predict_batch`, on the estimator's runtime.
+
+        Each camera frame is decoded once, however many steps it is the newest frame of (the
+        frame last decoded is kept for the next call). An estimate's ``latency_ns`` is the
+        call's wall time shared out over the estimates it made.
+        """
+        est = self.estimator
+        runs = [i for i in inputs if i.runs]
+        if not runs:
+            return [self.estimate(i) for i in inputs]
+        t0 = time.perf_counter_ns()
+        images = self._decoded([_given(i.image) for i in runs]) if est.uses_image else None
+        tactile = np.stack([_given(i.tactile_ut) for i in runs]) if est.uses_tactile else None
+        baseline = np.stack([_given(i.baseline_ut) for i in runs]) if est.needs_baseline else None
+        grip = np.array([i.step.grip_force_n for i in runs]) if est.reads_grip_force else None
+        volumes, probs = predict_batch(
+            est.model,
+            est.info,
+            images,
+            tactile,
+            baseline_ut=baseline,
+            grip_force_n=grip,
+            runner=est.runner,
+        )
+        latency = (time.perf_counter_ns() - t0) // len(runs)
+        made = iter(range(len(runs)))
+        out = []
+        for i in inputs:
+            if not i.runs:
+                out.append(self.estimate(i))
+                continue
+            k = next(made)
+            volume = float(volumes[k])
+            low, high = est.interval(volume)
+            row = None if probs is None else probs[k]
+            out.append(Estimate(volume, row, latency, i.step.time_ns, low, high))
+        return out
+
+    def _decoded(self, jpegs: list[bytes]) -> list[bytes | np.ndarray]:
+        """The camera frames as BGR arrays, each distinct frame decoded once (as
+        :func:`training.preprocess.decode_image` decodes it); bytes that do not decode are
+        passed on as they are, for the preprocessing's own error."""
+        frames: dict[bytes, bytes | np.ndarray] = dict(self._last_decoded)
+        out = []
+        for jpeg in jpegs:
+            frame = frames.get(jpeg)
+            if frame is None:
+                bgr = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
+                frame = jpeg if bgr is None else bgr
+                frames[jpeg] = frame
+            out.append(frame)
+        self._last_decoded = [(jpegs[-1], out[-1])]
+        return out
+
+    def decide(self, inputs: StepInputs, estimate: Estimate) -> Decision:
+        """The filter and the controllers on a prepared step's estimate (sequential: call it
+        for every step, in log order)."""
+        step = inputs.step
         held = step.phase in HELD_PHASES
-        estimate = self._estimate(step) if held else Estimate(math.nan, None, 0, step.time_ns)
         filtered = self._filter(step, estimate.volume_ml)
         control = filtered if math.isfinite(filtered) else estimate.volume_ml
         low, high = self.estimator.interval(control)
@@ -151,7 +300,10 @@ class Pipeline:
                 pump_command = True  # the skin is settling to a new grip: no stop on it
             else:
                 pump_command = self.pump.step(
-                    control, time_ns=step.time_ns, low_ml=low, high_ml=high,
+                    control,
+                    time_ns=step.time_ns,
+                    low_ml=low,
+                    high_ml=high,
                     flow_ml_s=step.flow_ml_s,
                 )
         change = None
@@ -161,31 +313,6 @@ class Pipeline:
                 self._plan_changed_ns = step.time_ns
         return Decision(
             step, estimate, filtered, control, pump_command, change, self.grasp.current, low, high
-        )
-
-    def _estimate(self, step: Step) -> Estimate:
-        est = self.estimator
-        nothing = Estimate(math.nan, None, 0, step.time_ns)
-        image = step.image if est.uses_image else None
-        if est.uses_image and image is None:
-            return nothing
-        if est.reads_grip_force and not math.isfinite(step.grip_force_n):
-            return nothing
-        baseline = None
-        if est.needs_baseline:
-            baseline = self.baseline.baseline_ut()
-            if baseline is None:
-                raise NoBaselineError(
-                    f"{est.model_id} reads the tared tactile input, but this grasp has no "
-                    f"tactile frame in the {BASELINE_PHASE} phase before the gripper closed: no "
-                    "pre-contact baseline to subtract (use a model on the raw tactile input)"
-                )
-        return est.estimate(
-            image,
-            step.tactile_ut if est.uses_tactile else None,
-            input_time_ns=step.time_ns,
-            baseline_ut=baseline,
-            grip_force_n=step.grip_force_n,
         )
 
     def _filter(self, step: Step, volume_ml: float) -> float:
