@@ -70,6 +70,15 @@ class ReplayConfig:
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
     realtime: bool = setting(False, help="pace the replay to the log's clock")
     """Pace the replay to the log's clock instead of running as fast as possible."""
+    batch: int = setting(
+        32,
+        metavar="N",
+        low=1,
+        help="estimate up to N steps per network call (1: one at a time, as vt-fill; "
+        "--realtime always does)",
+    )
+    """Estimator steps per network call (:func:`replay.replayer.replay_log`); the estimates
+    and decisions are the same as one at a time, to float precision."""
     threads: int | None = setting(None, **THREADS_OPTION)
     """torch intra-op threads (None: torch's choice)."""
     strict_view: bool = setting(False, help="raise on Rerun errors (testing)")
@@ -153,7 +162,9 @@ def _replay(argv: Sequence[str] | None) -> int:
         )
         writer = TrialWriter(cfg.out, meta, topics=(T.ESTIMATE,))
     try:
-        result = replay_log(log, pipeline, view=view, writer=writer, realtime=cfg.realtime)
+        result = replay_log(
+            log, pipeline, view=view, writer=writer, realtime=cfg.realtime, batch=cfg.batch
+        )
     except BaseException:
         # Derived outputs of a failed replay are not kept half-written.
         if writer is not None:
@@ -222,9 +233,12 @@ def _replay_lines(s: dict[str, Any]) -> str:
     changes = ", ".join(f"{c['plan']} at {c['time_s']:.1f} s" for c in s["plan_changes"])
     lines.append(f"  grasp plans: {changes or 'none (the cup was never held)'}")
     rtf = s["realtime_factor"]
+    batched = s.get("batch", 1) > 1
     lines.append(
-        f"  estimator latency p50 {fmt(lat['p50'], ' ms')}, p99 {fmt(lat['p99'], ' ms')}; "
-        f"real-time factor {fmt(rtf, 'x')}"
+        f"  estimator {'time per estimate' if batched else 'latency'} p50 "
+        f"{fmt(lat['p50'], ' ms')}, p99 {fmt(lat['p99'], ' ms')}"
+        + (f" (batches of {s['batch']} steps)" if batched else "")
+        + f"; real-time factor {fmt(rtf, 'x')}"
     )
     if s.get("rrd"):
         lines.append(f"  recording: {s['rrd']} (open with: rerun {s['rrd']})")

@@ -12,7 +12,16 @@ is what ``vt-replay`` prints:
 - when the pump controller would have stopped the pump, the volume it acted on then (and the
   checkpoint's interval around it), the ground-truth volume then, against the target;
 - the grasp-plan changes;
-- estimator latency p50 / p99 and the real-time factor (log seconds per wall second).
+- estimator latency p50 / p99 (in a batched replay, each estimate's share of its network call:
+  a throughput, not the closed loop's latency) and the real-time factor (log seconds per wall
+  second).
+
+Offline, a replay runs the network on batches of steps (:data:`BATCH_STEPS`): the log is read in
+one pass, each step prepared in log order (:meth:`replay.pipeline.Pipeline.prepare`), the
+estimates of a batch made in one call, then the filter and the controllers decide step by step
+in log order. Every step's inputs are the ones :meth:`replay.pipeline.Pipeline.step` gives the
+closed loop, so the estimates and decisions are those of a replay one step at a time (to float
+precision of the batched arithmetic).
 """
 
 from __future__ import annotations
@@ -26,12 +35,12 @@ import numpy as np
 
 from recorder.view import CLASS_PROBS, GRIP_FORCE, PUMP
 from recorder.writer import TrialWriter
-from replay.pipeline import Decision, Pipeline
-from replay.player import Step, ground_truth_at, ground_truth_series, play
+from replay.pipeline import Decision, Pipeline, StepInputs
+from replay.player import Step, ground_truth_at, play
 from replay.views import ReplayView
 from schemas import topics as T
 from schemas.events import SETTLE_NS, EventMark, stable_mask, stable_window
-from schemas.log import TrialLog
+from schemas.log import LogMessage, TrialLog
 from schemas.messages import VolumeEstimate
 
 
@@ -79,6 +88,8 @@ class ReplayResult:
     tactile_input: str | None = None
     baseline_frames: int = 0
     baseline_short: bool = False
+    batch: int = 1
+    """Estimator steps per network call (1: one step at a time)."""
 
     @property
     def stop_ground_truth_ml(self) -> float | None:
@@ -142,14 +153,11 @@ class ReplayResult:
                 "p50": float(np.percentile(lat_ms, 50)) if lat_ms.size else None,
                 "p99": float(np.percentile(lat_ms, 99)) if lat_ms.size else None,
             },
+            "batch": self.batch,
             "log_span_s": self.log_span_s,
             "wall_s": self.wall_s,
             "realtime_factor": self.log_span_s / self.wall_s if self.wall_s > 0 else None,
         }
-
-
-def _events(log: TrialLog) -> list[EventMark]:
-    return [EventMark.of(m.log_time_ns, m.message) for m in log.messages([T.EVENTS])]
 
 
 def show_decision(view: ReplayView, decision: Decision, *, target_ml: float | None) -> None:
@@ -175,6 +183,63 @@ def show_decision(view: ReplayView, decision: Decision, *, target_ml: float | No
         view.scalar("/estimator/latency_ms", t, decision.estimate.latency_ns / 1e6)
 
 
+BATCH_STEPS = 32
+"""Estimator steps per network call in an offline replay (bench/bench_replay.py measures the
+network's throughput at this batch: the replay's bound)."""
+_PENDING_MESSAGES = 4096
+"""Messages held back at most while a batch fills (the approach's steps, which the estimator does
+not run at, would otherwise all wait for the first held step)."""
+
+
+@dataclass(slots=True)
+class _Collected:
+    """What one pass over the log gathers: the steps and decisions, ground truth, events, and
+    what the view and the estimate log are given, in log order."""
+
+    pipeline: Pipeline
+    view: ReplayView | None
+    writer: TrialWriter | None
+    steps: list[Step] = field(default_factory=list)
+    decisions: list[Decision] = field(default_factory=list)
+    gt_times: list[int] = field(default_factory=list)
+    gt_ml: list[float] = field(default_factory=list)
+    events: list[EventMark] = field(default_factory=list)
+    last_ml: float = 0.0
+
+    def message(self, item: LogMessage) -> None:
+        if item.topic == T.GROUND_TRUTH:
+            self.gt_times.append(item.log_time_ns)
+            self.gt_ml.append(item.message.volume_ml)
+        elif item.topic == T.EVENTS:
+            self.events.append(EventMark.of(item.log_time_ns, item.message))
+        if self.view is not None:
+            self.view.raw(item.topic, item.log_time_ns, item.message, at_ml=self.last_ml)
+
+    def decision(self, decision: Decision) -> None:
+        self.steps.append(decision.step)
+        self.decisions.append(decision)
+        if math.isfinite(decision.control_ml):
+            self.last_ml = decision.control_ml
+        if self.view is not None:
+            show_decision(self.view, decision, target_ml=self.pipeline.target_ml)
+        if self.writer is not None and decision.estimated:
+            self.writer.write(
+                T.ESTIMATE,
+                estimate_message(decision, model_id=self.pipeline.estimator.model_id),
+                log_time_ns=decision.step.time_ns,
+            )
+
+    def flush(self, pending: list[tuple[LogMessage, StepInputs | None]]) -> None:
+        """The held-back messages in log order, their steps' estimates made in one call."""
+        prepared = [inputs for _, inputs in pending if inputs is not None]
+        estimates = iter(self.pipeline.estimate_batch(prepared))
+        for item, inputs in pending:
+            self.message(item)
+            if inputs is not None:
+                self.decision(self.pipeline.decide(inputs, next(estimates)))
+        pending.clear()
+
+
 def replay_log(
     log: TrialLog,
     pipeline: Pipeline,
@@ -182,42 +247,50 @@ def replay_log(
     view: ReplayView | None = None,
     writer: TrialWriter | None = None,
     realtime: bool = False,
+    batch: int = BATCH_STEPS,
 ) -> ReplayResult:
-    """Run ``pipeline`` over every tactile step of ``log``; see the module docstring."""
-    steps: list[Step] = []
-    decisions: list[Decision] = []
-    model_id = pipeline.estimator.model_id
-    last_ml = 0.0
+    """Run ``pipeline`` over every tactile step of ``log``; see the module docstring.
+
+    One pass over the log. ``batch``: the estimates of up to this many steps the estimator runs
+    at are made in one network call (:meth:`Pipeline.estimate_batch`), then the filter and the
+    controllers decide on them step by step in log order; the view and the estimate log get
+    every message and decision in log order as before. ``batch=1``, and always with
+    ``realtime`` (paced to the log's clock, each decision when its step is logged): one
+    :meth:`Pipeline.step` per step, as the closed loop runs it.
+    """
+    if batch < 1:
+        raise ValueError(f"batch {batch}: at least 1 step")
+    one_by_one = realtime or batch == 1
+    run = _Collected(pipeline, view, writer)
+    pending: list[tuple[LogMessage, StepInputs | None]] = []
+    waiting = 0
     wall0 = time.perf_counter()
     if view is not None:
         view.set_origin(log.start_time_ns)
     for item, step in play(log, realtime=realtime):
-        if view is not None:
-            view.raw(item.topic, item.log_time_ns, item.message, at_ml=last_ml)
-        if step is None:
+        if one_by_one:
+            run.message(item)
+            if step is not None:
+                run.decision(pipeline.step(step))
             continue
-        decision = pipeline.step(step)
-        steps.append(step)
-        decisions.append(decision)
-        if math.isfinite(decision.control_ml):
-            last_ml = decision.control_ml
-        if view is not None:
-            show_decision(view, decision, target_ml=pipeline.target_ml)
-        if writer is not None and decision.estimated:
-            writer.write(
-                T.ESTIMATE,
-                estimate_message(decision, model_id=model_id),
-                log_time_ns=step.time_ns,
-            )
+        inputs = None if step is None else pipeline.prepare(step)
+        pending.append((item, inputs))
+        waiting += inputs is not None and inputs.runs
+        if waiting >= batch or len(pending) >= _PENDING_MESSAGES:
+            run.flush(pending)
+            waiting = 0
+    run.flush(pending)
     if view is not None:
         view.hold_states(log.end_time_ns)
         view.flush_columns()
     wall_s = time.perf_counter() - wall0
+    steps, decisions = run.steps, run.decisions
 
     times = np.asarray([s.time_ns for s in steps], dtype=np.int64)
-    gt_t, gt_ml = ground_truth_series(log)
+    gt_t = np.asarray(run.gt_times, dtype=np.int64)
+    gt_ml = np.asarray(run.gt_ml, dtype=np.float64)
     phases = np.asarray([s.phase for s in steps], dtype=object)
-    stable = stable_mask(stable_window(_events(log), settle_ns=SETTLE_NS), times, phases)
+    stable = stable_mask(stable_window(run.events, settle_ns=SETTLE_NS), times, phases)
     pump = pipeline.pump
     est = pipeline.estimator
     changes = [
@@ -230,7 +303,7 @@ def replay_log(
     ]
     return ReplayResult(
         trial_id=log.metadata.trial_id,
-        model_id=model_id,
+        model_id=pipeline.estimator.model_id,
         target_ml=pipeline.target_ml,
         filtered=pipeline.filter_config is not None,
         times_ns=times,
@@ -255,4 +328,5 @@ def replay_log(
         tactile_input=est.info.tactile_input if est.uses_tactile else None,
         baseline_frames=pipeline.baseline.frames,
         baseline_short=pipeline.baseline.short,
+        batch=1 if one_by_one else batch,
     )
