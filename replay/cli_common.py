@@ -17,6 +17,7 @@ from replay.controllers import STOP_RULES as STOP_RULES
 from schemas.cli import add_options, shown_option_name
 from schemas.errors import ConfigError, OutputExistsError
 from schemas.settings import Setting, check_limits, settings_of
+from training.runtime_names import RUNTIME_CHOICES, RUNTIMES
 
 
 def write_json_new(path: Path, obj: Any) -> None:
@@ -68,6 +69,21 @@ THREADS_OPTION: Final[dict[str, Any]] = {
     "help": "torch threads (default: torch's choice)",
 }
 """``--threads N``: torch intra-op threads (None: torch's choice)."""
+RUNTIME_OPTION: Final[dict[str, Any]] = {
+    "choices": RUNTIME_CHOICES,
+    "help": "inference runtime: auto (the fastest measured to keep the error within 0.1 ml of "
+    "fp32: bf16 on a CPU with bf16 instructions, else fp32), " + ", ".join(RUNTIMES),
+}
+"""``--runtime``: how the estimator's forward pass runs (:mod:`training.runtimes`)."""
+MIN_LATENCY_OPTION: Final[dict[str, Any]] = {
+    "option": "--min-latency",
+    "metavar": "S",
+    "unit": "s",
+    "low": 0.0,
+    "high": 10.0,
+    "help": "every estimate takes at least S seconds (a slower computer's latency)",
+}
+"""``--min-latency S``: the estimator waits until each estimate has taken ``S`` s."""
 
 
 def serve_until_interrupted(url: str) -> None:

@@ -14,6 +14,12 @@ newest measured grip force (for a model whose tactile branch reads it as a 28th 
 Each estimate carries the checkpoint's split-conformal interval (``ModelInfo.interval_ml`` at
 ``interval_level``): ``[volume - interval_ml, volume + interval_ml]`` within the labelled range
 ``[0, max_volume_ml]``, NaN bounds for a checkpoint without one.
+
+The forward pass runs on an inference runtime (:mod:`training.runtimes`; default ``auto``, the
+fastest one measured to keep the held-out error within 0.1 ml of float32) with a number of torch
+threads; :attr:`Estimator.runtime` and :attr:`Estimator.threads` say which, and the summaries of
+vt-replay and vt-fill record them. The runtime changes how the arithmetic is done, not what is
+estimated from which inputs.
 """
 
 from __future__ import annotations
@@ -29,12 +35,14 @@ import numpy as np
 import torch
 
 from labeling.contract import IMAGE_FITS
-from schemas.errors import CheckpointError
+from schemas.errors import CheckpointError, ConfigError
 from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo, load_checkpoint
 from training.inference import predict
 from training.model import VisuoTactileNet
 from training.preprocess import resize_size_for
+from training.runtime_names import AUTO
+from training.runtimes import Runner, build_runner
 
 GRIP_FORCE_KEYWORD = "grip_force_n"
 """The keyword :func:`training.inference.predict` takes the measured grip force by."""
@@ -100,6 +108,11 @@ def _check_info(path: Path, info: ModelInfo) -> None:
         )
 
 
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:160]
+
+
 def _reads_grip_force(info: ModelInfo) -> bool:
     return info.config.uses_tactile and info.config.tactile_inputs == N_CHANNELS + 1
 
@@ -111,16 +124,38 @@ def _predict_keywords() -> set[str]:
 class Estimator:
     """A loaded model ready for single observations. Build with :meth:`load`."""
 
-    def __init__(self, model: VisuoTactileNet, info: ModelInfo, *, path: Path) -> None:
+    def __init__(
+        self,
+        model: VisuoTactileNet,
+        info: ModelInfo,
+        *,
+        path: Path,
+        runner: Runner | None = None,
+        min_latency_s: float = 0.0,
+    ) -> None:
         self.model = model
         self.info = info
         self.path = path
+        self.runner = runner
+        self.min_latency_s = min_latency_s
+        """Every estimate takes at least this long (wall clock, s): the latency of a slower
+        computer, to see what a missed tactile period does (0: as fast as it runs)."""
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str], *, threads: int | None = None) -> Estimator:
-        """Load and check a checkpoint; run one warm-up prediction at its input size.
+    def load(
+        cls,
+        path: str | os.PathLike[str],
+        *,
+        threads: int | None = None,
+        runtime: str = AUTO,
+        min_latency_s: float = 0.0,
+    ) -> Estimator:
+        """Load and check a checkpoint, build its runtime; run one warm-up prediction at its
+        input size.
 
-        ``threads``: torch intra-op threads (None keeps torch's default). Raises
+        ``threads``: torch intra-op threads (None keeps torch's default). ``runtime``: one of
+        :data:`training.runtimes.RUNTIME_CHOICES` (ConfigError for another, or one this
+        installation lacks). ``min_latency_s``: see :attr:`min_latency_s`. Raises
         :class:`CheckpointError` for a missing, foreign, other-version or inconsistent file.
         """
         path = Path(path)
@@ -130,9 +165,36 @@ class Estimator:
             torch.set_num_threads(threads)
         model, info = load_checkpoint(path)
         _check_info(path, info)
-        est = cls(model, info, path=path)
+        try:
+            runner = build_runner(model, info, runtime)
+        except ValueError as exc:
+            raise ConfigError(f"--runtime {runtime}: {exc}") from None
+        except RuntimeError as exc:
+            raise CheckpointError(
+                f"{path}: runtime {runtime} cannot run this model ({_first_line(exc)})"
+            ) from None
+        est = cls(model, info, path=path, runner=runner, min_latency_s=min_latency_s)
         est._warm_up()
         return est
+
+    @property
+    def runtime(self) -> str:
+        """The runtime the forward pass runs on (``eager`` for an estimator built without one:
+        the model under the checkpoint's own autocast setting)."""
+        return "eager" if self.runner is None else self.runner.name
+
+    @property
+    def threads(self) -> int:
+        """torch intra-op threads the estimates run with."""
+        return torch.get_num_threads() if self.runner is None else self.runner.threads
+
+    def describe(self) -> dict[str, object]:
+        """What the summaries record about how the estimates were computed."""
+        return {
+            "runtime": self.runtime,
+            "threads": self.threads,
+            "min_latency_s": self.min_latency_s,
+        }
 
     @property
     def model_id(self) -> str:
@@ -187,10 +249,9 @@ class Estimator:
         try:
             self.estimate(image, tactile, input_time_ns=0, baseline_ut=baseline, grip_force_n=1.0)
         except (RuntimeError, ValueError) as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise CheckpointError(
                 f"{self.path}: the model does not run on an observation at its input size "
-                f"{self.info.input_size} px ({first[:160]})"
+                f"{self.info.input_size} px ({_first_line(exc)})"
             ) from None
 
     def estimate(
@@ -218,8 +279,12 @@ class Estimator:
             image,
             tactile_ut,
             baseline_ut=baseline_ut if self.needs_baseline else None,
+            runner=self.runner,
             **extra,
         )
         latency = time.perf_counter_ns() - t0
+        if self.min_latency_s > 0 and latency < self.min_latency_s * 1e9:
+            time.sleep(self.min_latency_s - latency / 1e9)
+            latency = time.perf_counter_ns() - t0
         low, high = self.interval(volume_ml)
         return Estimate(volume_ml, probs, latency, input_time_ns, low, high)

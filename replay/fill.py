@@ -52,7 +52,7 @@ from replay.estimator import Estimator
 from replay.fill_batch import FILL_PREFIX, FillSettings, fill_path, fill_spec, plan_fills
 from replay.fill_batch import read_fill_settings as read_fill_settings
 from replay.fill_results import FillRun as FillRun
-from replay.fill_results import event_counts, log_ground_truth, run_line
+from replay.fill_results import StepTimer, event_counts, log_ground_truth, run_line
 from replay.fill_results import summarise as summarise
 from replay.filters import FilterConfig
 from replay.pipeline import Pipeline
@@ -124,9 +124,10 @@ def run_fill(
     """
     assert spec.target_ml is not None
     loop: ClosedLoop | None = None
+    timer: StepTimer | None = None
 
     def protocol(rig_: Rig, spec_: TrialSpec, **kwargs: Any) -> ProtocolResult:
-        nonlocal loop
+        nonlocal loop, timer
         pipeline = Pipeline(
             estimator,
             target_ml=spec_.target_ml,
@@ -136,7 +137,8 @@ def run_fill(
             stop_lead_s=stop_lead_s,
         )
         loop = ClosedLoop(pipeline, grasp=grasp_controller)
-        kwargs["fill_controller"] = loop
+        timer = StepTimer(loop)  # each step's wall time: the missed tactile periods
+        kwargs["fill_controller"] = timer
         if move is not None:
             kwargs["manipulation"] = carry(move)
         rig_.subscribe(loop.sink)
@@ -153,7 +155,7 @@ def run_fill(
         None,
     )
     slips, deformations = event_counts(result.path, since_ns=fill_start)
-    assert loop is not None
+    assert loop is not None and timer is not None
     changes = [p.name for _, p in loop.pipeline.grasp.changes] if grasp_controller else []
     pump = loop.pipeline.pump
     at_stop, last_truth = log_ground_truth(result.path, loop.stop_step_ns)
@@ -181,7 +183,7 @@ def run_fill(
         stop_rule=stop_rule,
         baseline_frames=loop.pipeline.baseline.frames,
         camera=bool(getattr(rig, "camera_enabled", True)),
-    )
+    ).timed(timer)
 
 
 def run_fill_batch(
@@ -319,6 +321,8 @@ def run_fill_batch(
         "manipulation": move is not None,
         "grip_force_n": settings.grip_force_n,
         "runs": plan.runs,
+        **estimator.describe(),
+        "missed_periods": sum(r.missed_periods for rs in results.values() for r in rs),
         "skipped": len(plan.existing),
         "stopped": stopped,
         "error_ml": first["error_ml"],

@@ -105,6 +105,11 @@ class FillConfig:
     force it (two flags for one field: :func:`_camera_options`)."""
     json: Path | None = setting(None, **cli_common.JSON_OPTION)
     threads: int | None = setting(None, **cli_common.THREADS_OPTION)
+    runtime: str = setting("auto", **cli_common.RUNTIME_OPTION)
+    """The estimator's inference runtime (:mod:`training.runtimes`)."""
+    min_latency_s: float = setting(0.0, **cli_common.MIN_LATENCY_OPTION)
+    """Every estimate takes at least this long, s (0: as fast as it runs): a slower computer,
+    to see what missed tactile periods do to a fill."""
     realtime: bool = setting(False, help="pace the simulated rig to the clock")
     resume: bool = setting(False, help="continue the batch in --out (never overwrites)")
 
@@ -201,7 +206,9 @@ def _fill(argv: Sequence[str] | None) -> int:
         from rigs.hardware.config import load_rig_config
 
         grasp_table = load_rig_config(cfg.config).grasp or None
-    estimator = Estimator.load(cfg.model, threads=cfg.threads)
+    estimator = Estimator.load(
+        cfg.model, threads=cfg.threads, runtime=cfg.runtime, min_latency_s=cfg.min_latency_s
+    )
     stop_rule = _known(cfg.stop_rule)
     cli_common.check_interval(stop_rule, estimator)
     camera = cfg.camera
@@ -284,7 +291,8 @@ def _variant_line(name: str, v: dict[str, Any]) -> str:
             else f"; ground truth in the interval at {100 * inside:.0f} % of the stops"
         )
         + f"\n    slips in {v['runs_with_slip']}, excessive deformation "
-        f"in {v['runs_with_deformation']}; grasp success {100 * v['grasp_success_rate']:.0f}%"
+        f"in {v['runs_with_deformation']}; grasp success {100 * v['grasp_success_rate']:.0f}%; "
+        f"missed periods {v['missed_periods']} of {v['steps']} steps"
     )
 
 
@@ -305,6 +313,11 @@ def _fill_lines(s: dict[str, Any]) -> str:
     ]
     if s["interval_ml"] is not None:
         lines.append(f"  interval: +/- {s['interval_ml']:.1f} ml at level {s['interval_level']:g}")
+    lines.append(
+        f"  estimator: runtime {s['runtime']}, {s['threads']} thread(s)"
+        + (f", at least {s['min_latency_s']:g} s per estimate" if s["min_latency_s"] else "")
+        + f"; missed tactile periods (a step slower than the period): {s['missed_periods']}"
+    )
     if not s["camera"]:
         lines.append(
             "  camera off: the model reads no image, and the rig's tactile, gripper, pump and "

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import math
 import statistics
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,7 +22,59 @@ from replay.player import ground_truth_at, ground_truth_series
 from schemas import topics as T
 from schemas.errors import LogError
 from schemas.log import open_log
-from schemas.messages import TrialEvent
+from schemas.messages import TactileFrame, TrialEvent
+
+if TYPE_CHECKING:
+    from rigs.rig import Rig
+
+TACTILE_PERIOD_S = 0.1
+"""The tactile period (10 Hz) a fill with fewer than two steps is measured against, s."""
+
+
+class StepTimer:
+    """The fill hook (``(rig, log_time_ns, frame) -> done``) with each call's wall time.
+
+    A call is one closed-loop step: the estimate, the controllers' decision and the commands it
+    sends. A step that took longer than the tactile period (the median interval between the
+    fill's tactile frames, log time) is a missed period: the next frame arrived before the
+    command could act on this one. The simulated rig's clock does not move while the hook runs
+    (``realtime=False``), so the count is of wall time against the period, not of the log.
+    """
+
+    def __init__(self, hook: Callable[[Rig, int, TactileFrame], bool]) -> None:
+        self.hook = hook
+        self.wall_ns: list[int] = []
+        self.log_time_ns: list[int] = []
+
+    def __call__(self, rig: Rig, log_time_ns: int, frame: TactileFrame) -> bool:
+        t0 = time.perf_counter_ns()
+        try:
+            return self.hook(rig, log_time_ns, frame)
+        finally:
+            self.wall_ns.append(time.perf_counter_ns() - t0)
+            self.log_time_ns.append(log_time_ns)
+
+    @property
+    def period_s(self) -> float:
+        """The fill's tactile period, s (:data:`TACTILE_PERIOD_S` with fewer than two steps)."""
+        if len(self.log_time_ns) < 2:
+            return TACTILE_PERIOD_S
+        gaps = np.diff(np.asarray(self.log_time_ns, dtype=np.int64))
+        gaps = gaps[gaps > 0]
+        return float(np.median(gaps)) / 1e9 if gaps.size else TACTILE_PERIOD_S
+
+    @property
+    def missed_periods(self) -> int:
+        limit = self.period_s * 1e9
+        return sum(w > limit for w in self.wall_ns)
+
+    def step_ms(self) -> dict[str, float | None]:
+        """p50, p99 and the largest step wall time, ms (None without steps)."""
+        if not self.wall_ns:
+            return {"p50": None, "p99": None, "max": None}
+        ms = np.asarray(self.wall_ns, dtype=np.float64) / 1e6
+        p50, p99 = np.percentile(ms, [50, 99])
+        return {"p50": float(p50), "p99": float(p99), "max": float(ms.max())}
 
 
 @dataclass(slots=True)
@@ -63,6 +117,22 @@ class FillRun:
     """Approach-phase tactile frames of the grasp's pre-contact baseline."""
     camera: bool = True
     """The rig recorded camera frames."""
+    steps: int = 0
+    """Closed-loop steps (tactile frames of the fill the hook ran on)."""
+    missed_periods: int = 0
+    """Steps whose estimate + decision took longer than the tactile period (:class:`StepTimer`)."""
+    period_s: float = TACTILE_PERIOD_S
+    """The tactile period the steps were measured against, s."""
+    step_ms: dict[str, float | None] = field(default_factory=dict)
+    """Wall time of a step: ``p50``, ``p99``, ``max``, ms."""
+
+    def timed(self, timer: StepTimer) -> FillRun:
+        """This run with ``timer``'s steps, missed periods and step times."""
+        self.steps = len(timer.wall_ns)
+        self.missed_periods = timer.missed_periods
+        self.period_s = timer.period_s
+        self.step_ms = timer.step_ms()
+        return self
 
     @property
     def error_ml(self) -> float | None:
@@ -119,6 +189,10 @@ class FillRun:
             "plan_changes": self.plan_changes,
             "baseline_frames": self.baseline_frames,
             "camera": self.camera,
+            "steps": self.steps,
+            "missed_periods": self.missed_periods,
+            "period_ms": self.period_s * 1e3,
+            "step_ms": self.step_ms,
             "reason": self.reason,
         }
 
@@ -170,7 +244,8 @@ def summarise(runs: list[FillRun]) -> dict[str, Any]:
     run whose final volume is known, however its fill ended), the signed ``overshoot_ml``
     (Vg - target), the estimate's error at the stop (``estimate_error_at_stop_ml``, over the
     runs the controller stopped), how often the ground truth lay in the interval at the stop,
-    slips, deformations and the grasp success rate."""
+    slips, deformations, the grasp success rate, and the closed-loop steps and missed periods
+    (steps slower than the tactile period) of all runs."""
     errors = [r.error_ml for r in runs if r.error_ml is not None]
     overshoot = [r.overshoot_ml for r in runs if r.overshoot_ml is not None]
     at_stop = [r.estimate_error_at_stop_ml for r in runs]
@@ -188,6 +263,8 @@ def summarise(runs: list[FillRun]) -> dict[str, Any]:
         "runs_with_slip": sum(r.slips > 0 for r in runs),
         "runs_with_deformation": sum(r.deformations > 0 for r in runs),
         "grasp_success_rate": (sum(ok) / len(ok)) if ok else math.nan,
+        "steps": sum(r.steps for r in runs),
+        "missed_periods": sum(r.missed_periods for r in runs),
         "stopped_by": {
             k: sum(r.fill_stop == k for r in runs) for k in sorted({r.fill_stop for r in runs})
         },
@@ -206,5 +283,5 @@ def run_line(trial_id: str, run: FillRun) -> str:
         f" ml, Vg {f(run.final_ml)} ml (E {f(run.error_ml)} ml); estimate at the stop "
         f"{f(run.stop_estimate_ml)}{interval} ml against {f(run.stop_ground_truth_ml)} ml "
         f"(error {f(run.estimate_error_at_stop_ml)} ml); slips {run.slips}, "
-        f"deformation {run.deformations}"
+        f"deformation {run.deformations}; missed periods {run.missed_periods}/{run.steps}"
     )

@@ -15,10 +15,11 @@ done, and so in latency and in the last digits of the result:
 - ``onnx``: the model exported to ONNX and run by ONNX Runtime (the optional ``onnx`` extra:
   ``pip install 'vt-liquid[onnx]'``).
 
-``auto`` (:func:`auto_runtime`) is the default: the runtime docs/benchmarks.md ("Estimator
-runtimes") measured fastest at the estimator's batch of one whose held-out error stays within
-0.1 ml of ``fp32``: ``bf16`` where the CPU has bf16 instructions (or the model runs on CUDA),
-``fp32`` elsewhere. A runtime is built once per loaded model (:func:`build_runner`); building a
+``auto`` (:func:`auto_runtime`) is the default: for a model with an image branch, the runtime
+docs/benchmarks.md ("Estimator runtimes") measured fastest at the estimator's batch of one whose
+held-out error stays within 0.1 ml of ``fp32``: ``bf16`` where the CPU has bf16 instructions (or
+the model runs on CUDA); elsewhere, and for a tactile-only model, the precision the checkpoint
+was evaluated in. A runtime is built once per loaded model (:func:`build_runner`); building a
 traced one costs a trace (seconds), an ONNX one an export.
 """
 
@@ -67,9 +68,14 @@ def bf16_supported(device: torch.device) -> bool:
     return bool(check()) if check is not None else False
 
 
-def auto_runtime(device: torch.device) -> str:
-    """What ``auto`` stands for on ``device`` (see the module docstring)."""
-    return "bf16" if bf16_supported(device) else "fp32"
+def auto_runtime(info: ModelInfo, device: torch.device) -> str:
+    """What ``auto`` stands for with this checkpoint on ``device`` (see the module docstring):
+    ``bf16`` for a model with an image branch where the device runs bf16 natively; otherwise
+    the precision the checkpoint was evaluated in (``bf16`` when ``info.autocast_bf16``, else
+    ``fp32``): a tactile-only forward pass takes microseconds, so rounding it buys nothing."""
+    if info.config.uses_image and bf16_supported(device):
+        return "bf16"
+    return "bf16" if info.autocast_bf16 else "fp32"
 
 
 def onnx_available() -> bool:
@@ -111,6 +117,39 @@ class _Positional(nn.Module):
         tactile = next(it) if self.uses_tactile else None
         out = self.model(image, tactile)
         return tuple(out[k] for k in self.keys)
+
+
+def fresh_model(
+    input_size: int, *, tactile_std_ut: float = 1.0, label: str = "bench"
+) -> tuple[VisuoTactileNet, ModelInfo]:
+    """A freshly initialised fused multi-task model (seed 0) at ``input_size`` px with the
+    paper preset's settings (fp32, channels-last) and an info to save it with: what the runtimes
+    are measured and compared on (latency does not depend on the weights' values)."""
+    from labeling.contract import IMAGE_SIZE, n_classes
+    from schemas.metadata import MAX_VOLUME_ML
+    from training.model import ModelConfig, build_model
+    from training.preprocess import IMAGE_MEAN, IMAGE_STD, resize_size_for
+
+    cfg = ModelConfig("fused", "multi", n_classes(MAX_VOLUME_ML))
+    torch.manual_seed(0)
+    info = ModelInfo(
+        config=cfg,
+        variant="fused-multi",
+        input_size=input_size,
+        resize_size=resize_size_for(input_size),
+        stored_size=IMAGE_SIZE,
+        image_fit="squash",
+        tactile_mean=[0.0] * 27,
+        tactile_std=[tactile_std_ut] * 27,
+        bin_width_ml=10.0,
+        max_volume_ml=MAX_VOLUME_ML,
+        label_rule=label,
+        image_mean=IMAGE_MEAN,
+        image_std=IMAGE_STD,
+        channels_last=True,
+        preset=label,
+    )
+    return build_model(cfg).eval(), info
 
 
 def example_inputs(
@@ -279,7 +318,7 @@ def build_runner(
     model.eval()
     device = next(model.parameters()).device
     if name == AUTO:
-        name = auto_runtime(device)
+        name = auto_runtime(info, device)
     if name in ("onnx", "int8") and device.type != "cpu":
         raise ValueError(f"runtime {name} runs on the CPU; the model is on {device}")
     threads = torch.get_num_threads()

@@ -1,0 +1,155 @@
+"""The estimator's inference runtimes: each agrees with fp32, the one used is recorded, a fill
+counts the steps slower than the tactile period."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from labeling.contract import IMAGE_SIZE
+from replay.cli import fill_main
+from replay.estimator import Estimator
+from schemas.errors import ConfigError
+from schemas.metadata import MAX_VOLUME_ML
+from tests.support.replay import sim_tactile_checkpoint
+from training.checkpoint import save_checkpoint
+from training.preprocess import (
+    normalise_images,
+    prepare_image,
+)
+from training.runtime_names import AUTO, CALIBRATED, RUNTIMES
+from training.runtimes import auto_runtime, build_runner, fresh_model, onnx_available
+
+INPUT_PX = 32
+TOLERANCE_ML = {"fp32": 0.0, "jit": 0.01, "onnx": 0.01, "bf16": 2.0, "jit-bf16": 2.0, "int8": 3.0}
+"""Largest |runtime - fp32| volume, ml, on fresh weights (regression head outputs near 0.5 of
+the 250 ml range): float32 runtimes differ in the summation order only; bf16 keeps 8 bits of
+mantissa, int8 quantises the backbone."""
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A freshly initialised fused multi-task checkpoint at 32 px (fp32, as the paper preset)."""
+    model, info = fresh_model(INPUT_PX, tactile_std_ut=50.0, label="test")
+    with torch.no_grad():  # the volume mid-range, so that the clip at 0 hides no difference
+        assert model.reg_head is not None
+        model.reg_head.bias.fill_(0.5)
+    path = tmp_path_factory.mktemp("runtimes") / "model.ckpt"
+    save_checkpoint(path, model, info)
+    return path
+
+
+def _observations(n: int) -> tuple[list[np.ndarray], np.ndarray]:
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 256, (*IMAGE_SIZE, 3), dtype=np.uint8) for _ in range(n)]
+    return images, rng.normal(0.0, 50.0, (n, 27)).astype(np.float32)
+
+
+def _volumes(est: Estimator, images: list[np.ndarray], tactile: np.ndarray) -> np.ndarray:
+    return np.array(
+        [
+            est.estimate(im, t, input_time_ns=0).volume_ml
+            for im, t in zip(images, tactile, strict=True)
+        ]
+    )
+
+
+def _runtimes() -> list[str]:
+    return [r for r in RUNTIMES if r != "onnx" or onnx_available()]
+
+
+@pytest.mark.parametrize("runtime", [*_runtimes(), *CALIBRATED])
+def test_every_runtime_agrees_with_fp32_on_the_same_weights(fresh: Path, runtime: str) -> None:
+    images, tactile = _observations(6)
+    reference = _volumes(Estimator.load(fresh, threads=1, runtime="fp32"), images, tactile)
+    if runtime in CALIBRATED:
+        est = Estimator.load(fresh, threads=1, runtime="fp32")
+
+        batch = torch.stack(
+            [
+                prepare_image(im, input_size=INPUT_PX, stored_size=IMAGE_SIZE, image_fit="squash")
+                for im in images
+            ]
+        )
+        calibration = [normalise_images(batch, channels_last=True)]
+        est.runner = build_runner(est.model, est.info, runtime, calibration=calibration)
+    else:
+        est = Estimator.load(fresh, threads=1, runtime=runtime)
+    assert est.runtime == runtime
+    got = _volumes(est, images, tactile)
+    assert 20.0 < reference.mean() < MAX_VOLUME_ML - 20.0  # mid-range, not clipped
+    np.testing.assert_allclose(got, reference, atol=TOLERANCE_ML[runtime], rtol=0)
+    assert got.std() > 0 or reference.std() == 0
+
+
+def test_auto_is_the_measured_choice_and_both_are_recorded(fresh: Path) -> None:
+    est = Estimator.load(fresh, threads=1)
+    assert est.runtime == auto_runtime(est.info, torch.device("cpu")) != AUTO
+    assert est.describe() == {"runtime": est.runtime, "threads": 1, "min_latency_s": 0.0}
+
+
+def test_an_unknown_runtime_is_a_config_error(fresh: Path) -> None:
+    with pytest.raises(ConfigError, match="unknown runtime 'tensorrt'"):
+        Estimator.load(fresh, runtime="tensorrt")
+    with pytest.raises(ConfigError, match="int8"):  # needs calibration images: bench only
+        Estimator.load(fresh, runtime="int8")
+
+
+def test_vt_fill_refuses_an_unknown_runtime_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--model", str(tmp_path / "m.ckpt"), "--target", "20", "--out", str(tmp_path / "o")]
+    with pytest.raises(SystemExit) as exited:  # a usage error, before anything is loaded
+        fill_main([*argv, "--runtime", "tensorrt"])
+    assert exited.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "tensorrt" in err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.fixture(scope="module")
+def tactile_ckpt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return sim_tactile_checkpoint(tmp_path_factory.mktemp("fills"))
+
+
+def _fill(ckpt: Path, root: Path, *extra: str) -> dict:
+    summary = root / "summary.json"
+    argv = [
+        "--model", str(ckpt), "--target", "20", "--flow-ml-s", "10", "--hold-s", "0.2",
+        "--out", str(root / "fills"), "--json", str(summary), "--threads", "1", "-q", *extra,
+    ]  # fmt: skip
+    assert fill_main(argv) == 0
+    return json.loads(summary.read_text())
+
+
+def test_a_fill_records_the_runtime_and_counts_no_missed_period_when_fast(
+    tactile_ckpt: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    s = _fill(tactile_ckpt, tmp_path, "--runtime", "fp32")
+    assert (s["runtime"], s["threads"], s["min_latency_s"]) == ("fp32", 1, 0.0)
+    run = s["runs_detail"][0]
+    assert run["steps"] > 5 and run["period_ms"] == pytest.approx(100.0)
+    assert run["step_ms"]["max"] < 100.0, "a tactile-only estimate takes milliseconds"
+    assert s["missed_periods"] == run["missed_periods"] == 0
+    out = capsys.readouterr().out
+    assert "runtime fp32, 1 thread(s)" in out and "missed periods 0 of" in out
+
+
+def test_a_slow_estimator_misses_every_period_and_the_fill_says_so(
+    tactile_ckpt: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    s = _fill(tactile_ckpt, tmp_path, "--min-latency", "0.12")
+    run = s["runs_detail"][0]
+    assert s["min_latency_s"] == 0.12
+    assert run["steps"] > 5 and run["step_ms"]["p50"] >= 120.0
+    assert (
+        run["missed_periods"] == run["steps"] == s["variants"]["grasp controller"]["missed_periods"]
+    )
+    assert s["missed_periods"] == run["steps"]
+    out = capsys.readouterr().out
+    assert f"missed tactile periods (a step slower than the period): {run['steps']}" in out
+    assert "at least 0.12 s per estimate" in out
