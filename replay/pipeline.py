@@ -43,10 +43,11 @@ from training.inference import predict_batch
 
 FILL_PHASE = "fill"
 GRIP_SETTLE_S = 1.0
-"""After a grasp-plan change the pump controller does not stop the pump for this long: the skin
-creeps towards the new grip (2 s time constant in the simulator) and the single-step estimate
-swings meanwhile; measured, without it unfiltered fills to 80 and 120 ml stopped at the 50 and
-100 ml plan changes (docs/replay.md)."""
+"""After a grasp-plan change the estimates are not acted on for this long: the skin creeps
+towards the new grip (2 s time constant in the simulator) and the single-step estimate swings
+meanwhile (measured: acted on, unfiltered fills to 80 and 120 ml stopped at the 50 and 100 ml
+plan changes; docs/replay.md). The controllers act on the volume at the change plus the
+commanded flow since (the filter's prediction when the filter runs)."""
 HELD_PHASES = ("hold", "fill")
 _T = TypeVar("_T")
 
@@ -133,6 +134,9 @@ class Pipeline:
         self._held_since_ns: int | None = None
         self._settle_ns = round(grip_settle_s * 1e9)
         self._plan_changed_ns: int | None = None
+        self._coast_ml: float | None = None
+        """The volume the pump controller coasts on while the skin settles (:meth:`_coast`)."""
+        self._coast_ns: int | None = None
         self._last_decoded: list[tuple[bytes, bytes | np.ndarray]] = []
 
     @property
@@ -287,17 +291,24 @@ class Pipeline:
         for every step, in log order)."""
         step = inputs.step
         held = step.phase in HELD_PHASES
-        filtered = self._filter(step, estimate.volume_ml)
-        control = filtered if math.isfinite(filtered) else estimate.volume_ml
-        low, high = self.estimator.interval(control)
-        pump_command = None
         settling = (
             self._plan_changed_ns is not None
             and step.time_ns - self._plan_changed_ns < self._settle_ns
         )
+        # while the skin settles to a new grip its estimates are not used: the filter only
+        # predicts, and without it the volume coasts on the commanded flow
+        filtered = self._filter(step, math.nan if settling else estimate.volume_ml)
+        if math.isfinite(filtered):
+            control = filtered
+        elif settling and self._coast_ml is not None:
+            control = self._coast(step)
+        else:
+            control = estimate.volume_ml
+        low, high = self.estimator.interval(control)
+        pump_command = None
         if self.pump is not None and step.phase == FILL_PHASE:
-            if settling and not self.pump.stopped:
-                pump_command = True  # the skin is settling to a new grip: no stop on it
+            if settling and not math.isfinite(control) and not self.pump.stopped:
+                pump_command = True  # settling, and nothing to stop on yet
             else:
                 pump_command = self.pump.step(
                     control,
@@ -311,9 +322,20 @@ class Pipeline:
             change = self.grasp.step(control, time_ns=step.time_ns)
             if change is not None:
                 self._plan_changed_ns = step.time_ns
+                self._coast_ml, self._coast_ns = control, step.time_ns
         return Decision(
             step, estimate, filtered, control, pump_command, change, self.grasp.current, low, high
         )
+
+    def _coast(self, step: Step) -> float:
+        """The volume at the last plan change plus the commanded flow since, while the pump
+        runs: what the pump delivered while the skin settles (its flow is known to its
+        calibration, a few percent; the skin's reading is not known to several ml then)."""
+        assert self._coast_ml is not None and self._coast_ns is not None
+        if step.pump_on and math.isfinite(step.flow_ml_s) and step.flow_ml_s > 0:
+            self._coast_ml += step.flow_ml_s * (step.time_ns - self._coast_ns) * 1e-9
+        self._coast_ns = step.time_ns
+        return self._coast_ml
 
     def _filter(self, step: Step, volume_ml: float) -> float:
         """The filtered volume while the cup is held; NaN otherwise, with the filter off, or

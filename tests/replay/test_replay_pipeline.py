@@ -145,3 +145,28 @@ def test_the_pipeline_hands_the_interval_to_the_pump_law() -> None:
     assert commands.index(False) == 14
     assert pipe.pump is not None and pipe.pump.stopped_at_ml == 15.0
     assert (pipe.pump.stopped_at_low_ml, pipe.pump.stopped_at_high_ml) == (10.0, 20.0)
+
+
+class _Swinging(_Counting):
+    """A true ramp of 1 ml per step from 20 ml that swings 15 ml low for the second after the
+    volume first passes 55 ml (a grip change moving the skin's reading)."""
+
+    def estimate(self, image, tactile, *, input_time_ns, **_kw) -> Estimate:
+        k = input_time_ns // PERIOD_NS
+        volume = 20.0 + k - (15.0 if 36 <= k < 46 else 0.0)
+        return Estimate(volume, None, 1, input_time_ns)
+
+
+def test_while_the_skin_settles_the_pump_stops_on_the_volume_coasted_on_the_flow() -> None:
+    # 10 ml/s = 1 ml per 100 ms step. The medium plan comes at step 35 (55 ml: 50 ml plus the
+    # hysteresis); the swinging estimates that follow are not acted on, the coasted volume
+    # (55 ml + 1 ml per step) reaches the 62 ml target at step 42, inside the settling second
+    pipe = Pipeline(_Swinging(), target_ml=62.0, plans=GraspPlans.around(4.0))  # type: ignore[arg-type]
+    decisions = [pipe.step(s) for s in _fill_steps(60)]
+    changes = [(d.step.index, d.plan_change.name) for d in decisions if d.plan_change]
+    assert changes == [(0, "light"), (35, "medium")]
+    stop = next(d for d in decisions if d.pump_command is False)
+    assert stop.step.index == 42
+    assert stop.control_ml == pytest.approx(62.0)
+    assert stop.estimate.volume_ml == pytest.approx(47.0)  # what acting on the skin would see
+    assert all(d.pump_command for d in decisions[:42])
