@@ -19,6 +19,7 @@ from typing import Any
 from replay.cli_common import (
     JSON_OPTION,
     MODEL_OPTION,
+    RUNTIME_OPTION,
     STOP_RULE_OPTION,
     TARGET_OPTION,
     THREADS_OPTION,
@@ -81,6 +82,8 @@ class ReplayConfig:
     and decisions are the same as one at a time, to float precision."""
     threads: int | None = setting(None, **THREADS_OPTION)
     """torch intra-op threads (None: torch's choice)."""
+    runtime: str = setting("auto", **RUNTIME_OPTION)
+    """The estimator's inference runtime (:mod:`training.runtimes`)."""
     strict_view: bool = setting(False, help="raise on Rerun errors (testing)")
     """Raise on a Rerun error instead of warning (tests)."""
 
@@ -128,7 +131,7 @@ def _replay(argv: Sequence[str] | None) -> int:
     from schemas.metadata import TrialOutcome
 
     log = open_log(cfg.log)
-    estimator = Estimator.load(cfg.model, threads=cfg.threads)
+    estimator = Estimator.load(cfg.model, threads=cfg.threads, runtime=cfg.runtime)
     check_interval(cfg.stop_rule, estimator)
     require_topics(
         log,
@@ -176,6 +179,7 @@ def _replay(argv: Sequence[str] | None) -> int:
     rrd = view.close()
     summary = result.summary()
     summary.update(log=str(cfg.log), model=str(cfg.model), rrd=None if rrd is None else str(rrd))
+    summary.update(estimator.describe())
     if cfg.plots is not None:
         from replay.plots import plot_replay
 
@@ -235,7 +239,8 @@ def _replay_lines(s: dict[str, Any]) -> str:
     rtf = s["realtime_factor"]
     batched = s.get("batch", 1) > 1
     lines.append(
-        f"  estimator {'time per estimate' if batched else 'latency'} p50 "
+        f"  estimator ({s.get('runtime', 'eager')}) "
+        f"{'time per estimate' if batched else 'latency'} p50 "
         f"{fmt(lat['p50'], ' ms')}, p99 {fmt(lat['p99'], ' ms')}"
         + (f" (batches of {s['batch']} steps)" if batched else "")
         + f"; real-time factor {fmt(rtf, 'x')}"
