@@ -218,3 +218,22 @@ def test_vt_replay_batched_and_one_by_one_say_the_same(fill_log: Path, work: Pat
     np.testing.assert_allclose(
         [v for _, *v in logged_many], [v for _, *v in logged_one], rtol=1e-2, atol=1e-3
     )
+
+
+def test_a_replay_reads_the_log_once(
+    fill_log: Path, work: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    est = Estimator.load(tiny_checkpoint(work), threads=1)
+    log = open_log(fill_log)
+    reads: list[object] = []
+    messages = type(log).messages
+
+    def counting(self, topics=None):  # type: ignore[no-untyped-def]
+        reads.append(topics)
+        return messages(self, topics)
+
+    monkeypatch.setattr(type(log), "messages", counting)
+    pipe = Pipeline(est, target_ml=None, plans=GraspPlans.around(4.0))
+    result = replay_log(log, pipe)
+    assert reads == [None]  # one pass over every message: steps, ground truth and events
+    assert result.stable.any() and np.isfinite(result.ground_truth_ml).any()
