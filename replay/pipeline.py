@@ -27,11 +27,12 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import TypeVar
 
-import cv2
 import numpy as np
+import torch
 
 from replay.baseline import BaselineTracker, NoBaselineError
 from replay.controllers import GraspController, GraspPlan, GraspPlans, PumpController
@@ -39,7 +40,8 @@ from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman
 from replay.player import Step
 from schemas.tactile import BASELINE_PHASE, GLITCH_JUMP_UT, despike
-from training.inference import predict_batch
+from training.inference import forward_batch, volumes_from_outputs
+from training.preprocess import prepare_image
 
 FILL_PHASE = "fill"
 GRIP_SETTLE_S = 1.0
@@ -137,7 +139,7 @@ class Pipeline:
         self._coast_ml: float | None = None
         """The volume the pump controller coasts on while the skin settles (:meth:`_coast`)."""
         self._coast_ns: int | None = None
-        self._last_decoded: list[tuple[bytes, bytes | np.ndarray]] = []
+        self._last_image: list[tuple[bytes, torch.Tensor]] = []
 
     @property
     def target_ml(self) -> float | None:
@@ -231,31 +233,51 @@ class Pipeline:
 
     def estimate_batch(self, inputs: Sequence[StepInputs]) -> list[Estimate]:
         """:meth:`estimate` of several prepared steps with one network call (an offline replay,
-        where every step's inputs are known ahead): the same inputs through
-        :func:`training.inference.predict_batch`, on the estimator's runtime.
+        where every step's inputs are known ahead): the same inputs, the same evaluation
+        preprocessing (:func:`training.preprocess.prepare_image`, as
+        :func:`training.inference.predict_batch` applies it) and one
+        :func:`training.inference.forward_batch` on the estimator's runtime.
 
-        Each camera frame is decoded once, however many steps it is the newest frame of (the
-        frame last decoded is kept for the next call). An estimate's ``latency_ns`` is the
-        call's wall time shared out over the estimates it made.
+        Each camera frame is decoded and preprocessed once, however many steps it is the newest
+        frame of (the last one is kept for the next call), the distinct frames on as many
+        threads as the estimator's torch threads (OpenCV releases the GIL). An estimate's
+        ``latency_ns`` is the call's wall time shared out over the estimates it made.
         """
         est = self.estimator
+        info = est.info
         runs = [i for i in inputs if i.runs]
         if not runs:
             return [self.estimate(i) for i in inputs]
         t0 = time.perf_counter_ns()
-        images = self._decoded([_given(i.image) for i in runs]) if est.uses_image else None
-        tactile = np.stack([_given(i.tactile_ut) for i in runs]) if est.uses_tactile else None
+        images = self._images([_given(i.image) for i in runs]) if est.uses_image else None
+        tactile = None
+        if est.uses_tactile:
+            tactile = torch.as_tensor(np.stack([_given(i.tactile_ut) for i in runs]))
         baseline = np.stack([_given(i.baseline_ut) for i in runs]) if est.needs_baseline else None
         grip = np.array([i.step.grip_force_n for i in runs]) if est.reads_grip_force else None
-        volumes, probs = predict_batch(
+        est.model.eval()
+        heads = forward_batch(
             est.model,
-            est.info,
+            info,
             images,
             tactile,
             baseline_ut=baseline,
             grip_force_n=grip,
             runner=est.runner,
         )
+        volumes = (
+            volumes_from_outputs(
+                heads,
+                config=info.config,
+                max_volume_ml=info.max_volume_ml,
+                bin_width_ml=info.bin_width_ml,
+            )
+            .cpu()
+            .numpy()
+        )
+        probs = None
+        if info.config.has_cls:
+            probs = torch.softmax(heads["logits"].float(), dim=1).cpu().numpy()
         latency = (time.perf_counter_ns() - t0) // len(runs)
         made = iter(range(len(runs)))
         out = []
@@ -270,21 +292,31 @@ class Pipeline:
             out.append(Estimate(volume, row, latency, i.step.time_ns, low, high))
         return out
 
-    def _decoded(self, jpegs: list[bytes]) -> list[bytes | np.ndarray]:
-        """The camera frames as BGR arrays, each distinct frame decoded once (as
-        :func:`training.preprocess.decode_image` decodes it); bytes that do not decode are
-        passed on as they are, for the preprocessing's own error."""
-        frames: dict[bytes, bytes | np.ndarray] = dict(self._last_decoded)
-        out = []
-        for jpeg in jpegs:
-            frame = frames.get(jpeg)
-            if frame is None:
-                bgr = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_COLOR)
-                frame = jpeg if bgr is None else bgr
-                frames[jpeg] = frame
-            out.append(frame)
-        self._last_decoded = [(jpegs[-1], out[-1])]
-        return out
+    def _images(self, jpegs: list[bytes]) -> torch.Tensor:
+        """The camera frames preprocessed for the model, uint8 ``(N, 3, side, side)``: each
+        distinct frame once (:func:`training.preprocess.prepare_image` with the checkpoint's
+        geometry, as :func:`training.inference.predict_batch` calls it)."""
+        info = self.estimator.info
+        done: dict[bytes, torch.Tensor] = dict(self._last_image)
+        fresh = list(dict.fromkeys(j for j in jpegs if j not in done))
+
+        def prepare(jpeg: bytes) -> torch.Tensor:
+            return prepare_image(
+                jpeg,
+                input_size=info.input_size,
+                stored_size=info.stored_size,
+                image_fit=info.image_fit,
+                roi_px=info.image_roi_px,
+            )
+
+        workers = min(len(fresh), torch.get_num_threads())
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as pool:
+                done.update(zip(fresh, pool.map(prepare, fresh), strict=True))
+        else:
+            done.update((j, prepare(j)) for j in fresh)
+        self._last_image = [(jpegs[-1], done[jpegs[-1]])]
+        return torch.stack([done[j] for j in jpegs])
 
     def decide(self, inputs: StepInputs, estimate: Estimate) -> Decision:
         """The filter and the controllers on a prepared step's estimate (sequential: call it

@@ -1,7 +1,9 @@
 """A batched replay (estimates of many steps per network call) against one step at a time: the
 same estimates, to float precision, and the same decisions, on simulated logs with read glitches
 in the skin's frames, a camera slower than the skin, and models on images, on the tared tactile
-input and on the grip force."""
+input and on the grip force. The image models run in float32 (batched and single results agree
+to its last bits); the others on the default runtime (bf16 where the CPU has it: a batch runs
+other kernels, agreeing to bf16's precision)."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from recorder.writer import TrialWriter
 from replay.cli import replay_main
@@ -144,7 +147,9 @@ def _assert_same(log: Path, est: Estimator, *, filtered: bool = True, batch: int
 
 def test_an_image_model_batched_matches_one_step_at_a_time(fill_log: Path, work: Path) -> None:
     log = _rewrite(fill_log, work / "glitched.mcap", glitches=3)
-    est = Estimator.load(with_interval(tiny_checkpoint(work), work / "i.ckpt", 6.0), threads=1)
+    est = Estimator.load(
+        with_interval(tiny_checkpoint(work), work / "i.ckpt", 6.0), threads=1, runtime="fp32"
+    )
     assert est.uses_image and est.uses_tactile
     _assert_same(log, est)
     _, pipe, _ = _replay(log, est, batch=8, filtered=True)
@@ -155,8 +160,13 @@ def test_each_camera_frame_is_decoded_once_when_steps_share_it(
     fill_log: Path, work: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     log = _rewrite(fill_log, work / "slow-camera.mcap", glitches=1, camera_every=6)
-    est = Estimator.load(tiny_checkpoint(work), threads=1)
+    est = Estimator.load(tiny_checkpoint(work), threads=1, runtime="fp32")
     _assert_same(log, est, filtered=False, batch=5)
+    torch.set_num_threads(2)  # the frames of a batch preprocessed on two threads
+    try:
+        _assert_same(log, est, filtered=False, batch=7)
+    finally:
+        torch.set_num_threads(1)
     calls = 0
     decode = cv2.imdecode
 
