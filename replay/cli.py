@@ -20,6 +20,7 @@ from replay.cli_common import (
     JSON_OPTION,
     MODEL_OPTION,
     RUNTIME_OPTION,
+    STOP_LEAD_OPTION,
     STOP_RULE_OPTION,
     TARGET_OPTION,
     THREADS_OPTION,
@@ -69,6 +70,8 @@ class ReplayConfig:
     """Run the causal volume filter; the controllers act on its output."""
     stop_rule: str = setting("estimate", **STOP_RULE_OPTION)
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
+    stop_lead_s: float = setting(0.0, **STOP_LEAD_OPTION)
+    """The pump law's lead, s (0: eq. 4.1)."""
     realtime: bool = setting(False, help="pace the replay to the log's clock")
     """Pace the replay to the log's clock instead of running as fast as possible."""
     batch: int = setting(
@@ -148,6 +151,7 @@ def _replay(argv: Sequence[str] | None) -> int:
         plans=grasp_plans_from_config(log.metadata.rig_config, nominal_force_n=grasp_force_n(log)),
         filter_config=FilterConfig() if cfg.filter else None,
         stop_rule=cfg.stop_rule,
+        stop_lead_s=cfg.stop_lead_s,
     )
     target_view = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve)
     view = ReplayView(
@@ -200,7 +204,8 @@ def _replay_lines(s: dict[str, Any]) -> str:
     lines = [
         f"{s['trial_id']}: {s['steps']} tactile steps, model {s['model_id']}"
         + (", filter on" if s["filter"] else "")
-        + (", stop rule interval" if s["stop_rule"] == "interval" else ""),
+        + (", stop rule interval" if s["stop_rule"] == "interval" else "")
+        + (f", stop lead {s['stop_lead_s']:g} s" if s.get("stop_lead_s") else ""),
         f"  MAE over the stable part ({s['stable_steps']} steps): {fmt(s['mae_ml'], ' ml')}"
         + (f", filtered {fmt(s['filtered_mae_ml'], ' ml')}" if s["filter"] else ""),
     ]

@@ -13,6 +13,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final, cast
 
+from replay.controllers import MAX_LEAD_S
 from replay.controllers import STOP_RULES as STOP_RULES
 from schemas.cli import add_options, shown_option_name
 from schemas.errors import ConfigError, OutputExistsError
@@ -58,6 +59,16 @@ TARGET_OPTION: Final[dict[str, Any]] = {"option": "--target", "metavar": "ML", "
 """``--target ML``: the volume the pump stops at, ml (add the range and the help)."""
 STOP_RULE_OPTION: Final[dict[str, Any]] = {"choices": STOP_RULES, "help": STOP_RULE_HELP}
 """``--stop-rule``: one of :data:`replay.controllers.STOP_RULES`."""
+STOP_LEAD_OPTION: Final[dict[str, Any]] = {
+    "metavar": "S",
+    "unit": "s",
+    "low": 0.0,
+    "high": MAX_LEAD_S,
+    "help": "stop the pump this many seconds of the commanded flow early: the pump chain's dead "
+    "time (off latency, spin-down, fall from the nozzle, half a tactile period; docs/replay.md); "
+    "0 is the paper's law",
+}
+"""``--stop-lead-s S``: the pump law's lead (:class:`replay.controllers.PumpController`)."""
 JSON_OPTION: Final[dict[str, Any]] = {
     "metavar": "SUMMARY.json",
     "help": "write the summary as JSON",

@@ -99,6 +99,8 @@ class FillConfig:
     """Nominal grip force of every trial (None: the rig's); the plans scale around it."""
     stop_rule: str | None = setting("estimate", **cli_common.STOP_RULE_OPTION)
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
+    stop_lead_s: float | None = setting(0.0, **cli_common.STOP_LEAD_OPTION)
+    """The pump law's lead, s (0: eq. 4.1)."""
     camera: bool | None = setting(None)
     """The simulated rig's camera: None: off for a model that reads no image (nothing it uses
     is lost, and fills run several times faster), on otherwise; ``--camera`` / ``--no-camera``
@@ -246,6 +248,7 @@ def _fill(argv: Sequence[str] | None) -> int:
             grasp_table=grasp_table,
             report=None if args.quiet else (lambda line: print(line, flush=True)),
             stop_rule=stop_rule,
+            stop_lead_s=_known(cfg.stop_lead_s),
             resume=cfg.resume,
         )
     if cfg.json is not None:
@@ -309,7 +312,11 @@ def _fill_lines(s: dict[str, Any]) -> str:
     rule = "estimate" if s["stop_rule"] == "estimate" else "interval's lower end"
     lines = [
         f"closed-loop fills to {s['target_ml']:g} ml ({s['model_id']}), the pump stops when the "
-        f"{rule} reaches the target" + (", filter on" if s["filter"] else "") + ":"
+        f"{rule}"
+        + (f" plus {s['stop_lead_s']:g} s of flow" if s.get("stop_lead_s") else "")
+        + " reaches the target"
+        + (", filter on" if s["filter"] else "")
+        + ":"
     ]
     if s["interval_ml"] is not None:
         lines.append(f"  interval: +/- {s['interval_ml']:.1f} ml at level {s['interval_level']:g}")

@@ -149,6 +149,10 @@ class Pipeline:
     def stop_rule(self) -> str:
         return "estimate" if self.pump is None else self.pump.rule
 
+    @property
+    def stop_lead_s(self) -> float:
+        return 0.0 if self.pump is None else self.pump.lead_s
+
     def observe(self, step: Step) -> None:
         """What a step tells the pipeline without an estimate: the approach's frames for the
         pre-contact baseline. :meth:`step` calls it; the closed-loop fill calls it for the

@@ -109,3 +109,26 @@ def test_resume_without_a_batch_needs_the_target(
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--target ML is required" in err, err
     assert not (work / "empty").exists()
+
+
+def test_the_stop_lead_is_a_batch_setting_and_stops_the_same_world_earlier(
+    work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ckpt = sim_tactile_checkpoint(work)
+    paper, lead = work / "lead0", work / "lead1"
+    common = ("--target", "30", "--seed", "4", "--json")
+    assert fill_main(_argv(ckpt, paper, *common, str(work / "lead0.json"))) == 0
+    assert (
+        fill_main(_argv(ckpt, lead, *common, str(work / "lead1.json"), "--stop-lead-s", "1")) == 0
+    )
+    assert "plus 1 s of flow reaches the target" in capsys.readouterr().out
+    runs = [json.loads((work / f"lead{i}.json").read_text())["runs_detail"][0] for i in (0, 1)]
+    # the same world at 15 ml/s: a 1 s lead stops at an estimate about 15 ml lower
+    assert runs[1]["stop_estimate_ml"] < runs[0]["stop_estimate_ml"] - 8.0
+    assert json.loads((lead / "batch.json").read_text())["stop_lead_s"] == 1.0
+    # a resumed batch refuses another lead; a lead outside 0-5 s is one line, exit 2
+    assert fill_main(_argv(ckpt, lead, "--stop-lead-s", "0.5", "--resume")) == 2
+    assert "--stop-lead-s" in capsys.readouterr().err
+    assert fill_main(_argv(ckpt, work / "bad", "--target", "30", "--stop-lead-s", "9")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "stop-lead-s" in err[0]
