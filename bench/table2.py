@@ -12,7 +12,8 @@ of the checkpoint's split-conformal interval reaches the target), ``--lead VARIA
 the lead rule (eq. 4.1 with the simulated pump chain's dead time as the pump law's lead).
 ``--cells PATTERNS`` runs only the cells whose names match (shell patterns, comma-separated), so
 that two processes (one per core) can share one ``--out`` with disjoint patterns; the table is
-written once every planned cell has its file.
+written from the cells that have their file (``missing`` in table2.json lists the others, and
+the table says how many); ``--resume`` with a pattern that matches nothing renders again.
 
 The paper's error is ``E = |Ve - Vg|``: ``Ve`` the expected volume (the target), ``Vg`` the volume
 in the cup after the pump stopped (exact in the simulator), over every fill of the cell however
@@ -408,11 +409,13 @@ def run(args: argparse.Namespace) -> int:
                 f"{ended_text(s['ended_by'])} ({seconds:.0f} s)",
                 flush=True,
             )
-    if len(done) < len(plan):
-        print(f"[table2] {len(plan) - len(done)} of {len(plan)} cells not run yet", flush=True)
-        return 0
+    ran = {c["name"] for c in done}
+    missing = [c.name for c in plan if c.name not in ran]
+    if missing:
+        print(f"[table2] {len(missing)} of {len(plan)} cells not run yet", flush=True)
     record = {
         "settings": settings,
+        "missing": missing,
         "seconds_fills": sum(c["seconds"] for c in done),
         "cells": done,
     }

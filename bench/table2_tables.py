@@ -257,6 +257,19 @@ def render_fills(record: dict[str, Any]) -> list[str]:
         *fill_table(fills),
         "",
         *endings_lines(fills),
+        *_missing_lines(record, "fill"),
+    ]
+
+
+def _missing_lines(record: dict[str, Any], kind: str) -> list[str]:
+    """A line naming the planned cells of ``kind`` this record holds no result for."""
+    missing = [n for n in record.get("missing", []) if n.startswith("grasp-") == (kind == "grasp")]
+    if not missing:
+        return []
+    return [
+        f"- Not run (the run ended before them): {len(missing)} planned cells, "
+        + ", ".join(f"`{n}`" for n in missing)
+        + "."
     ]
 
 

@@ -215,3 +215,15 @@ def test_the_lead_rows_and_the_simulated_pump_chains_dead_time() -> None:
     # each stated parameter counts once: a slower relay adds exactly its latency
     slower = replace(cfg, pump=replace(cfg.pump, off_latency_s=cfg.pump.off_latency_s + 0.2))
     assert plan.sim_stop_lead_s(slower) == pytest.approx(lead + 0.2)
+
+
+def test_a_partial_run_names_the_cells_it_did_not_run() -> None:
+    runs = [_run(80.0, 81.0, 80.2, 79.5) for _ in range(3)]
+    record = {
+        "settings": {"hold_s": 1.0, "seed": 0},
+        "cells": [_fill_cell(runs)],
+        "missing": ["fused-multi-lead-flow15-filter0-40", "grasp-tactile-multi-default-40"],
+    }
+    text = "\n".join(table2.render_fills(record))
+    assert "1 planned cells, `fused-multi-lead-flow15-filter0-40`." in text
+    assert "grasp-" not in text
