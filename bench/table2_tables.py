@@ -267,7 +267,8 @@ def _missing_lines(record: dict[str, Any], kind: str) -> list[str]:
     if not missing:
         return []
     return [
-        f"- Not run (the run ended before them): {len(missing)} planned cells, "
+        f"- Not run (the run ended before them): {len(missing)} planned "
+        + ("cell, " if len(missing) == 1 else "cells, ")
         + ", ".join(f"`{n}`" for n in missing)
         + "."
     ]

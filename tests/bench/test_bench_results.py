@@ -225,5 +225,5 @@ def test_a_partial_run_names_the_cells_it_did_not_run() -> None:
         "missing": ["fused-multi-lead-flow15-filter0-40", "grasp-tactile-multi-default-40"],
     }
     text = "\n".join(table2.render_fills(record))
-    assert "1 planned cells, `fused-multi-lead-flow15-filter0-40`." in text
+    assert "1 planned cell, `fused-multi-lead-flow15-filter0-40`." in text
     assert "grasp-" not in text
