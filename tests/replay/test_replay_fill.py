@@ -328,8 +328,13 @@ def test_replaying_a_fill_log_reproduces_the_live_estimates_and_stop(work: Path)
     assert all(np.isfinite(v[0]) for v in live.values())
     assert all(np.isfinite(v[1]) == (t - first >= 1_000_000_000) for t, v in live.items())
     times = sorted(live)
-    np.testing.assert_array_equal(  # NaN (filter not started) matches NaN
-        np.asarray([again[t] for t in times]), np.asarray([live[t] for t in times])
+    # the replay runs the network on batches of steps, the live fill one step at a time: the
+    # same inputs, float32 sums in another order (NaN, the filter not started, matches NaN)
+    np.testing.assert_allclose(
+        np.asarray([again[t] for t in times]),
+        np.asarray([live[t] for t in times]),
+        rtol=1e-5,
+        atol=1e-4,
     )
     stop = next(
         m.log_time_ns
