@@ -1,123 +1,162 @@
-"""The estimator's latency against the tactile period and the FLOP bound; replay real-time factor.
+"""vt-replay's real-time factor against the batched-inference bound; the estimator's latency.
 
-Measured in one run, on the machine it runs on:
+Measured in one run, on the machine it runs on, for a fused multi-task checkpoint with the paper
+preset's settings (224 px, fp32, channels-last) and one with the ``cpu`` preset's (64 px, bf16
+autocast, channels-last; :mod:`training.presets`), each on the estimator's runtime as
+``vt-replay`` loads it with ``--runtime``: by default the one that computes as the preset says
+(``fp32`` for the paper's, ``bf16`` for the cpu preset's; vt-replay's own default ``auto`` picks
+``bf16`` for both on a CPU with bf16 instructions):
 
-- matmul throughput: fp32 GEMM (1024 x 1024 x 1024) on the estimator's threads, GFLOP/s, the
-  rate the convolutions' arithmetic could at best go at;
-- the model's FLOP count at the paper preset's input size (224 px, fused multi-task ResNet-34,
-  counted with ``torch.utils.flop_counter``), hence its FLOP-bound time;
-- estimator latency (``replay.estimator.Estimator.estimate``: JPEG decode, the shared evaluation
-  preprocessing, inference) on a 640 x 480 camera frame of the simulated rig, p50 / p99 over
-  ``--steps`` calls after a warm-up, with the paper preset's settings (fp32, channels-last) and
-  with the ``cpu`` preset's (96 px, bf16 autocast);
-- against the 100 ms tactile period and the FLOP bound;
-- replay real-time factor (log seconds per wall second) of ``vt-replay``'s loop on a simulated
-  fill, without and with the Rerun recording, against reading and decoding the same log alone.
+- the bound: the network's throughput at a batch of 32 (``training.inference.forward_batch`` on
+  uint8 images of the input size, normalisation included; images/s) divided by the 10 Hz tactile
+  rate: the log seconds per wall second a replay could reach if the network ran on every tactile
+  step and nothing else cost time; measured before and after the replays, the mean is the bound
+  (both are printed: the machine's load moves it);
+- the same batch with the preprocessing (``predict_batch`` from the camera's JPEG frames: decode,
+  fit, resize, crop, one frame after the other), the part of a step's cost that is not the
+  network;
+- vt-replay's real-time factor (log seconds per wall second, as the summary reports it) on a
+  simulated fill, run through ``replay.cli.replay_main`` as the console script runs it: batched
+  (the default, 32 steps per call), with the Rerun recording (``--rerun``), and one step at a
+  time (``--batch 1``, the closed loop's path); each as a ratio to the bound, and its estimates
+  per second (the held steps over the replay's wall time) as a share of the network's images/s
+  (1: the replay costs what the network costs, nothing else);
+- reading and decoding the same log alone (the replay's floor without any estimate);
+- the estimator's single-step latency (``Estimator.estimate`` on a 640 x 480 camera frame) p50 /
+  p99 against the 100 ms tactile period (``--latency``; ``bench/bench_inference.py`` measures
+  it per runtime and under load).
 
-The weights are freshly initialised (latency does not depend on their values); the checkpoint
-goes through ``save_checkpoint`` / ``Estimator.load`` like a trained one. Run:
-``.venv/bin/python bench/bench_replay.py`` (about a minute; ``--threads``, ``--steps``).
+Only the steps while the cup is held are estimated (the estimator does not run during the
+approach and the lift), so a replay can pass the bound; the bound is what a log estimated at
+every step would reach. The weights are freshly initialised (speed does not depend on their
+values); the checkpoints go through ``save_checkpoint`` / ``Estimator.load`` like trained ones.
+Each model is measured on every torch thread count of ``--threads`` (default 1 and 2) at batch
+32 and the faster runs the rest (on a loaded machine one thread can be several times faster
+than two). Run: ``.venv/bin/python bench/bench_replay.py`` (a few minutes on 2 idle cores;
+``--threads``, ``--runtime``, ``--json``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import sys
 import tempfile
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
-from labeling.contract import IMAGE_SIZE, n_classes
 from recorder.batch import run_batch
 from recorder.config import RecordConfig
-from replay.controllers import GraspPlans
+from replay.cli import replay_main
 from replay.estimator import Estimator
-from replay.pipeline import Pipeline
-from replay.replayer import replay_log
-from replay.views import ReplayView, ViewTarget
+from replay.pipeline import HELD_PHASES
+from replay.player import play
 from schemas import topics as T
 from schemas.log import open_log
-from schemas.metadata import MAX_VOLUME_ML
-from training.checkpoint import ModelInfo, save_checkpoint
-from training.model import ModelConfig, build_model
-from training.preprocess import IMAGE_MEAN, IMAGE_STD, prepare_image, resize_size_for
+from training.checkpoint import save_checkpoint
+from training.inference import forward_batch, predict_batch
+from training.presets import Preset, cpu, paper
+from training.runtimes import fresh_model
 
-PERIOD_MS = 100.0
-
-
-def matmul_gflops(threads: int, *, n: int = 1024, repeats: int = 30) -> tuple[float, float]:
-    """(median, best) fp32 GEMM rate in GFLOP/s on ``threads`` threads."""
-    torch.set_num_threads(threads)
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    for _ in range(3):
-        a @ b
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        times.append(time.perf_counter() - t0)
-    flop = 2 * n**3
-    return flop / float(np.median(times)) / 1e9, flop / min(times) / 1e9
+TACTILE_HZ = 10.0
+PERIOD_MS = 1e3 / TACTILE_HZ
+BATCH = 32
+PRESET_RUNTIME = "preset"
+"""``--runtime preset``: the runtime that computes as the preset says (``bf16`` for bf16 autocast,
+else ``fp32``)."""
 
 
-def make_checkpoint(folder: Path, *, input_size: int, bf16: bool, channels_last: bool) -> Path:
-    cfg = ModelConfig("fused", "multi", n_classes(MAX_VOLUME_ML))
-    torch.manual_seed(0)
-    model = build_model(cfg).eval()
-    info = ModelInfo(
-        config=cfg,
-        variant="fused-multi",
-        input_size=input_size,
-        resize_size=resize_size_for(input_size),
-        stored_size=IMAGE_SIZE,
-        image_fit="squash",
-        tactile_mean=[0.0] * 27,
-        tactile_std=[1.0] * 27,
-        bin_width_ml=10.0,
-        max_volume_ml=MAX_VOLUME_ML,
-        label_rule="bench",
-        image_mean=IMAGE_MEAN,
-        image_std=IMAGE_STD,
-        autocast_bf16=bf16,
-        channels_last=channels_last,
-        preset="bench",
+@dataclass(frozen=True, slots=True)
+class Model:
+    name: str
+    preset: Preset
+    runtime: str
+
+    @property
+    def what(self) -> str:
+        p = self.preset
+        return (
+            f"{p.input_size} px, {'bf16 autocast' if p.bf16_cpu else 'fp32'}"
+            f"{', channels-last' if p.channels_last else ''}; runtime {self.runtime}"
+        )
+
+
+def make_checkpoint(folder: Path, preset: Preset) -> Path:
+    """A fused multi-task checkpoint with fresh weights (:func:`training.runtimes.fresh_model`)
+    and ``preset``'s input size, autocast and layout."""
+    model, info = fresh_model(preset.input_size)
+    info = replace(
+        info,
+        autocast_bf16=preset.bf16_cpu,
+        channels_last=preset.channels_last,
+        preset=preset.name,
     )
-    path = folder / f"fused-{input_size}{'-bf16' if bf16 else ''}.ckpt"
+    path = folder / f"fused-{preset.name}-{preset.input_size}.ckpt"
     save_checkpoint(path, model, info)
     return path
 
 
-def model_gflop(input_size: int) -> float:
-    model = build_model(ModelConfig("fused", "multi", n_classes(MAX_VOLUME_ML))).eval()
-    counter = FlopCounterMode(display=False)
-    with counter, torch.inference_mode():
-        model(torch.zeros(1, 3, input_size, input_size), torch.zeros(1, 27))
-    return counter.get_total_flops() / 1e9
-
-
-def latency_ms(est: Estimator, jpeg: bytes, tactile: np.ndarray, steps: int) -> np.ndarray:
-    for _ in range(10):
-        est.estimate(jpeg, tactile, input_time_ns=0)
-    return np.array(
-        [est.estimate(jpeg, tactile, input_time_ns=0).latency_ns / 1e6 for _ in range(steps)]
-    )
-
-
-def preprocess_ms(est: Estimator, jpeg: bytes, steps: int) -> float:
-    """The preprocessing alone (decode, fit, resize, crop), the part that is not inference."""
-    info = est.info
+def _median_s(call: Any, repeats: int) -> float:
+    call()  # warm-up (first-call allocations, oneDNN primitive creation)
     times = []
-    for _ in range(steps):
+    for _ in range(repeats):
         t0 = time.perf_counter()
-        prepare_image(
-            jpeg, input_size=info.input_size, stored_size=info.stored_size, image_fit=info.image_fit
-        )
+        call()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times)) * 1e3
+    return float(np.median(times))
+
+
+def network_rate(est: Estimator, *, repeats: int) -> float:
+    """Images/s of the network alone at a batch of :data:`BATCH` (uint8 images of the input
+    size; the normalisation and the forward pass on the estimator's runtime)."""
+    side = est.info.input_size
+    g = torch.Generator().manual_seed(0)
+    images = torch.randint(0, 256, (BATCH, 3, side, side), dtype=torch.uint8, generator=g)
+    tactile = torch.zeros(BATCH, 27)
+    est.model.eval()
+
+    def call() -> None:
+        forward_batch(est.model, est.info, images, tactile, runner=est.runner)
+
+    return BATCH / _median_s(call, repeats)
+
+
+def pipeline_rate(est: Estimator, jpegs: list[bytes], *, repeats: int) -> float:
+    """Images/s at a batch of :data:`BATCH` from the camera's JPEG frames (``predict_batch``:
+    decode, fit, resize, crop, then the network)."""
+    frames = (jpegs * BATCH)[:BATCH]
+    tactile = np.zeros((BATCH, 27), np.float32)
+
+    def call() -> None:
+        predict_batch(est.model, est.info, frames, tactile, runner=est.runner)
+
+    return BATCH / _median_s(call, repeats)
+
+
+def replay_rtf(log: Path, ckpt: Path, out: Path, *extra: str) -> dict[str, Any]:
+    """vt-replay's summary (real-time factor, wall time, steps) for one run of the CLI."""
+    summary = out.with_suffix(".json")
+    argv = [str(log), "--model", str(ckpt), "--json", str(summary), "-q", *extra]
+    devnull = open(os.devnull, "w")  # noqa: SIM115 (the summary's lines are not the report)
+    stdout, sys.stdout = sys.stdout, devnull
+    try:
+        code = replay_main(argv)
+    finally:
+        sys.stdout = stdout
+        devnull.close()
+    if code != 0:
+        raise SystemExit(f"vt-replay {' '.join(argv)} exited {code}")
+    data = json.loads(summary.read_text())
+    summary.unlink()
+    return data
 
 
 def read_only_s(path: Path) -> float:
@@ -128,89 +167,168 @@ def read_only_s(path: Path) -> float:
     return time.perf_counter() - t0
 
 
-def replay_s(path: Path, est: Estimator, *, rrd: Path | None) -> float:
-    log = open_log(path)
-    pipeline = Pipeline(est, target_ml=log.metadata.target_volume_ml, plans=GraspPlans.around(4.0))
-    view = ReplayView(ViewTarget(rrd=rrd), recording_name="bench", strict=True)
-    t0 = time.perf_counter()
-    replay_log(log, pipeline, view=view)
-    view.close()
-    return time.perf_counter() - t0
+def latency_ms(est: Estimator, jpeg: bytes, tactile: np.ndarray, steps: int) -> np.ndarray:
+    """Single-step estimator latency (``Estimator.estimate``), ms, after 5 warm-up calls."""
+    for _ in range(5):
+        est.estimate(jpeg, tactile, input_time_ns=0)
+    return np.array(
+        [est.estimate(jpeg, tactile, input_time_ns=0).latency_ns / 1e6 for _ in range(steps)]
+    )
+
+
+def held_steps(path: Path) -> int:
+    """The log's tactile steps while the cup is held: the ones the estimator runs at."""
+    return sum(s is not None and s.phase in HELD_PHASES for _, s in play(open_log(path)))
 
 
 def _load() -> str:
     return "load average " + ", ".join(f"{v:.1f}" for v in os.getloadavg())
 
 
+def record_fill(root: Path, *, fill_to_ml: float) -> Path:
+    run_batch(
+        RecordConfig(
+            out=root / "raw", rig="sim", trials=1, seed=3, fill_to_ml=fill_to_ml, flow_ml_s=10,
+            hold_s=1.0, quiet=True,
+        )
+    )  # fmt: skip
+    return root / "raw" / "trial_0000.mcap"
+
+
+def bench_model(
+    model: Model, root: Path, log_path: Path, jpegs: list[bytes], args: argparse.Namespace
+) -> dict[str, Any]:
+    ckpt = make_checkpoint(root, model.preset)
+    repeats = args.repeats
+    by_threads = {}
+    for n in args.threads:
+        est = Estimator.load(ckpt, threads=n, runtime=model.runtime)
+        by_threads[n] = network_rate(est, repeats=repeats)
+    best = max(by_threads, key=lambda n: by_threads[n])  # the faster setting in this run
+    est = Estimator.load(ckpt, threads=best, runtime=model.runtime)
+    threads = str(best)
+    row: dict[str, Any] = {"model": model.name, "what": model.what, "runtime": est.runtime}
+    row["network_img_s_by_threads"] = by_threads
+    row["threads"] = best
+    row["network_img_s_before"] = by_threads[best]
+    row["pipeline_img_s"] = pipeline_rate(est, jpegs, repeats=repeats)
+    row["load_before"] = os.getloadavg()
+    common = ("--threads", threads, "--runtime", model.runtime)
+    runs = {
+        "batched": replay_rtf(log_path, ckpt, root / "r1", *common),
+        "batched_rrd": replay_rtf(
+            log_path, ckpt, root / "r2", *common, "--rerun", str(root / f"{model.name}.rrd")
+        ),
+    }
+    if not args.no_single:
+        runs["one_by_one"] = replay_rtf(log_path, ckpt, root / "r3", *common, "--batch", "1")
+    row["load_after"] = os.getloadavg()
+    row["network_img_s_after"] = network_rate(est, repeats=repeats)
+    img_s = (row["network_img_s_before"] + row["network_img_s_after"]) / 2
+    row["bound_x"] = img_s / TACTILE_HZ
+    row["estimated_steps"] = held = held_steps(log_path)
+    for key, s in runs.items():
+        row[key] = {
+            "realtime_factor": s["realtime_factor"],
+            "wall_s": s["wall_s"],
+            "steps": s["steps"],
+            "batch": s["batch"],
+            "of_bound": s["realtime_factor"] / row["bound_x"],
+            "estimates_per_s": held / s["wall_s"],
+            "of_network_rate": held / s["wall_s"] / img_s,
+        }
+    if args.latency:
+        frame = next(open_log(log_path).messages([T.TACTILE])).message
+        lat = latency_ms(est, jpegs[0], np.asarray(frame.flux_ut, np.float32), args.latency)
+        row["latency_ms"] = {"p50": float(np.median(lat)), "p99": float(np.percentile(lat, 99))}
+    return row
+
+
+def _print_row(row: dict[str, Any], span_s: float) -> None:
+    before, after = row["network_img_s_before"], row["network_img_s_after"]
+    tried = ", ".join(f"{v:.1f} on {n}" for n, v in row["network_img_s_by_threads"].items())
+    print(
+        f"\n{row['model']} ({row['what']}):\n"
+        f"  network at batch {BATCH}, img/s by torch threads: {tried}; {row['threads']} used\n"
+        f"  network at batch {BATCH}: {before:.1f} img/s before the replays, {after:.1f} after "
+        f"-> bound {row['bound_x']:.1f}x real time ({row['estimated_steps']} of the log's steps "
+        f"held: estimated); with the preprocessing from JPEG "
+        f"{row['pipeline_img_s']:.1f} img/s ({_load()})"
+    )
+    for key, label in (
+        ("batched", "vt-replay (batches of 32)"),
+        ("batched_rrd", "vt-replay with --rerun .rrd"),
+        ("one_by_one", "vt-replay --batch 1 (one step at a time)"),
+    ):
+        if key in row:
+            r = row[key]
+            print(
+                f"  {label}: {r['realtime_factor']:.1f}x real time ({r['wall_s']:.2f} s for "
+                f"{span_s:.1f} s of log) = {r['of_bound']:.2f} of the bound; "
+                f"{r['estimates_per_s']:.1f} estimates/s = {r['of_network_rate']:.2f} of the "
+                "network's rate"
+            )
+    if "latency_ms" in row:
+        lat = row["latency_ms"]
+        print(
+            f"  single-step estimator latency p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms; "
+            f"p99 / {PERIOD_MS:.0f} ms period {lat['p99'] / PERIOD_MS:.2f}"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, nargs="+", default=[2, 1])
-    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument(
+        "--threads",
+        type=int,
+        nargs="+",
+        default=[1, 2],
+        help="torch thread counts to try; the faster at batch 32 runs the rest (default 1 2)",
+    )
+    parser.add_argument(
+        "--runtime",
+        default=PRESET_RUNTIME,
+        help="the estimator's runtime, vt-replay's --runtime (default: the preset's arithmetic, "
+        "fp32 or bf16)",
+    )
+    parser.add_argument("--fill-to", type=float, default=80.0, help="simulated fill, ml")
+    parser.add_argument("--repeats", type=int, default=3, help="batches per throughput")
+    parser.add_argument("--models", nargs="+", default=["paper", "cpu"], choices=("paper", "cpu"))
+    parser.add_argument("--no-single", action="store_true", help="skip vt-replay --batch 1")
+    parser.add_argument(
+        "--latency", type=int, default=30, metavar="N", help="single-step calls (0: skip)"
+    )
+    parser.add_argument("--json", type=Path, help="write the measurements here")
     args = parser.parse_args()
-    print(f"{os.cpu_count()} CPUs, {_load()}")
-
+    print(f"{os.cpu_count()} CPUs, torch {torch.__version__}, {_load()}")
+    presets = {"paper": paper(), "cpu": cpu()}
+    report: dict[str, Any] = {"cpus": os.cpu_count(), "threads": args.threads, "rows": []}
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        run_batch(
-            RecordConfig(
-                out=root / "raw", rig="sim", trials=1, seed=3, fill_to_ml=40, flow_ml_s=10,
-                hold_s=1.0, quiet=True,
-            )
-        )  # fmt: skip
-        log_path = root / "raw" / "trial_0000.mcap"
+        log_path = record_fill(root, fill_to_ml=args.fill_to)
         log = open_log(log_path)
-        jpeg = bytes(next(log.messages([T.CAMERA])).message.data)
-        tactile = np.asarray(next(log.messages([T.TACTILE])).message.flux_ut, np.float32)
+        jpegs = [bytes(m.message.data) for m in log.messages([T.CAMERA])][-BATCH:]
         span_s = (log.end_time_ns - log.start_time_ns) / 1e9
-        presets = (
-            ("paper", 224, False, True, "224 px, fp32, channels-last"),
-            ("cpu", 96, True, True, "96 px, bf16 autocast, channels-last"),
-        )
-        ckpts = {
-            name: make_checkpoint(root, input_size=size, bf16=bf16, channels_last=cl)
-            for name, size, bf16, cl, _ in presets
-        }
-        estimators: dict[tuple[str, int], Estimator] = {}
-        p50s: dict[int, float] = {}
-        for threads in args.threads:
-            median, best = matmul_gflops(threads)
-            print(
-                f"\n{threads} thread(s): fp32 matmul 1024^3 {median:.0f} GFLOP/s median, "
-                f"{best:.0f} best ({_load()})"
-            )
-            for name, size, _, _, what in presets:
-                est = Estimator.load(ckpts[name], threads=threads)
-                estimators[(name, threads)] = est
-                lat = latency_ms(est, jpeg, tactile, args.steps)
-                prep = preprocess_ms(est, jpeg, args.steps)
-                gflop = model_gflop(size)
-                bound_ms = gflop / median * 1e3
-                p50, p99 = np.percentile(lat, [50, 99])
-                if name == "paper":
-                    p50s[threads] = float(p50)
-                print(
-                    f"  {name} preset ({what}): {gflop:.2f} GFLOP, fp32 FLOP bound "
-                    f"{bound_ms:.1f} ms; estimator p50 {p50:.1f} ms, p99 {p99:.1f} ms "
-                    f"(preprocessing {prep:.1f} ms); p99 / 100 ms period {p99 / PERIOD_MS:.2f}; "
-                    f"p50 / FLOP bound {p50 / bound_ms:.2f}"
-                )
-
         read_s = read_only_s(log_path)
-        threads = min(p50s, key=lambda t: p50s[t])  # the faster setting in this run
+        counts = log.counts()
         print(
-            f"\nreplay of a simulated fill ({span_s:.1f} s of log, {threads} thread(s), the "
-            f"faster setting above); reading "
-            f"and decoding it alone: {read_s:.2f} s = {span_s / read_s:.0f}x real time"
+            f"simulated fill to {args.fill_to:g} ml: {span_s:.1f} s of log, "
+            f"{counts.get(T.TACTILE, 0)} tactile steps, {counts.get(T.CAMERA, 0)} camera frames; "
+            f"reading and decoding it alone {read_s:.2f} s = {span_s / read_s:.0f}x real time"
         )
-        for name in ("paper", "cpu"):
-            est = estimators[(name, threads)]
-            torch.set_num_threads(threads)
-            plain = replay_s(log_path, est, rrd=None)
-            viewed = replay_s(log_path, est, rrd=root / f"bench-{name}.rrd")
-            print(
-                f"  {name} preset model: {span_s / plain:.1f}x real time ({plain:.2f} s); "
-                f"with the Rerun recording {span_s / viewed:.1f}x ({viewed:.2f} s) ({_load()})"
-            )
+        report.update(log_span_s=span_s, read_only_s=read_s, tactile_steps=counts.get(T.TACTILE))
+        for name in args.models:
+            preset = presets[name]
+            runtime = args.runtime
+            if runtime == PRESET_RUNTIME:
+                runtime = "bf16" if preset.bf16_cpu else "fp32"
+            row = bench_model(Model(name, preset, runtime), root, log_path, jpegs, args)
+            _print_row(row, span_s)
+            report["rows"].append(row)
+    report["load_end"] = os.getloadavg()
+    print(f"\n{_load()}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(report, indent=2))
 
 
 if __name__ == "__main__":
