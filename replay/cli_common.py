@@ -18,7 +18,7 @@ from replay.controllers import STOP_RULES as STOP_RULES
 from schemas.cli import add_options, shown_option_name
 from schemas.errors import ConfigError, OutputExistsError
 from schemas.settings import Setting, check_limits, settings_of
-from training.runtime_names import RUNTIME_CHOICES, RUNTIMES
+from training.runtime_names import PRIORITIES, RUNTIME_CHOICES, RUNTIMES
 
 
 def write_json_new(path: Path, obj: Any) -> None:
@@ -86,6 +86,12 @@ RUNTIME_OPTION: Final[dict[str, Any]] = {
     "fp32: bf16 on a CPU with bf16 instructions, else fp32), " + ", ".join(RUNTIMES),
 }
 """``--runtime``: how the estimator's forward pass runs (:mod:`training.runtimes`)."""
+PRIORITY_OPTION: Final[dict[str, Any]] = {
+    "choices": PRIORITIES,
+    "help": "scheduling of each estimate: normal, or fifo (SCHED_FIFO for the estimate's "
+    "duration: the p99 stays inside the tactile period on a busy CPU; needs CAP_SYS_NICE)",
+}
+"""``--priority``: :data:`training.runtime_names.PRIORITIES`."""
 MIN_LATENCY_OPTION: Final[dict[str, Any]] = {
     "option": "--min-latency",
     "metavar": "S",

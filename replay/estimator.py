@@ -28,6 +28,8 @@ import inspect
 import math
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,8 +43,11 @@ from training.checkpoint import ModelInfo, load_checkpoint
 from training.inference import predict
 from training.model import VisuoTactileNet
 from training.preprocess import resize_size_for
-from training.runtime_names import AUTO
+from training.runtime_names import AUTO, PRIORITIES
 from training.runtimes import Runner, build_runner
+
+FIFO_PRIORITY = 10
+"""SCHED_FIFO priority of an estimate (1-99; low, so that kernel threads stay above it)."""
 
 GRIP_FORCE_KEYWORD = "grip_force_n"
 """The keyword :func:`training.inference.predict` takes the measured grip force by."""
@@ -108,6 +113,34 @@ def _check_info(path: Path, info: ModelInfo) -> None:
         )
 
 
+@contextmanager
+def _scheduled(priority: str) -> Iterator[None]:
+    """The calling thread under SCHED_FIFO while the block runs (``fifo``), then back to the
+    policy it had; nothing for ``normal``."""
+    if priority != "fifo":
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
+
+
+def _check_priority(priority: str) -> None:
+    if priority not in PRIORITIES:
+        raise ConfigError(f"--priority {priority}: choose one of {', '.join(PRIORITIES)}")
+    try:
+        with _scheduled(priority):
+            pass
+    except PermissionError:
+        raise ConfigError(
+            f"--priority {priority}: SCHED_FIFO is not permitted for this user (it needs "
+            "CAP_SYS_NICE, or an rtprio limit in /etc/security/limits.conf)"
+        ) from None
+
+
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip()
     return (text.splitlines()[0] if text else type(exc).__name__)[:160]
@@ -132,11 +165,14 @@ class Estimator:
         path: Path,
         runner: Runner | None = None,
         min_latency_s: float = 0.0,
+        priority: str = "normal",
     ) -> None:
         self.model = model
         self.info = info
         self.path = path
         self.runner = runner
+        self.priority = priority
+        """One of :data:`PRIORITIES`: how each estimate is scheduled."""
         self.min_latency_s = min_latency_s
         """Every estimate takes at least this long (wall clock, s): the latency of a slower
         computer, to see what a missed tactile period does (0: as fast as it runs)."""
@@ -149,18 +185,21 @@ class Estimator:
         threads: int | None = None,
         runtime: str = AUTO,
         min_latency_s: float = 0.0,
+        priority: str = "normal",
     ) -> Estimator:
         """Load and check a checkpoint, build its runtime; run one warm-up prediction at its
         input size.
 
         ``threads``: torch intra-op threads (None keeps torch's default). ``runtime``: one of
         :data:`training.runtimes.RUNTIME_CHOICES` (ConfigError for another, or one this
-        installation lacks). ``min_latency_s``: see :attr:`min_latency_s`. Raises
+        installation lacks). ``min_latency_s``: see :attr:`min_latency_s`. ``priority``: one of
+        :data:`PRIORITIES` (ConfigError for ``fifo`` where it is not permitted). Raises
         :class:`CheckpointError` for a missing, foreign, other-version or inconsistent file.
         """
         path = Path(path)
         if path.is_dir():
             raise CheckpointError(f"{path}: is a directory; pass the model.ckpt inside it")
+        _check_priority(priority)
         if threads is not None:
             torch.set_num_threads(threads)
         model, info = load_checkpoint(path)
@@ -173,7 +212,9 @@ class Estimator:
             raise CheckpointError(
                 f"{path}: runtime {runtime} cannot run this model ({_first_line(exc)})"
             ) from None
-        est = cls(model, info, path=path, runner=runner, min_latency_s=min_latency_s)
+        est = cls(
+            model, info, path=path, runner=runner, min_latency_s=min_latency_s, priority=priority
+        )
         est._warm_up()
         return est
 
@@ -193,6 +234,7 @@ class Estimator:
         return {
             "runtime": self.runtime,
             "threads": self.threads,
+            "priority": self.priority,
             "min_latency_s": self.min_latency_s,
         }
 
@@ -273,15 +315,16 @@ class Estimator:
         if self.reads_grip_force:
             extra[GRIP_FORCE_KEYWORD] = float(grip_force_n)
         t0 = time.perf_counter_ns()
-        volume_ml, probs = predict(
-            self.model,
-            self.info,
-            image,
-            tactile_ut,
-            baseline_ut=baseline_ut if self.needs_baseline else None,
-            runner=self.runner,
-            **extra,
-        )
+        with _scheduled(self.priority):
+            volume_ml, probs = predict(
+                self.model,
+                self.info,
+                image,
+                tactile_ut,
+                baseline_ut=baseline_ut if self.needs_baseline else None,
+                runner=self.runner,
+                **extra,
+            )
         latency = time.perf_counter_ns() - t0
         if self.min_latency_s > 0 and latency < self.min_latency_s * 1e9:
             time.sleep(self.min_latency_s - latency / 1e9)

@@ -106,9 +106,20 @@ class FillConfig:
     is lost, and fills run several times faster), on otherwise; ``--camera`` / ``--no-camera``
     force it (two flags for one field: :func:`_camera_options`)."""
     json: Path | None = setting(None, **cli_common.JSON_OPTION)
-    threads: int | None = setting(None, **cli_common.THREADS_OPTION)
+    threads: int | None = setting(
+        1,
+        **{
+            **cli_common.THREADS_OPTION,
+            "help": "torch threads (one: the robust choice on a busy CPU)",
+        },
+    )
+    """torch intra-op threads: 1 by default, which docs/benchmarks.md ("Estimator runtimes")
+    measured keeping the latency tail an order of magnitude shorter than 2 threads whenever
+    another process competes for the cores."""
     runtime: str = setting("auto", **cli_common.RUNTIME_OPTION)
     """The estimator's inference runtime (:mod:`training.runtimes`)."""
+    priority: str = setting("normal", **cli_common.PRIORITY_OPTION)
+    """How each estimate is scheduled (:data:`training.runtime_names.PRIORITIES`)."""
     min_latency_s: float = setting(0.0, **cli_common.MIN_LATENCY_OPTION)
     """Every estimate takes at least this long, s (0: as fast as it runs): a slower computer,
     to see what missed tactile periods do to a fill."""
@@ -209,7 +220,11 @@ def _fill(argv: Sequence[str] | None) -> int:
 
         grasp_table = load_rig_config(cfg.config).grasp or None
     estimator = Estimator.load(
-        cfg.model, threads=cfg.threads, runtime=cfg.runtime, min_latency_s=cfg.min_latency_s
+        cfg.model,
+        threads=cfg.threads,
+        runtime=cfg.runtime,
+        min_latency_s=cfg.min_latency_s,
+        priority=cfg.priority,
     )
     stop_rule = _known(cfg.stop_rule)
     cli_common.check_interval(stop_rule, estimator)
@@ -322,6 +337,7 @@ def _fill_lines(s: dict[str, Any]) -> str:
         lines.append(f"  interval: +/- {s['interval_ml']:.1f} ml at level {s['interval_level']:g}")
     lines.append(
         f"  estimator: runtime {s['runtime']}, {s['threads']} thread(s)"
+        + (", SCHED_FIFO" if s["priority"] == "fifo" else "")
         + (f", at least {s['min_latency_s']:g} s per estimate" if s["min_latency_s"] else "")
         + f"; missed tactile periods (a step slower than the period): {s['missed_periods']}"
     )

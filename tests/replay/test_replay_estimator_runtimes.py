@@ -3,7 +3,9 @@ counts the steps slower than the tactile period."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -89,7 +91,12 @@ def test_every_runtime_agrees_with_fp32_on_the_same_weights(fresh: Path, runtime
 def test_auto_is_the_measured_choice_and_both_are_recorded(fresh: Path) -> None:
     est = Estimator.load(fresh, threads=1)
     assert est.runtime == auto_runtime(est.info, torch.device("cpu")) != AUTO
-    assert est.describe() == {"runtime": est.runtime, "threads": 1, "min_latency_s": 0.0}
+    assert est.describe() == {
+        "runtime": est.runtime,
+        "threads": 1,
+        "priority": "normal",
+        "min_latency_s": 0.0,
+    }
 
 
 def test_an_unknown_runtime_is_a_config_error(fresh: Path) -> None:
@@ -130,7 +137,12 @@ def test_a_fill_records_the_runtime_and_counts_no_missed_period_when_fast(
     tactile_ckpt: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     s = _fill(tactile_ckpt, tmp_path, "--runtime", "fp32")
-    assert (s["runtime"], s["threads"], s["min_latency_s"]) == ("fp32", 1, 0.0)
+    assert (s["runtime"], s["threads"], s["priority"], s["min_latency_s"]) == (
+        "fp32",
+        1,
+        "normal",
+        0.0,
+    )
     run = s["runs_detail"][0]
     assert run["steps"] > 5 and run["period_ms"] == pytest.approx(100.0)
     assert run["step_ms"]["max"] < 100.0, "a tactile-only estimate takes milliseconds"
@@ -153,3 +165,42 @@ def test_a_slow_estimator_misses_every_period_and_the_fill_says_so(
     out = capsys.readouterr().out
     assert f"missed tactile periods (a step slower than the period): {run['steps']}" in out
     assert "at least 0.12 s per estimate" in out
+
+
+def _fifo_permitted() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError:
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+def test_a_fifo_estimate_runs_under_sched_fifo_and_the_thread_returns_to_its_policy(
+    fresh: Path,
+) -> None:
+    if not _fifo_permitted():
+        with pytest.raises(ConfigError, match="SCHED_FIFO is not permitted"):
+            Estimator.load(fresh, threads=1, priority="fifo")
+        return
+    est = Estimator.load(fresh, threads=1, priority="fifo")
+    seen: list[int] = []
+    forward = est.runner.forward if est.runner is not None else None
+    assert forward is not None
+
+    def spying(image: torch.Tensor | None, tactile: torch.Tensor | None) -> dict:
+        seen.append(os.sched_getscheduler(0))
+        return forward(image, tactile)
+
+    est.runner = dataclasses.replace(est.runner, forward=spying)  # type: ignore[arg-type]
+    images, tactile = _observations(1)
+    est.estimate(images[0], tactile[0], input_time_ns=0)
+    assert seen == [os.SCHED_FIFO] and os.sched_getscheduler(0) == os.SCHED_OTHER
+    assert est.describe()["priority"] == "fifo"
+
+
+def test_vt_fill_refuses_an_unknown_priority(tmp_path: Path) -> None:
+    argv = ["--model", str(tmp_path / "m.ckpt"), "--target", "20", "--out", str(tmp_path / "o")]
+    with pytest.raises(SystemExit) as exited:
+        fill_main([*argv, "--priority", "highest"])
+    assert exited.value.code == 2
