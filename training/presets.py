@@ -126,10 +126,18 @@ def cpu() -> Preset:
     - ``epochs`` 8 instead of 100, with ``milestones`` (6,) instead of (40, 70): the same
       two-stage schedule compressed to the budget. Fewer steps cost accuracy quickly (6 epochs
       or 6 frames per trial gave clearly worse held-out errors in our trials).
-    - ``optimizer`` AdamW with ``lr`` 1e-3 instead of SGD at 1e-3: from-scratch training (no
-      ImageNet weights can be downloaded here) in ~80 steps per model needs an adaptive
+    - ``optimizer`` AdamW with ``lr`` 3e-3 instead of SGD at 1e-3: from-scratch training (no
+      ImageNet weights can be downloaded here) in ~150 steps per model needs an adaptive
       optimizer; SGD at 1e-3 barely moves a randomly initialised ResNet in that many steps.
-      ``momentum`` is unused by AdamW.
+      ``momentum`` is unused by AdamW. At 1e-3 the image branch was still fitting its
+      training trials when the schedule ended (training MAE 8-13 ml, predictions pulled
+      towards the mean volume), and in two of three folds it sat at the constant prediction
+      for the first 3-4 epochs. 3e-3, reached by a linear warm-up over the first epoch
+      (``warmup_epochs`` 1, so the first steps of a fresh network stay small), trains it
+      further in the same steps and time: vision-only 9.83 -> 5.81 ml (docs/training.md, "The
+      image branch").
+    - ``warm_lr_scale`` 1/30 instead of 0.1: the ``poly2`` branch's ridge-started regression
+      weights keep the rate they were tuned at (1e-4) under the larger ``lr``.
     - ``frames_per_trial`` 8 instead of every frame: consecutive 10 Hz frames of a static
       trial are near-duplicates, so 8 random frames per trial per epoch carry most of the
       information at a sixth of the cost. Tactile-only models still see every frame.
@@ -153,7 +161,9 @@ def cpu() -> Preset:
         name="cpu",
         epochs=8,
         optimizer="adamw",
-        lr=1e-3,
+        lr=3e-3,
+        warmup_epochs=1.0,
+        warm_lr_scale=1 / 30,
         milestones=(6,),
         input_size=64,
         frames_per_trial=8,

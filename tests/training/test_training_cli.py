@@ -183,6 +183,16 @@ def test_the_cpu_presets_docstring_names_every_difference_from_the_paper() -> No
     assert [f for f in diffs if f"``{f}``" not in doc] == []
 
 
+def test_the_cpu_presets_larger_rate_leaves_the_ridge_started_weights_at_theirs() -> None:
+    from training.presets import cpu
+
+    p = cpu()
+    # the image branch warms up to 3e-3 over the first epoch; a poly2 branch's regression
+    # weights, started at the ridge law, keep the 1e-4 they were measured at
+    assert p.lr_at(0, 0.5) == pytest.approx(0.5 * p.lr) and p.lr_at(1) == pytest.approx(3e-3)
+    assert p.lr * p.warm_lr_scale == pytest.approx(1e-4)
+
+
 def test_the_schedule_steps_at_milestones_and_warms_up() -> None:
     from dataclasses import replace
 
