@@ -19,8 +19,8 @@ import numpy as np
 
 from rigs.sim.camera_points import STREAM_POINTS, FramePoints
 from rigs.sim.config import SimConfig
+from rigs.sim.region_blur import Box, RegionBlur, defocus
 from rigs.sim.scene import (
-    DEFOCUS_MIN_PX,
     FACE_IDX,
     N_THETA,
     PAD,
@@ -52,12 +52,18 @@ def _sp(a: np.ndarray) -> np.ndarray:
     return a.reshape(-1, 1, 2)
 
 
+def _px_box(pts: np.ndarray) -> Box:
+    """The pixel box holding fixed-point points."""
+    x, y, bw, bh = cv2.boundingRect(pts)
+    return (x >> _SHIFT, y >> _SHIFT, ((x + bw - 1) >> _SHIFT) + 1, ((y + bh - 1) >> _SHIFT) + 1)
+
+
 def _blend(
     img: np.ndarray, polygons: list[tuple[np.ndarray, tuple[float, float, float]]], alpha: float
-) -> None:
+) -> Box:
     """Alpha-blend filled polygons (fixed-point coordinates) into ``img``, working only inside
     their bounding box (the polygons drawn there with OpenCV's offset, the same pixels as
-    shifted coordinates)."""
+    shifted coordinates); returns that box."""
     pts = np.concatenate([p for p, _c in polygons]) if len(polygons) > 1 else polygons[0][0]
     bx, by, bw, bh = cv2.boundingRect(pts)
     h, w = img.shape[:2]
@@ -66,13 +72,14 @@ def _blend(
     x1 = min(w, ((bx + bw - 1) >> _SHIFT) + 2)
     y1 = min(h, ((by + bh - 1) >> _SHIFT) + 2)
     if x1 <= x0 or y1 <= y0:
-        return
+        return (x0, y0, x1, y1)
     region = img[y0:y1, x0:x1]
     overlay = region.copy()
     offset = (-(x0 << _SHIFT), -(y0 << _SHIFT))
     for poly, colour in polygons:
         cv2.fillPoly(overlay, [_sp(poly)], colour, cv2.LINE_AA, _SHIFT, offset)
     cv2.addWeighted(overlay, alpha, region, 1.0 - alpha, 0.0, region)
+    return (x0, y0, x1, y1)
 
 
 class CameraRenderer:
@@ -152,6 +159,8 @@ class CameraRenderer:
         self._roi_key: tuple[object, ...] | None = None
         self._prefix_key: tuple[object, ...] | None = None
         self._prefix = np.empty((0, 0, 3), np.uint8)
+        self._prefix_gen = 0
+        self._region_blur = RegionBlur(self.defocus)
         self._roi = np.empty((0, 0, 3), np.uint8)
         self.frames = 0
 
@@ -260,6 +269,7 @@ class CameraRenderer:
             self._draw_box(prefix, pts.buf[palm], px[palm], self._palm_cols)
             _blend(prefix, [(px[pts.body_idx], col["cup"])], self.cam.cup_opacity)
             self._prefix, self._prefix_key = prefix, prefix_key
+            self._prefix_gen += 1
         roi = self._prefix.copy()
 
         front = None
@@ -270,8 +280,7 @@ class CameraRenderer:
         if has_stream:
             a, b = pts.stream if zs is not None else pts.stream_alone
             layers.append((px[a:b], col["stream"]))
-        if layers:
-            _blend(roi, layers, self.cfg.liquid.opacity)
+        blend_box = _blend(roi, layers, self.cfg.liquid.opacity) if layers else None
         if front is not None:
             cv2.polylines(roi, [_sp(front)], False, col["level"], 1, cv2.LINE_AA, _SHIFT)
             glint = front - _ONE_ROW
@@ -294,8 +303,28 @@ class CameraRenderer:
         for jaw in pts.boxes[1:]:  # dark anodised jaws: their outline, one shade
             hull = cv2.convexHull(px[jaw])
             cv2.fillConvexPoly(roi, hull, self._finger_col, cv2.LINE_AA, _SHIFT)
-        self._blur(roi, blur_px)
-        return roi
+
+        # what moves while the cup and the jaws stand still: the surface band, the jet
+        boxes: list[Box | None] = [None, None]
+        # (the blend's box is in the key: the polygons are drawn into an image of that size)
+        parts = (self._prefix_gen, has_stream, zs is None, blend_box)
+        key: tuple[object, ...] | None = parts
+        if zs is not None:
+            kl, kr = pts.liquid_key
+            if kl > 0 and kr > 0:
+                # the rings, and the liquid's sides from the highest wall levels under them up
+                x0, y0, x1, y1 = _px_box(px[pts.rings])
+                for i in (2 * pts.nl + kl - 1, 3 * pts.nl + kr - 1):
+                    x, y = int(px[i, 0]) >> _SHIFT, int(px[i, 1]) >> _SHIFT
+                    x0, y0, x1, y1 = min(x0, x), min(y0, y), max(x1, x + 1), max(y1, y + 1)
+                boxes[0] = (x0, y0, x1, y1)
+                key = (*parts, kl, kr)
+            else:
+                key = None
+        if has_stream:
+            a, b = pts.stream if zs is not None else pts.stream_alone
+            boxes[1] = _px_box(px[a:b])
+        return self._region_blur.apply(roi, blur_px, key, boxes)
 
     def _draw_stream_above(
         self,
@@ -322,16 +351,8 @@ class CameraRenderer:
         cv2.fillPoly(overlay, [_sp(fixed)], self._col["stream"], cv2.LINE_AA, _SHIFT)
         op = self.cfg.liquid.opacity
         cv2.addWeighted(overlay, op, roi, 1.0 - op, 0.0, roi)
-        self._blur(roi, 0)
+        defocus(roi, self.defocus, 0)
         cv2.scaleAdd(roi, gain, noise[y0:y1, x0:x1], frame[y0:y1, x0:x1])
-
-    def _blur(self, roi: np.ndarray, motion_px: int) -> None:
-        """The trial's defocus (as on the static scene) and vertical motion blur."""
-        if self.defocus > DEFOCUS_MIN_PX:
-            ksize = 3 if self.defocus < 0.8 else 5
-            cv2.GaussianBlur(roi, (ksize, ksize), self.defocus, dst=roi)
-        if motion_px >= 2:
-            cv2.blur(roi, (1, motion_px), dst=roi)
 
     def _draw_box(
         self,

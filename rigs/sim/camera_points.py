@@ -90,9 +90,14 @@ class FramePoints:
         """The cup's outline: the left silhouette up, the rim's far arc, the right silhouette
         down, the base's near arc back."""
         self.base_front_idx = base0 + FRONT
+        self.rings = slice(self.n_body, self.n_body + 2 * n)
+        """The free surface and the contact line together."""
         self.front_idx = self.n_body + n + FRONT
         """The contact line's near arc (the meniscus seen through the wall)."""
         self._liquid_idx: dict[tuple[int, int], np.ndarray] = {}
+        self.liquid_key = (0, 0)
+        """Wall levels below the surface on the left and the right, from the last
+        :meth:`liquid_idx`."""
         self._cup_rel: np.ndarray | None = None
         self._cup_rel_src: np.ndarray | None = None
 
@@ -218,6 +223,7 @@ class FramePoints:
         the inner right wall down, the inner base's near arc back."""
         kl = bisect.bisect_left(self._z_levels_mm, float(zs[PI_IDX]))
         kr = bisect.bisect_left(self._z_levels_mm, float(zs[0]))
+        self.liquid_key = (kl, kr)
         idx = self._liquid_idx.get((kl, kr))
         if idx is None:
             nl = self.nl

@@ -175,3 +175,42 @@ def test_the_camera_region_holds_the_cup_its_water_and_the_jet_over_many_seeds()
             )
             shots += 1
     assert shots >= 24 * 7 and closest >= 5, closest
+
+
+@pytest.mark.parametrize("seed", [100, 101, 17])
+def test_the_region_blurred_where_it_moved_gives_the_frames_of_a_whole_blur(seed: int) -> None:
+    # Two renderers with the same seeds draw the same world frame by frame through a grasp,
+    # a lift (shake, motion blur) and a fill (the surface and the jet move): one re-blurs
+    # only the boxes around what moved since its last frame, the other the whole region.
+    from rigs.sim.camera import CameraRenderer
+    from rigs.sim.rig import sub_seeds
+
+    rig = SimRig(camera=False)
+    spec = TrialSpec(trial_id="blur", scenario="fill", volume_ml=40.0, seed=seed)
+    seeds = sub_seeds(seed)
+    rig.begin_trial(spec)
+    world = rig.world
+    assert world is not None
+
+    def renderer() -> CameraRenderer:
+        rngs = np.random.default_rng(seeds["camera"]), np.random.default_rng(seeds["scene"])
+        return CameraRenderer(rig.config, world, rngs[0], rngs[1])
+
+    fast, whole = renderer(), renderer()
+    whole._region_blur.incremental = False
+    rig.gripper.command(position_m=0.0, speed_m_s=0.05, force_n=8.0)
+    plan = [(0.8, None), (1.0, "lift"), (4.0, "pump")]
+    frames = reused = 0
+    for seconds, action in plan:
+        if action == "lift":
+            rig.arm.lift(0.05)
+        elif action == "pump":
+            rig.pump.set(on=True, flow_ml_s=8.0)
+        for _ in range(round(seconds * 30)):
+            rig.wait(1 / 30)
+            key = fast._region_blur._key
+            a = fast.render().copy()
+            reused += key is not None and key == fast._region_blur._key
+            assert np.array_equal(a, whole.render()), f"frame {frames}"
+            frames += 1
+    assert frames == 174 and reused > 60, reused
