@@ -1,4 +1,4 @@
-"""vt-replay's real-time factor against the batched-inference bound; the estimator's latency.
+"""vt-replay's real-time factor against the batched-inference bound.
 
 Measured in one run, on the machine it runs on, for a fused multi-task checkpoint with the paper
 preset's settings (224 px, fp32, channels-last) and one with the ``cpu`` preset's (64 px, bf16
@@ -21,10 +21,10 @@ autocast, channels-last; :mod:`training.presets`), each on the estimator's runti
   time (``--batch 1``, the closed loop's path); each as a ratio to the bound, and its estimates
   per second (the held steps over the replay's wall time) as a share of the network's images/s
   (1: the replay costs what the network costs, nothing else);
-- reading and decoding the same log alone (the replay's floor without any estimate);
-- the estimator's single-step latency (``Estimator.estimate`` on a 640 x 480 camera frame) p50 /
-  p99 against the 100 ms tactile period (``--latency``; ``bench/bench_inference.py`` measures
-  it per runtime and under load).
+- reading and decoding the same log alone (the replay's floor without any estimate).
+
+The estimator's single-step latency against the 100 ms tactile period (the closed loop's
+concern) is ``bench/bench_inference.py``'s, per runtime, quiet and under load.
 
 Only the steps while the cup is held are estimated (the estimator does not run during the
 approach and the lift), so a replay can pass the bound; the bound is what a log estimated at
@@ -67,7 +67,6 @@ from training.presets import Preset, cpu, paper
 from training.runtimes import fresh_model
 
 TACTILE_HZ = 10.0
-PERIOD_MS = 1e3 / TACTILE_HZ
 BATCH = 32
 PRESET_RUNTIME = "preset"
 """``--runtime preset``: the runtime that computes as the preset says (``bf16`` for bf16 autocast,
@@ -167,15 +166,6 @@ def read_only_s(path: Path) -> float:
     return time.perf_counter() - t0
 
 
-def latency_ms(est: Estimator, jpeg: bytes, tactile: np.ndarray, steps: int) -> np.ndarray:
-    """Single-step estimator latency (``Estimator.estimate``), ms, after 5 warm-up calls."""
-    for _ in range(5):
-        est.estimate(jpeg, tactile, input_time_ns=0)
-    return np.array(
-        [est.estimate(jpeg, tactile, input_time_ns=0).latency_ns / 1e6 for _ in range(steps)]
-    )
-
-
 def held_steps(path: Path) -> int:
     """The log's tactile steps while the cup is held: the ones the estimator runs at."""
     return sum(s is not None and s.phase in HELD_PHASES for _, s in play(open_log(path)))
@@ -237,10 +227,6 @@ def bench_model(
             "estimates_per_s": held / s["wall_s"],
             "of_network_rate": held / s["wall_s"] / img_s,
         }
-    if args.latency:
-        frame = next(open_log(log_path).messages([T.TACTILE])).message
-        lat = latency_ms(est, jpegs[0], np.asarray(frame.flux_ut, np.float32), args.latency)
-        row["latency_ms"] = {"p50": float(np.median(lat)), "p99": float(np.percentile(lat, 99))}
     return row
 
 
@@ -268,12 +254,6 @@ def _print_row(row: dict[str, Any], span_s: float) -> None:
                 f"{r['estimates_per_s']:.1f} estimates/s = {r['of_network_rate']:.2f} of the "
                 "network's rate"
             )
-    if "latency_ms" in row:
-        lat = row["latency_ms"]
-        print(
-            f"  single-step estimator latency p50 {lat['p50']:.1f} ms, p99 {lat['p99']:.1f} ms; "
-            f"p99 / {PERIOD_MS:.0f} ms period {lat['p99'] / PERIOD_MS:.2f}"
-        )
 
 
 def main() -> None:
@@ -295,9 +275,6 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="batches per throughput")
     parser.add_argument("--models", nargs="+", default=["paper", "cpu"], choices=("paper", "cpu"))
     parser.add_argument("--no-single", action="store_true", help="skip vt-replay --batch 1")
-    parser.add_argument(
-        "--latency", type=int, default=30, metavar="N", help="single-step calls (0: skip)"
-    )
     parser.add_argument("--json", type=Path, help="write the measurements here")
     args = parser.parse_args()
     print(f"{os.cpu_count()} CPUs, torch {torch.__version__}, {_load()}")
