@@ -166,7 +166,9 @@ def test_a_closed_loop_fill_captures_the_baseline_live_as_a_replay_does(
         m.message.input_time_ns: m.message.volume_ml
         for m in open_log(replayed).messages([T.ESTIMATE])
     }
-    assert live and {t: again[t] for t in live} == live
+    # the replay estimates batches of steps: the same inputs to float32 rounding (a baseline
+    # off by one frame moves an estimate by far more)
+    assert live and {t: again[t] for t in live} == pytest.approx(live, rel=1e-5, abs=1e-4)
 
 
 def test_a_step_carries_the_newest_measured_grip_force(fill_log: Path) -> None:
@@ -281,7 +283,8 @@ def test_a_closed_loop_fill_feeds_the_grip_force_a_replay_would(work: Path) -> N
         m.message.input_time_ns: m.message.volume_ml
         for m in open_log(replayed).messages([T.ESTIMATE])
     }
-    assert len(live) > 10 and {t: again[t] for t in live} == live
+    assert len(live) > 10
+    assert {t: again[t] for t in live} == pytest.approx(live, rel=1e-5, abs=1e-4)
 
 
 def test_a_fill_without_a_baseline_for_a_tared_model_ends_in_one_line(
