@@ -26,6 +26,11 @@ from training.model import ModelConfig
 from training.presets import cpu
 from training.train import FitSpec, fit
 
+_FIXTURE_SCHEDULE = {"warmup_epochs": 0.0, "warm_lr_scale": 0.1}
+"""The schedule the fixture models were written for (no warm-up; the ridge-started weights at
+a tenth of the rate), whatever the ``cpu`` preset's is: a few epochs on two trials must give a
+model whose output moves with each of its inputs."""
+
 BIN = Path(sys.executable).parent
 _CACHE: dict[tuple[str, str, int], Path] = {}
 
@@ -79,7 +84,7 @@ def _fit_and_save(
             bf16_cpu=False,
             channels_last=False,
             num_workers=0,
-            **preset,
+            **{**_FIXTURE_SCHEDULE, **preset},
         ),
         seed=seed,
         device=torch.device("cpu"),
@@ -222,6 +227,7 @@ def sim_grip_checkpoint(root: Path) -> Path:
     data = load_dataset(dataset)
     preset = replace(
         cpu(),
+        **_FIXTURE_SCHEDULE,
         epochs=10,
         batch_size=16,
         lr=0.01,
