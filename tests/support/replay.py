@@ -26,7 +26,7 @@ from training.model import ModelConfig
 from training.presets import cpu
 from training.train import FitSpec, fit
 
-_FIXTURE_SCHEDULE = {"warmup_epochs": 0.0, "warm_lr_scale": 0.1}
+_FIXTURE_SCHEDULE: dict[str, float] = {"warmup_epochs": 0.0, "warm_lr_scale": 0.1}
 """The schedule the fixture models were written for (no warm-up; the ridge-started weights at
 a tenth of the rate), whatever the ``cpu`` preset's is: a few epochs on two trials must give a
 model whose output moves with each of its inputs."""
@@ -227,7 +227,8 @@ def sim_grip_checkpoint(root: Path) -> Path:
     data = load_dataset(dataset)
     preset = replace(
         cpu(),
-        **_FIXTURE_SCHEDULE,
+        warmup_epochs=_FIXTURE_SCHEDULE["warmup_epochs"],
+        warm_lr_scale=_FIXTURE_SCHEDULE["warm_lr_scale"],
         epochs=10,
         batch_size=16,
         lr=0.01,
