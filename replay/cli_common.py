@@ -83,13 +83,15 @@ THREADS_OPTION: Final[dict[str, Any]] = {
 RUNTIME_OPTION: Final[dict[str, Any]] = {
     "choices": RUNTIME_CHOICES,
     "help": "inference runtime: auto (the fastest measured to keep the error within 0.1 ml of "
-    "fp32: bf16 on a CPU with bf16 instructions, else fp32), " + ", ".join(RUNTIMES),
+    "fp32: jit-bf16 for an image model on a CPU with bf16 instructions, else the checkpoint's "
+    "own precision), " + ", ".join(RUNTIMES),
 }
 """``--runtime``: how the estimator's forward pass runs (:mod:`training.runtimes`)."""
 PRIORITY_OPTION: Final[dict[str, Any]] = {
     "choices": PRIORITIES,
     "help": "scheduling of each estimate: normal, or fifo (SCHED_FIFO for the estimate's "
-    "duration: the p99 stays inside the tactile period on a busy CPU; needs CAP_SYS_NICE)",
+    "duration, with --threads 1: the p99 stays inside the tactile period on a busy CPU; needs "
+    "CAP_SYS_NICE)",
 }
 """``--priority``: :data:`training.runtime_names.PRIORITIES`."""
 MIN_LATENCY_OPTION: Final[dict[str, Any]] = {

@@ -202,6 +202,12 @@ class Estimator:
         _check_priority(priority)
         if threads is not None:
             torch.set_num_threads(threads)
+        if priority == "fifo" and torch.get_num_threads() > 1:
+            raise ConfigError(
+                f"--priority fifo runs on one torch thread (pass --threads 1): the "
+                f"{torch.get_num_threads() - 1} worker thread(s) would stay under the normal "
+                "policy and hold every layer up on a busy CPU"
+            )
         model, info = load_checkpoint(path)
         _check_info(path, info)
         try:

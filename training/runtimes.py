@@ -12,14 +12,16 @@ done, and so in latency and in the last digits of the result:
 - ``jit-bf16``: the same graph traced under bf16 autocast;
 - ``int8``: the image backbone statically quantised (FX graph mode, x86 backend) from a few
   calibration images, the heads in float32;
-- ``onnx``: the model exported to ONNX and run by ONNX Runtime (the optional ``onnx`` extra:
-  ``pip install 'vt-liquid[onnx]'``).
+- ``onnx``: the model exported to ONNX and run by ONNX Runtime (not a dependency:
+  ``pip install onnx onnxruntime``).
 
 ``auto`` (:func:`auto_runtime`) is the default: for a model with an image branch, the runtime
 docs/benchmarks.md ("Estimator runtimes") measured fastest at the estimator's batch of one whose
-held-out error stays within 0.1 ml of ``fp32``: ``bf16`` where the CPU has bf16 instructions (or
-the model runs on CUDA); elsewhere, and for a tactile-only model, the precision the checkpoint
-was evaluated in. A runtime is built once per loaded model (:func:`build_runner`); building a
+held-out error stays within 0.1 ml of ``fp32``: ``jit-bf16`` where the CPU has bf16 instructions
+(0.6-0.7x the eager bf16 forward pass alone, where eager fp32 is 1.6-1.9x; held-out MAE +0.03 ml),
+``bf16`` on CUDA; elsewhere, and for a tactile-only model, the precision the checkpoint was
+evaluated in. ``int8`` was faster still but needs calibration images, which a checkpoint does
+not carry. A runtime is built once per loaded model (:func:`build_runner`); building a
 traced one costs a trace (seconds), an ONNX one an export.
 """
 
@@ -70,16 +72,17 @@ def bf16_supported(device: torch.device) -> bool:
 
 def auto_runtime(info: ModelInfo, device: torch.device) -> str:
     """What ``auto`` stands for with this checkpoint on ``device`` (see the module docstring):
-    ``bf16`` for a model with an image branch where the device runs bf16 natively; otherwise
+    for a model with an image branch where the device runs bf16 natively, ``jit-bf16`` on the
+    CPU (``bf16`` on CUDA, where nothing was measured against it); otherwise
     the precision the checkpoint was evaluated in (``bf16`` when ``info.autocast_bf16``, else
     ``fp32``): a tactile-only forward pass takes microseconds, so rounding it buys nothing."""
     if info.config.uses_image and bf16_supported(device):
-        return "bf16"
+        return "jit-bf16" if device.type == "cpu" else "bf16"
     return "bf16" if info.autocast_bf16 else "fp32"
 
 
 def onnx_available() -> bool:
-    """``onnx`` and ``onnxruntime`` are installed (the optional ``onnx`` extra)."""
+    """``onnx`` and ``onnxruntime`` are installed (neither is a dependency)."""
     return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxruntime"))
 
 
@@ -89,7 +92,9 @@ def check_runtime(name: str, *, calibrated: bool = False) -> str:
     if name not in RUNTIME_CHOICES and not (calibrated and name in CALIBRATED):
         raise ValueError(f"unknown runtime {name!r}; choose one of {', '.join(RUNTIME_CHOICES)}")
     if name == "onnx" and not onnx_available():
-        raise ValueError("runtime onnx needs onnx and onnxruntime: pip install 'vt-liquid[onnx]'")
+        raise ValueError(
+            "runtime onnx needs onnx and onnxruntime (not dependencies): pip install onnx onnxruntime"
+        )
     return name
 
 

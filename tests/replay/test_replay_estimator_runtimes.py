@@ -183,6 +183,8 @@ def test_a_fifo_estimate_runs_under_sched_fifo_and_the_thread_returns_to_its_pol
         with pytest.raises(ConfigError, match="SCHED_FIFO is not permitted"):
             Estimator.load(fresh, threads=1, priority="fifo")
         return
+    with pytest.raises(ConfigError, match="--threads 1"):
+        Estimator.load(fresh, threads=2, priority="fifo")
     est = Estimator.load(fresh, threads=1, priority="fifo")
     seen: list[int] = []
     forward = est.runner.forward if est.runner is not None else None
