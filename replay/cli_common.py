@@ -82,9 +82,9 @@ THREADS_OPTION: Final[dict[str, Any]] = {
 """``--threads N``: torch intra-op threads (None: torch's choice)."""
 RUNTIME_OPTION: Final[dict[str, Any]] = {
     "choices": RUNTIME_CHOICES,
-    "help": "inference runtime: auto (the fastest measured to keep the error within 0.1 ml of "
-    "fp32: jit-bf16 for an image model on a CPU with bf16 instructions, else the checkpoint's "
-    "own precision), " + ", ".join(RUNTIMES),
+    "help": "inference runtime: auto (the checkpoint's precision, on the fastest runtime "
+    "measured for it: jit-bf16 for a bf16-evaluated image model on a CPU with bf16 "
+    "instructions), " + ", ".join(RUNTIMES),
 }
 """``--runtime``: how the estimator's forward pass runs (:mod:`training.runtimes`)."""
 PRIORITY_OPTION: Final[dict[str, Any]] = {

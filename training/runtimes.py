@@ -15,13 +15,15 @@ done, and so in latency and in the last digits of the result:
 - ``onnx``: the model exported to ONNX and run by ONNX Runtime (not a dependency:
   ``pip install onnx onnxruntime``).
 
-``auto`` (:func:`auto_runtime`) is the default: for a model with an image branch, the runtime
-docs/benchmarks.md ("Estimator runtimes") measured fastest at the estimator's batch of one whose
-held-out error stays within 0.1 ml of ``fp32``: ``jit-bf16`` where the CPU has bf16 instructions
-(0.6-0.7x the eager bf16 forward pass alone, where eager fp32 is 1.6-1.9x; held-out MAE +0.03 ml),
-``bf16`` on CUDA; elsewhere, and for a tactile-only model, the precision the checkpoint was
-evaluated in. ``int8`` was faster still but needs calibration images, which a checkpoint does
-not carry. A runtime is built once per loaded model (:func:`build_runner`); building a
+``auto`` (:func:`auto_runtime`) is the default: the checkpoint's own precision on the fastest
+runtime docs/benchmarks.md ("Estimator runtimes") measured for it at the estimator's batch of
+one. A checkpoint evaluated in bf16 (the ``cpu`` preset) with an image branch runs ``jit-bf16``
+on a CPU with bf16 instructions: 0.6-0.7x the eager bf16 forward pass alone, against 1.0-1.1x
+for eager bf16, held-out MAE within 0.03 ml of fp32 on the same weights. An fp32 checkpoint (the
+``paper`` preset) stays on ``fp32``: ``jit-bf16`` is 2.5-3x faster there too, but its held-out
+MAE moved by -0.19 and +0.11 ml on two 224 px samples, not shown to stay within 0.1 ml
+(``--runtime jit-bf16`` chooses it). ``int8`` was faster still but needs calibration images,
+which a checkpoint does not carry. A runtime is built once per loaded model (:func:`build_runner`); building a
 traced one costs a trace (seconds), an ONNX one an export.
 """
 
@@ -72,13 +74,15 @@ def bf16_supported(device: torch.device) -> bool:
 
 def auto_runtime(info: ModelInfo, device: torch.device) -> str:
     """What ``auto`` stands for with this checkpoint on ``device`` (see the module docstring):
-    for a model with an image branch where the device runs bf16 natively, ``jit-bf16`` on the
-    CPU (``bf16`` on CUDA, where nothing was measured against it); otherwise
-    the precision the checkpoint was evaluated in (``bf16`` when ``info.autocast_bf16``, else
-    ``fp32``): a tactile-only forward pass takes microseconds, so rounding it buys nothing."""
-    if info.config.uses_image and bf16_supported(device):
-        return "jit-bf16" if device.type == "cpu" else "bf16"
-    return "bf16" if info.autocast_bf16 else "fp32"
+    the precision the checkpoint was evaluated in, on the fastest runtime measured for it. A
+    checkpoint evaluated under bf16 autocast (``info.autocast_bf16``, the ``cpu`` preset) with an
+    image branch runs ``jit-bf16`` on a CPU with bf16 instructions, ``bf16`` elsewhere (a
+    tactile-only forward pass takes microseconds: tracing it buys nothing); an fp32 checkpoint
+    (the ``paper`` preset) runs ``fp32``."""
+    if not info.autocast_bf16:
+        return "fp32"
+    fast = info.config.uses_image and device.type == "cpu" and bf16_supported(device)
+    return "jit-bf16" if fast else "bf16"
 
 
 def onnx_available() -> bool:

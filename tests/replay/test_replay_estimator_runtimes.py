@@ -24,7 +24,13 @@ from training.preprocess import (
     prepare_image,
 )
 from training.runtime_names import AUTO, CALIBRATED, RUNTIMES
-from training.runtimes import auto_runtime, build_runner, fresh_model, onnx_available
+from training.runtimes import (
+    auto_runtime,
+    bf16_supported,
+    build_runner,
+    fresh_model,
+    onnx_available,
+)
 
 INPUT_PX = 32
 TOLERANCE_ML = {"fp32": 0.0, "jit": 0.01, "onnx": 0.01, "bf16": 2.0, "jit-bf16": 2.0, "int8": 3.0}
@@ -90,7 +96,15 @@ def test_every_runtime_agrees_with_fp32_on_the_same_weights(fresh: Path, runtime
 
 def test_auto_is_the_measured_choice_and_both_are_recorded(fresh: Path) -> None:
     est = Estimator.load(fresh, threads=1)
-    assert est.runtime == auto_runtime(est.info, torch.device("cpu")) != AUTO
+    assert est.runtime == auto_runtime(est.info, torch.device("cpu")) == "fp32"  # an fp32 ckpt
+    cpu = torch.device("cpu")
+    bf16_info = dataclasses.replace(est.info, autocast_bf16=True)
+    assert auto_runtime(bf16_info, cpu) == ("jit-bf16" if bf16_supported(cpu) else "bf16")
+    tactile = dataclasses.replace(
+        bf16_info, config=dataclasses.replace(est.info.config, modality="tactile")
+    )
+    assert auto_runtime(tactile, cpu) == "bf16"  # its own precision: tracing buys nothing
+    assert AUTO not in RUNTIMES
     assert est.describe() == {
         "runtime": est.runtime,
         "threads": 1,
