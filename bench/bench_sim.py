@@ -213,6 +213,7 @@ def main() -> int:
     )
     if not args.no_camera_free:
         _camera_free(args)
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
     return 0 if ok else 1
 
 
