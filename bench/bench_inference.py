@@ -46,14 +46,13 @@ from replay.estimator import Estimator
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.metadata import MAX_VOLUME_ML
-from training.checkpoint import ModelInfo, load_checkpoint, save_checkpoint
+from training.checkpoint import load_checkpoint, save_checkpoint
 from training.data import load_dataset
-from training.inference import predict_batch
+from training.inference import model_image, predict_batch
 from training.loader import spaced_rows
 from training.model import ModelConfig, build_model
 from training.preprocess import (
     normalise_images,
-    prepare_image,
 )
 from training.runtime_names import CALIBRATED, RUNTIMES
 from training.runtimes import build_runner, fresh_model, onnx_available
@@ -201,7 +200,7 @@ def estimator_call(
     if runtime in CALIBRATED:
         est = Estimator.load(ckpt, threads=threads, runtime="fp32")
         calibration = [
-            normalise_images(torch.stack([_image(f, est.info) for f in frames[i : i + 4]]))
+            normalise_images(torch.stack([model_image(f, est.info) for f in frames[i : i + 4]]))
             for i in range(0, min(len(frames), 16), 4)
         ]
         est.runner = build_runner(est.model, est.info, runtime, calibration=calibration)
@@ -245,7 +244,7 @@ def accuracy(
     p = data.pairs
     calibration = [
         normalise_images(
-            torch.stack([_image(p.image_jpeg[r], info) for r in train_rows[i : i + 4]]),
+            torch.stack([model_image(p.image_jpeg[r], info) for r in train_rows[i : i + 4]]),
             channels_last=True,
         )
         for i in range(0, len(train_rows), 4)
@@ -289,16 +288,6 @@ def accuracy(
             flush=True,
         )
     return result
-
-
-def _image(jpeg: bytes, info: ModelInfo) -> torch.Tensor:
-    return prepare_image(
-        jpeg,
-        input_size=info.input_size,
-        stored_size=info.stored_size,
-        image_fit=info.image_fit,
-        roi_px=info.image_roi_px,
-    )
 
 
 # -- main ----------------------------------------------------------------------------------------

@@ -109,6 +109,19 @@ def forward_batch(
         return model(image, tactile)
 
 
+def model_image(image: bytes | np.ndarray, info: ModelInfo) -> Tensor:
+    """One JPEG or BGR frame as the checkpoint's network sees it, uint8 ``(3, side, side)``:
+    :func:`training.preprocess.prepare_image` with the checkpoint's geometry (cut to
+    ``info.image_roi_px`` and fitted as the labeler does when it is a raw camera frame)."""
+    return prepare_image(
+        image,
+        input_size=info.input_size,
+        stored_size=info.stored_size,
+        image_fit=info.image_fit,
+        roi_px=info.image_roi_px,
+    )
+
+
 def predict_batch(
     model: VisuoTactileNet,
     info: ModelInfo,
@@ -132,18 +145,7 @@ def predict_batch(
     cfg = info.config
     images_u8 = None
     if cfg.uses_image and images is not None:
-        images_u8 = torch.stack(
-            [
-                prepare_image(
-                    im,
-                    input_size=info.input_size,
-                    stored_size=info.stored_size,
-                    image_fit=info.image_fit,
-                    roi_px=info.image_roi_px,
-                )
-                for im in images
-            ]
-        )
+        images_u8 = torch.stack([model_image(im, info) for im in images])
     tactile = None
     if cfg.uses_tactile and tactile_ut is not None:
         tactile = torch.as_tensor(np.asarray(tactile_ut, dtype=np.float32)).reshape(-1, 27)

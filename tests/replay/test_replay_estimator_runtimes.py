@@ -19,9 +19,9 @@ from schemas.errors import ConfigError
 from schemas.metadata import MAX_VOLUME_ML
 from tests.support.replay import sim_tactile_checkpoint
 from training.checkpoint import save_checkpoint
+from training.inference import model_image
 from training.preprocess import (
     normalise_images,
-    prepare_image,
 )
 from training.runtime_names import AUTO, CALIBRATED, RUNTIMES
 from training.runtimes import (
@@ -77,12 +77,7 @@ def test_every_runtime_agrees_with_fp32_on_the_same_weights(fresh: Path, runtime
     if runtime in CALIBRATED:
         est = Estimator.load(fresh, threads=1, runtime="fp32")
 
-        batch = torch.stack(
-            [
-                prepare_image(im, input_size=INPUT_PX, stored_size=IMAGE_SIZE, image_fit="squash")
-                for im in images
-            ]
-        )
+        batch = torch.stack([model_image(im, est.info) for im in images])
         calibration = [normalise_images(batch, channels_last=True)]
         est.runner = build_runner(est.model, est.info, runtime, calibration=calibration)
     else:
