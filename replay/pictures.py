@@ -161,8 +161,9 @@ def plot_table1(metrics_path: Path, out: Path) -> Path:
                 capsize=3,
                 label=modality,
             )
-            for i, c in cells:
-                ax.annotate(f"{c['mae_ml_mean']:.1f}", (i + (j - 1) * width, c["mae_ml_mean"]),
+            for i, c in cells:  # the value above its error bar, not on it
+                top = c["mae_ml_mean"] + (c["mae_ml_se"] or 0.0)
+                ax.annotate(f"{c['mae_ml_mean']:.1f}", (i + (j - 1) * width, top),
                             textcoords="offset points", xytext=(0, 3), ha="center", fontsize=8)  # fmt: skip
     styles = iter(("--", ":", "-."))
     for kind, by_mode in (metrics.get("references") or {}).items():
