@@ -40,8 +40,7 @@ from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman
 from replay.player import Step
 from schemas.tactile import BASELINE_PHASE, GLITCH_JUMP_UT, despike
-from training.inference import forward_batch, volumes_from_outputs
-from training.preprocess import prepare_image
+from training.inference import forward_batch, model_image, volumes_from_outputs
 
 FILL_PHASE = "fill"
 GRIP_SETTLE_S = 1.0
@@ -298,20 +297,14 @@ class Pipeline:
 
     def _images(self, jpegs: list[bytes]) -> torch.Tensor:
         """The camera frames preprocessed for the model, uint8 ``(N, 3, side, side)``: each
-        distinct frame once (:func:`training.preprocess.prepare_image` with the checkpoint's
-        geometry, as :func:`training.inference.predict_batch` calls it)."""
+        distinct frame once (:func:`training.inference.model_image`, as
+        :func:`training.inference.predict_batch` prepares its frames)."""
         info = self.estimator.info
         done: dict[bytes, torch.Tensor] = dict(self._last_image)
         fresh = list(dict.fromkeys(j for j in jpegs if j not in done))
 
         def prepare(jpeg: bytes) -> torch.Tensor:
-            return prepare_image(
-                jpeg,
-                input_size=info.input_size,
-                stored_size=info.stored_size,
-                image_fit=info.image_fit,
-                roi_px=info.image_roi_px,
-            )
+            return model_image(jpeg, info)
 
         workers = min(len(fresh), torch.get_num_threads())
         if workers > 1:
@@ -336,23 +329,16 @@ class Pipeline:
         filtered = self._filter(step, math.nan if settling else estimate.volume_ml)
         if math.isfinite(filtered):
             control = filtered
-        elif settling and self._coast_ml is not None:
+        elif settling:  # a plan change set the coasted volume, from a finite one
             control = self._coast(step)
         else:
             control = estimate.volume_ml
         low, high = self.estimator.interval(control)
         pump_command = None
         if self.pump is not None and step.phase == FILL_PHASE:
-            if settling and not math.isfinite(control) and not self.pump.stopped:
-                pump_command = True  # settling, and nothing to stop on yet
-            else:
-                pump_command = self.pump.step(
-                    control,
-                    time_ns=step.time_ns,
-                    low_ml=low,
-                    high_ml=high,
-                    flow_ml_s=step.flow_ml_s,
-                )
+            pump_command = self.pump.step(
+                control, time_ns=step.time_ns, low_ml=low, high_ml=high, flow_ml_s=step.flow_ml_s
+            )
         change = None
         if held and math.isfinite(control):
             change = self.grasp.step(control, time_ns=step.time_ns)
