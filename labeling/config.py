@@ -10,9 +10,10 @@ from typing import Any, Final
 from labeling.contract import DATASET_VERSION, IMAGE_FITS, IMAGE_ROIS, IMAGE_SIZE, JPEG_QUALITY
 from schemas.errors import ConfigError
 from schemas.events import FLAG_KINDS, SETTLE_S
+from schemas.grip import GRIP_WINDOW_S, MAX_GRIP_WINDOW_S
 from schemas.settings import setting
 
-LABELER_VERSION: Final = "2"
+LABELER_VERSION: Final = "3"
 """Bumped whenever the bytes a trial file holds change for the same log and config, so that
 an incremental run relabels instead of keeping files written by older code."""
 
@@ -29,6 +30,9 @@ class LabelConfig:
     """The stable part of a grasp starts this long after the first hold/fill phase begins."""
     event_window_s: float = setting(0.5, metavar="S", unit="s")
     """Pairs within this many seconds of a slip or deformation event are flagged."""
+    grip_window_s: float = setting(GRIP_WINDOW_S, metavar="S", unit="s")
+    """A pair's ``grip_force_n`` is the mean of the gripper's readings logged in the last S
+    seconds up to its tactile frame (0: the newest reading); see :mod:`schemas.grip`."""
     events: str = setting("mark", choices=EVENT_MODES)
     """"mark": flagged pairs stay, named in ``flags``; "exclude": they are left out."""
     max_volume_ml: float | None = setting(
@@ -61,6 +65,10 @@ class LabelConfig:
             raise ConfigError(f"--settle-s {self.settle_s}: give 0 to 60 s")
         if not 0 <= self.event_window_s <= 60:
             raise ConfigError(f"--event-window-s {self.event_window_s}: give 0 to 60 s")
+        if not 0 <= self.grip_window_s <= MAX_GRIP_WINDOW_S:
+            raise ConfigError(
+                f"--grip-window-s {self.grip_window_s}: give 0 to {MAX_GRIP_WINDOW_S:g} s"
+            )
         if self.events not in EVENT_MODES:
             raise ConfigError(f"--events {self.events!r}: use one of {', '.join(EVENT_MODES)}")
         if self.max_volume_ml is not None and not 0 < self.max_volume_ml <= 10_000:

@@ -12,7 +12,9 @@ imports only this module of ``labeling``.
 
 Versions: a reader accepts any minor version of its major. 1.1 added the ``tactile_baseline_ut``
 column (a 1.0 file lacks it: read it as NaN, :data:`OPTIONAL_COLUMNS`), the camera region
-(``image_roi_px``) and the tared-input statistics; fields a reader does not know are ignored.
+(``image_roi_px``) and the tared-input statistics; 1.2 the grip window (``grip_window_s``: the
+``grip_force_n`` column is the mean of the gripper's readings over it; an older manifest reads
+as 0, the newest reading). Fields a reader does not know are ignored.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from schemas.files import FileReadError, read_regular
 from schemas.metadata import MAX_VOLUME_ML
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 
-DATASET_VERSION: Final = "1.1"
+DATASET_VERSION: Final = "1.2"
 MANIFEST_NAME: Final = "manifest.json"
 TRIALS_DIR: Final = "trials"
 BIN_WIDTH_ML: Final = 10.0
@@ -209,6 +211,9 @@ class Manifest:
     image_roi_px: list[int] | None = None
     """The region every trial's frames were cut to, or None: the whole frame, or trials that
     disagree (then ``vt-label`` reports it). An estimator cuts raw frames to it, then fits them."""
+    grip_window_s: float = 0.0
+    """``grip_force_n`` is the mean of the gripper's readings over this many seconds up to the
+    tactile frame (:mod:`schemas.grip`); 0: the newest reading (every dataset before 1.2)."""
     tactile_tared_mean: list[float] = field(default_factory=list)
     tactile_tared_std: list[float] = field(default_factory=list)
     """As ``tactile_mean``/``tactile_std`` for the tared input ``tactile_ut -

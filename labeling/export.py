@@ -455,6 +455,7 @@ def _manifest(
         counts=totals,
         image_roi=config.image_roi,
         image_roi_px=image_roi_px,
+        grip_window_s=config.grip_window_s,
         tactile_tared_mean=list(tared.mean) if tared.n else [],
         tactile_tared_std=list(tared.std) if tared.n else [],
     )

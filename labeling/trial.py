@@ -26,6 +26,7 @@ from labeling.stats import ChannelStats
 from schemas import topics as T
 from schemas.errors import LogError
 from schemas.events import FLAG_KINDS, PHASE, EventMark, phase_events, stable_mask, stable_window
+from schemas.grip import grip_window_means
 from schemas.log import RawMessage, TrialLog, read_log
 from schemas.tactile import (
     BASELINE_PHASE,
@@ -146,8 +147,9 @@ def _samples(streams: _Streams, source: int) -> Samples:
     return Samples(np.array(times, dtype=np.int64), np.array(values, dtype=np.float64))
 
 
-def _frame_table(s: _Streams) -> pl.DataFrame:
-    """Tactile frames with the phase and grip force in force at each (latest at or before)."""
+def _frame_table(s: _Streams, grip_window_s: float) -> pl.DataFrame:
+    """Tactile frames with the phase in force at each (latest at or before) and the grip force
+    the models read (:func:`schemas.grip.grip_window_means` over ``grip_window_s``)."""
     frames = pl.DataFrame(
         {"log_time_ns": s.tactile_ns, "frame": range(len(s.tactile_ns))},
         schema={"log_time_ns": pl.Int64, "frame": pl.Int64},
@@ -159,17 +161,17 @@ def _frame_table(s: _Streams) -> pl.DataFrame:
         },
         schema={"log_time_ns": pl.Int64, "phase": pl.String},
     )
-    grip = pl.DataFrame(
-        {"log_time_ns": s.grip_ns, "grip_force_n": s.grip_force_n},
-        schema={"log_time_ns": pl.Int64, "grip_force_n": pl.Float64},
+    grip = grip_window_means(
+        np.asarray(s.grip_ns, dtype=np.int64),
+        np.asarray(s.grip_force_n, dtype=np.float64),
+        np.asarray(s.tactile_ns, dtype=np.int64),
+        grip_window_s,
     )
-    return (
-        frames.join_asof(phases, on="log_time_ns", strategy="backward", check_sortedness=False)
-        .join_asof(grip, on="log_time_ns", strategy="backward", check_sortedness=False)
-        .with_columns(
-            pl.col("phase").fill_null(""),
-            pl.col("grip_force_n").fill_null(float("nan")),
-        )
+    return frames.join_asof(
+        phases, on="log_time_ns", strategy="backward", check_sortedness=False
+    ).with_columns(
+        pl.col("phase").fill_null(""),
+        pl.Series("grip_force_n", grip, dtype=pl.Float64),
     )
 
 
@@ -323,7 +325,7 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTri
     meta = log.metadata
     roi_px = _camera_roi(log, config)
     s = _read_streams(log)
-    frames = _frame_table(s)
+    frames = _frame_table(s, config.grip_window_s)
     time_ns = frames["log_time_ns"].to_numpy()
     all_tactile = np.asarray(s.tactile, dtype=np.float32).reshape(-1, N_CHANNELS)
     phases = frames["phase"].to_numpy()

@@ -31,6 +31,7 @@ from replay.player import Step
 from replay.replayer import estimate_message
 from rigs.rig import Rig
 from schemas import topics as T
+from schemas.grip import GripWindow
 from schemas.messages import CompressedImage, GripperState, PumpState, TactileFrame, TrialEvent
 
 PUMP_SOURCE = "pump_controller"
@@ -76,7 +77,7 @@ class ClosedLoop:
         self._phases: list[str] = []
         self._camera: tuple[int, CompressedImage] | None = None
         self._pump = (False, 0.0)
-        self._grip_force = math.nan
+        self._grip = GripWindow(pipeline.estimator.grip_window_s)
         self._contexts: dict[int, _Context] = {}
         self._lock = threading.Lock()
 
@@ -108,12 +109,14 @@ class ClosedLoop:
             return
         if topic == T.GRIPPER_STATE and isinstance(message, GripperState):
             with self._lock:
-                self._grip_force = float(message.force_n)
+                self._grip.add(log_time_ns, float(message.force_n))
             return
         if topic != T.TACTILE or not isinstance(message, TactileFrame):
             return
         with self._lock:
-            self._contexts[log_time_ns] = _Context(self._camera, self._pump, self._grip_force)
+            self._contexts[log_time_ns] = _Context(
+                self._camera, self._pump, self._grip.value(log_time_ns)
+            )
             while len(self._contexts) > self._CONTEXTS_KEPT:
                 del self._contexts[next(iter(self._contexts))]
         phase, since = self.phase_at(log_time_ns)

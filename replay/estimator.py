@@ -267,6 +267,12 @@ class Estimator:
         return _reads_grip_force(self.info)
 
     @property
+    def grip_window_s(self) -> float:
+        """The grip force this model reads is the mean of the gripper's readings over this
+        window up to the tactile frame (:mod:`schemas.grip`; the checkpoint's, 0: the newest)."""
+        return float(self.info.grip_window_s)
+
+    @property
     def interval_ml(self) -> float | None:
         """Half-width of the checkpoint's interval, ml (None: it has none)."""
         h = self.info.interval_ml

@@ -4,7 +4,8 @@
 stable sort: file order on equal times) and keeps the newest sample of each stream. Every
 message is yielded (views show all of them); a tactile frame also yields a :class:`Step` built
 from what was logged *before* it: the newest camera frame, pump state, measured grip force and
-phase that precede the frame in log order. Nothing logged later can reach a step, so an estimate made from a step is
+phase that precede the frame in log order (the grip force as the model reads it: the mean of
+the readings over the checkpoint's window, :class:`schemas.grip.GripWindow`). Nothing logged later can reach a step, so an estimate made from a step is
 what the robot could have computed at that moment.
 
 Ground truth is not part of a step: it is for scoring only (:func:`ground_truth_at`), never an
@@ -22,6 +23,7 @@ import numpy as np
 
 from schemas import topics as T
 from schemas.errors import LogError
+from schemas.grip import GripWindow
 from schemas.log import LogMessage, TrialLog
 from schemas.tactile import N_CHANNELS
 
@@ -45,7 +47,8 @@ class Step:
     phase: str
     """The protocol phase the step falls in ("" before the first phase event)."""
     grip_force_n: float = math.nan
-    """The gripper's newest measured force logged before this step, N (NaN: none yet)."""
+    """The gripper's measured force logged before this step, N, as the model reads it: the mean
+    of the readings in the grip window (:mod:`schemas.grip`; NaN: none yet)."""
     phase_since_ns: int | None = None
     """Log time of the event that began ``phase`` (None before the first phase event)."""
 
@@ -74,11 +77,17 @@ def require_topics(
 
 
 def play(
-    log: TrialLog, *, realtime: bool = False, topics: Iterable[str] | None = None
+    log: TrialLog,
+    *,
+    realtime: bool = False,
+    topics: Iterable[str] | None = None,
+    grip_window_s: float = 0.0,
 ) -> Iterator[tuple[LogMessage, Step | None]]:
     """Every message in log-time order, with a :class:`Step` for each tactile frame.
 
     ``realtime``: pace the messages to their log times (wall clock), as the rig produced them.
+    ``grip_window_s``: a step's grip force is the mean of the gripper's readings over this
+    window (the estimator's :attr:`~replay.estimator.Estimator.grip_window_s`; 0: the newest).
     ``topics``: read only these (the tactile topic among them for any step; a step's context
     from a topic left out stays empty). Raises :class:`LogError` for a tactile frame without 27
     values.
@@ -86,7 +95,7 @@ def play(
     image: bytes | None = None
     image_time: int | None = None
     pump_on, flow = False, 0.0
-    grip_force = math.nan
+    grip = GripWindow(grip_window_s)
     phase, phase_since = "", None
     index = 0
     wall0 = time.monotonic_ns()
@@ -117,7 +126,7 @@ def play(
                 pump_on,
                 flow,
                 phase,
-                grip_force,
+                grip.value(item.log_time_ns),
                 phase_since,
             )
             index += 1
@@ -126,7 +135,7 @@ def play(
         elif item.topic == T.PUMP_STATE:
             pump_on, flow = bool(msg.on), float(msg.commanded_flow_ml_s)
         elif item.topic == T.GRIPPER_STATE:
-            grip_force = float(msg.force_n)
+            grip.add(item.log_time_ns, float(msg.force_n))
         elif item.topic == T.EVENTS and msg.kind == msg.PHASE:
             phase, phase_since = msg.phase, item.log_time_ns
         yield item, step

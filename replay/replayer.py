@@ -269,7 +269,7 @@ def replay_log(
     wall0 = time.perf_counter()
     if view is not None:
         view.set_origin(log.start_time_ns)
-    for item, step in play(log, realtime=realtime):
+    for item, step in play(log, realtime=realtime, grip_window_s=pipeline.estimator.grip_window_s):
         if one_by_one:
             run.message(item)
             if step is not None:

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from schemas.errors import CheckpointError, DiskFullError
+from schemas.grip import check_window
 from training.model import ModelConfig, VisuoTactileNet, build_model
 from training.preprocess import TACTILE_INPUTS
 from training.tensorfile import (
@@ -85,6 +86,10 @@ class ModelInfo:
     tactile_input: str = "raw"
     """``raw``: the 27 values as logged (the paper); ``tared``: minus the trial's pre-contact
     baseline (:func:`schemas.tactile.pre_contact_baseline`). The statistics are of that input."""
+    grip_window_s: float = 0.0
+    """The grip force the model reads (a 28-input tactile branch) is the mean of the gripper's
+    readings over this many seconds up to the tactile frame, as the training dataset's
+    ``grip_force_n`` (:mod:`schemas.grip`); 0: the newest reading."""
     image_roi_px: list[int] | None = None
     """``[x, y, width, height]`` the labeler cut camera frames to before fitting them to
     ``stored_size`` (None: the whole frame); a raw frame is cut to it the same way."""
@@ -127,6 +132,7 @@ class ModelInfo:
         mode = raw.get("tactile_input", "raw")
         if mode not in TACTILE_INPUTS:
             raise ValueError(f"tactile input {mode!r}, this software knows {list(TACTILE_INPUTS)}")
+        check_window(raw.get("grip_window_s", 0.0))
         roi = raw.get("image_roi_px")
         if roi is not None and not (
             isinstance(roi, list) and len(roi) == 4 and all(isinstance(v, int) for v in roi)

@@ -89,6 +89,7 @@ def make_info(data: LoadedDataset, train_rows: np.ndarray, spec: FitSpec) -> Mod
         tactile_std=[float(v) for v in std],
         tactile_input=tactile,
         image_roi_px=None if m.image_roi_px is None else [int(v) for v in m.image_roi_px],
+        grip_window_s=float(m.grip_window_s),
         bin_width_ml=float(m.bin_width_ml),
         max_volume_ml=float(m.max_volume_ml),
         label_rule=m.label_rule,

@@ -38,6 +38,7 @@ class _Counting:
     uses_tactile = True
     needs_baseline = False
     reads_grip_force = False
+    grip_window_s = 0.0
     model_id = "counting"
 
     def __init__(self, half_width: float | None = None) -> None:

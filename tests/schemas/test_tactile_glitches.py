@@ -44,6 +44,7 @@ class _Recording:
     uses_tactile = True
     needs_baseline = False
     reads_grip_force = False
+    grip_window_s = 0.0
     model_id = "recording"
     interval_ml = None
 
