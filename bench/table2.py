@@ -406,7 +406,7 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"[table2 {time.monotonic() - t0:.0f} s, {i + 1}/{len(plan)}, about "
                 f"{_fmt_s(eta)} left] {cell.name}: E {mean_sd(s['error_ml'])} ml, ended "
-                f"{ended_text(s['ended_by'])} ({seconds:.0f} s)",
+                f"{ended_text(s['ended_by'], s['limit_below_target'])} ({seconds:.0f} s)",
                 flush=True,
             )
     ran = {c["name"] for c in done}

@@ -67,6 +67,14 @@ def fill_stats(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         if r.get("stop_estimate_ml") is not None and r.get("stop_ground_truth_ml") is not None
     ]
     ended = Counter(r.get("fill_stop") or f"not complete ({r.get('status')})" for r in runs)
+    # a fill the limit ended with the cup still below Ve: the pump delivered less than it was
+    # commanded, so the cup never held the target, and no estimate should have stopped it
+    short = sum(
+        r.get("fill_stop") == "volume_limit"
+        and r.get("final_ml") is not None
+        and float(r["final_ml"]) < float(r["target_ml"])
+        for r in runs
+    )
     inside = [
         bool(r["truth_in_interval_at_stop"])
         for r in runs
@@ -78,6 +86,7 @@ def fill_stats(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "final_minus_target_ml": _stats(signed),
         "estimate_error_at_stop_ml": _stats(at_stop),
         "ended_by": dict(sorted(ended.items())),
+        "limit_below_target": short,
         "truth_in_interval_at_stop": {"inside": sum(inside), "n": len(inside)},
     }
 
@@ -114,8 +123,10 @@ def mean_sd(s: dict[str, Any]) -> str:
     return text + (f" ± {_num(s['sd'])}" if s["sd"] is not None else " (n=1)")
 
 
-def ended_text(ended: dict[str, int]) -> str:
+def ended_text(ended: dict[str, int], below_target: int = 0) -> str:
     parts = [str(ended.get(k, 0)) for k in ENDINGS]
+    if below_target:
+        parts[1] += f" ({below_target} below Ve)"
     other = {k: n for k, n in ended.items() if k not in ENDINGS}
     text = " / ".join(parts)
     if other:
@@ -146,7 +157,7 @@ def fill_table(cells: Sequence[dict[str, Any]]) -> list[str]:
             f"| {c['variant']} | {c['stop_rule']} | {'on' if c['filter'] else 'off'} | "
             f"{c['flow_ml_s']:g} | {c['target_ml']:g} | {s['fills']} | "
             f"**{mean_sd(s['error_ml'])}** | {_num(s['final_minus_target_ml']['mean'], sign=True)}"
-            f" | {est_text} | {ended_text(s['ended_by'])} |"
+            f" | {est_text} | {ended_text(s['ended_by'], s['limit_below_target'])} |"
         )
     return lines
 
@@ -159,14 +170,17 @@ def endings_lines(cells: Sequence[dict[str, Any]]) -> list[str]:
         key = (c["variant"], c["stop_rule"])
         totals.setdefault(key, Counter()).update(s["ended_by"])
         totals[key]["fills"] += s["fills"]
+        totals[key]["below"] += s["limit_below_target"]
     lines = []
     for (variant, rule), t in totals.items():
         n = t["fills"]
         lim, tim = t.get("volume_limit", 0), t.get("time_limit", 0)
+        below = t.get("below", 0)
         lines.append(
             f"- {variant}, stop rule {rule}: {lim} of {n} fills "
             f"({100 * lim / n if n else math.nan:.1f} %) ended at the {MAX_VOLUME_ML:g} ml "
-            "safety limit, "
+            f"safety limit ({below} of them with the cup still below Ve, {lim - below} with "
+            f"the cup at or past Ve: an estimate that read low), "
             f"{tim} ({100 * tim / n if n else math.nan:.1f} %) at the time limit."
         )
     return lines

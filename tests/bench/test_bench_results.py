@@ -83,6 +83,22 @@ def test_e_is_target_against_final_volume_not_the_estimate() -> None:
     assert row.endswith("| 2 / 1 / 0 |")
     (line,) = table2.endings_lines([_fill_cell(runs)])
     assert "1 of 3 fills (33.3 %) ended at the 150 ml safety limit" in line
+    assert "(0 of them with the cup still below Ve, 1 with the cup at or past Ve" in line
+
+
+def test_a_fill_the_limit_ended_below_its_target_is_told_apart() -> None:
+    # the pump delivered less than commanded: the limit came with 76 ml in the cup for Ve 80
+    runs = [
+        _run(80.0, 81.0, 80.2, 80.1),
+        _run(80.0, 76.0, None, None),
+        _run(80.0, 83.0, None, None),
+    ]
+    s = table2.fill_stats(runs)
+    assert s["ended_by"] == {"controller": 1, "volume_limit": 2}
+    assert s["limit_below_target"] == 1
+    assert table2.fill_table([_fill_cell(runs)])[2].endswith("| 1 / 2 (1 below Ve) / 0 |")
+    (line,) = table2.endings_lines([_fill_cell(runs)])
+    assert "2 of 3 fills (66.7 %) ended at the 150 ml safety limit (1 of them with the cup " in line
 
 
 def test_wilson_and_newcombe_on_known_values() -> None:
