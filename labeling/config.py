@@ -32,7 +32,7 @@ class LabelConfig:
     """Pairs within this many seconds of a slip or deformation event are flagged."""
     grip_window_s: float = setting(GRIP_WINDOW_S, metavar="S", unit="s")
     """A pair's ``grip_force_n`` is the mean of the gripper's readings logged in the last S
-    seconds up to its tactile frame (0: the newest reading); see :mod:`schemas.grip`."""
+    seconds before its tactile frame (0: the newest reading; docs/dataset.md)."""
     events: str = setting("mark", choices=EVENT_MODES)
     """"mark": flagged pairs stay, named in ``flags``; "exclude": they are left out."""
     max_volume_ml: float | None = setting(
