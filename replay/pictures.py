@@ -97,7 +97,7 @@ def plot_fill(log_path: Path, out: Path) -> Path:
     _phase_markers(ax, log, t0)
     ax.set_xlabel("time since trial start (s)")
     ax.set_ylabel("volume (ml)")
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="center left")
     title = f"{log.metadata.trial_id}: estimate vs ground truth (green: pump on)"
     final = log.outcome.final_measured_volume_ml if log.outcome is not None else None
     if final is None and gt:
