@@ -162,6 +162,13 @@ def fill_table(cells: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _read_low(rule: str) -> str:
+    """Why a fill with the cup at or past Ve ran to the safety limit, under each stop rule."""
+    if rule == "interval":
+        return "the interval's lower end still below Ve"
+    return "an estimate that read low"
+
+
 def endings_lines(cells: Sequence[dict[str, Any]]) -> list[str]:
     """Per model and stop rule: how many of its fills ended at the safety and time limits."""
     totals: dict[tuple[str, str], Counter[str]] = {}
@@ -180,7 +187,7 @@ def endings_lines(cells: Sequence[dict[str, Any]]) -> list[str]:
             f"- {variant}, stop rule {rule}: {lim} of {n} fills "
             f"({100 * lim / n if n else math.nan:.1f} %) ended at the {MAX_VOLUME_ML:g} ml "
             f"safety limit ({below} of them with the cup still below Ve, {lim - below} with "
-            f"the cup at or past Ve: an estimate that read low), "
+            f"the cup at or past Ve: {_read_low(rule)}), "
             f"{tim} ({100 * tim / n if n else math.nan:.1f} %) at the time limit."
         )
     return lines

@@ -99,6 +99,10 @@ def test_a_fill_the_limit_ended_below_its_target_is_told_apart() -> None:
     assert table2.fill_table([_fill_cell(runs)])[2].endswith("| 1 / 2 (1 below Ve) / 0 |")
     (line,) = table2.endings_lines([_fill_cell(runs)])
     assert "2 of 3 fills (66.7 %) ended at the 150 ml safety limit (1 of them with the cup " in line
+    assert "1 with the cup at or past Ve: an estimate that read low" in line
+    # under the interval rule a fill stops late by design: its reason is the interval, not a bias
+    (line,) = table2.endings_lines([{**_fill_cell(runs), "stop_rule": "interval"}])
+    assert "1 with the cup at or past Ve: the interval's lower end still below Ve" in line
 
 
 def test_wilson_and_newcombe_on_known_values() -> None:
