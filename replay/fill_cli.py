@@ -292,6 +292,21 @@ def _fill(argv: Sequence[str] | None) -> int:
     return EXIT_BAD_INPUT
 
 
+def _after_stop_line(v: dict[str, Any]) -> str:
+    """Vg - target split in two: the estimate against the truth at the stopping frame (signed),
+    and what reached the cup after the stop (docs/results.md); empty without a ground truth."""
+    signed, after = v.get("estimate_minus_truth_at_stop_ml"), v.get("after_stop_ml")
+    if not signed or not after or not signed["n"] or not after["n"]:
+        return ""
+    secs = v.get("after_stop_s") or {}
+    lead = f" ({secs['mean']:.2f} s of the commanded flow)" if secs.get("n") else ""
+    side = "above" if signed["mean"] >= 0 else "below"
+    return (
+        f"\n    at the stop the estimate was {abs(signed['mean']):.1f} ml {side} the truth "
+        f"(mean); after the stop {after['mean']:.1f} ml more reached the cup{lead}"
+    )
+
+
 def _variant_line(name: str, v: dict[str, Any]) -> str:
     e, o, a = v["error_ml"], v["overshoot_ml"], v["estimate_error_at_stop_ml"]
     ways = ", ".join(f"{n} {how.replace('_', ' ')}" for how, n in v["stopped_by"].items())
@@ -308,6 +323,7 @@ def _variant_line(name: str, v: dict[str, Any]) -> str:
             if inside is None
             else f"; ground truth in the interval at {100 * inside:.0f} % of the stops"
         )
+        + _after_stop_line(v)
         + f"\n    slips in {v['runs_with_slip']}, excessive deformation "
         f"in {v['runs_with_deformation']}; grasp success {100 * v['grasp_success_rate']:.0f}%; "
         f"missed periods {v['missed_periods']} of {v['steps']} steps"

@@ -153,6 +153,24 @@ class FillRun:
         return abs(self.stop_estimate_ml - self.stop_ground_truth_ml)
 
     @property
+    def estimate_minus_truth_at_stop_ml(self) -> float | None:
+        """stop volume - ground truth then, signed. The first frame whose estimate reaches the
+        target is the one whose noise carried it over, so without the filter this is positive
+        on average even for an unbiased estimator (docs/results.md)."""
+        if self.stop_estimate_ml is None or self.stop_ground_truth_ml is None:
+            return None
+        return self.stop_estimate_ml - self.stop_ground_truth_ml
+
+    @property
+    def after_stop_ml(self) -> float | None:
+        """Vg - ground truth at the stopping frame: what reached the cup after the pump was told
+        to stop (the pump chain's dead time times the flow, plus the time from the truth's
+        sample to the frame); divided by the flow it is the lead ``--stop-lead-s`` wants."""
+        if self.final_ml is None or self.stop_ground_truth_ml is None:
+            return None
+        return self.final_ml - self.stop_ground_truth_ml
+
+    @property
     def truth_in_interval_at_stop(self) -> bool | None:
         if self.stop_low_ml is None or self.stop_high_ml is None:
             return None
@@ -177,6 +195,8 @@ class FillRun:
             "stop_estimate_ml": self.stop_estimate_ml,
             "stop_ground_truth_ml": self.stop_ground_truth_ml,
             "estimate_error_at_stop_ml": self.estimate_error_at_stop_ml,
+            "estimate_minus_truth_at_stop_ml": self.estimate_minus_truth_at_stop_ml,
+            "after_stop_ml": self.after_stop_ml,
             "stop_low_ml": self.stop_low_ml,
             "stop_high_ml": self.stop_high_ml,
             "truth_in_interval_at_stop": self.truth_in_interval_at_stop,
@@ -243,12 +263,21 @@ def summarise(runs: list[FillRun]) -> dict[str, Any]:
     """Over a list of runs of one variant: the paper's E = |Ve - Vg| (``error_ml``, over every
     run whose final volume is known, however its fill ended), the signed ``overshoot_ml``
     (Vg - target), the estimate's error at the stop (``estimate_error_at_stop_ml``, over the
-    runs the controller stopped), how often the ground truth lay in the interval at the stop,
+    runs the controller stopped; ``estimate_minus_truth_at_stop_ml`` signed), what reached the
+    cup after the stop (``after_stop_ml``, and as seconds of the commanded flow,
+    ``after_stop_s``), how often the ground truth lay in the interval at the stop,
     slips, deformations, the grasp success rate, and the closed-loop steps and missed periods
     (steps slower than the tactile period) of all runs."""
     errors = [r.error_ml for r in runs if r.error_ml is not None]
     overshoot = [r.overshoot_ml for r in runs if r.overshoot_ml is not None]
     at_stop = [r.estimate_error_at_stop_ml for r in runs]
+    signed = [r.estimate_minus_truth_at_stop_ml for r in runs]
+    after = [r.after_stop_ml for r in runs]
+    after_s = [
+        r.after_stop_ml / r.flow_ml_s
+        for r in runs
+        if r.after_stop_ml is not None and r.flow_ml_s is not None and r.flow_ml_s > 0
+    ]
     inside = [r.truth_in_interval_at_stop for r in runs if r.truth_in_interval_at_stop is not None]
     ok = [r.grasp_ok for r in runs]
     return {
@@ -257,6 +286,9 @@ def summarise(runs: list[FillRun]) -> dict[str, Any]:
         "error_ml": _stats(errors),
         "overshoot_ml": _stats(overshoot),
         "estimate_error_at_stop_ml": _stats([v for v in at_stop if v is not None]),
+        "estimate_minus_truth_at_stop_ml": _stats([v for v in signed if v is not None]),
+        "after_stop_ml": _stats([v for v in after if v is not None]),
+        "after_stop_s": _stats(after_s),
         "truth_in_interval_at_stop": (sum(inside) / len(inside)) if inside else None,
         "slips": sum(r.slips for r in runs),
         "deformations": sum(r.deformations for r in runs),

@@ -147,6 +147,13 @@ def test_summary_gives_the_papers_error_and_the_estimates_error_at_the_stop(
         assert run["estimate_error_at_stop_ml"] == pytest.approx(
             abs(run["stop_estimate_ml"] - truth)
         )
+        # Vg - Ve split in two signed terms: the estimate against the truth at the stop, and
+        # what reached the cup after it (the pump chain's dead time, positive)
+        assert run["estimate_minus_truth_at_stop_ml"] == pytest.approx(
+            run["stop_estimate_ml"] - truth
+        )
+        assert run["after_stop_ml"] == pytest.approx(run["final_ml"] - truth)
+        assert run["after_stop_ml"] > 0.0
         assert run["stop_low_ml"] is None and run["truth_in_interval_at_stop"] is None
         assert run["baseline_frames"] >= MIN_BASELINE_FRAMES
     errors = [r["error_ml"] for r in detail]
@@ -154,6 +161,9 @@ def test_summary_gives_the_papers_error_and_the_estimates_error_at_the_stop(
     assert summary["error_ml"] == variant["error_ml"]
     at_stop = [r["estimate_error_at_stop_ml"] for r in detail]
     assert variant["estimate_error_at_stop_ml"]["mean"] == pytest.approx(sum(at_stop) / 2)
+    after = [r["after_stop_ml"] / r["flow_ml_s"] for r in detail]
+    assert variant["after_stop_s"]["mean"] == pytest.approx(sum(after) / 2)
+    assert variant["after_stop_ml"]["n"] == variant["estimate_minus_truth_at_stop_ml"]["n"] == 2
     assert summary["stop_rule"] == "estimate" and summary["interval_ml"] is None
     assert {"slips", "deformations", "grasp_success_rate", "overshoot_ml"} <= set(variant)
     assert "abs_overshoot_ml" not in variant  # that is E now
