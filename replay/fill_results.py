@@ -165,7 +165,8 @@ class FillRun:
     def after_stop_ml(self) -> float | None:
         """Vg - ground truth at the stopping frame: what reached the cup after the pump was told
         to stop (the pump chain's dead time times the flow, plus the time from the truth's
-        sample to the frame); divided by the flow it is the lead ``--stop-lead-s`` wants."""
+        sample to the frame); divided by the flow, plus half a tactile period, it is the lead
+        ``--stop-lead-s`` wants."""
         if self.final_ml is None or self.stop_ground_truth_ml is None:
             return None
         return self.final_ml - self.stop_ground_truth_ml
