@@ -12,14 +12,17 @@ pixels than the full frame has. This measures, in one run on the same frames:
   quality-90 JPEG, which training decodes);
 - what it moves in a checkpoint's estimates: the mean and largest absolute change of the
   volumes (ml) the checkpoint's network gives for the same frames, the image alone (a
-  vision-only model, the most sensitive to pixels; issue criterion: within 0.1 ml).
+  vision-only model, the most sensitive to pixels), and each path's mean absolute error
+  against the logs' ground truth (an inference path may cost at most 0.1 ml of it). Use logs
+  the model did not train on for the error.
 
-Inputs: fill logs with camera frames and a vision-only checkpoint with an image region, e.g. a
-``make demo`` run's (the defaults)::
+Inputs: fill logs with camera frames and a vision-only checkpoint with an image region. The
+defaults are a ``make demo`` run's: its closed-loop fills (worlds its models never saw) and its
+vision-only model::
 
     .venv/bin/python bench/bench_reduced_decode.py
-    .venv/bin/python bench/bench_reduced_decode.py --logs 'runs/demo/raw_fill/*.mcap' \\
-        --model runs/demo/train/vision-multi/model.ckpt
+    .venv/bin/python bench/bench_reduced_decode.py --logs 'runs/demo/fills/*.mcap' \\
+        --model runs/demo/train/vision-multi/model.ckpt --frames 2000
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--logs", default=str(ROOT / "runs/demo/raw_fill/*.mcap"), help="glob")
+    ap.add_argument("--logs", default=str(ROOT / "runs/demo/fills/*.mcap"), help="glob")
     ap.add_argument("--model", type=Path, default=ROOT / "runs/demo/train/vision-multi/model.ckpt")
     ap.add_argument("--frames", type=int, default=300, help="camera frames to use (default 300)")
     args = ap.parse_args(argv)
@@ -68,9 +71,17 @@ def main(argv: list[str] | None = None) -> int:
     stored = (int(info.stored_size[0]), int(info.stored_size[1]))
     side = resize_size_for(info.input_size)
     frames: list[bytes] = []
+    truth: list[float] = []
     for p in paths:
-        frames += [bytes(m.message.data) for m in open_log(Path(p)).messages([T.CAMERA])]
-    frames = frames[:: max(1, len(frames) // args.frames)][: args.frames]
+        log = open_log(Path(p))
+        gt = [(m.log_time_ns, m.message.volume_ml) for m in log.messages([T.GROUND_TRUTH])]
+        gt_t = np.array([t for t, _ in gt], dtype=np.float64)
+        gt_v = np.array([v for _, v in gt], dtype=np.float64)
+        for m in log.messages([T.CAMERA]):
+            frames.append(bytes(m.message.data))
+            truth.append(float(np.interp(m.log_time_ns, gt_t, gt_v)) if gt else np.nan)
+    keep = slice(None, None, max(1, len(frames) // args.frames))
+    frames, volumes = frames[keep][: args.frames], np.asarray(truth[keep][: args.frames])
 
     def fitted(jpeg: bytes, reduced: bool) -> np.ndarray:
         flag = cv2.IMREAD_REDUCED_COLOR_2 if reduced else cv2.IMREAD_COLOR
@@ -129,6 +140,16 @@ def main(argv: list[str] | None = None) -> int:
     for name, v in (("reduced decode", v_red), ("stored JPEG", v_sto)):
         dv = np.abs(v - v_full)
         print(f"  estimates, |full - {name}|: mean {dv.mean():.3f} ml, largest {dv.max():.2f} ml")
+    known = np.isfinite(volumes) & (volumes > 1.0)  # the cup holds liquid: the level is seen
+    if known.any():
+        maes = {
+            name: float(np.mean(np.abs(v[known] - volumes[known])))
+            for name, v in (("full", v_full), ("reduced", v_red), ("stored JPEG", v_sto))
+        }
+        print(
+            f"  error against the logged ground truth ({int(known.sum())} frames with liquid): "
+            + ", ".join(f"{k} {m:.2f} ml" for k, m in maes.items())
+        )
     return 0
 
 
