@@ -28,6 +28,7 @@ vision-only model::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import glob
 import sys
 import time
@@ -38,12 +39,13 @@ import cv2
 import numpy as np
 import torch
 
-from labeling.contract import JPEG_QUALITY, fit_image
+from labeling.contract import JPEG_QUALITY
+from labeling.images import reencode_jpeg
+from replay.player import ground_truth_at, ground_truth_series
 from schemas import topics as T
 from schemas.log import open_log
 from training.checkpoint import load_checkpoint
-from training.inference import predict_batch
-from training.preprocess import resize_size_for
+from training.inference import model_image, predict_batch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -69,83 +71,72 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     roi = [int(v) for v in info.image_roi_px]
     stored = (int(info.stored_size[0]), int(info.stored_size[1]))
-    side = resize_size_for(info.input_size)
+    # the same checkpoint geometry with the region in half-scale pixels: model_image and
+    # predict_batch then cut and fit a half-scale decode as they do a full one
+    half_info = dataclasses.replace(info, image_roi_px=[v // 2 for v in roi])
     frames: list[bytes] = []
-    truth: list[float] = []
+    truth: list[np.ndarray] = []
     for p in paths:
         log = open_log(Path(p))
-        gt = [(m.log_time_ns, m.message.volume_ml) for m in log.messages([T.GROUND_TRUTH])]
-        gt_t = np.array([t for t, _ in gt], dtype=np.float64)
-        gt_v = np.array([v for _, v in gt], dtype=np.float64)
-        for m in log.messages([T.CAMERA]):
-            frames.append(bytes(m.message.data))
-            truth.append(float(np.interp(m.log_time_ns, gt_t, gt_v)) if gt else np.nan)
+        cams = [(m.log_time_ns, bytes(m.message.data)) for m in log.messages([T.CAMERA])]
+        frames += [jpeg for _, jpeg in cams]
+        times = np.asarray([t for t, _ in cams], dtype=np.int64)
+        truth.append(ground_truth_at(times, *ground_truth_series(log)))
     keep = slice(None, None, max(1, len(frames) // args.frames))
-    frames, volumes = frames[keep][: args.frames], np.asarray(truth[keep][: args.frames])
+    frames, volumes = frames[keep][: args.frames], np.concatenate(truth)[keep][: args.frames]
 
-    def fitted(jpeg: bytes, reduced: bool) -> np.ndarray:
-        flag = cv2.IMREAD_REDUCED_COLOR_2 if reduced else cv2.IMREAD_COLOR
-        bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), flag)
-        region = [v // 2 for v in roi] if reduced else roi
-        return fit_image(bgr, size=stored, fit=info.image_fit, roi_px=region)
+    def half(jpeg: bytes) -> np.ndarray:
+        """The frame decoded at 1/2 scale in the DCT domain, BGR."""
+        return cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
 
     def stored_jpeg(jpeg: bytes) -> bytes:
-        ok, enc = cv2.imencode(
-            ".jpg", fitted(jpeg, False), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-        )
-        assert ok
-        return enc.tobytes()
+        """The frame as the labeler stores it (what training decodes)."""
+        out = reencode_jpeg(jpeg, size=stored, fit=info.image_fit, quality=JPEG_QUALITY, roi_px=roi)
+        assert out is not None
+        return out
 
-    def prepared(f: Callable[[bytes], np.ndarray]) -> list[np.ndarray]:
-        return [cv2.resize(f(b), (side, side), interpolation=cv2.INTER_AREA) for b in frames]
-
-    times = {}
-    for name, reduced in (("full decode", False), ("reduced decode (1/2)", True)):
+    inputs: dict[str, Callable[[bytes], bytes | np.ndarray]] = {
+        "full": lambda b: b,  # what the estimator and the replay run
+        "reduced": half,
+        "stored JPEG": stored_jpeg,
+    }
+    geometry = {"full": info, "reduced": half_info, "stored JPEG": info}
+    times_ms = {}
+    for name in ("full", "reduced"):
         t0 = time.perf_counter()
-        prepared(lambda b, r=reduced: fitted(b, r))
-        times[name] = (time.perf_counter() - t0) / len(frames) * 1e3
-    full = prepared(lambda b: fitted(b, False))
-    reduced = prepared(lambda b: fitted(b, True))
-    via_store = prepared(lambda b: cv2.imdecode(np.frombuffer(stored_jpeg(b), np.uint8), 1))
-    d_red = float(
-        np.mean(
-            [
-                np.abs(a.astype(int) - c.astype(int)).mean()
-                for a, c in zip(full, reduced, strict=True)
-            ]
-        )
-    )
-    d_sto = float(
-        np.mean(
-            [
-                np.abs(a.astype(int) - c.astype(int)).mean()
-                for a, c in zip(full, via_store, strict=True)
-            ]
-        )
-    )
+        for b in frames:
+            model_image(inputs[name](b), geometry[name])
+        times_ms[name] = (time.perf_counter() - t0) / len(frames) * 1e3
+    px = {
+        k: torch.stack([model_image(inputs[k](b), geometry[k]) for b in frames]).to(torch.int16)
+        for k in inputs
+    }
     with torch.no_grad():
-        v_full, _ = predict_batch(model, info, [fitted(b, False) for b in frames], None)
-        v_red, _ = predict_batch(model, info, [fitted(b, True) for b in frames], None)
-        v_sto, _ = predict_batch(model, info, [stored_jpeg(b) for b in frames], None)
+        vol = {
+            k: predict_batch(model, geometry[k], [inputs[k](b) for b in frames], None)[0]
+            for k in inputs
+        }
     print(
         f"{len(frames)} camera frames from {len(paths)} logs; model {args.model} "
         f"({info.input_size} px, region {roi}, stored {stored[1]} x {stored[0]})"
     )
-    for name, ms in times.items():
-        print(f"  {name}: {ms:.2f} ms a frame")
-    print(f"  reduced / full time: {times['reduced decode (1/2)'] / times['full decode']:.2f}")
+    print(f"  full decode: {times_ms['full']:.2f} ms a frame (training.inference.model_image)")
+    print(f"  reduced decode (1/2): {times_ms['reduced']:.2f} ms a frame")
+    print(f"  reduced / full time: {times_ms['reduced'] / times_ms['full']:.2f}")
+
+    def pixel_diff(k: str) -> float:
+        return float((px[k] - px["full"]).abs().float().mean())
+
     print(
-        f"  pixels, mean |full - reduced|: {d_red:.2f}; |full - stored JPEG| (training's): {d_sto:.2f}"
+        f"  model input pixels, mean |full - reduced|: {pixel_diff('reduced'):.2f}; "
+        f"|full - stored JPEG| (training's): {pixel_diff('stored JPEG'):.2f}"
     )
-    for name, v in (("reduced decode", v_red), ("stored JPEG", v_sto)):
-        dv = np.abs(v - v_full)
-        print(f"  estimates, |full - {name}|: mean {dv.mean():.3f} ml, largest {dv.max():.2f} ml")
+    for k in ("reduced", "stored JPEG"):
+        dv = np.abs(vol[k] - vol["full"])
+        print(f"  estimates, |full - {k}|: mean {dv.mean():.3f} ml, largest {dv.max():.2f} ml")
     known = np.isfinite(volumes) & (volumes > 1.0)  # the cup holds liquid: the level is seen
     if known.any():
-        maes = {
-            name: float(np.mean(np.abs(v[known] - volumes[known])))
-            for name, v in (("full", v_full), ("reduced", v_red), ("stored JPEG", v_sto))
-        }
+        maes = {k: float(np.mean(np.abs(v[known] - volumes[known]))) for k, v in vol.items()}
         print(
             f"  error against the logged ground truth ({int(known.sum())} frames with liquid): "
             + ", ".join(f"{k} {m:.2f} ml" for k, m in maes.items())
