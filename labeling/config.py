@@ -10,7 +10,7 @@ from typing import Any, Final
 from labeling.contract import DATASET_VERSION, IMAGE_FITS, IMAGE_ROIS, IMAGE_SIZE, JPEG_QUALITY
 from schemas.errors import ConfigError
 from schemas.events import FLAG_KINDS, SETTLE_S
-from schemas.grip import GRIP_WINDOW_S, MAX_GRIP_WINDOW_S
+from schemas.grip import GRIP_WINDOW_S, MAX_GRIP_WINDOW_S, check_window
 from schemas.settings import setting
 
 LABELER_VERSION: Final = "3"
@@ -65,10 +65,12 @@ class LabelConfig:
             raise ConfigError(f"--settle-s {self.settle_s}: give 0 to 60 s")
         if not 0 <= self.event_window_s <= 60:
             raise ConfigError(f"--event-window-s {self.event_window_s}: give 0 to 60 s")
-        if not 0 <= self.grip_window_s <= MAX_GRIP_WINDOW_S:
+        try:
+            check_window(self.grip_window_s)
+        except ValueError:
             raise ConfigError(
                 f"--grip-window-s {self.grip_window_s}: give 0 to {MAX_GRIP_WINDOW_S:g} s"
-            )
+            ) from None
         if self.events not in EVENT_MODES:
             raise ConfigError(f"--events {self.events!r}: use one of {', '.join(EVENT_MODES)}")
         if self.max_volume_ml is not None and not 0 < self.max_volume_ml <= 10_000:
