@@ -7,7 +7,8 @@ Layout of RUN/::
     table.md, metrics.json    Table 1 analog (mean +/- standard error over folds)
     <variant>/fold<k>/metrics.json   one held-out fold (and its per-epoch history)
     <variant>/fold<k>/predictions.npz   its held-out frames: rows, trial ids, predicted and
-                              true volumes (what the interval of the all-data model is made of)
+                              true volumes (what the interval of the all-data model is made of);
+                              a late-fused model's also each head's volume and the weight
     <variant>/fold<k>/last.pt        while a fold trains: the resumable state
     <variant>/final/metrics.json     the all-data model's history
     <variant>/model.ckpt      the all-data model (training.checkpoint)
@@ -30,6 +31,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +52,9 @@ from training.held_out import (
     HeldOut,
     VariantResult,
     fold_record,
+    fuse_late,
     held_out_rows,
+    late_weights,
     read_fold_metrics,
     variant_interval,
 )
@@ -91,6 +95,10 @@ def _run_variant(
             n_classes=data.manifest.n_classes,
             tactile_branch=plan.preset.tactile_branch,  # type: ignore[arg-type]
             tactile_inputs=N_CHANNELS + 1 if plan.preset.grip_force_input else N_CHANNELS,
+            # late fusion weighs two regression heads: a fused model that has one
+            fusion=plan.preset.fusion  # type: ignore[arg-type]
+            if variant.modality == "fused" and variant.task != "cls"
+            else "concat",
         ),
         preset=plan.preset,
         seed=plan.seed,
@@ -108,10 +116,20 @@ def _run_variant(
         _model_done(plan, ctx, job)
         result.folds.append(done)
         histories[f"fold {fold.index}"] = done.history
+    if spec.config.fusion == "late":
+        result.fusion_weight = _fuse_folds(plan, data, ctx, result, vdir, folds)
     result.interval = variant_interval(result)
     if plan.final_models:
         histories["final"] = _final_model(
-            plan, data, ctx, spec, vdir, signature_base, job, result.interval
+            plan,
+            data,
+            ctx,
+            spec,
+            vdir,
+            signature_base,
+            job,
+            result.interval,
+            fusion_weight=result.fusion_weight,
         )
         _model_done(plan, ctx, job)
     if ctx.is_main:
@@ -120,6 +138,44 @@ def _run_variant(
         except OSError as exc:  # a failed write names no file (or a temporary one)
             raise OSError(exc.errno, exc.strerror, str(vdir / "curves.png")) from None
     return result
+
+
+def _fuse_folds(
+    plan: ExperimentPlan,
+    data: LoadedDataset,
+    ctx: DistContext,
+    result: VariantResult,
+    vdir: Path,
+    folds: list[Fold],
+) -> float:
+    """A late-fused variant's folds, once all are trained: each fold's volumes made of its two
+    heads with the weight chosen on the other folds (:func:`training.held_out.late_weights`),
+    its predictions and metrics rewritten with them; returns the weight over all folds (the
+    all-data model's). A fold whose heads were not recorded keeps its touch-only volumes and
+    leaves the all-data model at weight 0."""
+    held = [f.held_out for f in result.folds]
+    if any(h is None or h.heads_ml is None for h in held):
+        return 0.0
+    complete = [h for h in held if h is not None]
+    per_fold, overall = late_weights(complete)
+    for done, h, weight, fold in zip(result.folds, complete, per_fold, folds, strict=True):
+        fused = fuse_late(h, weight, max_volume_ml=data.manifest.max_volume_ml)
+        err = fused.pred_ml - fused.true_ml
+        done.metrics = replace(
+            done.metrics,
+            mae_ml=float(np.abs(err).mean()) if len(err) else float("nan"),
+            rmse_ml=float(np.sqrt((err**2).mean())) if len(err) else float("nan"),
+        )
+        done.held_out = fused
+        if ctx.is_main:
+            fdir = vdir / f"fold{fold.index}"
+            fused.save(fdir / PREDICTIONS)
+            raw = json.loads((fdir / "metrics.json").read_text(encoding="utf-8"))
+            raw["metrics"] = done.metrics.to_dict()
+            raw["fusion_weight"] = weight
+            write_json(fdir / "metrics.json", raw)
+    ctx.barrier()
+    return overall
 
 
 def _run_fold(
@@ -156,6 +212,7 @@ def _run_fold(
         job=job,
     )
     rows = held_out_rows(data, fold, plan.preset.eval_frames_per_trial)
+    heads: dict[str, np.ndarray] = {}
     pred, correct = predict_rows(
         model,
         info,
@@ -164,8 +221,10 @@ def _run_fold(
         ctx=ctx,
         batch_size=plan.preset.batch_size,
         num_workers=plan.num_workers,
+        heads=heads,
     )
-    held = HeldOut(rows, data.pairs.trial_id[rows], pred, data.pairs.volume_ml[rows])
+    # a late-fused fold is scored at weight 0 (touch) until all folds are in (_fuse_folds)
+    held = HeldOut(rows, data.pairs.trial_id[rows], pred, data.pairs.volume_ml[rows], heads or None)
     metrics = fold_record(held, spec.config.has_cls, correct, fold.index)
     test_trials = sorted(set(data.pairs.trial_id[fold.test].tolist()))
     if ctx.is_main:
@@ -186,10 +245,12 @@ def _final_model(
     signature_base: dict[str, Any],
     job: JobProgress,
     interval: IntervalCheck | None = None,
+    *,
+    fusion_weight: float | None = None,
 ) -> list[dict[str, Any]]:
     """The variant trained on all data, saved as ``<variant>/model.ckpt`` with the
     cross-validated interval's half-width (``interval_ml``, None when it is not finite or
-    not known)."""
+    not known) and, late-fused, the image head's weight chosen on all folds' held-out frames."""
     fdir = vdir / "final"
     ckpt = vdir / "model.ckpt"
     done = read_fold_metrics(fdir / "metrics.json")
@@ -218,6 +279,8 @@ def _final_model(
     if interval is not None and math.isfinite(interval.half_width_ml):
         info.interval_ml = float(interval.half_width_ml)
         info.interval_level = float(interval.level)
+    if fusion_weight is not None and spec.config.fusion == "late":
+        model.fusion_weight.fill_(fusion_weight)
     if ctx.is_main:
         save_checkpoint(ckpt, model, info)
         last = history[-1] if history else {}
@@ -235,6 +298,7 @@ def _final_model(
             "model_id": info.model_id,
             "interval_ml": info.interval_ml,
             "interval_level": info.interval_level,
+            **({"fusion_weight": fusion_weight} if spec.config.fusion == "late" else {}),
         }
         write_json(fdir / "metrics.json", record)
         (fdir / "last.pt").unlink(missing_ok=True)

@@ -28,6 +28,11 @@ class HeldOut:
     trial_id: np.ndarray
     pred_ml: np.ndarray
     true_ml: np.ndarray
+    heads_ml: dict[str, np.ndarray] | None = None
+    """A late-fused model's two heads' own volumes (ml, ``"touch"`` and ``"image"``), from which
+    :func:`fuse_late` makes ``pred_ml``; None for other models."""
+    fusion_weight: float | None = None
+    """The image head's weight ``pred_ml`` was made with (late fusion), chosen on other folds."""
 
     @property
     def abs_error_ml(self) -> np.ndarray:
@@ -36,14 +41,18 @@ class HeldOut:
     def save(self, path: Path) -> None:
         """``foldK/predictions.npz`` (written atomically; plain arrays, no pickles)."""
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        arrays: dict[str, np.ndarray] = {
+            "rows": self.rows.astype(np.int64),
+            "trial_id": self.trial_id.astype(str),
+            "pred_ml": self.pred_ml.astype(np.float64),
+            "true_ml": self.true_ml.astype(np.float64),
+        }
+        for key, values in (self.heads_ml or {}).items():
+            arrays[f"head_{key}_ml"] = values.astype(np.float64)
+        if self.fusion_weight is not None:
+            arrays["fusion_weight"] = np.asarray(self.fusion_weight, dtype=np.float64)
         with tmp.open("wb") as f:
-            np.savez(
-                f,
-                rows=self.rows.astype(np.int64),
-                trial_id=self.trial_id.astype(str),
-                pred_ml=self.pred_ml.astype(np.float64),
-                true_ml=self.true_ml.astype(np.float64),
-            )
+            np.savez(f, **arrays)  # type: ignore[arg-type]
         os.replace(tmp, path)
 
     @classmethod
@@ -52,10 +61,16 @@ class HeldOut:
         try:
             with np.load(path, allow_pickle=False) as z:
                 out = cls(z["rows"], z["trial_id"].astype(object), z["pred_ml"], z["true_ml"])
+                heads = {k[5:-3]: z[k] for k in z.files if k.startswith("head_")}
+                out.heads_ml = heads or None
+                if "fusion_weight" in z.files:
+                    out.fusion_weight = float(z["fusion_weight"])
         except (OSError, ValueError, KeyError):
             return None
         n = len(out.rows)
-        return out if len(out.trial_id) == len(out.pred_ml) == len(out.true_ml) == n else None
+        sizes = [len(out.trial_id), len(out.pred_ml), len(out.true_ml)]
+        sizes += [len(v) for v in (out.heads_ml or {}).values()]
+        return out if all(size == n for size in sizes) else None
 
 
 @dataclass(slots=True)
@@ -69,6 +84,8 @@ class FoldResult:
 class VariantResult:
     folds: list[FoldResult] = field(default_factory=list)
     interval: IntervalCheck | None = None
+    fusion_weight: float | None = None
+    """A late-fused variant's image-head weight over all folds (the all-data model's)."""
 
     @property
     def metrics(self) -> list[FoldMetrics]:
@@ -99,6 +116,41 @@ def fold_record(held: HeldOut, has_cls: bool, correct: np.ndarray, fold: int) ->
         n_test=n,
         n_test_trials=len(set(held.trial_id.tolist())),
     )
+
+
+def fuse_late(held: HeldOut, weight: float, *, max_volume_ml: float) -> HeldOut:
+    """``held`` with ``pred_ml`` made of its two heads' volumes with the image head's
+    ``weight``, clipped to ``[0, max_volume_ml]`` as the serving path clips
+    (:func:`training.inference.volumes_from_outputs`)."""
+    if held.heads_ml is None:
+        raise ValueError("these held-out frames carry no per-head volumes")
+    touch, image = held.heads_ml["touch"], held.heads_ml["image"]
+    pred = np.clip(touch + weight * (image - touch), 0.0, max_volume_ml)
+    return HeldOut(held.rows, held.trial_id, pred, held.true_ml, held.heads_ml, weight)
+
+
+def late_weights(held: list[HeldOut]) -> tuple[list[float], float]:
+    """The image head's weight for each fold, chosen on the *other* folds' held-out frames
+    (cross-fitting: no fold's own truth picks its weight), and the weight over all folds (for
+    the model trained on all data); :func:`training.model.late_fusion_weight` of the heads'
+    errors."""
+    from training.model import late_fusion_weight  # torch; kept out of the tables' imports
+
+    def errors(parts: list[HeldOut]) -> tuple[np.ndarray, np.ndarray]:
+        heads = [h.heads_ml for h in parts if h.heads_ml is not None]
+        truth = [h.true_ml for h in parts if h.heads_ml is not None]
+        if not heads:
+            return np.zeros(0), np.zeros(0)
+        return (
+            np.concatenate([h["touch"] for h in heads]) - np.concatenate(truth),
+            np.concatenate([h["image"] for h in heads]) - np.concatenate(truth),
+        )
+
+    per_fold = [
+        late_fusion_weight(*errors([h for j, h in enumerate(held) if j != i]))
+        for i in range(len(held))
+    ]
+    return per_fold, late_fusion_weight(*errors(held))
 
 
 def variant_interval(result: VariantResult) -> IntervalCheck | None:

@@ -25,11 +25,22 @@ def task_loss(
 
     Classification-only: CE; regression-only: MSE; multi-task: ``lambda_cls * CE + lambda_reg
     * MSE``. Single-task losses are unweighted, as their scale does not change the optimum.
+    A late-fused model's CE and MSE are the sums of its two branches' heads' (:class:`training.model.ModelConfig`).
     """
     parts: dict[str, Tensor] = {}
-    if config.has_cls:
+    if config.has_cls and config.fusion == "late":
+        parts["ce"] = F.cross_entropy(out["logits_touch"].float(), label) + F.cross_entropy(
+            out["logits_image"].float(), label
+        )
+    elif config.has_cls:
         parts["ce"] = F.cross_entropy(out["logits"].float(), label)
-    if config.has_reg:
+    if config.fusion == "late":
+        # each branch's head learns the volume on its own (as its single-modality model
+        # would); their weight is chosen after training, from held-out frames
+        parts["mse"] = F.mse_loss(out["volume_touch"].float(), volume_norm) + F.mse_loss(
+            out["volume_image"].float(), volume_norm
+        )
+    elif config.has_reg:
         parts["mse"] = F.mse_loss(out["volume"].float(), volume_norm)
     if config.task == "multi":
         total = lambda_cls * parts["ce"] + lambda_reg * parts["mse"]

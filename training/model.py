@@ -4,7 +4,8 @@ Following Zhu et al., the image branch is ResNet-34 up to its global average poo
 followed by a fully-connected layer of 512 units; the tactile branch maps the 27 normalised flux
 values through a fully-connected layer of 27 units. The branches are concatenated and feed a
 classification head (one logit per 10 ml bin) and a regression head (volume / max volume).
-Vision-only and tactile-only variants drop the other branch; single-task variants drop the other
+A ``late``-fused model (ours, :attr:`ModelConfig.fusion`) gives each branch its own regression
+head and weighs their volumes by their held-out errors instead. Vision-only and tactile-only variants drop the other branch; single-task variants drop the other
 head.
 
 The ResNet is written here with parameter names identical to ``torchvision.models.resnet34``,
@@ -28,9 +29,11 @@ from schemas.errors import CheckpointError
 from schemas.tactile import N_CHANNELS
 from training.tensorfile import read_tensor_file  # the one safe reader for weight files
 from training.variants import (  # re-exported: replay and the vt-train CLI name them from here
+    FUSIONS,
     MODALITIES,
     TACTILE_BRANCHES,
     TASKS,
+    Fusion,
     Modality,
     TactileBranch,
     Task,
@@ -146,6 +149,14 @@ class ModelConfig:
     tactile_inputs: int = N_CHANNELS
     """Values the tactile branch reads: the 27 skin channels, plus the gripper's measured force
     when 28."""
+    fusion: Fusion = "concat"
+    """How a fused model's volume is made. ``concat``: the paper's, one regression head on the
+    concatenated features (with ``poly2``: the touch law plus an image head started at zero).
+    ``late``: each branch has its own regression head, trained on the volume as its
+    single-modality model would be, and the volume is ``touch + w * (image - touch)`` with the
+    weight ``w`` (the buffer ``fusion_weight``) chosen after training from held-out errors
+    (:func:`late_fusion_weight`). The classification head reads the concatenated features
+    either way."""
 
     def __post_init__(self) -> None:
         if self.modality not in MODALITIES:
@@ -162,6 +173,13 @@ class ModelConfig:
             )
         if self.tactile_inputs not in (N_CHANNELS, N_CHANNELS + 1):
             raise ValueError(f"tactile inputs {self.tactile_inputs}: expected 27 or 28")
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"fusion {self.fusion!r} not one of {FUSIONS}")
+        if self.fusion == "late" and not (self.modality == "fused" and self.has_reg):
+            raise ValueError(
+                f"late fusion combines two regression heads: a {self.modality}-{self.task} "
+                "model has not both"
+            )
 
     @property
     def uses_image(self) -> bool:
@@ -233,9 +251,12 @@ class VisuoTactileNet(nn.Module):
     absent from the output dict.
     """
 
+    fusion_weight: Tensor
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
+        late = config.fusion == "late"
         width = 0
         self.backbone: ResNet | None = None
         self.image_fc: nn.Linear | None = None
@@ -246,6 +267,7 @@ class VisuoTactileNet(nn.Module):
             width += config.image_features
         self.tactile_poly: Poly2 | None = None
         self.tactile_reg: nn.Linear | None = None
+        self.touch_head: nn.Linear | None = None
         learned = width  # features from learned layers (the regression head reads these)
         if config.uses_tactile and config.tactile_branch == "poly2":
             self.tactile_poly = Poly2(config.tactile_inputs)
@@ -256,11 +278,25 @@ class VisuoTactileNet(nn.Module):
         elif config.uses_tactile:
             self.tactile_fc = nn.Linear(config.tactile_inputs, config.tactile_features)
             width += config.tactile_features
-            learned = width
+            if late:
+                self.touch_head = nn.Linear(config.tactile_features, 1)
+            else:
+                learned = width
         self.relu = nn.ReLU(inplace=True)
-        self.cls_head = nn.Linear(width, config.n_classes) if config.has_cls else None
+        self.touch_cls: nn.Linear | None = None
+        self.cls_head: nn.Linear | None = None
+        if late and config.has_cls:
+            # each branch classifies on its own features, as its single-modality model does
+            self.cls_head = nn.Linear(config.image_features, config.n_classes)
+            self.touch_cls = nn.Linear(width - config.image_features, config.n_classes)
+        elif config.has_cls:
+            self.cls_head = nn.Linear(width, config.n_classes)
         self.reg_head = nn.Linear(learned, 1) if config.has_reg and learned else None
-        if self.reg_head is not None and self.tactile_reg is not None:
+        if late:
+            # late fusion: reg_head is the image branch's own volume head; the weight of the
+            # image estimate is set after training (0 until then: the touch estimate)
+            self.register_buffer("fusion_weight", torch.zeros(1))
+        elif self.reg_head is not None and self.tactile_reg is not None:
             # a fused model starts from the touch law; the image branch learns what it adds
             nn.init.zeros_(self.reg_head.weight)
             nn.init.zeros_(self.reg_head.bias)
@@ -283,6 +319,8 @@ class VisuoTactileNet(nn.Module):
         # concatenation fusion; a single-branch model passes its features through
         features = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
         out: dict[str, Tensor] = {}
+        if self.config.fusion == "late":
+            return self._late(parts, poly, out)
         if self.cls_head is not None:
             out["logits"] = self.cls_head(features)
         if self.config.has_reg:
@@ -295,6 +333,35 @@ class VisuoTactileNet(nn.Module):
                 volume = law if volume is None else volume + law
             assert volume is not None
             out["volume"] = volume
+        return out
+
+    def _late(
+        self, parts: list[Tensor], poly: Tensor | None, out: dict[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """Late fusion's outputs: each branch's own heads (``volume_image``, ``volume_touch``,
+        ``logits_image``, ``logits_touch``) and their mix at the weight ``w``: the volume
+        ``touch + w * (image - touch)`` and, for a class head, ``(1 - w) * log_softmax(touch) +
+        w * log_softmax(image)`` as ``logits``."""
+        assert self.reg_head is not None
+        w = self.fusion_weight
+        image_volume = self.reg_head(parts[0]).squeeze(1)
+        if self.tactile_reg is not None and poly is not None:
+            touch_volume = self.tactile_reg(poly).squeeze(1)
+        else:
+            assert self.touch_head is not None
+            touch_volume = self.touch_head(parts[1]).squeeze(1)
+        out["volume_image"] = image_volume
+        out["volume_touch"] = touch_volume
+        out["volume"] = touch_volume + w.to(touch_volume.dtype) * (image_volume - touch_volume)
+        if self.cls_head is not None and self.touch_cls is not None:
+            image_logits = self.cls_head(parts[0])
+            touch_logits = self.touch_cls(parts[1])
+            out["logits_image"] = image_logits
+            out["logits_touch"] = touch_logits
+            wl = w.to(image_logits.dtype)
+            out["logits"] = (1 - wl) * touch_logits.log_softmax(1) + wl * image_logits.log_softmax(
+                1
+            )
         return out
 
     @torch.no_grad()
@@ -324,6 +391,23 @@ class VisuoTactileNet(nn.Module):
 
 def build_model(config: ModelConfig) -> VisuoTactileNet:
     return VisuoTactileNet(config)
+
+
+def late_fusion_weight(touch_error: Tensor | Any, image_error: Tensor | Any) -> float:
+    """The weight ``w`` of the image estimate in ``touch + w * (image - touch)`` that minimises
+    the mean squared error over held-out frames whose two errors (estimate - truth, any unit)
+    are given: ``(E[t^2] - E[t v]) / E[(t - v)^2]``, clipped to ``[0, 1]`` (0: the image adds
+    nothing the touch estimate lacks; 1: the touch adds nothing). Second moments, not
+    covariances: a head's bias counts against it. 0 for no frames."""
+    t = torch.as_tensor(touch_error, dtype=torch.float64).flatten()
+    v = torch.as_tensor(image_error, dtype=torch.float64).flatten()
+    if t.shape != v.shape:
+        raise ValueError(f"touch errors {tuple(t.shape)} and image errors {tuple(v.shape)} differ")
+    gap = float(((t - v) ** 2).mean()) if len(t) else 0.0
+    if not gap > 0.0:
+        return 0.0
+    w = float((t * t).mean() - (t * v).mean()) / gap
+    return min(1.0, max(0.0, w))
 
 
 # -- ImageNet weights --------------------------------------------------------------------------

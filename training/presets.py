@@ -65,6 +65,10 @@ class Preset:
     """``fc``: the paper's FC 27 + ReLU; ``poly2``: the second-order expansion with its
     regression weights started at the training rows' ridge law (training/model.py)."""
     grip_force_input: bool = False
+    fusion: str = setting("concat", choices=("concat", "late"))
+    """How fused regression and multi-task models combine the branches: ``concat`` (the
+    paper's concatenation) or ``late`` (a volume and a class head per branch, weighed by their
+    held-out errors; training/model.py). Classification-only models always concatenate."""
     """The tactile branch also reads the gripper's measured force (28 inputs)."""
     photometric_jitter: float = setting(0.0, low=0.0, below=1.0)
     """Training crops of image models get an exposure gain drawn from ``1 +- jitter`` and a

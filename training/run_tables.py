@@ -5,7 +5,7 @@ split-conformal intervals of both."""
 from __future__ import annotations
 
 import sys
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 
@@ -137,6 +137,7 @@ def write_tables(
     for mode, by in refs.items():
         for kind, ref in by.items():
             intervals[f"reference {kind} ({mode})"] = _reference_interval(ref)
+    weights = fusion_weights(results)
     write_text(
         plan.out / "table.md",
         table_markdown(
@@ -148,7 +149,8 @@ def write_tables(
             reference_labels=labels,
             intervals=intervals,
             interval_caption=interval_caption,
-        ),
+        )
+        + fusion_caption(weights),
     )
     write_json(
         plan.out / "metrics.json",
@@ -166,5 +168,36 @@ def write_tables(
             "tactile_input": plan.tactile_input,
             "tactile_inputs": list(plan.tactile_inputs),
             "interval_level": INTERVAL_LEVEL,
+            "fusion_weights": weights,
         },
+    )
+
+
+def fusion_weights(results: dict[str, VariantResult]) -> dict[str, dict[str, Any]]:
+    """Late-fused variants' image-head weights: per fold (chosen on the other folds) and over
+    all folds (the all-data model's)."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, r in results.items():
+        per_fold = [f.held_out.fusion_weight if f.held_out else None for f in r.folds]
+        if r.fusion_weight is not None or any(w is not None for w in per_fold):
+            out[name] = {"per_fold": per_fold, "all_folds": r.fusion_weight}
+    return out
+
+
+def fusion_caption(weights: dict[str, dict[str, Any]]) -> str:
+    """A paragraph for table.md naming each late-fused variant's weights ("" when none)."""
+    if not weights:
+        return ""
+
+    def word(w: float | None) -> str:
+        return "-" if w is None else f"{w:.3f}"
+
+    parts = [
+        f"{name} {' / '.join(word(w) for w in by['per_fold'])} (all folds: {word(by['all_folds'])})"
+        for name, by in weights.items()
+    ]
+    return (
+        "\nLate fusion: volume = touch + w · (image - touch), each branch's head trained on the "
+        "volume; the image head's weight w of fold k is the least-squares weight on the other "
+        "folds' held-out frames (the all-data model's: on all folds'): " + "; ".join(parts) + ".\n"
     )

@@ -180,12 +180,17 @@ def predict_rows(
     ctx: DistContext,
     batch_size: int,
     num_workers: int,
+    heads: dict[str, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Predicted volumes (ml) of ``rows`` and whether each frame's 10 ml class is right (False
     for models without a class head), through the serving path
     (:func:`training.inference.forward_batch`: raw values, each trial's baseline and the grip
     force, as a replay feeds them). Under DDP each process predicts every ``world_size``-th row
-    and all processes return every row's value."""
+    and all processes return every row's value.
+
+    ``heads``, for a late-fused model: filled with each branch head's own volume (ml, not
+    clipped) as ``"touch"`` and ``"image"``, from which :func:`training.held_out.fuse_late`
+    makes the fused volume for a weight."""
     cfg = info.config
     rows = np.asarray(rows, dtype=np.int64)
     mine = np.arange(len(rows))[ctx.rank :: ctx.world_size]
@@ -201,6 +206,8 @@ def predict_rows(
     loader = make_loader(dataset, batch_size=batch_size, num_workers=num_workers)
     pred = np.zeros(len(rows))
     correct = np.zeros(len(rows))
+    late = cfg.fusion == "late"
+    head_ml = {k: np.zeros(len(rows)) for k in ("touch", "image")} if late else {}
     was_training = model.training
     model.eval()
     done = 0
@@ -219,6 +226,8 @@ def predict_rows(
             out, config=cfg, max_volume_ml=info.max_volume_ml, bin_width_ml=info.bin_width_ml
         )
         pred[at] = volumes.float().cpu().numpy()
+        for key, values in head_ml.items():
+            values[at] = out[f"volume_{key}"].float().cpu().numpy() * info.max_volume_ml
         if cfg.has_cls:
             correct[at] = (out["logits"].argmax(1).cpu() == label).numpy()
         done += n
@@ -226,6 +235,9 @@ def predict_rows(
     if ctx.world_size > 1:
         pred = np.asarray(ctx.all_sum(pred.tolist()))
         correct = np.asarray(ctx.all_sum(correct.tolist()))
+        head_ml = {k: np.asarray(ctx.all_sum(v.tolist())) for k, v in head_ml.items()}
+    if heads is not None:
+        heads.update(head_ml)
     return pred, correct.astype(bool)
 
 

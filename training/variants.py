@@ -12,3 +12,5 @@ MODALITIES: Final[tuple[Modality, ...]] = ("vision", "tactile", "fused")
 TASKS: Final[tuple[Task, ...]] = ("cls", "reg", "multi")
 TactileBranch = Literal["fc", "poly2"]
 TACTILE_BRANCHES: Final[tuple[TactileBranch, ...]] = ("fc", "poly2")
+Fusion = Literal["concat", "late"]
+FUSIONS: Final[tuple[Fusion, ...]] = ("concat", "late")

@@ -271,3 +271,78 @@ def test_a_run_with_both_tactile_inputs_records_each_in_its_checkpoint(
     assert (tared.tactile_input, raw.tactile_input) == ("tared", "raw")
     assert tared.tactile_mean != raw.tactile_mean  # each the statistics of its own input
     assert "tactile (raw)" in (run / "table.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_late_fused_run_weighs_its_heads_by_the_other_folds_and_serves_that_weight(
+    tiny_dataset: Path, tiny_preset: Path, tmp_path: Path
+) -> None:
+    """Late fusion: each fold's volumes are its two heads' at the weight chosen on the other
+    folds' held-out errors; the all-data checkpoint carries the weight over all folds and
+    predicts with it."""
+    import numpy as np
+    import torch
+
+    from training.held_out import HeldOut, late_weights
+    from training.model import late_fusion_weight
+
+    preset = tmp_path / "late.toml"
+    preset.write_text(tiny_preset.read_text() + 'fusion = "late"\n', encoding="utf-8")
+    run = tmp_path / "run"
+    argv = [str(tiny_dataset), "--out", str(run), "--preset", str(preset), "--folds", "2"]
+    assert main([*argv, "--modality", "fused", "--task", "all", "--seed", "5"]) == 0
+    held = [HeldOut.load(run / "fused-multi" / f"fold{k}" / "predictions.npz") for k in (0, 1)]
+    assert all(h is not None and h.heads_ml is not None for h in held)
+    folds = [h for h in held if h is not None]
+    per_fold, overall = late_weights(folds)
+    for k, h in enumerate(folds):
+        other = folds[1 - k]
+        assert h.heads_ml is not None and other.heads_ml is not None
+        touch, image = (other.heads_ml[n] - other.true_ml for n in ("touch", "image"))
+        assert h.fusion_weight == pytest.approx(late_fusion_weight(touch, image))
+        assert h.fusion_weight == pytest.approx(per_fold[k])
+        mix = h.heads_ml["touch"] + per_fold[k] * (h.heads_ml["image"] - h.heads_ml["touch"])
+        np.testing.assert_allclose(h.pred_ml, np.clip(mix, 0, 150))
+        record = json.loads((run / "fused-multi" / f"fold{k}" / "metrics.json").read_text())
+        assert record["metrics"]["mae_ml"] == pytest.approx(np.abs(h.pred_ml - h.true_ml).mean())
+        assert record["fusion_weight"] == pytest.approx(per_fold[k])
+    weights = json.loads((run / "metrics.json").read_text())["fusion_weights"]
+    assert set(weights) == {"fused-reg", "fused-multi"}
+    assert weights["fused-multi"]["per_fold"] == pytest.approx(per_fold)
+    assert weights["fused-multi"]["all_folds"] == pytest.approx(overall)
+    assert f"fused-multi {per_fold[0]:.3f} / {per_fold[1]:.3f}" in (run / "table.md").read_text()
+    model, info = load_checkpoint(run / "fused-multi" / "model.ckpt")
+    assert info.config.fusion == "late"
+    assert float(model.fusion_weight) == pytest.approx(overall, abs=1e-6)
+    # classification-only fused models have one head to fuse: they concatenate
+    _, cls_info = load_checkpoint(run / "fused-cls" / "model.ckpt")
+    assert cls_info.config.fusion == "concat"
+    # the served volume is the weighed mix of the heads
+    model.eval()
+    with torch.no_grad():
+        out = model(torch.zeros(2, 3, 16, 16), torch.randn(2, info.config.tactile_inputs))
+    w = float(model.fusion_weight)
+    mixed = out["volume_touch"] + w * (out["volume_image"] - out["volume_touch"])
+    torch.testing.assert_close(out["volume"], mixed)
+    # resuming the finished run reads the fused folds back and fuses them the same way
+    assert main([*argv, "--modality", "fused", "--task", "all", "--seed", "5"]) == 0
+    again = json.loads((run / "metrics.json").read_text())["fusion_weights"]
+    assert again == weights
+
+
+def test_the_late_fusion_weight_is_the_least_squares_mix_of_two_errors() -> None:
+    import numpy as np
+
+    from training.model import late_fusion_weight
+
+    rng = np.random.default_rng(0)
+    touch, image = rng.normal(0, 1.0, 4000), rng.normal(0, 3.0, 4000)
+    w = late_fusion_weight(touch, image)
+    assert w == pytest.approx(1 / 10, abs=0.02)  # inverse variances 1 : 1/9
+    grid = np.linspace(0, 1, 201)
+    best = grid[np.argmin([(((1 - g) * touch + g * image) ** 2).mean() for g in grid])]
+    assert w == pytest.approx(best, abs=0.005)
+    centred = touch - touch.mean()
+    assert late_fusion_weight(centred, centred + 5.0) == 0.0  # a biased copy adds nothing
+    assert late_fusion_weight(image, touch) == pytest.approx(1 - w, abs=1e-9)
+    assert late_fusion_weight([], []) == 0.0

@@ -128,3 +128,41 @@ def test_pretrained_with_a_wrong_shape_or_missing_key_is_refused(tmp_path: Path)
         load_pretrained(model, tmp_path / "missing.pth")
     with pytest.raises(CheckpointError, match="no image branch"):
         load_pretrained(build_model(ModelConfig("tactile", "reg", 15)), tmp_path / "missing.pth")
+
+
+def test_late_fusion_serves_the_weighed_mix_of_each_branchs_own_heads() -> None:
+    cfg = ModelConfig(
+        "fused", "multi", 15, tactile_branch="poly2", tactile_inputs=28, fusion="late"
+    )
+    model = build_model(cfg).eval()
+    names = set(model.state_dict())
+    assert "fusion_weight" in names and "backbone.layer4.2.conv2.weight" in names
+    assert {"cls_head.weight", "touch_cls.weight", "reg_head.weight", "tactile_reg.weight"} <= names
+    assert model.cls_head is not None and model.cls_head.in_features == cfg.image_features
+    image, tactile = torch.randn(3, 3, 32, 32), torch.randn(3, 28)
+    model.fusion_weight.fill_(0.25)
+    with torch.no_grad():
+        out = model(image, tactile)
+        # each head reads its own branch only: a new image leaves the touch heads as they were
+        other = model(torch.randn(3, 3, 32, 32), tactile)
+    torch.testing.assert_close(other["volume_touch"], out["volume_touch"])
+    torch.testing.assert_close(other["logits_touch"], out["logits_touch"])
+    assert not torch.allclose(other["volume_image"], out["volume_image"])
+    mix = 0.75 * out["volume_touch"] + 0.25 * out["volume_image"]
+    torch.testing.assert_close(out["volume"], mix)
+    probs = 0.75 * out["logits_touch"].log_softmax(1) + 0.25 * out["logits_image"].log_softmax(1)
+    torch.testing.assert_close(out["logits"], probs)
+    # the fc tactile branch gets a volume head of its own
+    fc = build_model(ModelConfig("fused", "reg", 15, fusion="late"))
+    assert fc.touch_head is not None and fc.reg_head is not None
+    assert fc.reg_head.in_features == cfg.image_features
+
+
+@pytest.mark.parametrize(
+    ("modality", "task"), [("tactile", "multi"), ("vision", "reg"), ("fused", "cls")]
+)
+def test_late_fusion_needs_two_regression_heads(modality: str, task: str) -> None:
+    with pytest.raises(ValueError, match="late fusion combines two regression heads"):
+        ModelConfig(modality, task, 15, fusion="late")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="fusion 'early'"):
+        ModelConfig("fused", "multi", 15, fusion="early")  # type: ignore[arg-type]
