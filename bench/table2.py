@@ -65,6 +65,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # bench/table2_tables.py, training.jsonfile
 
 from bench.table2_plan import (  # noqa: E402
+    CONFIRM_STEPS,
     FLOWS_ML_S,
     GRIP_THRESHOLD_ML,
     STRESS_GRIP_N,
@@ -73,6 +74,7 @@ from bench.table2_plan import (  # noqa: E402
     estimate_wall_s,
     plan_cells,
     sim_stop_lead_s,
+    stop_law,
 )
 from bench.table2_tables import cell_runs, ended_text, fill_stats, mean_sd, render  # noqa: E402
 from training.jsonfile import write_json  # noqa: E402
@@ -194,6 +196,14 @@ def _parser() -> argparse.ArgumentParser:
         "pump chain's dead time as the pump law's lead; default none)",
     )
     p.add_argument(
+        "--confirm",
+        type=_csv,
+        default=(),
+        metavar="A,B",
+        help="variants that also get rows with the confirm stop rule (eq. 4.1 on 2 consecutive "
+        "tactile steps), and with it and the lead for variants in --lead too (default none)",
+    )
+    p.add_argument(
         "--cells",
         type=_csv,
         default=(),
@@ -245,6 +255,7 @@ def _settings(args: argparse.Namespace, models: dict[str, Path]) -> dict[str, An
         "runs_tactile": args.runs_tactile,
         "interval": list(args.interval),
         **({"lead": list(args.lead), "stop_lead_s": sim_stop_lead_s()} if args.lead else {}),
+        **({"confirm": list(args.confirm), "stop_confirm": CONFIRM_STEPS} if args.confirm else {}),
         "hold_s": args.hold_s,
         "seed": args.seed,
         "grasp_variant": args.grasp_variant,
@@ -297,7 +308,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--targets: each in (0, {MAX_VOLUME_ML:g}] ml")
     if not args.flows or not all(f > 0 for f in args.flows):
         raise ConfigError("--flows: each above 0 ml/s")
-    for flag, chosen in (("--interval", args.interval), ("--lead", args.lead)):
+    for flag, chosen in (
+        ("--interval", args.interval),
+        ("--lead", args.lead),
+        ("--confirm", args.confirm),
+    ):
         unknown = [v for v in chosen if v not in args.variants]
         if unknown:
             raise ConfigError(f"{flag} {','.join(unknown)}: not among --variants")
@@ -327,6 +342,7 @@ def run(args: argparse.Namespace) -> int:
         flows=args.flows,
         interval=args.interval,
         lead=args.lead,
+        confirm=args.confirm,
         grasp_variant=grasp_variant,
         grasp_runs=args.grasp_runs,
         grasp_targets=args.grasp_targets,
@@ -375,8 +391,7 @@ def run(args: argparse.Namespace) -> int:
                 filter_config=FilterConfig() if cell.filter else None,
                 grasp_eval=cell.kind == "grasp",
                 grip_force_n=cell.grip_force_n,
-                stop_rule="estimate" if cell.stop_rule == "lead" else cell.stop_rule,
-                stop_lead_s=sim_stop_lead_s() if cell.stop_rule == "lead" else 0.0,
+                **stop_law(cell.stop_rule),  # type: ignore[arg-type]
             )
             if summary.get("stopped"):
                 # as vt-record: a fill that did not complete ends the batch; its log is kept

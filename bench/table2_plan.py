@@ -65,8 +65,10 @@ class Cell:
     flow_ml_s: float
     filter: bool
     stop_rule: str
-    """``estimate``, ``interval`` or ``lead`` (the estimate rule with the pump chain's dead
-    time as its lead, :func:`sim_stop_lead_s`)."""
+    """``estimate``, ``interval``, ``lead`` (the estimate rule with the pump chain's dead
+    time as its lead, :func:`sim_stop_lead_s`) or ``confirm`` (the estimate rule, stopping on
+    the :data:`CONFIRM_STEPS`-th consecutive step that reaches the target), or ``confirm-lead``
+    (both)."""
     runs: int
     camera: bool
     grip_force_n: float | None = None
@@ -97,6 +99,19 @@ class Cell:
         return self.simulated_s(hold_s) / rate
 
 
+CONFIRM_STEPS = 2
+"""The ``confirm`` rows' consecutive "off" steps (``vt-fill --stop-confirm 2``)."""
+
+
+def stop_law(rule: str) -> dict[str, object]:
+    """``run_fill_batch``'s pump-law keywords of a cell's stop rule."""
+    return {
+        "stop_rule": "interval" if rule == "interval" else "estimate",
+        "stop_lead_s": sim_stop_lead_s() if rule in ("lead", "confirm-lead") else 0.0,
+        "stop_confirm": CONFIRM_STEPS if rule in ("confirm", "confirm-lead") else 1,
+    }
+
+
 def reads_image(variant: str) -> bool:
     """Whether a variant name is that of a model with an image branch (vision-, fused-)."""
     return not variant.startswith("tactile-")
@@ -112,6 +127,7 @@ def plan_cells(
     flows: Sequence[float] = FLOWS_ML_S,
     interval: Sequence[str] = (),
     lead: Sequence[str] = (),
+    confirm: Sequence[str] = (),
     grasp_variant: str | None = "tactile-multi",
     grasp_runs: int = 50,
     grasp_targets: Sequence[float] = TARGETS_ML,
@@ -127,6 +143,8 @@ def plan_cells(
         n = runs if cam[variant] else runs_tactile
         rules = ["estimate"] + (["interval"] if variant in interval else [])
         rules += ["lead"] if variant in lead else []
+        rules += ["confirm"] if variant in confirm else []
+        rules += ["confirm-lead"] if variant in confirm and variant in lead else []
         for rule in rules:
             for flow in flows:
                 for filt in (False, True):

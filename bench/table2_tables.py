@@ -270,8 +270,15 @@ def render_fills(record: dict[str, Any]) -> list[str]:
         + (
             f"; `lead` (ours): the estimate plus the commanded flow times the pump chain's "
             f"dead time ({s['stop_lead_s']:.2f} s: off latency, spin-down, free fall, half a "
-            "tactile period) reaches Ve."
+            "tactile period) reaches Ve"
             if s.get("lead")
+            else ""
+        )
+        + (
+            f"; `confirm` (ours): the estimate reaches Ve on {s['stop_confirm']} consecutive "
+            "tactile steps (the first step to reach it is the one whose noise carried it over); "
+            "`confirm-lead`: both."
+            if s.get("confirm")
             else "."
         ),
         "",

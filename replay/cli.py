@@ -20,6 +20,7 @@ from replay.cli_common import (
     JSON_OPTION,
     MODEL_OPTION,
     RUNTIME_OPTION,
+    STOP_CONFIRM_OPTION,
     STOP_LEAD_OPTION,
     STOP_RULE_OPTION,
     TARGET_OPTION,
@@ -72,6 +73,8 @@ class ReplayConfig:
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
     stop_lead_s: float = setting(0.0, **STOP_LEAD_OPTION)
     """The pump law's lead, s (0: eq. 4.1)."""
+    stop_confirm: int = setting(1, **STOP_CONFIRM_OPTION)
+    """Consecutive "off" steps before the pump stops (1: eq. 4.1)."""
     realtime: bool = setting(False, help="pace the replay to the log's clock")
     """Pace the replay to the log's clock instead of running as fast as possible."""
     batch: int = setting(
@@ -152,6 +155,7 @@ def _replay(argv: Sequence[str] | None) -> int:
         filter_config=FilterConfig() if cfg.filter else None,
         stop_rule=cfg.stop_rule,
         stop_lead_s=cfg.stop_lead_s,
+        stop_confirm=cfg.stop_confirm,
     )
     target_view = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve)
     view = ReplayView(
@@ -205,7 +209,10 @@ def _replay_lines(s: dict[str, Any]) -> str:
         f"{s['trial_id']}: {s['steps']} tactile steps, model {s['model_id']}"
         + (", filter on" if s["filter"] else "")
         + (", stop rule interval" if s["stop_rule"] == "interval" else "")
-        + (f", stop lead {s['stop_lead_s']:g} s" if s.get("stop_lead_s") else ""),
+        + (f", stop lead {s['stop_lead_s']:g} s" if s.get("stop_lead_s") else "")
+        + (
+            f", stop confirmed on {s['stop_confirm']} steps" if s.get("stop_confirm", 1) > 1 else ""
+        ),
         f"  MAE over the stable part ({s['stable_steps']} steps): {fmt(s['mae_ml'], ' ml')}"
         + (f", filtered {fmt(s['filtered_mae_ml'], ' ml')}" if s["filter"] else ""),
     ]

@@ -13,7 +13,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final, cast
 
-from replay.controllers import MAX_LEAD_S
+from replay.controllers import MAX_CONFIRM_STEPS, MAX_LEAD_S
 from replay.controllers import STOP_RULES as STOP_RULES
 from schemas.cli import add_options, shown_option_name
 from schemas.errors import ConfigError, OutputExistsError
@@ -69,6 +69,14 @@ STOP_LEAD_OPTION: Final[dict[str, Any]] = {
     "0 is the paper's law",
 }
 """``--stop-lead-s S``: the pump law's lead (:class:`replay.controllers.PumpController`)."""
+STOP_CONFIRM_OPTION: Final[dict[str, Any]] = {
+    "metavar": "N",
+    "low": 1,
+    "high": MAX_CONFIRM_STEPS,
+    "help": "stop the pump only once the law has said off on N consecutive tactile steps "
+    "(a noisy estimate's first crossing is its high reading; docs/replay.md); 1 is the paper's law",
+}
+"""``--stop-confirm N``: consecutive "off" steps before the pump stops."""
 JSON_OPTION: Final[dict[str, Any]] = {
     "metavar": "SUMMARY.json",
     "help": "write the summary as JSON",

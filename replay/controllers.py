@@ -12,6 +12,11 @@ default) stops the pump that many seconds of the commanded flow early: what stil
 after an "off" (the pump's off latency, its spin-down, the liquid falling from the nozzle, and on
 average half a tactile period between the truth crossing the target and the step that sees it)
 is ``flow x dead time``, so the law compares ``estimate + flow_ml_s x lead_s`` with the target.
+Its ``confirm_steps`` (ours; 1, the paper's law, by default) asks the law for "off" on that many
+consecutive tactile steps before the pump stops: with a noisy estimate the first step to reach the
+target is the one whose noise carried it over (docs/results.md measured the estimate at the
+stopping frame reading 2.6 ml high on average without the filter), and two consecutive high
+readings are rarer than one.
 
 Grasp plan (eq. 4.2): with thresholds ``theta1 = 50 ml`` and ``theta2 = 100 ml``, a volume below
 theta1 asks for less grip force (a light cup deforms under the nominal force), above theta2 for
@@ -42,6 +47,9 @@ STOP_RULES: Final = ("estimate", "interval")
 
 MAX_LEAD_S: Final = 5.0
 """The longest stop lead accepted, s (a dead time longer than this is a broken pump chain)."""
+
+MAX_CONFIRM_STEPS: Final = 10
+"""The most consecutive "off" steps a stop may wait for (1 s of tactile frames)."""
 
 
 def require_interval(rule: str, *, model_id: str, interval_ml: float | None) -> None:
@@ -79,6 +87,10 @@ class PumpController:
     lead_s: float = 0.0
     """Dead time of the pump chain, s: the law adds ``flow_ml_s x lead_s`` to the volume it
     compares (0: eq. 4.1 as the paper states it)."""
+    confirm_steps: int = 1
+    """Consecutive steps the law must say "off" before the pump stops (1: eq. 4.1); the stop is
+    recorded at the step that confirms it."""
+    _off_steps: int = 0
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.target_ml) or self.target_ml < 0:
@@ -91,6 +103,11 @@ class PumpController:
             )
         if self.rule not in STOP_RULES:
             raise ConfigError(f"stop rule {self.rule!r}: choose one of {', '.join(STOP_RULES)}")
+        if not 1 <= self.confirm_steps <= MAX_CONFIRM_STEPS:
+            raise ConfigError(
+                f"stop confirmation must be 1 to {MAX_CONFIRM_STEPS} steps, "
+                f"got {self.confirm_steps}"
+            )
 
     @property
     def stopped(self) -> bool:
@@ -114,12 +131,16 @@ class PumpController:
         if self.lead_s > 0.0 and flow_ml_s > 0.0:
             volume += flow_ml_s * self.lead_s
         on = pump_on(self.target_ml, volume)
-        if not on and not self.stopped:
+        self._off_steps = 0 if on else self._off_steps + 1
+        # "off" holds once the law said so on confirm_steps consecutive steps (a NaN estimate
+        # stops the pump at once)
+        off = not on and (self._off_steps >= self.confirm_steps or math.isnan(volume))
+        if off and not self.stopped:
             self.stopped_at_ml = estimate_ml
             self.stopped_at_low_ml = None if math.isnan(low_ml) else low_ml
             self.stopped_at_high_ml = None if math.isnan(high_ml) else high_ml
             self.stop_time_ns = time_ns
-        return on
+        return not off
 
 
 @dataclass(frozen=True, slots=True)

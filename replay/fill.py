@@ -112,14 +112,16 @@ def run_fill(
     recording: RecordingConfig | None = None,
     stop_rule: str = "estimate",
     stop_lead_s: float = 0.0,
+    stop_confirm: int = 1,
     stop: StopSignal | None = None,
 ) -> FillRun:
     """Record one closed-loop fill of ``spec`` (scenario ``fill``) into ``path``.
 
     ``plans_for(trial_info)``: the grasp plans for this trial (from the rig config and the
     trial's nominal grip force). ``move``: append the manipulation move after the fill.
-    ``stop_rule``: the pump law's ``estimate`` or ``interval`` rule, ``stop_lead_s`` its lead
-    (:class:`replay.controllers.PumpController`). ``stop``: the batch's
+    ``stop_rule``: the pump law's ``estimate`` or ``interval`` rule, ``stop_lead_s`` its lead,
+    ``stop_confirm`` its confirmation steps (:class:`replay.controllers.PumpController`).
+    ``stop``: the batch's
     stop signal (Ctrl-C ends the fill as ``interrupted``).
     """
     assert spec.target_ml is not None
@@ -135,6 +137,7 @@ def run_fill(
             filter_config=filter_config,
             stop_rule=stop_rule,
             stop_lead_s=stop_lead_s,
+            stop_confirm=stop_confirm,
         )
         loop = ClosedLoop(pipeline, grasp=grasp_controller)
         timer = StepTimer(loop)  # each step's wall time: the missed tactile periods
@@ -207,6 +210,7 @@ def run_fill_batch(
     report: Callable[[str], None] | None = None,
     stop_rule: str = "estimate",
     stop_lead_s: float = 0.0,
+    stop_confirm: int = 1,
     resume: bool = False,
 ) -> dict[str, Any]:
     """``runs`` closed-loop fills of a connected ``rig`` into the batch folder ``out``
@@ -217,7 +221,8 @@ def run_fill_batch(
     ``grasp_table``: the rig config's ``[grasp]`` table (default: the plans around the nominal
     force). ``stop_rule``: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end
     reaches the target; needs a checkpoint with an interval); ``stop_lead_s``: the law's lead,
-    seconds of the commanded flow (0: eq. 4.1). ``resume``: continue the batch in
+    seconds of the commanded flow (0: eq. 4.1); ``stop_confirm``: consecutive "off" steps before
+    the pump stops (1: eq. 4.1). ``resume``: continue the batch in
     ``out`` (``runs`` None: the runs it holds); its settings must match these.
 
     Returns the summary of the fills recorded by this call (``variants`` maps a variant name to
@@ -239,6 +244,7 @@ def run_fill_batch(
         grip_force_n=grip_force_n,
         stop_rule=stop_rule,
         stop_lead_s=stop_lead_s,
+        stop_confirm=stop_confirm,
         rig=rig.kind,
         camera=bool(getattr(rig, "camera_enabled", True)),
     )
@@ -288,6 +294,7 @@ def run_fill_batch(
                     recording=recording,
                     stop_rule=stop_rule,
                     stop_lead_s=settings.stop_lead_s,
+                    stop_confirm=settings.stop_confirm,
                     stop=stop,
                 )
                 results[name].append(run)
@@ -314,6 +321,7 @@ def run_fill_batch(
         "filter": settings.filter,
         "stop_rule": settings.stop_rule,
         "stop_lead_s": settings.stop_lead_s,
+        "stop_confirm": settings.stop_confirm,
         "interval_ml": estimator.interval_ml,
         "interval_level": estimator.interval_level,
         "tactile_input": estimator.info.tactile_input if estimator.uses_tactile else None,

@@ -53,6 +53,8 @@ class FillSettings:
     stop_rule: str = "estimate"
     stop_lead_s: float = 0.0
     """The pump law's lead, s (:class:`replay.controllers.PumpController`; 0: eq. 4.1)."""
+    stop_confirm: int = 1
+    """Consecutive "off" steps before the pump stops (1: eq. 4.1)."""
     rig: str = "sim"
     camera: bool = True
     kind: str = KIND
@@ -78,6 +80,8 @@ def default_fill_batch_id(settings: FillSettings) -> str:
     rest = {k: v for k, v in asdict(settings).items() if k not in ("seed", "rig", "batch_id")}
     if not settings.stop_lead_s:
         del rest["stop_lead_s"]  # the ids of batches made before the lead existed stay theirs
+    if settings.stop_confirm == 1:
+        del rest["stop_confirm"]  # and those made before the confirmation
     variant = f"-{settings_digest(rest)}"
     return batch_id(rig=settings.rig, kind=KIND, seed=settings.seed, variant=variant)
 
@@ -132,6 +136,7 @@ _FLAGS = {
     "grip_force_n": "--grip-force-n",
     "stop_rule": "--stop-rule",
     "stop_lead_s": "--stop-lead-s",
+    "stop_confirm": "--stop-confirm",
     "rig": "--rig",
     "camera": "--camera/--no-camera",
 }

@@ -101,6 +101,8 @@ class FillConfig:
     """The pump law: ``estimate`` (eq. 4.1) or ``interval`` (the interval's lower end)."""
     stop_lead_s: float | None = setting(0.0, **cli_common.STOP_LEAD_OPTION)
     """The pump law's lead, s (0: eq. 4.1)."""
+    stop_confirm: int | None = setting(1, **cli_common.STOP_CONFIRM_OPTION)
+    """Consecutive "off" steps before the pump stops (1: eq. 4.1)."""
     camera: bool | None = setting(None)
     """The simulated rig's camera: None: off for a model that reads no image (nothing it uses
     is lost, and fills run several times faster), on otherwise; ``--camera`` / ``--no-camera``
@@ -264,6 +266,7 @@ def _fill(argv: Sequence[str] | None) -> int:
             report=None if args.quiet else (lambda line: print(line, flush=True)),
             stop_rule=stop_rule,
             stop_lead_s=_known(cfg.stop_lead_s),
+            stop_confirm=_known(cfg.stop_confirm),
             resume=cfg.resume,
         )
     if cfg.json is not None:
@@ -346,6 +349,7 @@ def _fill_lines(s: dict[str, Any]) -> str:
         f"{rule}"
         + (f" plus {s['stop_lead_s']:g} s of flow" if s.get("stop_lead_s") else "")
         + " reaches the target"
+        + (f" on {s['stop_confirm']} consecutive steps" if s.get("stop_confirm", 1) > 1 else "")
         + (", filter on" if s["filter"] else "")
         + ":"
     ]

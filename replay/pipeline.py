@@ -115,13 +115,20 @@ class Pipeline:
         latch: bool = True,
         stop_rule: str = "estimate",
         stop_lead_s: float = 0.0,
+        stop_confirm: int = 1,
         grip_settle_s: float = GRIP_SETTLE_S,
     ) -> None:
         self.estimator = estimator
         self.pump = (
             None
             if target_ml is None
-            else PumpController(target_ml, latch=latch, rule=stop_rule, lead_s=stop_lead_s)
+            else PumpController(
+                target_ml,
+                latch=latch,
+                rule=stop_rule,
+                lead_s=stop_lead_s,
+                confirm_steps=stop_confirm,
+            )
         )
         self.grasp = GraspController(plans)
         self.filter_config = filter_config
@@ -151,6 +158,10 @@ class Pipeline:
     @property
     def stop_lead_s(self) -> float:
         return 0.0 if self.pump is None else self.pump.lead_s
+
+    @property
+    def stop_confirm(self) -> int:
+        return 1 if self.pump is None else self.pump.confirm_steps
 
     def observe(self, step: Step) -> None:
         """What a step tells the pipeline without an estimate: the approach's frames for the

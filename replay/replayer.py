@@ -84,6 +84,7 @@ class ReplayResult:
     stop_high_ml: float | None = None
     stop_rule: str = "estimate"
     stop_lead_s: float = 0.0
+    stop_confirm: int = 1
     interval_ml: float | None = None
     interval_level: float | None = None
     tactile_input: str | None = None
@@ -134,6 +135,7 @@ class ReplayResult:
             else (self.stop_time_ns - int(self.times_ns[0])) / 1e9,
             "stop_rule": self.stop_rule,
             "stop_lead_s": self.stop_lead_s,
+            "stop_confirm": self.stop_confirm,
             "stop_estimate_ml": stop_est,
             "stop_low_ml": self.stop_low_ml,
             "stop_high_ml": self.stop_high_ml,
@@ -326,6 +328,7 @@ def replay_log(
         stop_high_ml=None if pump is None else pump.stopped_at_high_ml,
         stop_rule=pipeline.stop_rule,
         stop_lead_s=pipeline.stop_lead_s,
+        stop_confirm=pipeline.stop_confirm,
         interval_ml=est.interval_ml,
         interval_level=est.interval_level,
         tactile_input=est.info.tactile_input if est.uses_tactile else None,

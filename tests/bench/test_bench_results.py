@@ -237,6 +237,37 @@ def test_the_lead_rows_and_the_simulated_pump_chains_dead_time() -> None:
     assert plan.sim_stop_lead_s(slower) == pytest.approx(lead + 0.2)
 
 
+def test_the_confirm_rows_and_their_pump_laws() -> None:
+    plan = _load("table2_plan")
+    cells = plan.plan_cells(
+        ["tactile-multi", "fused-multi"],
+        lead=["fused-multi"],
+        confirm=["tactile-multi", "fused-multi"],
+        grasp_variant=None,
+    )
+    rules = {(c.variant, c.stop_rule) for c in cells}
+    assert ("tactile-multi", "confirm") in rules and ("fused-multi", "confirm-lead") in rules
+    assert ("tactile-multi", "confirm-lead") not in rules  # it has no lead rows
+    lead = plan.sim_stop_lead_s()
+    assert plan.stop_law("estimate") == {
+        "stop_rule": "estimate",
+        "stop_lead_s": 0.0,
+        "stop_confirm": 1,
+    }
+    assert plan.stop_law("interval")["stop_rule"] == "interval"
+    assert plan.stop_law("lead") == {
+        "stop_rule": "estimate",
+        "stop_lead_s": lead,
+        "stop_confirm": 1,
+    }
+    assert plan.stop_law("confirm")["stop_confirm"] == plan.CONFIRM_STEPS == 2
+    assert plan.stop_law("confirm-lead") == {
+        "stop_rule": "estimate",
+        "stop_lead_s": lead,
+        "stop_confirm": 2,
+    }
+
+
 def test_a_partial_run_names_the_cells_it_did_not_run() -> None:
     runs = [_run(80.0, 81.0, 80.2, 79.5) for _ in range(3)]
     record = {

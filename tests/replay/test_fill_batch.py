@@ -132,3 +132,28 @@ def test_the_stop_lead_is_a_batch_setting_and_stops_the_same_world_earlier(
     assert fill_main(_argv(ckpt, work / "bad", "--target", "30", "--stop-lead-s", "9")) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "stop-lead-s" in err[0]
+
+
+def test_the_stop_confirmation_is_a_batch_setting_and_stops_the_same_world_later(
+    work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    ckpt = sim_tactile_checkpoint(work)
+    paper, confirmed = work / "confirm1", work / "confirm3"
+    common = ("--target", "30", "--seed", "4", "--json")
+    assert fill_main(_argv(ckpt, paper, *common, str(work / "confirm1.json"))) == 0
+    argv = _argv(ckpt, confirmed, *common, str(work / "confirm3.json"), "--stop-confirm", "3")
+    assert fill_main(argv) == 0
+    assert "reaches the target on 3 consecutive steps" in capsys.readouterr().out
+    summaries = [json.loads((work / f"confirm{i}.json").read_text()) for i in (1, 3)]
+    runs = [s["runs_detail"][0] for s in summaries]
+    # the same world at 15 ml/s (1.5 ml a tactile step): two more steps before the stop
+    assert runs[1]["stop_ground_truth_ml"] > runs[0]["stop_ground_truth_ml"] + 2.0
+    assert [s["stop_confirm"] for s in summaries] == [1, 3]
+    settings = [json.loads((d / "batch.json").read_text()) for d in (paper, confirmed)]
+    assert settings[1]["stop_confirm"] == 3 and settings[0]["stop_confirm"] == 1
+    assert settings[0]["batch_id"] != settings[1]["batch_id"]
+    assert fill_main(_argv(ckpt, confirmed, "--stop-confirm", "2", "--resume")) == 2
+    assert "--stop-confirm 2 contradicts" in capsys.readouterr().err
+    assert fill_main(_argv(ckpt, work / "bad", "--target", "30", "--stop-confirm", "0")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "stop-confirm" in err[0]

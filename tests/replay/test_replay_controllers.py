@@ -114,6 +114,28 @@ def test_a_zero_lead_or_no_flow_is_the_papers_law_and_a_bad_lead_is_refused() ->
             PumpController(80.0, lead_s=bad)
 
 
+def test_a_confirmed_stop_waits_for_consecutive_steps_at_the_target() -> None:
+    # one high reading (the noise that carried it over) does not stop the pump; two do
+    readings = [70.0, 81.0, 78.0, 79.0, 80.5, 82.0, 79.0]
+    ctl = PumpController(80.0, confirm_steps=2)
+    commands = [ctl.step(v, time_ns=i) for i, v in enumerate(readings)]
+    assert commands == [True, True, True, True, True, False, False]
+    assert ctl.stopped_at_ml == 82.0 and ctl.stop_time_ns == 5  # at the confirming step
+    paper = PumpController(80.0)
+    assert [paper.step(v, time_ns=i) for i, v in enumerate(readings)][:2] == [True, False]
+    assert paper.stopped_at_ml == 81.0
+    # a NaN estimate stops the pump at once, confirmed or not
+    nan = PumpController(80.0, confirm_steps=3)
+    assert nan.step(10.0, time_ns=0) is True and nan.step(math.nan, time_ns=1) is False
+    # unlatched (vt-replay): "off" holds once confirmed and ends when the law says on again
+    free = PumpController(80.0, latch=False, confirm_steps=2)
+    got = [free.step(v, time_ns=i) for i, v in enumerate([81.0, 81.0, 79.0, 81.0, 81.0])]
+    assert got == [True, False, True, True, False] and free.stop_time_ns == 1
+    for bad in (0, 11):
+        with pytest.raises(ConfigError, match="stop confirmation must be 1 to 10 steps"):
+            PumpController(80.0, confirm_steps=bad)
+
+
 @pytest.mark.parametrize("target", [-1.0, math.nan, math.inf])
 def test_pump_controller_refuses_a_bad_target(target: float) -> None:
     with pytest.raises(ConfigError, match="target volume"):
