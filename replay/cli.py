@@ -19,6 +19,7 @@ from typing import Any
 from replay.cli_common import (
     JSON_OPTION,
     MODEL_OPTION,
+    PRIORITY_OPTION,
     RUNTIME_OPTION,
     STOP_CONFIRM_OPTION,
     STOP_LEAD_OPTION,
@@ -90,6 +91,9 @@ class ReplayConfig:
     """torch intra-op threads (None: torch's choice)."""
     runtime: str = setting("auto", **RUNTIME_OPTION)
     """The estimator's inference runtime (:mod:`training.runtimes`)."""
+    priority: str = setting("normal", **PRIORITY_OPTION)
+    """How each estimate made one step at a time (``--realtime``, ``--batch 1``) is scheduled
+    (:data:`training.runtime_names.PRIORITIES`), as in vt-fill."""
     strict_view: bool = setting(False, help="raise on Rerun errors (testing)")
     """Raise on a Rerun error instead of warning (tests)."""
 
@@ -137,7 +141,9 @@ def _replay(argv: Sequence[str] | None) -> int:
     from schemas.metadata import TrialOutcome
 
     log = open_log(cfg.log)
-    estimator = Estimator.load(cfg.model, threads=cfg.threads, runtime=cfg.runtime)
+    estimator = Estimator.load(
+        cfg.model, threads=cfg.threads, runtime=cfg.runtime, priority=cfg.priority
+    )
     check_interval(cfg.stop_rule, estimator)
     require_topics(
         log,

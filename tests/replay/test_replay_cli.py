@@ -267,3 +267,19 @@ def test_the_interval_stop_rule_needs_an_interval(
 ) -> None:
     argv = [str(fill_log), "--model", str(ckpt), "--stop-rule", "interval"]
     _fails(argv, capsys, "--stop-rule interval needs a checkpoint with an interval")
+
+
+def test_the_priority_is_vt_fills_and_reaches_the_estimator(
+    fill_log: Path, ckpt: Path, work: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # SCHED_FIFO runs on one torch thread: two are refused before the log is replayed (or the
+    # scheduling itself is, for a user without CAP_SYS_NICE), one line, exit 2
+    argv = [str(fill_log), "--model", str(ckpt), "--rerun", str(work / "prio.rrd")]
+    assert replay_main([*argv, "--priority", "fifo", "--threads", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--priority fifo" in err, err
+    assert not (work / "prio.rrd").exists()
+    summary = work / "prio.json"
+    argv += ["--json", str(summary), "--priority", "normal", "--threads", "1", "--batch", "1"]
+    assert replay_main(argv) == 0
+    assert json.loads(summary.read_text())["priority"] == "normal"
