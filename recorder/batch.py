@@ -44,6 +44,7 @@ from recorder.protocol import FillController, ProtocolConfig, StopSignal
 from recorder.session import RecordingConfig, TrialResult, record_trial
 from recorder.writer_thread import StreamStats, WrittenHook
 from rigs.rig import Rig, TrialSpec
+from schemas.cli import shown_option_of
 from schemas.errors import ConfigError, VtError
 from schemas.metadata import MAX_VOLUME_ML
 
@@ -183,12 +184,7 @@ def _resume_settings(batch_file: Path, given: dict[str, Any]) -> BatchSettings:
             f"--no-camera contradicts the batch being resumed (recorded with a camera, "
             f"{batch_file}); drop it or use another --out"
         )
-    flag = {
-        "fill_to_ml": "--fill-to",
-        "volume_ml": "--volume",
-        "flow_ml_s": "--flow",
-        "grip_force_n": "--grip-force",
-    }.get(key, f"--{key.removesuffix('_s')}")
+    flag = shown_option_of(RecordConfig, key)  # the batch's keys are vt-record's fields
     raise ConfigError(
         f"{flag} {value} contradicts the batch being resumed ({key} = {stored} in "
         f"{batch_file}); drop it or use another --out"

@@ -26,6 +26,7 @@ from recorder.batch_folder import (
     trial_id,
 )
 from rigs.rig import TrialSpec
+from schemas.cli import RENAMED
 from schemas.errors import ConfigError
 
 FILL_PREFIX = "fill_"
@@ -122,7 +123,7 @@ def refuse_unless_resume(out: Path, *, resume: bool) -> None:
     require_resume(out, logs=sum(len(v) for v in found.values()), resume=resume, what="fill logs")
 
 
-_FLAGS = {
+_FLAGS = {  # each FillSettings key's vt-fill option (tested against FillConfig's fields)
     "seed": "--seed",
     "model_id": "--model",
     "target_ml": "--target",
@@ -169,7 +170,8 @@ def plan_fills(out: Path, given: FillSettings, *, runs: int | None, resume: bool
         mismatch = contradiction(settings, given_values)
         if mismatch is not None:
             key, value, stored = mismatch
-            what = _FLAGS[key] if isinstance(value, bool) else f"{_FLAGS[key]} {value}"
+            flag = RENAMED.get(_FLAGS[key], _FLAGS[key])  # as help spells it
+            what = flag if isinstance(value, bool) else f"{flag} {value}"
             raise ConfigError(
                 f"{what} contradicts the batch being resumed ({key} = {stored} in {batch_file});"
                 " drop it or use another --out"

@@ -181,6 +181,15 @@ def shown_option_name(s: Setting) -> str:
     return RENAMED.get(name, name)
 
 
+def shown_option_of(cls: Any, name: str) -> str:
+    """The option of the settings dataclass ``cls``'s field ``name`` as help shows it
+    (:func:`shown_option_name`); KeyError for a field it lacks."""
+    for s in settings_of(cls):
+        if s.name == name:
+            return shown_option_name(s)
+    raise KeyError(f"{cls.__name__} has no field {name!r}")
+
+
 def option_help(s: Setting) -> str:
     """The field's help with its unit in brackets and its default (unless the text already
     says what the default is)."""

@@ -33,7 +33,7 @@ def test_a_resume_with_another_grip_force_is_refused(
     argv = ["--trials", "2", "--grip-force", "5", "--hold", "0.3", "--out", str(out), "--resume"]
     assert record_main([*argv, "-q"]) == 2
     err = capsys.readouterr().err
-    assert "--grip-force 5.0 contradicts the batch" in err and "Traceback" not in err
+    assert "--grip-force-n 5.0 contradicts the batch" in err and "Traceback" not in err
 
 
 def test_an_impossible_grip_force_is_one_line(

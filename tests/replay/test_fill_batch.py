@@ -59,7 +59,7 @@ def test_resume_continues_the_batch_and_refuses_other_settings(
     assert err.count("\n") == 1 and "pass --resume" in err, err
     assert fill_main(_argv(ckpt, out, "--target", "25", "--resume")) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--target 25.0 contradicts the batch" in err, err
+    assert err.count("\n") == 1 and "--target-ml 25.0 contradicts the batch" in err, err
     assert fill_main(_argv(ckpt, out, "--filter", "--resume")) == 2
     assert "--filter contradicts" in capsys.readouterr().err
     # options left out take the batch's values
@@ -157,3 +157,24 @@ def test_the_stop_confirmation_is_a_batch_setting_and_stops_the_same_world_later
     assert fill_main(_argv(ckpt, work / "bad", "--target", "30", "--stop-confirm", "0")) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "stop-confirm" in err[0]
+
+
+def test_every_batch_setting_names_the_option_vt_fill_shows() -> None:
+    """A resumed batch's contradiction names the option as ``vt-fill --help`` spells it."""
+    from dataclasses import fields
+
+    from replay.fill_batch import _FLAGS, FillSettings
+    from replay.fill_cli import FillConfig
+    from schemas.cli import RENAMED, shown_option_of
+
+    own = {f.name for f in fields(FillConfig)}
+    keys = {f.name for f in fields(FillSettings)} - {"kind", "batch_id"}
+    assert set(_FLAGS) == keys
+    for key, flag in _FLAGS.items():
+        shown = RENAMED.get(flag, flag)
+        if key == "model_id":
+            assert shown == shown_option_of(FillConfig, "model")
+        elif key == "camera":
+            assert shown == "--camera/--no-camera"
+        else:
+            assert key in own and shown == shown_option_of(FillConfig, key), key
