@@ -73,6 +73,13 @@ class TrainConfig:
     device: str = setting("auto", help="auto|cpu|cuda")
     """auto (CUDA if available), cpu, or cuda."""
     seed: int = setting(0, help="seed of the folds, the initial weights and the batches")
+    fold_seed: int | None = setting(
+        None,
+        metavar="N",
+        low=0,
+        help="seed of the folds alone (default: --seed): other training seeds on the same folds",
+    )
+    """The folds' seed, when it differs from the training's (``--seed``)."""
     workers: int | None = setting(
         None, metavar="N", help="DataLoader workers (default: the preset's)"
     )
@@ -158,6 +165,7 @@ class TrainConfig:
             num_workers=preset.num_workers if self.workers is None else self.workers,
             final_models=self.final,
             threads=self.threads,
+            fold_seed=self.fold_seed,
             **extra,
         )
 

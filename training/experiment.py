@@ -381,7 +381,7 @@ def run_experiment(plan: ExperimentPlan, ctx: DistContext) -> dict[str, list[Fol
     _check_inputs(plan)
     data = load_dataset(plan.dataset)  # bad input fails before anything else happens
     folds = make_folds(
-        plan.split, data.pairs.trial_id, data.pairs.volume_ml, k=plan.folds, seed=plan.seed
+        plan.split, data.pairs.trial_id, data.pairs.volume_ml, k=plan.folds, seed=plan.split_seed
     )
     # the references cost a second and fail early on a dataset their input cannot be made of
     refs = cross_validate_references(plan, data, folds)

@@ -43,12 +43,19 @@ class ExperimentPlan:
     final_models: bool = True
     show_progress: bool = True
     threads: int | None = None
+    fold_seed: int | None = None
+    """The seed of the folds (None: ``seed``, which also seeds the training)."""
     """torch intra-op threads; None keeps torch's default."""
     tactile_inputs: tuple[str, ...] = ("raw",)
     """The tactile inputs to train (``raw``, ``tared``; :func:`training.data.tactile_inputs`).
     The first names the plain variants (``tactile-multi``); a second one trains the tactile and
     fused variants again, named with its suffix (``tactile-multi-raw``). Vision-only variants
     do not read the skin and are trained once."""
+
+    @property
+    def split_seed(self) -> int:
+        """The seed the folds are drawn with."""
+        return self.seed if self.fold_seed is None else self.fold_seed
 
     @property
     def autocast(self) -> bool:
@@ -91,4 +98,6 @@ class ExperimentPlan:
         }
         if self.tactile_inputs != ("raw",):  # a run from before the option reads back equal
             record["tactile_inputs"] = list(self.tactile_inputs)
+        if self.fold_seed is not None:  # and one from before --fold-seed
+            record["fold_seed"] = self.fold_seed
         return json.loads(json.dumps(record))

@@ -70,7 +70,9 @@ def _captions(
     first, *others = plan.tactile_inputs
     caption = (
         f"Mean absolute volume error (ml), mean ± standard error over {plan.folds} "
-        f"{plan.split} folds; preset `{plan.preset.name}`, seed {plan.seed}, "
+        f"{plan.split} folds; preset `{plan.preset.name}`, seed {plan.seed}"
+        + ("" if plan.fold_seed is None else f" (folds: seed {plan.fold_seed})")
+        + ", "
         f"{data.n_trials} trials, {len(data.pairs)} pairs. Tactile input `{first}` "
         f"({INPUT_WORDS[first]})"
     )

@@ -346,3 +346,29 @@ def test_the_late_fusion_weight_is_the_least_squares_mix_of_two_errors() -> None
     assert late_fusion_weight(centred, centred + 5.0) == 0.0  # a biased copy adds nothing
     assert late_fusion_weight(image, touch) == pytest.approx(1 - w, abs=1e-9)
     assert late_fusion_weight([], []) == 0.0
+
+
+def test_fold_seed_keeps_the_folds_of_one_seed_under_another_training_seed(
+    tiny_dataset: Path, tiny_preset: Path, tmp_path: Path
+) -> None:
+    def run(name: str, *seeds: str) -> Path:
+        out = tmp_path / name
+        argv = [str(tiny_dataset), "--out", str(out), "--preset", str(tiny_preset), "--folds", "2"]
+        argv += ["--modality", "tactile", "--task", "reg", "--no-final", *seeds]
+        assert main(argv) == 0
+        return out
+
+    def test_trials(out: Path) -> list[list[str]]:
+        return [
+            json.loads((out / "tactile-reg" / f"fold{k}" / "metrics.json").read_text())[
+                "test_trials"
+            ]
+            for k in (0, 1)
+        ]
+
+    plain, other = run("s3", "--seed", "3"), run("s5f3", "--seed", "5", "--fold-seed", "3")
+    assert test_trials(other) == test_trials(plain)
+    assert test_trials(run("s5", "--seed", "5")) != test_trials(plain)  # the option matters
+    assert json.loads((other / "run.json").read_text())["config"]["fold_seed"] == 3
+    assert "fold_seed" not in json.loads((plain / "run.json").read_text())["config"]
+    assert "seed 5 (folds: seed 3)" in (other / "table.md").read_text()
