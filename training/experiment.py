@@ -160,12 +160,9 @@ def _fuse_folds(
     per_fold, overall = late_weights(complete)
     for done, h, weight, fold in zip(result.folds, complete, per_fold, folds, strict=True):
         fused = fuse_late(h, weight, max_volume_ml=data.manifest.max_volume_ml)
-        err = fused.pred_ml - fused.true_ml
-        done.metrics = replace(
-            done.metrics,
-            mae_ml=float(np.abs(err).mean()) if len(err) else float("nan"),
-            rmse_ml=float(np.sqrt((err**2).mean())) if len(err) else float("nan"),
-        )
+        # the errors fold_record scores; the class hits are the ones recorded at the fold's end
+        scored = fold_record(fused, False, np.zeros(0, dtype=bool), fold.index)
+        done.metrics = replace(done.metrics, mae_ml=scored.mae_ml, rmse_ml=scored.rmse_ml)
         done.held_out = fused
         if ctx.is_main:
             fdir = vdir / f"fold{fold.index}"

@@ -129,12 +129,27 @@ def fuse_late(held: HeldOut, weight: float, *, max_volume_ml: float) -> HeldOut:
     return HeldOut(held.rows, held.trial_id, pred, held.true_ml, held.heads_ml, weight)
 
 
+def late_fusion_weight(touch_error: Any, image_error: Any) -> float:
+    """The weight ``w`` of the image estimate in ``touch + w * (image - touch)`` that minimises
+    the mean squared error over held-out frames whose two errors (estimate - truth, any unit)
+    are given: ``(E[t^2] - E[t v]) / E[(t - v)^2]``, clipped to ``[0, 1]`` (0: the image adds
+    nothing the touch estimate lacks; 1: the touch adds nothing). Second moments, not
+    covariances: a head's bias counts against it. 0 for no frames."""
+    t = np.asarray(touch_error, dtype=np.float64).ravel()
+    v = np.asarray(image_error, dtype=np.float64).ravel()
+    if t.shape != v.shape:
+        raise ValueError(f"touch errors {t.shape} and image errors {v.shape} differ")
+    gap = float(((t - v) ** 2).mean()) if len(t) else 0.0
+    if not gap > 0.0:
+        return 0.0
+    w = float((t * t).mean() - (t * v).mean()) / gap
+    return min(1.0, max(0.0, w))
+
+
 def late_weights(held: list[HeldOut]) -> tuple[list[float], float]:
     """The image head's weight for each fold, chosen on the *other* folds' held-out frames
     (cross-fitting: no fold's own truth picks its weight), and the weight over all folds (for
-    the model trained on all data); :func:`training.model.late_fusion_weight` of the heads'
-    errors."""
-    from training.model import late_fusion_weight  # torch; kept out of the tables' imports
+    the model trained on all data); :func:`late_fusion_weight` of the heads' errors."""
 
     def errors(parts: list[HeldOut]) -> tuple[np.ndarray, np.ndarray]:
         heads = [h.heads_ml for h in parts if h.heads_ml is not None]

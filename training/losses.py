@@ -25,7 +25,8 @@ def task_loss(
 
     Classification-only: CE; regression-only: MSE; multi-task: ``lambda_cls * CE + lambda_reg
     * MSE``. Single-task losses are unweighted, as their scale does not change the optimum.
-    A late-fused model's CE and MSE are the sums of its two branches' heads' (:class:`training.model.ModelConfig`).
+    A late-fused model's CE and MSE are the sums of its two branches' heads'
+    (:class:`training.model.ModelConfig`).
     """
     parts: dict[str, Tensor] = {}
     if config.has_cls and config.fusion == "late":

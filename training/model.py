@@ -4,9 +4,9 @@ Following Zhu et al., the image branch is ResNet-34 up to its global average poo
 followed by a fully-connected layer of 512 units; the tactile branch maps the 27 normalised flux
 values through a fully-connected layer of 27 units. The branches are concatenated and feed a
 classification head (one logit per 10 ml bin) and a regression head (volume / max volume).
-A ``late``-fused model (ours, :attr:`ModelConfig.fusion`) gives each branch its own regression
-head and weighs their volumes by their held-out errors instead. Vision-only and tactile-only variants drop the other branch; single-task variants drop the other
-head.
+A ``late``-fused model (ours, :attr:`ModelConfig.fusion`) gives each branch its own heads and
+weighs their outputs by their held-out errors instead. Vision-only and tactile-only variants
+drop the other branch; single-task variants drop the other head.
 
 The ResNet is written here with parameter names identical to ``torchvision.models.resnet34``,
 so an ImageNet state dict in torchvision's naming loads into :attr:`VisuoTactileNet.backbone`
@@ -155,8 +155,8 @@ class ModelConfig:
     ``late``: each branch has its own regression head, trained on the volume as its
     single-modality model would be, and the volume is ``touch + w * (image - touch)`` with the
     weight ``w`` (the buffer ``fusion_weight``) chosen after training from held-out errors
-    (:func:`late_fusion_weight`). The classification head reads the concatenated features
-    either way."""
+    (:func:`training.held_out.late_fusion_weight`); each branch has its own class head too, and
+    the classes are the same mix of their log-probabilities."""
 
     def __post_init__(self) -> None:
         if self.modality not in MODALITIES:
@@ -320,7 +320,7 @@ class VisuoTactileNet(nn.Module):
         features = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
         out: dict[str, Tensor] = {}
         if self.config.fusion == "late":
-            return self._late(parts, poly, out)
+            return self._late(parts, poly)
         if self.cls_head is not None:
             out["logits"] = self.cls_head(features)
         if self.config.has_reg:
@@ -335,14 +335,13 @@ class VisuoTactileNet(nn.Module):
             out["volume"] = volume
         return out
 
-    def _late(
-        self, parts: list[Tensor], poly: Tensor | None, out: dict[str, Tensor]
-    ) -> dict[str, Tensor]:
+    def _late(self, parts: list[Tensor], poly: Tensor | None) -> dict[str, Tensor]:
         """Late fusion's outputs: each branch's own heads (``volume_image``, ``volume_touch``,
         ``logits_image``, ``logits_touch``) and their mix at the weight ``w``: the volume
         ``touch + w * (image - touch)`` and, for a class head, ``(1 - w) * log_softmax(touch) +
         w * log_softmax(image)`` as ``logits``."""
         assert self.reg_head is not None
+        out: dict[str, Tensor] = {}
         w = self.fusion_weight
         image_volume = self.reg_head(parts[0]).squeeze(1)
         if self.tactile_reg is not None and poly is not None:
@@ -391,23 +390,6 @@ class VisuoTactileNet(nn.Module):
 
 def build_model(config: ModelConfig) -> VisuoTactileNet:
     return VisuoTactileNet(config)
-
-
-def late_fusion_weight(touch_error: Tensor | Any, image_error: Tensor | Any) -> float:
-    """The weight ``w`` of the image estimate in ``touch + w * (image - touch)`` that minimises
-    the mean squared error over held-out frames whose two errors (estimate - truth, any unit)
-    are given: ``(E[t^2] - E[t v]) / E[(t - v)^2]``, clipped to ``[0, 1]`` (0: the image adds
-    nothing the touch estimate lacks; 1: the touch adds nothing). Second moments, not
-    covariances: a head's bias counts against it. 0 for no frames."""
-    t = torch.as_tensor(touch_error, dtype=torch.float64).flatten()
-    v = torch.as_tensor(image_error, dtype=torch.float64).flatten()
-    if t.shape != v.shape:
-        raise ValueError(f"touch errors {tuple(t.shape)} and image errors {tuple(v.shape)} differ")
-    gap = float(((t - v) ** 2).mean()) if len(t) else 0.0
-    if not gap > 0.0:
-        return 0.0
-    w = float((t * t).mean() - (t * v).mean()) / gap
-    return min(1.0, max(0.0, w))
 
 
 # -- ImageNet weights --------------------------------------------------------------------------

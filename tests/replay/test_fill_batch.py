@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -111,18 +112,28 @@ def test_resume_without_a_batch_needs_the_target(
     assert not (work / "empty").exists()
 
 
+def _beside_the_papers_law(
+    ckpt: Path, work: Path, name: str, *law: str
+) -> tuple[tuple[Path, Path], list[dict[str, Any]]]:
+    """One fill to 30 ml in the same world (seed 4) with eq. 4.1 and with the pump-law options
+    ``law``: the two batch folders and their summaries."""
+    outs = (work / f"{name}0", work / f"{name}1")
+    summaries = []
+    for out, extra in zip(outs, ((), law), strict=True):
+        summary = work / f"{out.name}.json"
+        argv = _argv(ckpt, out, "--target", "30", "--seed", "4", "--json", str(summary), *extra)
+        assert fill_main(argv) == 0
+        summaries.append(json.loads(summary.read_text()))
+    return outs, summaries
+
+
 def test_the_stop_lead_is_a_batch_setting_and_stops_the_same_world_earlier(
     work: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     ckpt = sim_tactile_checkpoint(work)
-    paper, lead = work / "lead0", work / "lead1"
-    common = ("--target", "30", "--seed", "4", "--json")
-    assert fill_main(_argv(ckpt, paper, *common, str(work / "lead0.json"))) == 0
-    assert (
-        fill_main(_argv(ckpt, lead, *common, str(work / "lead1.json"), "--stop-lead-s", "1")) == 0
-    )
+    (_, lead), summaries = _beside_the_papers_law(ckpt, work, "lead", "--stop-lead-s", "1")
     assert "plus 1 s of flow reaches the target" in capsys.readouterr().out
-    runs = [json.loads((work / f"lead{i}.json").read_text())["runs_detail"][0] for i in (0, 1)]
+    runs = [s["runs_detail"][0] for s in summaries]
     # the same world at 15 ml/s: a 1 s lead stops at an estimate about 15 ml lower
     assert runs[1]["stop_estimate_ml"] < runs[0]["stop_estimate_ml"] - 8.0
     assert json.loads((lead / "batch.json").read_text())["stop_lead_s"] == 1.0
@@ -138,13 +149,10 @@ def test_the_stop_confirmation_is_a_batch_setting_and_stops_the_same_world_later
     work: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     ckpt = sim_tactile_checkpoint(work)
-    paper, confirmed = work / "confirm1", work / "confirm3"
-    common = ("--target", "30", "--seed", "4", "--json")
-    assert fill_main(_argv(ckpt, paper, *common, str(work / "confirm1.json"))) == 0
-    argv = _argv(ckpt, confirmed, *common, str(work / "confirm3.json"), "--stop-confirm", "3")
-    assert fill_main(argv) == 0
+    (paper, confirmed), summaries = _beside_the_papers_law(
+        ckpt, work, "confirm", "--stop-confirm", "3"
+    )
     assert "reaches the target on 3 consecutive steps" in capsys.readouterr().out
-    summaries = [json.loads((work / f"confirm{i}.json").read_text()) for i in (1, 3)]
     runs = [s["runs_detail"][0] for s in summaries]
     # the same world at 15 ml/s (1.5 ml a tactile step): two more steps before the stop
     assert runs[1]["stop_ground_truth_ml"] > runs[0]["stop_ground_truth_ml"] + 2.0

@@ -283,8 +283,7 @@ def test_a_late_fused_run_weighs_its_heads_by_the_other_folds_and_serves_that_we
     import numpy as np
     import torch
 
-    from training.held_out import HeldOut, late_weights
-    from training.model import late_fusion_weight
+    from training.held_out import HeldOut, late_fusion_weight, late_weights
 
     preset = tmp_path / "late.toml"
     preset.write_text(tiny_preset.read_text() + 'fusion = "late"\n', encoding="utf-8")
@@ -333,7 +332,7 @@ def test_a_late_fused_run_weighs_its_heads_by_the_other_folds_and_serves_that_we
 def test_the_late_fusion_weight_is_the_least_squares_mix_of_two_errors() -> None:
     import numpy as np
 
-    from training.model import late_fusion_weight
+    from training.held_out import late_fusion_weight
 
     rng = np.random.default_rng(0)
     touch, image = rng.normal(0, 1.0, 4000), rng.normal(0, 3.0, 4000)
