@@ -18,7 +18,9 @@ autocast, channels-last; :mod:`training.presets`), each on the estimator's runti
 - vt-replay's real-time factor (log seconds per wall second, as the summary reports it) on a
   simulated fill, run through ``replay.cli.replay_main`` as the console script runs it: batched
   (the default, 32 steps per call), with the Rerun recording (``--rerun``), and one step at a
-  time (``--batch 1``, the closed loop's path); each as a ratio to the bound, and its estimates
+  time (``--batch 1``, the closed loop's path), each run ``--replays`` times (default 3; the run
+  of median wall time is reported: a replay of the cpu model takes a quarter of a second, which
+  one run measures poorly); each as a ratio to the bound, and its estimates
   per second (the held steps over the replay's wall time) as a share of the network's images/s
   (1: the replay costs what the network costs, nothing else);
 - reading and decoding the same log alone (the replay's floor without any estimate).
@@ -29,7 +31,9 @@ concern) is ``bench/bench_inference.py``'s, per runtime, quiet and under load.
 Only the steps while the cup is held are estimated (the estimator does not run during the
 approach and the lift), so a replay can pass the bound; the bound is what a log estimated at
 every step would reach. The weights are freshly initialised (speed does not depend on their
-values); the checkpoints go through ``save_checkpoint`` / ``Estimator.load`` like trained ones.
+values), the frames are cut to the log's camera region as a model trained on ``vt-label``'s
+default dataset has them; the checkpoints go through ``save_checkpoint`` / ``Estimator.load``
+like trained ones.
 Each model is measured on every torch thread count of ``--threads`` (default 1 and 2) at batch
 32 and the faster runs the rest (on a loaded machine one thread can be several times faster
 than two). Run: ``.venv/bin/python bench/bench_replay.py`` (a few minutes on 2 idle cores;
@@ -88,15 +92,17 @@ class Model:
         )
 
 
-def make_checkpoint(folder: Path, preset: Preset) -> Path:
+def make_checkpoint(folder: Path, preset: Preset, roi_px: list[int] | None = None) -> Path:
     """A fused multi-task checkpoint with fresh weights (:func:`training.runtimes.fresh_model`)
-    and ``preset``'s input size, autocast and layout."""
+    and ``preset``'s input size, autocast and layout, its frames cut to ``roi_px`` as a model
+    trained on ``vt-label``'s default dataset (``--image-roi log``) has them."""
     model, info = fresh_model(preset.input_size)
     info = replace(
         info,
         autocast_bf16=preset.bf16_cpu,
         channels_last=preset.channels_last,
         preset=preset.name,
+        image_roi_px=roi_px,
     )
     path = folder / f"fused-{preset.name}-{preset.input_size}.ckpt"
     save_checkpoint(path, model, info)
@@ -140,21 +146,29 @@ def pipeline_rate(est: Estimator, jpegs: list[bytes], *, repeats: int) -> float:
     return BATCH / _median_s(call, repeats)
 
 
-def replay_rtf(log: Path, ckpt: Path, out: Path, *extra: str) -> dict[str, Any]:
-    """vt-replay's summary (real-time factor, wall time, steps) for one run of the CLI."""
-    summary = out.with_suffix(".json")
-    argv = [str(log), "--model", str(ckpt), "--json", str(summary), "-q", *extra]
-    devnull = open(os.devnull, "w")  # noqa: SIM115 (the summary's lines are not the report)
-    stdout, sys.stdout = sys.stdout, devnull
-    try:
-        code = replay_main(argv)
-    finally:
-        sys.stdout = stdout
-        devnull.close()
-    if code != 0:
-        raise SystemExit(f"vt-replay {' '.join(argv)} exited {code}")
-    data = json.loads(summary.read_text())
-    summary.unlink()
+def replay_rtf(log: Path, ckpt: Path, out: Path, *extra: str, times: int = 1) -> dict[str, Any]:
+    """vt-replay's summary (real-time factor, wall time, steps) for one run of the CLI; with
+    ``times`` > 1, the run of median wall time among that many (``all_realtime_factors``: each
+    run's, in order)."""
+    runs = []
+    for _ in range(times):
+        summary = out.with_suffix(".json")
+        argv = [str(log), "--model", str(ckpt), "--json", str(summary), "-q", *extra]
+        devnull = open(os.devnull, "w")  # noqa: SIM115 (the summary's lines are not the report)
+        stdout, sys.stdout = sys.stdout, devnull
+        try:
+            code = replay_main(argv)
+        finally:
+            sys.stdout = stdout
+            devnull.close()
+        if code != 0:
+            raise SystemExit(f"vt-replay {' '.join(argv)} exited {code}")
+        runs.append(json.loads(summary.read_text()))
+        summary.unlink()
+        if "--rerun" in extra:  # vt-replay refuses to overwrite a recording
+            Path(extra[extra.index("--rerun") + 1]).unlink()
+    data = sorted(runs, key=lambda r: r["wall_s"])[len(runs) // 2]
+    data["all_realtime_factors"] = [r["realtime_factor"] for r in runs]
     return data
 
 
@@ -188,7 +202,7 @@ def record_fill(root: Path, *, fill_to_ml: float) -> Path:
 def bench_model(
     model: Model, root: Path, log_path: Path, jpegs: list[bytes], args: argparse.Namespace
 ) -> dict[str, Any]:
-    ckpt = make_checkpoint(root, model.preset)
+    ckpt = make_checkpoint(root, model.preset, open_log(log_path).metadata.camera_roi_px)
     repeats = args.repeats
     by_threads = {}
     for n in args.threads:
@@ -205,13 +219,16 @@ def bench_model(
     row["load_before"] = os.getloadavg()
     common = ("--threads", threads, "--runtime", model.runtime)
     runs = {
-        "batched": replay_rtf(log_path, ckpt, root / "r1", *common),
+        "batched": replay_rtf(log_path, ckpt, root / "r1", *common, times=args.replays),
         "batched_rrd": replay_rtf(
-            log_path, ckpt, root / "r2", *common, "--rerun", str(root / f"{model.name}.rrd")
+            log_path, ckpt, root / "r2", *common, "--rerun", str(root / f"{model.name}.rrd"),
+            times=args.replays,
         ),
-    }
+    }  # fmt: skip
     if not args.no_single:
-        runs["one_by_one"] = replay_rtf(log_path, ckpt, root / "r3", *common, "--batch", "1")
+        runs["one_by_one"] = replay_rtf(
+            log_path, ckpt, root / "r3", *common, "--batch", "1", times=args.replays
+        )
     row["load_after"] = os.getloadavg()
     row["network_img_s_after"] = network_rate(est, repeats=repeats)
     img_s = (row["network_img_s_before"] + row["network_img_s_after"]) / 2
@@ -220,6 +237,7 @@ def bench_model(
     for key, s in runs.items():
         row[key] = {
             "realtime_factor": s["realtime_factor"],
+            "all_realtime_factors": s["all_realtime_factors"],
             "wall_s": s["wall_s"],
             "steps": s["steps"],
             "batch": s["batch"],
@@ -274,6 +292,9 @@ def main() -> None:
     parser.add_argument("--fill-to", type=float, default=80.0, help="simulated fill, ml")
     parser.add_argument("--repeats", type=int, default=3, help="batches per throughput")
     parser.add_argument("--models", nargs="+", default=["paper", "cpu"], choices=("paper", "cpu"))
+    parser.add_argument(
+        "--replays", type=int, default=3, help="runs of each replay (the median is reported)"
+    )
     parser.add_argument("--no-single", action="store_true", help="skip vt-replay --batch 1")
     parser.add_argument("--json", type=Path, help="write the measurements here")
     args = parser.parse_args()

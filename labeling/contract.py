@@ -24,11 +24,12 @@ import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 import cv2
 import numpy as np
 import pyarrow as pa
+import simplejpeg
 
 from schemas.errors import DatasetError
 from schemas.files import FileReadError, read_regular
@@ -108,6 +109,30 @@ def clip_roi(roi_px: Sequence[int], frame_hw: tuple[int, int]) -> tuple[int, int
             f"{frame_hw[1]} x {frame_hw[0]} frame"
         )
     return x0, y0, x1 - x0, y1 - y0
+
+
+def decode_jpeg(
+    data: bytes | bytearray | memoryview, *, channels: Literal["BGR", "RGB"] = "BGR"
+) -> np.ndarray | None:
+    """Compressed frame bytes to a uint8 ``(H, W, 3)`` array in ``channels`` order, or None when
+    they do not decode.
+
+    JPEG goes through simplejpeg (libjpeg-turbo with its SIMD paths): the same pixels as
+    ``cv2.imdecode`` (same library, same accurate DCT and upsampling; checked bit for bit in
+    tests) in about half the time (docs/benchmarks.md). What it refuses (another format, a
+    truncated or damaged JPEG that libjpeg can still partly recover) goes to ``cv2.imdecode``,
+    which reads it as before.
+    """
+    if not data:
+        return None
+    try:
+        return simplejpeg.decode_jpeg(data, colorspace=channels)
+    except ValueError:
+        pass
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None or channels == "BGR":
+        return image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
 def fit_image(

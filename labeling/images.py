@@ -5,9 +5,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import cv2
-import numpy as np
 
-from labeling.contract import fit_image
+from labeling.contract import decode_jpeg, fit_image
 
 
 def reencode_jpeg(
@@ -26,9 +25,7 @@ def reencode_jpeg(
     little of the frame. Deterministic: the same input, size and quality give the same bytes
     with the same libjpeg-turbo.
     """
-    if not data:
-        return None
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    image = decode_jpeg(data)
     if image is None:
         return None
     ok, buf = cv2.imencode(

@@ -12,6 +12,7 @@ from typing import Any, Final
 import cv2
 import numpy as np
 
+from labeling.contract import decode_jpeg
 from schemas.errors import ConfigError
 
 QUANTILES: Final = (0.01, 0.10, 0.50, 0.90, 0.99)
@@ -66,9 +67,9 @@ def image_pixels(jpegs: list[bytes]) -> np.ndarray:
     """(n, 3, s, s) RGB in [0, 1] from JPEG bytes, shrunk to :data:`STATS_IMAGE_PX`."""
     out = np.empty((len(jpegs), 3, STATS_IMAGE_PX, STATS_IMAGE_PX), np.float32)
     for i, data in enumerate(jpegs):
-        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
+        rgb = decode_jpeg(data, channels="RGB")
+        if rgb is None:
             raise ConfigError(f"a stored image of frame {i} does not decode")
-        small = cv2.resize(bgr, (STATS_IMAGE_PX, STATS_IMAGE_PX), interpolation=cv2.INTER_AREA)
-        out[i] = small[:, :, ::-1].transpose(2, 0, 1) / 255.0
+        small = cv2.resize(rgb, (STATS_IMAGE_PX, STATS_IMAGE_PX), interpolation=cv2.INTER_AREA)
+        out[i] = small.transpose(2, 0, 1) / 255.0
     return out

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from labeling.contract import IMAGE_SIZE, fit_image
+from labeling.contract import IMAGE_SIZE, decode_jpeg, fit_image
 from schemas.tactile import N_CHANNELS
 
 #: ImageNet channel statistics (RGB), the normalisation ResNet weights are trained with.
@@ -54,13 +54,13 @@ def decode_image(image: bytes | np.ndarray) -> np.ndarray:
     Raises ValueError if the bytes are not a decodable image or the array has another shape.
     """
     if isinstance(image, bytes | bytearray | memoryview):
-        bgr = cv2.imdecode(np.frombuffer(image, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
+        rgb = decode_jpeg(image, channels="RGB")
+        if rgb is None:
             raise ValueError(f"{len(image)} bytes are not a decodable image")
-    else:
-        bgr = np.asarray(image)
-        if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
-            raise ValueError(f"expected a BGR uint8 (H, W, 3) array, got {bgr.dtype} {bgr.shape}")
+        return rgb
+    bgr = np.asarray(image)
+    if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+        raise ValueError(f"expected a BGR uint8 (H, W, 3) array, got {bgr.dtype} {bgr.shape}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 

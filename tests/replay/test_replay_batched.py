@@ -11,9 +11,9 @@ import json
 import math
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+import simplejpeg
 import torch
 
 from recorder.writer import TrialWriter
@@ -168,14 +168,14 @@ def test_each_camera_frame_is_decoded_once_when_steps_share_it(
     finally:
         torch.set_num_threads(1)
     calls = 0
-    decode = cv2.imdecode
+    decode = simplejpeg.decode_jpeg
 
     def counting(*args, **kwargs):  # type: ignore[no-untyped-def]
         nonlocal calls
         calls += 1
         return decode(*args, **kwargs)
 
-    monkeypatch.setattr(cv2, "imdecode", counting)
+    monkeypatch.setattr(simplejpeg, "decode_jpeg", counting)
     result, _, _ = _replay(log, est, batch=5, filtered=False)
     frames = {s.image_time_ns for _, s in play(open_log(log)) if s and s.phase in HELD_PHASES}
     ran = int(np.isfinite(result.estimate_ml).sum())
