@@ -5,7 +5,7 @@ frame before fitting and re-encoding it, training decodes the stored 256 x 256 J
 pair each epoch, and ``vt-replay`` / ``vt-fill`` decode each frame an estimate uses. Both
 decoders are libjpeg-turbo with its accurate DCT and upsampling; this measures, on the same
 frames in the same run, the time per frame of each (OpenCV's with the BGR -> RGB conversion the
-code needed after it), checks that the pixels are identical, and times the whole preparation of
+code needed after it; the two decoders' passes interleaved), checks that the pixels are identical, and times the whole preparation of
 a frame for a 64-px model cut to the camera region (``training.inference.model_image``: decode,
 cut, fit to 256 x 256, resize to 73, crop 64) with each decoder.
 
@@ -46,22 +46,27 @@ def _opencv_rgb(data: bytes) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def per_frame_ms(call: Callable[[bytes], object], frames: list[bytes], repeats: int) -> float:
-    """Median over ``repeats`` passes of the mean time per frame, ms."""
-    for data in frames[:8]:
-        call(data)  # warm-up
-    passes = []
+def per_frame_ms(
+    calls: tuple[Callable[[bytes], object], ...], frames: list[bytes], repeats: int
+) -> list[float]:
+    """Each call's median over ``repeats`` passes of its mean time per frame, ms; the calls'
+    passes interleaved, so that a busy moment of a shared machine falls on all of them."""
+    for call in calls:
+        for data in frames[:8]:
+            call(data)  # warm-up
+    passes: list[list[float]] = [[] for _ in calls]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for data in frames:
-            call(data)
-        passes.append((time.perf_counter() - t0) / len(frames) * 1e3)
-    return float(np.median(passes))
+        for call, times in zip(calls, passes, strict=True):
+            t0 = time.perf_counter()
+            for data in frames:
+                call(data)
+            times.append((time.perf_counter() - t0) / len(frames) * 1e3)
+    return [float(np.median(times)) for times in passes]
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=5, help="passes over the frames (median)")
+    ap.add_argument("--repeats", type=int, default=9, help="passes over the frames (median)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     print(f"{os.cpu_count()} CPUs, load average {', '.join(f'{v:.1f}' for v in os.getloadavg())}")
@@ -96,8 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     print("| per frame, ms | OpenCV imdecode | simplejpeg | ratio |")
     print("|---|---:|---:|---:|")
     for what, old, new, data in rows:
-        a = per_frame_ms(old, data, args.repeats)
-        b = per_frame_ms(new, data, args.repeats)
+        a, b = per_frame_ms((old, new), data, args.repeats)
         print(f"| {what} | {a:.3f} | {b:.3f} | {b / a:.2f} |")
     return 0
 

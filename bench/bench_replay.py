@@ -17,7 +17,7 @@ autocast, channels-last; :mod:`training.presets`), each on the estimator's runti
   network;
 - vt-replay's real-time factor (log seconds per wall second, as the summary reports it) on a
   simulated fill, run through ``replay.cli.replay_main`` as the console script runs it: batched
-  (the default, 32 steps per call), with the Rerun recording (``--rerun``), and one step at a
+  (the default, ``replay.replayer.BATCH_STEPS`` steps per call, and 32), with the Rerun recording (``--rerun``), and one step at a
   time (``--batch 1``, the closed loop's path), each run ``--replays`` times (default 3; the run
   of median wall time is reported: a replay of the cpu model takes a quarter of a second, which
   one run measures poorly); each as a ratio to the bound, and its estimates
@@ -63,6 +63,7 @@ from replay.cli import replay_main
 from replay.estimator import Estimator
 from replay.pipeline import HELD_PHASES
 from replay.player import play
+from replay.replayer import BATCH_STEPS
 from schemas import topics as T
 from schemas.log import open_log
 from training.checkpoint import save_checkpoint
@@ -220,6 +221,9 @@ def bench_model(
     common = ("--threads", threads, "--runtime", model.runtime)
     runs = {
         "batched": replay_rtf(log_path, ckpt, root / "r1", *common, times=args.replays),
+        "batched_32": replay_rtf(
+            log_path, ckpt, root / "r4", *common, "--batch", "32", times=args.replays
+        ),
         "batched_rrd": replay_rtf(
             log_path, ckpt, root / "r2", *common, "--rerun", str(root / f"{model.name}.rrd"),
             times=args.replays,
@@ -260,7 +264,8 @@ def _print_row(row: dict[str, Any], span_s: float) -> None:
         f"{row['pipeline_img_s']:.1f} img/s ({_load()})"
     )
     for key, label in (
-        ("batched", "vt-replay (batches of 32)"),
+        ("batched", f"vt-replay (batches of {BATCH_STEPS})"),
+        ("batched_32", "vt-replay --batch 32 (the earlier default)"),
         ("batched_rrd", "vt-replay with --rerun .rrd"),
         ("one_by_one", "vt-replay --batch 1 (one step at a time)"),
     ):

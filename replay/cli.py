@@ -79,14 +79,15 @@ class ReplayConfig:
     realtime: bool = setting(False, help="pace the replay to the log's clock")
     """Pace the replay to the log's clock instead of running as fast as possible."""
     batch: int = setting(
-        32,
+        128,
         metavar="N",
         low=1,
         help="estimate up to N steps per network call (1: one at a time, as vt-fill; "
         "--realtime always does)",
     )
-    """Estimator steps per network call (:func:`replay.replayer.replay_log`); the estimates
-    and decisions are the same as one at a time, to float precision."""
+    """Estimator steps per network call (:func:`replay.replayer.replay_log`, its
+    ``BATCH_STEPS``); the estimates and decisions are the same as one at a time, to float
+    precision."""
     threads: int | None = setting(None, **THREADS_OPTION)
     """torch intra-op threads (None: torch's choice)."""
     runtime: str = setting("auto", **RUNTIME_OPTION)

@@ -187,9 +187,10 @@ def show_decision(view: ReplayView, decision: Decision, *, target_ml: float | No
         view.scalar("/estimator/latency_ms", t, decision.estimate.latency_ns / 1e6)
 
 
-BATCH_STEPS = 32
-"""Estimator steps per network call in an offline replay (bench/bench_replay.py measures the
-network's throughput at this batch: the replay's bound)."""
+BATCH_STEPS = 128
+"""Estimator steps per network call in an offline replay (``vt-replay --batch``'s default):
+at 64 px the network's throughput still grows to here (batch 32: 642 img/s, 128: 818 on 2
+cores) and so does the replay's (docs/benchmarks.md); at 224 px it is flat from 32 on."""
 _PENDING_MESSAGES = 4096
 """Messages held back at most while a batch fills (the approach's steps, which the estimator does
 not run at, would otherwise all wait for the first held step)."""

@@ -23,7 +23,7 @@ from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig
 from replay.pipeline import HELD_PHASES, Decision, Pipeline, StepInputs
 from replay.player import play
-from replay.replayer import ReplayResult, replay_log
+from replay.replayer import BATCH_STEPS, ReplayResult, replay_log
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.metadata import TrialOutcome
@@ -205,19 +205,20 @@ def test_a_grip_force_model_batched_matches_one_step_at_a_time(work: Path) -> No
 def test_vt_replay_batched_and_one_by_one_say_the_same(fill_log: Path, work: Path) -> None:
     ckpt = tiny_checkpoint(work)
     out = {}
-    for batch in ("1", "32"):
+    for batch in ("1", "default"):
         summary = work / f"summary-{batch}.json"
         estimates = work / f"est-{batch}.mcap"
-        args = [str(fill_log), "--model", str(ckpt), "--batch", batch, "--filter", "--threads"]
-        assert replay_main([*args, "1", "--json", str(summary), "--out", str(estimates), "-q"]) == 0
+        args = [str(fill_log), "--model", str(ckpt), "--filter", "--threads", "1"]
+        args += [] if batch == "default" else ["--batch", batch]
+        assert replay_main([*args, "--json", str(summary), "--out", str(estimates), "-q"]) == 0
         s = json.loads(summary.read_text())
-        assert s["batch"] == int(batch)
+        assert s["batch"] == (BATCH_STEPS if batch == "default" else int(batch))
         logged = [
             (m.log_time_ns, m.message.volume_ml, m.message.filtered_volume_ml)
             for m in open_log(estimates).messages([T.ESTIMATE])
         ]
         out[batch] = (s, logged)
-    (one, logged_one), (many, logged_many) = out["1"], out["32"]
+    (one, logged_one), (many, logged_many) = out["1"], out["default"]
     for key in ("steps", "stable_steps", "stop_time_s", "plan_changes", "target_ml"):
         assert many[key] == one[key], key
     for key in ("mae_ml", "filtered_mae_ml", "stop_estimate_ml"):
