@@ -68,7 +68,9 @@ class ExperimentPlan:
 
     def variants(self) -> list[Variant]:
         """Every model to cross-validate, in training order (the first input's, then the
-        others')."""
+        others'). Under ``fusion = "separate"`` a fused regression or multi-task variant is made
+        of the run's vision-only and tactile-only variants of its task (:meth:`parts_of`),
+        which are added before it when the modalities asked do not include them."""
         out = [
             Variant(m, t, self.tactile_input, variant_name(m, t))
             for t in self.tasks
@@ -81,7 +83,34 @@ class ExperimentPlan:
                 for m in self.modalities
                 if m != "vision"
             ]
-        return out
+        if not any(self.composed(v) for v in out):
+            return out
+        ordered: list[Variant] = []
+        for v in out:
+            if self.composed(v):
+                ordered += [p for p in self.parts_of(v) if p not in ordered]
+            if v not in ordered:
+                ordered.append(v)
+        return ordered
+
+    def composed(self, variant: Variant) -> bool:
+        """Whether ``variant`` is made of two others rather than trained (``fusion =
+        "separate"``, a fused model with a regression head)."""
+        return (
+            self.preset.fusion == "separate"
+            and variant.modality == "fused"
+            and variant.task != "cls"
+        )
+
+    def parts_of(self, variant: Variant) -> tuple[Variant, Variant]:
+        """The vision-only and tactile-only variants a composed ``variant`` is made of: its task,
+        and its tactile input (named as :meth:`variants` names them)."""
+        t, inp = variant.task, variant.tactile_input
+        tactile = variant_name("tactile", t, None if inp == self.tactile_input else inp)
+        return (
+            Variant("vision", t, self.tactile_input, variant_name("vision", t)),
+            Variant("tactile", t, inp, tactile),
+        )
 
     def config_record(self) -> dict[str, Any]:
         """The part of the record a resumed run must match exactly (as JSON reads it back)."""

@@ -65,11 +65,14 @@ class Preset:
     """``fc``: the paper's FC 27 + ReLU; ``poly2``: the second-order expansion with its
     regression weights started at the training rows' ridge law (training/model.py)."""
     grip_force_input: bool = False
-    fusion: str = setting("concat", choices=("concat", "late"))
-    """How fused regression and multi-task models combine the branches: ``concat`` (the
-    paper's concatenation) or ``late`` (a volume and a class head per branch, weighed by their
-    held-out errors; training/model.py). Classification-only models always concatenate."""
     """The tactile branch also reads the gripper's measured force (28 inputs)."""
+    fusion: str = setting("concat", choices=("concat", "late", "separate"))
+    """How fused regression and multi-task models combine the branches: ``concat`` (the
+    paper's concatenation), ``late`` (a volume and a class head per branch, weighed by their
+    held-out errors; training/model.py) or ``separate`` (the same late-fused network made of
+    the run's vision-only and tactile-only models of the task, trained as those are, and the
+    weight chosen on their held-out errors; training/compose.py). Classification-only models
+    always concatenate."""
     photometric_jitter: float = setting(0.0, low=0.0, below=1.0)
     """Training crops of image models get an exposure gain drawn from ``1 +- jitter`` and a
     white-balance gain per channel from ``1 +- jitter / 2`` (uniform; 0: none): the simulated
@@ -156,6 +159,12 @@ def cpu() -> Preset:
     - ``photometric_jitter`` 0.2: exposure and white-balance gains on training crops; the
       camera's lighting varies per trial, and a from-scratch image branch on a few dozen trials
       otherwise keys on it (held-out vision-only fold 1: 9.7 -> 8.1 ml, docs/training.md).
+    - ``fusion`` ``separate`` instead of the paper's concatenation: a fused regression or
+      multi-task model is the run's vision-only and tactile-only models of its task, each
+      trained as its own row, served late-fused at a weight chosen on their held-out errors.
+      Concatenated, the fused multi-task model trailed touch alone in every training seed
+      (2.11 / 2.20 / 2.11 ml against 2.03 / 2.11 / 2.05); made of the parts it scores 1.99 /
+      2.06 / 1.99 (docs/training.md, "Fusion").
     - ``num_workers`` 0 instead of 4: on two cores a decoding worker process preempts the
       training threads, which then wait on each other; decoding in the training process
       (~1 ms an image) is cheaper (bench_training.py: 101 img/s with 0 workers, 51 with 1).
@@ -177,6 +186,7 @@ def cpu() -> Preset:
         tactile_branch="poly2",
         grip_force_input=True,
         photometric_jitter=0.2,
+        fusion="separate",
     )
 
 

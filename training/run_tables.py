@@ -152,7 +152,7 @@ def write_tables(
             intervals=intervals,
             interval_caption=interval_caption,
         )
-        + fusion_caption(weights),
+        + fusion_caption(weights, separate=plan.preset.fusion == "separate"),
     )
     write_json(
         plan.out / "metrics.json",
@@ -186,8 +186,9 @@ def fusion_weights(results: dict[str, VariantResult]) -> dict[str, dict[str, Any
     return out
 
 
-def fusion_caption(weights: dict[str, dict[str, Any]]) -> str:
-    """A paragraph for table.md naming each late-fused variant's weights ("" when none)."""
+def fusion_caption(weights: dict[str, dict[str, Any]], *, separate: bool = False) -> str:
+    """A paragraph for table.md naming each late-fused variant's weights ("" when none);
+    ``separate``: the fused variants are made of the table's own vision and tactile rows."""
     if not weights:
         return ""
 
@@ -198,8 +199,14 @@ def fusion_caption(weights: dict[str, dict[str, Any]]) -> str:
         f"{name} {' / '.join(word(w) for w in by['per_fold'])} (all folds: {word(by['all_folds'])})"
         for name, by in weights.items()
     ]
+    made = (
+        "the fused rows are made of the vision and tactile rows of their task (trained "
+        "separately, as those rows are; nothing else trained)"
+        if separate
+        else "each branch's head trained on the volume"
+    )
     return (
-        "\nLate fusion: volume = touch + w · (image - touch), each branch's head trained on the "
-        "volume; the image head's weight w of fold k is the least-squares weight on the other "
-        "folds' held-out frames (the all-data model's: on all folds'): " + "; ".join(parts) + ".\n"
+        f"\nLate fusion: volume = touch + w · (image - touch), {made}; the image head's weight "
+        "w of fold k is the least-squares weight on the other folds' held-out frames (the "
+        "all-data model's: on all folds'): " + "; ".join(parts) + ".\n"
     )

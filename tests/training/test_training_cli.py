@@ -32,12 +32,14 @@ def test_a_tiny_run_writes_table_records_checkpoints_and_resumes(
     tiny_dataset: Path, tiny_preset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
+    concat = tmp_path / "concat.toml"  # a fused model trained as one network, the paper's way
+    concat.write_text(tiny_preset.read_text() + 'fusion = "concat"\n', encoding="utf-8")
     argv = [
         str(tiny_dataset),
         "--out",
         str(run),
         "--preset",
-        str(tiny_preset),
+        str(concat),
         "--modality",
         "fused",
         "--task",

@@ -18,6 +18,8 @@ from tests.support.training import write_dataset
 def test_torchrun_two_gloo_processes_train_in_step(tmp_path: Path) -> None:
     dataset = write_dataset(tmp_path / "ds", n_trials=4, pairs_per_trial=4, image_size=24)
     preset = write_tiny_preset(tmp_path / "tiny.toml")
+    # one fused network trained across the two processes (the paper's concatenation)
+    preset.write_text(preset.read_text() + 'fusion = "concat"\n', encoding="utf-8")
     run = tmp_path / "run"
     cmd = [
         sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
