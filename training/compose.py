@@ -14,12 +14,30 @@ the weight gives the image.
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
+import numpy as np
 import torch
 
-from training.checkpoint import ModelInfo
+from schemas.errors import ConfigError
+from training.checkpoint import ModelInfo, load_checkpoint, save_checkpoint
+from training.data import LoadedDataset
+from training.ddp import DistContext
+from training.folds import Fold
+from training.held_out import (
+    PREDICTIONS,
+    FoldResult,
+    HeldOut,
+    VariantResult,
+    fold_record,
+    fuse_late,
+    late_weights,
+    variant_interval,
+)
+from training.jsonfile import write_json
 from training.model import ModelConfig, VisuoTactileNet, build_model
+from training.plan import ExperimentPlan, Variant
 
 _IMAGE = ("backbone.", "image_fc.", "reg_head.", "cls_head.")
 """A vision-only model's tensors, named as the late-fused network's image branch names them."""
@@ -90,3 +108,73 @@ def compose_late(
         epochs=max(v_info.epochs, t_info.epochs),
     )
     return model.eval(), info
+
+
+def compose_variant(
+    plan: ExperimentPlan,
+    data: LoadedDataset,
+    ctx: DistContext,
+    variant: Variant,
+    folds: list[Fold],
+    results: dict[str, VariantResult],
+) -> VariantResult:
+    """A ``fusion = "separate"`` variant: made of the run's vision-only and tactile-only results
+    of its task (:meth:`ExperimentPlan.parts_of`, trained before it), nothing trained. Each
+    fold's held-out volumes are its parts' (each clipped to the label range, as their rows
+    score them) mixed at the weight chosen on the other folds, its class accuracy the tactile
+    part's (the late fusion's weight 0, as ``training.experiment`` records a late-fused fold); the all-data model
+    is the parts' all-data models composed (:func:`training.compose.compose_late`) at the
+    weight over all folds, with its own interval."""
+    vision, tactile = (results[p.name] for p in plan.parts_of(variant))
+    vdir = plan.out / variant.name
+    held = []
+    for v, t in zip(vision.folds, tactile.folds, strict=True):
+        if (
+            v.held_out is None
+            or t.held_out is None
+            or not np.array_equal(v.held_out.rows, t.held_out.rows)
+        ):
+            raise ConfigError(f"{variant.name}: its parts' held-out frames differ; retrain them")
+        h = t.held_out
+        heads = {"touch": h.pred_ml, "image": v.held_out.pred_ml}
+        held.append(HeldOut(h.rows, h.trial_id, h.pred_ml, h.true_ml, heads))
+    per_fold, overall = late_weights(held)
+    result = VariantResult(fusion_weight=overall)
+    for t, h, weight, fold in zip(tactile.folds, held, per_fold, folds, strict=True):
+        fused = fuse_late(h, weight, max_volume_ml=data.manifest.max_volume_ml)
+        scored = fold_record(fused, False, np.zeros(0, dtype=bool), fold.index)
+        metrics = replace(t.metrics, mae_ml=scored.mae_ml, rmse_ml=scored.rmse_ml)
+        result.folds.append(FoldResult(metrics, [], fused))
+        if ctx.is_main:
+            fdir = vdir / f"fold{fold.index}"
+            fdir.mkdir(parents=True, exist_ok=True)
+            fused.save(fdir / PREDICTIONS)
+            record = {
+                "metrics": metrics.to_dict(),
+                "history": [],
+                "fusion_weight": weight,
+                "parts": [p.name for p in plan.parts_of(variant)],
+            }
+            write_json(fdir / "metrics.json", record)
+    result.interval = variant_interval(result)
+    if plan.final_models and ctx.is_main:
+        _compose_final(plan, variant, result)
+    ctx.barrier()
+    return result
+
+
+def _compose_final(plan: ExperimentPlan, variant: Variant, result: VariantResult) -> None:
+    """``<variant>/model.ckpt``: its parts' all-data models composed at the weight over all
+    folds, with the interval of its own held-out errors."""
+    parts = [load_checkpoint(plan.out / p.name / "model.ckpt") for p in plan.parts_of(variant)]
+    model, info = compose_late(
+        (parts[0][0], parts[0][1]),
+        (parts[1][0], parts[1][1]),
+        weight=float(result.fusion_weight or 0.0),
+        variant=variant.name,
+    )
+    interval = result.interval
+    if interval is not None and math.isfinite(interval.half_width_ml):
+        info.interval_ml = float(interval.half_width_ml)
+        info.interval_level = float(interval.level)
+    save_checkpoint(plan.out / variant.name / "model.ckpt", model, info)
