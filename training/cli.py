@@ -55,7 +55,9 @@ class TrainConfig:
     preset: str = setting("cpu", help="paper, cpu or a preset .toml file")
     """``paper`` (Zhu et al., needs a GPU) or ``cpu`` (the demo-sized preset)."""
     modality: str = setting("all", help="vision|tactile|fused|all")
-    """vision, tactile, fused, or all three."""
+    """vision, tactile, fused, or all three. Under the preset's ``fusion = "separate"`` (the
+    ``cpu`` preset) a fused regression or multi-task model is made of the vision-only and
+    tactile-only models of its task, which ``fused`` then trains too (rows of the table)."""
     task: str = setting("all", help="cls|reg|multi|all")
     """cls, reg, multi, or all three."""
     folds: int = setting(3, metavar="K", help="K-fold cross-validation (K >= 2)")
