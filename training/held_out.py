@@ -131,18 +131,24 @@ def fuse_late(held: HeldOut, weight: float, *, max_volume_ml: float) -> HeldOut:
 
 def late_fusion_weight(touch_error: Any, image_error: Any) -> float:
     """The weight ``w`` of the image estimate in ``touch + w * (image - touch)`` that minimises
-    the mean squared error over held-out frames whose two errors (estimate - truth, any unit)
-    are given: ``(E[t^2] - E[t v]) / E[(t - v)^2]``, clipped to ``[0, 1]`` (0: the image adds
-    nothing the touch estimate lacks; 1: the touch adds nothing). Second moments, not
-    covariances: a head's bias counts against it. 0 for no frames."""
+    the mean absolute error (the tables' metric) over held-out frames whose two errors
+    (estimate - truth, any unit) are given, in ``[0, 1]`` (0: the image adds nothing the touch
+    estimate lacks; 1: the touch adds nothing). A frame's error at ``w`` is ``|t + w (v - t)|
+    = |v - t| |w - w_i|`` with ``w_i = t / (t - v)``, so the mean is least at the median of the
+    ``w_i`` weighted by ``|v - t|`` (clipped to ``[0, 1]``: the mean is convex in ``w``). A
+    head's bias counts against it. 0 for no frames, or when the two never differ."""
     t = np.asarray(touch_error, dtype=np.float64).ravel()
     v = np.asarray(image_error, dtype=np.float64).ravel()
     if t.shape != v.shape:
         raise ValueError(f"touch errors {t.shape} and image errors {v.shape} differ")
-    gap = float(((t - v) ** 2).mean()) if len(t) else 0.0
-    if not gap > 0.0:
+    gap = np.abs(v - t)
+    keep = gap > 0.0
+    if not keep.any():
         return 0.0
-    w = float((t * t).mean() - (t * v).mean()) / gap
+    at = t[keep] / (t[keep] - v[keep])
+    order = np.argsort(at, kind="stable")
+    cum = np.cumsum(gap[keep][order])
+    w = float(at[order][np.searchsorted(cum, cum[-1] / 2.0)])
     return min(1.0, max(0.0, w))
 
 

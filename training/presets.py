@@ -164,7 +164,7 @@ def cpu() -> Preset:
       trained as its own row, served late-fused at a weight chosen on their held-out errors.
       Concatenated, the fused multi-task model trailed touch alone in every training seed
       (2.11 / 2.20 / 2.11 ml against 2.03 / 2.11 / 2.05); made of the parts it scores 1.99 /
-      2.06 / 1.99 (docs/training.md, "Fusion").
+      2.07 / 1.99 (docs/training.md, "Fusion").
     - ``num_workers`` 0 instead of 4: on two cores a decoding worker process preempts the
       training threads, which then wait on each other; decoding in the training process
       (~1 ms an image) is cheaper (bench_training.py: 101 img/s with 0 workers, 51 with 1).

@@ -207,6 +207,6 @@ def fusion_caption(weights: dict[str, dict[str, Any]], *, separate: bool = False
     )
     return (
         f"\nLate fusion: volume = touch + w · (image - touch), {made}; the image head's weight "
-        "w of fold k is the least-squares weight on the other folds' held-out frames (the "
+        "w of fold k minimises the mean absolute error on the other folds' held-out frames (the "
         "all-data model's: on all folds'): " + "; ".join(parts) + ".\n"
     )

@@ -331,7 +331,7 @@ def test_a_late_fused_run_weighs_its_heads_by_the_other_folds_and_serves_that_we
     assert again == weights
 
 
-def test_the_late_fusion_weight_is_the_least_squares_mix_of_two_errors() -> None:
+def test_the_late_fusion_weight_minimises_the_mean_absolute_error_of_the_mix() -> None:
     import numpy as np
 
     from training.held_out import late_fusion_weight
@@ -339,13 +339,19 @@ def test_the_late_fusion_weight_is_the_least_squares_mix_of_two_errors() -> None
     rng = np.random.default_rng(0)
     touch, image = rng.normal(0, 1.0, 4000), rng.normal(0, 3.0, 4000)
     w = late_fusion_weight(touch, image)
-    assert w == pytest.approx(1 / 10, abs=0.02)  # inverse variances 1 : 1/9
-    grid = np.linspace(0, 1, 201)
-    best = grid[np.argmin([(((1 - g) * touch + g * image) ** 2).mean() for g in grid])]
-    assert w == pytest.approx(best, abs=0.005)
-    centred = touch - touch.mean()
-    assert late_fusion_weight(centred, centred + 5.0) == 0.0  # a biased copy adds nothing
-    assert late_fusion_weight(image, touch) == pytest.approx(1 - w, abs=1e-9)
+    assert 0.03 < w < 0.2  # the image earns a little: its errors are 3x and independent
+    grid = np.linspace(0, 1, 2001)
+    mae = [np.abs((1 - g) * touch + g * image).mean() for g in grid]
+    assert np.abs((1 - w) * touch + w * image).mean() <= min(mae) + 1e-9  # the exact minimum
+    heavy = rng.standard_t(2, 4000)  # heavy-tailed touch errors: squares would weigh the tail
+    assert (
+        np.abs((1 - (m := late_fusion_weight(heavy, image))) * heavy + m * image).mean()
+        <= min(np.abs((1 - g) * heavy + g * image).mean() for g in grid) + 1e-9
+    )
+    centred = touch - np.median(touch)
+    assert late_fusion_weight(centred, centred + 5.0) <= 1e-3  # a biased copy adds nothing
+    assert late_fusion_weight(image, touch) == pytest.approx(1 - w, abs=1e-3)
+    assert late_fusion_weight(touch, touch) == 0.0
     assert late_fusion_weight([], []) == 0.0
 
 
