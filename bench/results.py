@@ -285,8 +285,11 @@ def estimate(size: Size) -> dict[str, float]:
     out = {
         "record-static": RECORD_STATIC_S * n_static * (TRIAL_SIM_S + hold) / (TRIAL_SIM_S + 5),
         "label-static": LABEL_S_PER_SIM_S * static_sim,
-        # vision and fused (image models), tactile; then tactile on the raw input
-        "train-table1": tasks * (2 * image_variant(n_static, False) + k * TACTILE_FOLD_S),
+        # vision (an image model per task), fused classification (trained concatenated; the
+        # cpu preset's fused regression and multi-task models are made of the other rows),
+        # tactile; then tactile on the raw input
+        "train-table1": (tasks + (1 if tasks == 3 else 0)) * image_variant(n_static, False)
+        + tasks * k * TACTILE_FOLD_S,
         "train-table1-raw": tasks * k * TACTILE_FOLD_S,
         "train-fc27": tasks * k * TACTILE_FOLD_S,
     }
@@ -297,7 +300,8 @@ def estimate(size: Size) -> dict[str, float]:
             out[f"record-fill{flow:g}-grip{grip:g}"] = n * sim / RECORD_FILL_SIM_PER_WALL
     out["label-closed-loop"] = LABEL_S_PER_SIM_S * (static_sim + all_fill_sim)
     out["train-closed-loop-tactile"] = 2 * (k + 1) * TACTILE_FOLD_S
-    out["train-closed-loop-fused"] = image_variant(n_cl, True)
+    # the fused model is its vision-only and tactile-only parts, trained here, composed
+    out["train-closed-loop-fused"] = image_variant(n_cl, True) + (k + 1) * TACTILE_FOLD_S
     cells = table2.plan_cells(
         CLOSED_LOOP,
         runs=size.runs,
