@@ -9,7 +9,8 @@ branch is a tactile-only model's ``tactile_poly`` and ``tactile_reg`` (``poly2``
 are copied into that network tensor for tensor, and the volume it serves is ``touch + w *
 (image - touch)`` with ``w`` chosen on held-out errors (:func:`training.held_out.late_weights`).
 Nothing is trained here: a fused model made so can only differ from its tactile part by what
-the weight gives the image.
+the weight gives the image. :func:`compose_variant` makes a run's composed variant (its folds
+from the parts' held-out volumes, its checkpoint from their all-data models).
 """
 
 from __future__ import annotations
@@ -122,9 +123,9 @@ def compose_variant(
     of its task (:meth:`ExperimentPlan.parts_of`, trained before it), nothing trained. Each
     fold's held-out volumes are its parts' (each clipped to the label range, as their rows
     score them) mixed at the weight chosen on the other folds, its class accuracy the tactile
-    part's (the late fusion's weight 0, as ``training.experiment`` records a late-fused fold); the all-data model
-    is the parts' all-data models composed (:func:`training.compose.compose_late`) at the
-    weight over all folds, with its own interval."""
+    part's (weight 0, as ``training.experiment`` records a late-fused fold's); the all-data
+    model is the parts' all-data models composed (:func:`compose_late`) at the weight over all
+    folds, with its own interval."""
     vision, tactile = (results[p.name] for p in plan.parts_of(variant))
     vdir = plan.out / variant.name
     held = []
@@ -168,10 +169,7 @@ def _compose_final(plan: ExperimentPlan, variant: Variant, result: VariantResult
     folds, with the interval of its own held-out errors."""
     parts = [load_checkpoint(plan.out / p.name / "model.ckpt") for p in plan.parts_of(variant)]
     model, info = compose_late(
-        (parts[0][0], parts[0][1]),
-        (parts[1][0], parts[1][1]),
-        weight=float(result.fusion_weight or 0.0),
-        variant=variant.name,
+        parts[0], parts[1], weight=float(result.fusion_weight or 0.0), variant=variant.name
     )
     interval = result.interval
     if interval is not None and math.isfinite(interval.half_width_ml):
