@@ -31,8 +31,7 @@ from training.held_out import (
     FoldResult,
     HeldOut,
     VariantResult,
-    fold_record,
-    fuse_late,
+    fuse_fold,
     late_weights,
     variant_interval,
 )
@@ -63,7 +62,8 @@ def compose_late(
     same task, trained on the same rows) at the image weight ``weight``, named ``variant``.
 
     Raises ValueError when the two are not a vision-only and a tactile-only model of one task
-    and one label scheme, or their inputs disagree (image size, region, classes).
+    and one label scheme (classes, bin width, range, rule). The image geometry is the vision
+    model's, the tactile input and its statistics the tactile model's.
     """
     (v_model, v_info), (t_model, t_info) = vision, tactile
     v_cfg, t_cfg = v_info.config, t_info.config
@@ -75,7 +75,6 @@ def compose_late(
         raise ValueError(f"{v_info.variant} and {t_info.variant}: one regression or multi task")
     same = ("n_classes", "bin_width_ml", "max_volume_ml", "label_rule")
     differ = [k for k in same if getattr(v_info, k) != getattr(t_info, k)]
-    differ += [] if v_cfg.n_classes == t_cfg.n_classes else ["config.n_classes"]
     if differ:
         raise ValueError(f"{v_info.variant} and {t_info.variant} differ in {', '.join(differ)}")
     if not 0.0 <= weight <= 1.0:
@@ -142,9 +141,7 @@ def compose_variant(
     per_fold, overall = late_weights(held)
     result = VariantResult(fusion_weight=overall)
     for t, h, weight, fold in zip(tactile.folds, held, per_fold, folds, strict=True):
-        fused = fuse_late(h, weight, max_volume_ml=data.manifest.max_volume_ml)
-        scored = fold_record(fused, False, np.zeros(0, dtype=bool), fold.index)
-        metrics = replace(t.metrics, mae_ml=scored.mae_ml, rmse_ml=scored.rmse_ml)
+        fused, metrics = fuse_fold(h, weight, t.metrics, max_volume_ml=data.manifest.max_volume_ml)
         result.folds.append(FoldResult(metrics, [], fused))
         if ctx.is_main:
             fdir = vdir / f"fold{fold.index}"

@@ -31,7 +31,6 @@ import math
 import os
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +52,7 @@ from training.held_out import (
     HeldOut,
     VariantResult,
     fold_record,
-    fuse_late,
+    fuse_fold,
     held_out_rows,
     late_weights,
     read_fold_metrics,
@@ -160,10 +159,9 @@ def _fuse_folds(
     complete = [h for h in held if h is not None]
     per_fold, overall = late_weights(complete)
     for done, h, weight, fold in zip(result.folds, complete, per_fold, folds, strict=True):
-        fused = fuse_late(h, weight, max_volume_ml=data.manifest.max_volume_ml)
-        # the errors fold_record scores; the class hits are the ones recorded at the fold's end
-        scored = fold_record(fused, False, np.zeros(0, dtype=bool), fold.index)
-        done.metrics = replace(done.metrics, mae_ml=scored.mae_ml, rmse_ml=scored.rmse_ml)
+        fused, done.metrics = fuse_fold(
+            h, weight, done.metrics, max_volume_ml=data.manifest.max_volume_ml
+        )
         done.held_out = fused
         if ctx.is_main:
             fdir = vdir / f"fold{fold.index}"

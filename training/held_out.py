@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -127,6 +127,17 @@ def fuse_late(held: HeldOut, weight: float, *, max_volume_ml: float) -> HeldOut:
     touch, image = held.heads_ml["touch"], held.heads_ml["image"]
     pred = np.clip(touch + weight * (image - touch), 0.0, max_volume_ml)
     return HeldOut(held.rows, held.trial_id, pred, held.true_ml, held.heads_ml, weight)
+
+
+def fuse_fold(
+    held: HeldOut, weight: float, metrics: FoldMetrics, *, max_volume_ml: float
+) -> tuple[HeldOut, FoldMetrics]:
+    """A fold's held-out frames late-fused at ``weight`` (:func:`fuse_late`) and its
+    ``metrics`` with the errors of those volumes; the class hits stay the ones ``metrics``
+    recorded (the weight-0 classes)."""
+    fused = fuse_late(held, weight, max_volume_ml=max_volume_ml)
+    scored = fold_record(fused, False, np.zeros(0, dtype=bool), metrics.fold)
+    return fused, replace(metrics, mae_ml=scored.mae_ml, rmse_ml=scored.rmse_ml)
 
 
 def late_fusion_weight(touch_error: Any, image_error: Any) -> float:

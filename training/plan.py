@@ -43,9 +43,9 @@ class ExperimentPlan:
     final_models: bool = True
     show_progress: bool = True
     threads: int | None = None
+    """torch intra-op threads; None keeps torch's default."""
     fold_seed: int | None = None
     """The seed of the folds (None: ``seed``, which also seeds the training)."""
-    """torch intra-op threads; None keeps torch's default."""
     tactile_inputs: tuple[str, ...] = ("raw",)
     """The tactile inputs to train (``raw``, ``tared``; :func:`training.data.tactile_inputs`).
     The first names the plain variants (``tactile-multi``); a second one trains the tactile and
