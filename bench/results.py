@@ -246,8 +246,8 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
         ),
         (
             "table2",
-            [PYTHON, "bench/table2.py", "--run", _rel(p.cl_tactile), "--run",
-             _rel(p.cl_fused), "--out", _rel(p.table2), "--variants", ",".join(CLOSED_LOOP),
+            [PYTHON, "bench/table2.py", "--run", f"tactile-multi={_rel(p.cl_tactile)}",
+             "--run", f"fused-multi={_rel(p.cl_fused)}", "--out", _rel(p.table2), "--variants", ",".join(CLOSED_LOOP),
              "--interval", ",".join(INTERVAL_VARIANTS), "--lead", ",".join(LEAD_VARIANTS),
              "--runs", str(size.runs),
              "--runs-tactile", str(size.runs_tactile), "--grasp-runs", str(size.grasp_runs),

@@ -107,12 +107,19 @@ def closed_loop_block(runs: list[dict[str, Any]], manifest: dict[str, Any]) -> l
         "| model | tactile input | MAE (ml) | interval half-width (ml) | coverage, mean |",
         "|---|---|---:|---:|---:|",
     ]
+    shown: set[str] = set()
     for m in runs:
         for key, entry in m["rows"].get("multi-task", {}).items():
             name = entry["variant"]
+            if name in shown:  # a fused run also holds the parts it is made of
+                continue
+            shown.add(name)
             check = (m.get("intervals") or {}).get(name) or {}
             width, cover = check.get("half_width_ml"), check.get("coverage_mean")
-            mode = "raw" if key.endswith("-raw") else m["tactile_inputs"][0]
+            if key == "vision":
+                mode = "none (image only)"
+            else:
+                mode = "raw" if key.endswith("-raw") else m["tactile_inputs"][0]
             lines.append(
                 f"| {name} | {mode} | {_mae(entry)} | "
                 f"{'-' if width is None else f'{width:.2f}'} | "

@@ -38,8 +38,11 @@ the first fill log of each cell is kept unless ``--keep-logs``.
 Run (hours at the default sizes on 2 cores; ``--runs 2 --runs-tactile 2 --grasp-runs 2`` for a
 first look)::
 
-    .venv/bin/python bench/table2.py --run runs/cl/train-tactile --run runs/cl/train-fused \\
-        --out runs/cl/table2
+    .venv/bin/python bench/table2.py --run tactile-multi=runs/cl/train-tactile \\
+        --run fused-multi=runs/cl/train-fused --out runs/cl/table2
+
+(``VARIANT=RUN``: a ``--modality fused`` run also holds the vision-only and tactile-only models
+the fused one is made of, so a variant in two runs is taken from the one named for it.)
 """
 
 from __future__ import annotations
@@ -146,10 +149,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--run",
-        type=Path,
         action="append",
         required=True,
-        help="vt-train output folder holding VARIANT/model.ckpt (repeat for several runs)",
+        metavar="[VARIANT=]RUN",
+        help="vt-train output folder holding VARIANT/model.ckpt (repeat for several runs); "
+        "VARIANT=RUN takes that variant from that run alone",
     )
     p.add_argument("--out", type=Path, required=True, help="results folder (must not exist)")
     p.add_argument("--resume", action="store_true", help="continue OUT, skipping finished cells")
@@ -265,16 +269,28 @@ def _settings(args: argparse.Namespace, models: dict[str, Path]) -> dict[str, An
     }
 
 
-def _find_models(runs: Sequence[Path], variants: Iterable[str]) -> dict[str, Path]:
+def _find_models(runs: Sequence[str], variants: Iterable[str]) -> dict[str, Path]:
+    """Each variant's checkpoint: ``VARIANT/model.ckpt`` in the one ``--run`` folder that has it,
+    or in the folder named for it (``--run VARIANT=RUN``: a ``--modality fused`` run also holds
+    the vision and tactile models it is made of)."""
     from schemas.errors import VtError
 
+    named: dict[str, Path] = {}
+    folders: list[Path] = []
+    for arg in runs:
+        variant, eq, folder = arg.partition("=")
+        if eq:
+            named[variant] = Path(folder)
+        else:
+            folders.append(Path(arg))
     models: dict[str, Path] = {}
     for v in dict.fromkeys(variants):
-        found = [r / v / "model.ckpt" for r in runs if (r / v / "model.ckpt").is_file()]
+        where = [named[v]] if v in named else folders
+        found = [r / v / "model.ckpt" for r in where if (r / v / "model.ckpt").is_file()]
         if not found:
-            where = ", ".join(str(r) for r in runs)
             raise VtError(
-                f"no {v}/model.ckpt in {where} (vt-train output folders, with final models)"
+                f"no {v}/model.ckpt in {', '.join(map(str, where)) or 'no --run folder'} "
+                "(vt-train output folders, with final models)"
             )
         if len(found) > 1:
             raise VtError(f"{v}: a checkpoint in several runs ({', '.join(map(str, found))})")

@@ -278,3 +278,52 @@ def test_a_partial_run_names_the_cells_it_did_not_run() -> None:
     text = "\n".join(table2.render_fills(record))
     assert "1 planned cell, `fused-multi-lead-flow15-filter0-40`." in text
     assert "grasp-" not in text
+
+
+def test_a_variant_in_two_runs_is_taken_from_the_run_named_for_it(tmp_path: Path) -> None:
+    from schemas.errors import VtError
+
+    find = _load("table2")._find_models
+    for run in ("tactile", "fused"):
+        for variant in ("tactile-multi", *(["fused-multi"] if run == "fused" else [])):
+            (tmp_path / run / variant).mkdir(parents=True)
+            (tmp_path / run / variant / "model.ckpt").write_bytes(b"")
+    tactile, fused = str(tmp_path / "tactile"), str(tmp_path / "fused")
+    with pytest.raises(VtError, match="several runs"):
+        find([tactile, fused], ["tactile-multi", "fused-multi"])
+    models = find([f"tactile-multi={tactile}", fused], ["tactile-multi", "fused-multi"])
+    assert models == {
+        "tactile-multi": tmp_path / "tactile" / "tactile-multi" / "model.ckpt",
+        "fused-multi": tmp_path / "fused" / "fused-multi" / "model.ckpt",
+    }
+    with pytest.raises(VtError, match=r"no fused-multi/model\.ckpt"):
+        find([f"fused-multi={tactile}"], ["fused-multi"])
+
+
+def test_closed_loop_models_are_listed_once_each_the_image_model_without_tactile_input() -> None:
+    def row(variant: str, mae: float) -> dict[str, Any]:
+        return {"variant": variant, "folds": 3, "mae_ml_mean": mae, "mae_ml_se": 0.1}
+
+    tactile = {
+        "folds": 3,
+        "tactile_inputs": ["tared", "raw"],
+        "rows": {"multi-task": {"tactile": row("tactile-multi", 2.33),
+                                "tactile-raw": row("tactile-multi-raw", 4.86)}},
+    }  # fmt: skip
+    fused = {
+        "folds": 3,
+        "tactile_inputs": ["tared"],
+        "rows": {"multi-task": {"fused": row("fused-multi", 2.24),
+                                "tactile": row("tactile-multi", 2.33),
+                                "vision": row("vision-multi", 5.02)}},
+    }  # fmt: skip
+    lines = results_page.closed_loop_block([tactile, fused], {"trials": [{}] * 4, "n_pairs": 9})
+    body = [line for line in lines if line.startswith("| ") and not line.startswith("| model")]
+    assert [line.split(" | ")[0] for line in body] == [
+        "| tactile-multi",
+        "| tactile-multi-raw",
+        "| fused-multi",
+        "| vision-multi",
+    ]
+    assert body[1].split(" | ")[1] == "raw" and body[2].split(" | ")[1] == "tared"
+    assert body[3].split(" | ")[1] == "none (image only)"
