@@ -279,7 +279,7 @@ def _find_models(runs: Sequence[str], variants: Iterable[str]) -> dict[str, Path
     folders: list[Path] = []
     for arg in runs:
         variant, eq, folder = arg.partition("=")
-        if eq:
+        if eq and variant and "/" not in variant and not Path(arg).exists():
             named[variant] = Path(folder)
         else:
             folders.append(Path(arg))
