@@ -42,7 +42,9 @@ class DemoSize:
 SIZES = {
     # static trials, open-loop fills (nominal grip, each other grip), hold s, closed-loop fills,
     # modalities, epochs (None: the preset's), folds
-    "full": DemoSize(40, 4, 2, 5.0, 4, "all", None, 3),  # what ``make demo`` runs
+    # what ``make demo`` runs: 92 trials, where the image branch starts to earn its weight
+    # (48 trials: vision 9.7 ml, fused = touch + 0.03 image; 92: 6.4 ml, weight 0.13)
+    "full": DemoSize(80, 6, 3, 5.0, 4, "all", None, 3),
     # the end-to-end test: every stage, as small as still means something
     "tiny": DemoSize(6, 1, 1, 1.5, 1, "fused", 1, 2),
 }
