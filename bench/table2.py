@@ -242,6 +242,12 @@ def _parser() -> argparse.ArgumentParser:
         metavar="N,..",
         help=f"nominal grips ('default': the rig's; default: default,{STRESS_GRIP_N:g})",
     )
+    p.add_argument(
+        "--no-grasp-controller",
+        action="store_true",
+        help="fill cells run the pump controller alone: no grip changes during the fill "
+        "(the grasp evaluation compares both arms whatever this says)",
+    )
     p.add_argument("--keep-logs", action="store_true", help="keep every fill log")
     p.add_argument(
         "--estimate", action="store_true", help="print the plan and its estimated time, and exit"
@@ -266,6 +272,7 @@ def _settings(args: argparse.Namespace, models: dict[str, Path]) -> dict[str, An
         "grasp_runs": args.grasp_runs,
         "grasp_targets_ml": list(args.grasp_targets),
         "grasp_forces_n": list(args.grasp_forces),
+        **({"grasp_controller": False} if args.no_grasp_controller else {}),
     }
 
 
@@ -405,6 +412,7 @@ def run(args: argparse.Namespace) -> int:
                 flow_ml_s=cell.flow_ml_s,
                 hold_s=args.hold_s,
                 filter_config=FilterConfig() if cell.filter else None,
+                grasp=cell.kind == "grasp" or not args.no_grasp_controller,
                 grasp_eval=cell.kind == "grasp",
                 grip_force_n=cell.grip_force_n,
                 **stop_law(cell.stop_rule),  # type: ignore[arg-type]

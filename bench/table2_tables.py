@@ -280,6 +280,12 @@ def render_fills(record: dict[str, Any]) -> list[str]:
             "`confirm-lead`: both."
             if s.get("confirm")
             else "."
+        )
+        + (
+            " The grasp controller is off in these fills: the pump controller alone, no grip "
+            "change during a fill."
+            if s.get("grasp_controller") is False
+            else ""
         ),
         "",
         *fill_table(fills),

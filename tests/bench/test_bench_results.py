@@ -327,3 +327,16 @@ def test_closed_loop_models_are_listed_once_each_the_image_model_without_tactile
     ]
     assert body[1].split(" | ")[1] == "raw" and body[2].split(" | ")[1] == "tared"
     assert body[3].split(" | ")[1] == "none (image only)"
+
+
+def test_fills_without_the_grasp_controller_say_so_and_are_a_setting_only_when_asked() -> None:
+    runs = [_run(80.0, 81.0, 80.2, 79.5) for _ in range(3)]
+    plain = {"settings": {"hold_s": 1.0, "seed": 0}, "cells": [_fill_cell(runs)]}
+    off = {"settings": {**plain["settings"], "grasp_controller": False}, "cells": plain["cells"]}
+    assert "grasp controller is off" not in "\n".join(table2.render_fills(plain))
+    assert "grasp controller is off" in "\n".join(table2.render_fills(off))
+    t2 = _load("table2")
+    given = ["--run", "x", "--out", "y"]
+    for extra, expected in (([], None), (["--no-grasp-controller"], False)):
+        args = t2._parser().parse_args([*given, *extra])
+        assert t2._settings(args, {}).get("grasp_controller", None) is expected
