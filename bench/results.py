@@ -9,7 +9,9 @@ Stages, each one command a user can run (printed as it starts, and written into 
 3. record open-loop fill trials to 150 ml at 5 and at 15 ml/s, label them with the static
    trials into one dataset, and train the closed-loop models on it (tactile-only, tared and
    raw; fused, tared), with all-data models and their split-conformal intervals;
-4. Table 2 and the grasp-adjustment rates: ``bench/table2.py`` on those models;
+4. Table 2 and the grasp-adjustment rates: ``bench/table2.py`` on those models; and Table 2's
+   cells at the first flow again with the pump controller alone (``--no-grasp-controller``: no
+   grip change during a fill), what the grasp controller's grip changes cost;
 5. docs/results.md: the blocks between ``<!-- NAME -->`` and ``<!-- /NAME -->`` are replaced
    by what was measured (commands, tables, wall times, the machine); the prose outside them is
    kept as it is.
@@ -257,6 +259,18 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
              "--grasp-variant", "tactile-multi", "--threads", "1", "--resume"],
             p.table2 / "table2.json",
         ),
+        (
+            # the paper's flow with the pump controller alone: what the grip changes cost
+            "table2-nograsp",
+            [PYTHON, "bench/table2.py", "--run", f"tactile-multi={_rel(p.cl_tactile)}",
+             "--run", f"fused-multi={_rel(p.cl_fused)}", "--out", _rel(p.table2_nograsp),
+             "--variants", ",".join(CLOSED_LOOP), "--runs", str(size.runs),
+             "--runs-tactile", str(size.runs_tactile),
+             "--targets", ",".join(f"{t:g}" for t in size.targets),
+             "--flows", f"{size.flows[0]:g}", "--grasp-variant", "", "--threads", "1",
+             "--no-grasp-controller", "--resume"],
+            p.table2_nograsp / "table2.json",
+        ),
     ]  # fmt: skip
     return out
 
@@ -315,6 +329,15 @@ def estimate(size: Size) -> dict[str, float]:
         grasp_flow_ml_s=size.flows[0],
     )
     out["table2"] = table2.estimate_wall_s(cells, 1.0)
+    alone = table2.plan_cells(
+        CLOSED_LOOP,
+        runs=size.runs,
+        runs_tactile=size.runs_tactile,
+        targets=size.targets,
+        flows=size.flows[:1],
+        grasp_variant=None,
+    )
+    out["table2-nograsp"] = table2.estimate_wall_s(alone, 1.0)
     return {name: seconds + PROCESS_S for name, seconds in out.items()}
 
 
@@ -335,6 +358,7 @@ def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dic
     cl_manifest = read_json(p.cl_dataset / "manifest.json")
     cl_runs = [read_json(p.cl_tactile / "metrics.json"), read_json(p.cl_fused / "metrics.json")]
     record = read_json(p.table2 / "table2.json")
+    alone = read_json(p.table2_nograsp / "table2.json")
     cmds = "\n".join(shlex.join(a) for _, a, _ in commands(size, p))
     now = os.getloadavg()
     load_now = " / ".join(f"{v:.1f}" for v in now)
@@ -364,6 +388,7 @@ def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dic
         ),
         "closed-loop-models": "\n".join(closed_loop_block(cl_runs, cl_manifest)),
         "table2": "\n".join(render_fills(record)),
+        "table2-nograsp": "\n".join(render_fills(alone)),
         "grasp": "\n".join(render_grasp(record)),
         "times": "\n".join(times_block(stages.times, estimate(size), loads)),
     }

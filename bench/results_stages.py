@@ -123,3 +123,7 @@ class Paths:
     @property
     def table2(self) -> Path:
         return self.out / "table2"
+
+    @property
+    def table2_nograsp(self) -> Path:
+        return self.out / "table2-nograsp"

@@ -141,11 +141,13 @@ def cell_runs(cell: dict[str, Any], *, grasp: bool | None = None) -> list[dict[s
     return [r for r in runs if bool(r.get("grasp_controller")) == grasp]
 
 
-def fill_table(cells: Sequence[dict[str, Any]]) -> list[str]:
-    """The Table 2 analog: one row per cell."""
+def fill_table(cells: Sequence[dict[str, Any]], *, grasp_controller: bool = True) -> list[str]:
+    """The Table 2 analog: one row per cell (``grasp_controller`` False: fills without grip
+    changes, which the E column's header says)."""
+    alone = "" if grasp_controller else ", pump controller alone"
     lines = [
         "| model | stop rule | filter | flow (ml/s) | target Ve (ml) | fills | "
-        "**E = abs(Ve - Vg)** (ml) | Vg - Ve (ml) | estimate error at the stop (ml) | "
+        f"**E = abs(Ve - Vg)**{alone} (ml) | Vg - Ve (ml) | estimate error at the stop (ml) | "
         "ended by controller / safety limit / time limit |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---|",
     ]
@@ -288,7 +290,7 @@ def render_fills(record: dict[str, Any]) -> list[str]:
             else ""
         ),
         "",
-        *fill_table(fills),
+        *fill_table(fills, grasp_controller=s.get("grasp_controller") is not False),
         "",
         *endings_lines(fills),
         *_missing_lines(record, "fill"),
