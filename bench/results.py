@@ -175,6 +175,10 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
     # two lanes run side by side (Table 1; the closed loop), one core each
     folds = ["--folds", str(size.folds), "--seed", str(SEED), "--threads", "1", *epochs]
     train = ["--preset", "cpu", *folds]
+    # both Table 2 stages fill with the same closed-loop models (the fused run also holds the
+    # tactile model it is made of, so each variant names its run)
+    table2_models = [PYTHON, "bench/table2.py", "--run", f"tactile-multi={_rel(p.cl_tactile)}",
+                     "--run", f"fused-multi={_rel(p.cl_fused)}"]  # fmt: skip
     out: list[tuple[str, list[str], Path]] = [
         (
             "record-static",
@@ -248,8 +252,7 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
         ),
         (
             "table2",
-            [PYTHON, "bench/table2.py", "--run", f"tactile-multi={_rel(p.cl_tactile)}",
-             "--run", f"fused-multi={_rel(p.cl_fused)}", "--out", _rel(p.table2), "--variants", ",".join(CLOSED_LOOP),
+            [*table2_models, "--out", _rel(p.table2), "--variants", ",".join(CLOSED_LOOP),
              "--interval", ",".join(INTERVAL_VARIANTS), "--lead", ",".join(LEAD_VARIANTS),
              "--runs", str(size.runs),
              "--runs-tactile", str(size.runs_tactile), "--grasp-runs", str(size.grasp_runs),
@@ -262,8 +265,7 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
         (
             # the paper's flow with the pump controller alone: what the grip changes cost
             "table2-nograsp",
-            [PYTHON, "bench/table2.py", "--run", f"tactile-multi={_rel(p.cl_tactile)}",
-             "--run", f"fused-multi={_rel(p.cl_fused)}", "--out", _rel(p.table2_nograsp),
+            [*table2_models, "--out", _rel(p.table2_nograsp),
              "--variants", ",".join(CLOSED_LOOP), "--runs", str(size.runs),
              "--runs-tactile", str(size.runs_tactile),
              "--targets", ",".join(f"{t:g}" for t in size.targets),

@@ -125,7 +125,8 @@ def compose_variant(
     part's (weight 0, as ``training.experiment`` records a late-fused fold's); the all-data
     model is the parts' all-data models composed (:func:`compose_late`) at the weight over all
     folds, with its own interval."""
-    vision, tactile = (results[p.name] for p in plan.parts_of(variant))
+    parts = plan.parts_of(variant)
+    vision, tactile = (results[p.name] for p in parts)
     vdir = plan.out / variant.name
     held = []
     for v, t in zip(vision.folds, tactile.folds, strict=True):
@@ -151,7 +152,7 @@ def compose_variant(
                 "metrics": metrics.to_dict(),
                 "history": [],
                 "fusion_weight": weight,
-                "parts": [p.name for p in plan.parts_of(variant)],
+                "parts": [p.name for p in parts],
             }
             write_json(fdir / "metrics.json", record)
     result.interval = variant_interval(result)
