@@ -18,8 +18,12 @@ Stages, each one command a user can run (printed as it starts, and written into 
 
 It resumes: a stage whose output exists and was made by the same command is skipped, and an
 interrupted stage continues where its command stopped (vt-record --resume, vt-train and
-table2.py --resume pick up their own partial output). Wall times are summed over every
-invocation. Output under ``runs/results/`` (``--out``). ``--estimate`` prints the plan and its
+table2.py --resume pick up their own partial output). A stage whose output was made before a
+stage it reads ran again (a recording extended with more trials, say) stops the run with the
+folder to move away: nothing made is removed. The two Table 2 stages run as two processes each,
+one per core, sharing their output folder (``bench/table2.py --cells``, the cells split by
+their expected time). Wall times are summed over every invocation of a stage, from the
+invocation that started its output. Output under ``runs/results/`` (``--out``). ``--estimate`` prints the plan and its
 estimated wall time and exits; ``--size tiny`` runs every stage as small as still works (a
 check of the chain, a few minutes; it writes its page to OUT/results.md, not to docs/).
 """
@@ -158,7 +162,35 @@ EPOCHS = 8
 
 GRASP_GRIPS_N = (2.4, 6.4)
 """The default grasp plans' light and heavy grips on the simulated rig (0.6 and 1.6 x 4 N)."""
+GRIP_FILLS = 1.5
+"""Open-loop fills at each of those grips per fill at the nominal grip, at each flow: with half
+as many (the page's first run) the grasp controller's grip changes cost the closed-loop models
+0.5-0.7 ml of E at 5 ml/s; with 1.5x they cost nothing measurable (docs/results.md)."""
+
+
+def grip_fill_trials(size: Size) -> int:
+    return max(1, int(size.fill_trials * GRIP_FILLS))
+
+
 TABLE1_STAGES = ("label-static", "train-table1", "train-table1-raw", "train-fc27")
+TABLE2_STAGES = ("table2", "table2-nograsp")
+"""Run as two processes each (``--cells``), one per core."""
+
+
+def needs(name: str, plan: list[tuple[str, list[str], Path]]) -> tuple[str, ...]:
+    """The stages whose output stage ``name`` reads."""
+    names = [n for n, _, _ in plan]
+    if name == "label-static":
+        return ("record-static",)
+    if name in TABLE1_STAGES:
+        return ("label-static",)
+    if name == "label-closed-loop":
+        return tuple(n for n in names if n.startswith("record-"))
+    if name.startswith("train-closed-loop"):
+        return ("label-closed-loop",)
+    if name in TABLE2_STAGES:
+        return tuple(n for n in names if n.startswith("train-closed-loop"))
+    return ()
 
 
 def _rel(path: Path) -> str:
@@ -224,7 +256,7 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
     for k, grip in enumerate(GRASP_GRIPS_N):
         for flow, seed in zip(size.fill_flows, size.fill_seeds, strict=True):
             # fmt: off
-            argv = ["vt-record", "--rig", "sim", "--trials", str(max(1, size.fill_trials // 2)),
+            argv = ["vt-record", "--rig", "sim", "--trials", str(grip_fill_trials(size)),
                     "--fill-to-ml", f"{size.fill_to_ml:g}", "--flow-ml-s", f"{flow:g}", "--grip-force-n",
                     f"{grip:g}", "--seed", str(seed + 10 * (k + 1)), "--out",
                     _rel(p.fill_raw(flow, grip)), *hold, "--resume", "-q"]
@@ -284,10 +316,11 @@ def estimate(size: Size) -> dict[str, float]:
     """Expected wall seconds per stage on the 2-core machine (the cost model above)."""
     hold = 5.0 if size.hold_s is None else size.hold_s
     n_static = size.static_trials
-    n_fill = size.fill_trials * len(size.fill_flows)
+    per_flow = size.fill_trials + len(GRASP_GRIPS_N) * grip_fill_trials(size)
+    n_fill = per_flow * len(size.fill_flows)
     fill_sim = [TRIAL_SIM_S + size.fill_to_ml / f + hold for f in size.fill_flows]
     static_sim = n_static * (TRIAL_SIM_S + hold)
-    all_fill_sim = size.fill_trials * sum(fill_sim)
+    all_fill_sim = per_flow * sum(fill_sim)
     epochs = EPOCHS if size.epochs is None else size.epochs
     k = size.folds
     tasks = 3 if size.tasks == "all" else 1
@@ -312,35 +345,54 @@ def estimate(size: Size) -> dict[str, float]:
     for flow, sim in zip(size.fill_flows, fill_sim, strict=True):
         out[f"record-fill{flow:g}"] = size.fill_trials * sim / RECORD_FILL_SIM_PER_WALL
         for grip in GRASP_GRIPS_N:
-            n = max(1, size.fill_trials // 2)
+            n = grip_fill_trials(size)
             out[f"record-fill{flow:g}-grip{grip:g}"] = n * sim / RECORD_FILL_SIM_PER_WALL
     out["label-closed-loop"] = LABEL_S_PER_SIM_S * (static_sim + all_fill_sim)
     out["train-closed-loop-tactile"] = 2 * (k + 1) * TACTILE_FOLD_S
     # the fused model is its vision-only and tactile-only parts, trained here, composed
     out["train-closed-loop-fused"] = image_variant(n_cl, True) + (k + 1) * TACTILE_FOLD_S
-    cells = table2.plan_cells(
-        CLOSED_LOOP,
-        runs=size.runs,
-        runs_tactile=size.runs_tactile,
-        targets=size.targets,
-        flows=size.flows,
-        interval=INTERVAL_VARIANTS,
-        lead=LEAD_VARIANTS,
-        grasp_runs=size.grasp_runs,
-        grasp_targets=size.grasp_targets,
-        grasp_flow_ml_s=size.flows[0],
-    )
-    out["table2"] = table2.estimate_wall_s(cells, 1.0)
-    alone = table2.plan_cells(
-        CLOSED_LOOP,
-        runs=size.runs,
-        runs_tactile=size.runs_tactile,
-        targets=size.targets,
-        flows=size.flows[:1],
-        grasp_variant=None,
-    )
-    out["table2-nograsp"] = table2.estimate_wall_s(alone, 1.0)
+    for name, cells in table2_plans(size).items():
+        out[name] = table2.estimate_wall_s(cells, 1.0)
     return {name: seconds + PROCESS_S for name, seconds in out.items()}
+
+
+def table2_plans(size: Size) -> dict[str, list[table2.Cell]]:
+    """The cells of the two Table 2 stages (as ``bench/table2.py`` plans them)."""
+    return {
+        "table2": table2.plan_cells(
+            CLOSED_LOOP,
+            runs=size.runs,
+            runs_tactile=size.runs_tactile,
+            targets=size.targets,
+            flows=size.flows,
+            interval=INTERVAL_VARIANTS,
+            lead=LEAD_VARIANTS,
+            grasp_runs=size.grasp_runs,
+            grasp_targets=size.grasp_targets,
+            grasp_flow_ml_s=size.flows[0],
+        ),
+        "table2-nograsp": table2.plan_cells(
+            CLOSED_LOOP,
+            runs=size.runs,
+            runs_tactile=size.runs_tactile,
+            targets=size.targets,
+            flows=size.flows[:1],
+            grasp_variant=None,
+        ),
+    }
+
+
+def split_cells(cells: list[table2.Cell], parts: int = 2) -> list[list[str]]:
+    """Cell names in ``parts`` groups of about equal expected wall time (the longest cell to
+    the group with the least so far), each group in plan order; empty groups dropped."""
+    groups: list[list[table2.Cell]] = [[] for _ in range(parts)]
+    load = [0.0] * parts
+    for cell in sorted(cells, key=lambda c: -c.expected_wall_s(1.0)):
+        k = load.index(min(load))
+        groups[k].append(cell)
+        load[k] += cell.expected_wall_s(1.0)
+    order = {c.name: i for i, c in enumerate(cells)}
+    return [sorted((c.name for c in g), key=order.__getitem__) for g in groups if g]
 
 
 # -- the page ------------------------------------------------------------------------------------
@@ -427,10 +479,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"[results] plan ({args.size}), output under {_rel(out)}:", flush=True)
     for name, argv_, _ in plan:
         print(f"  {name:<26} ~{hms(expected[name]):>12}  {shlex.join(argv_)}", flush=True)
-    lanes_s = max(
-        sum(expected[n] for n in expected if n in TABLE1_STAGES),
-        sum(expected[n] for n in expected if n not in TABLE1_STAGES),
-    )
+    # Table 1 beside the closed loop's recording and training; then the Table 2 stages on
+    # both cores
+    table1_s = sum(expected[n] for n in expected if n in TABLE1_STAGES)
+    split_s = sum(expected[n] for n in expected if n in TABLE2_STAGES)
+    rest_s = sum(expected.values()) - table1_s - split_s
+    lanes_s = max(table1_s, rest_s + split_s / 2, (table1_s + rest_s + split_s) / 2)
     print(
         f"[results] estimated wall time on 2 cores: {hms(sum(expected.values()))} of work, about {hms(lanes_s)} with the two lanes side by side",
         flush=True,
@@ -458,10 +512,25 @@ def main(argv: list[str] | None = None) -> int:
         lanes = [lanes[0] if args.lane == "table1" else lanes[1]]
     failures: list[str] = []
 
+    # the Table 2 stages, the closed-loop lane's last and longest, as two processes: by the
+    # time they start the Table 1 lane is done or nearly
+    split = {name: split_cells(cells) for name, cells in table2_plans(size).items()}
+    ready = {
+        "table2": p.table2 / "settings.json",
+        "table2-nograsp": p.table2_nograsp / "settings.json",
+    }
+
     def run_lane(lane: list[tuple[str, list[str], Path]]) -> None:
         try:
             for name, argv_, produces in lane:
-                stages.run(name, argv_, produces=produces)
+                stages.run(
+                    name,
+                    argv_,
+                    produces=produces,
+                    needs=needs(name, plan),
+                    parts=split.get(name, ()),
+                    ready=ready.get(name),
+                )
         except SystemExit as exc:
             failures.append(str(exc))
 

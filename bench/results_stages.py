@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,8 +30,9 @@ def _executable(argv: list[str]) -> list[str]:
 
 
 class Stages:
-    """Run commands once: a stamp (OUT/.stage-NAME.json) records the command and its output;
-    wall times accumulate over invocations in OUT/times.json."""
+    """Run commands once: a stamp (OUT/.stage-NAME.json) records the command, when it finished
+    and when the stages it read had finished; wall times accumulate over invocations in
+    OUT/times.json."""
 
     def __init__(self, out: Path) -> None:
         self.out = out
@@ -39,11 +41,31 @@ class Stages:
             json.loads(self.times_path.read_text("utf-8")) if self.times_path.is_file() else {}
         )
 
-    def done(self, name: str, argv: list[str], produces: Path) -> bool:
-        stamp = self.out / f".stage-{name}.json"
-        if not (stamp.is_file() and produces.exists()):
+    def _stamp(self, name: str) -> dict[str, Any] | None:
+        path = self.out / f".stage-{name}.json"
+        return json.loads(path.read_text("utf-8")) if path.is_file() else None
+
+    def _inputs(self, needs: Sequence[str]) -> dict[str, float | None]:
+        """When each stage this one reads last finished (None: not stamped with a time)."""
+        return {n: (self._stamp(n) or {}).get("finished") for n in needs}
+
+    def done(self, name: str, argv: list[str], produces: Path, needs: Sequence[str] = ()) -> bool:
+        """Whether the stage ran with this command and its output is there. Raises SystemExit
+        when it did, but a stage it reads (``needs``) ran again since: its output is stale, and
+        is left for the user to move away (nothing made is removed)."""
+        stamp = self._stamp(name)
+        if stamp is None or not produces.exists() or stamp.get("command") != shlex.join(argv):
             return False
-        return bool(json.loads(stamp.read_text("utf-8")).get("command") == shlex.join(argv))
+        made_from = stamp.get("inputs")
+        if made_from is not None:
+            now = self._inputs(needs)
+            changed = [n for n in needs if n in made_from and made_from[n] != now[n]]
+            if changed:
+                raise SystemExit(
+                    f"[results] {name}: {output_folder(produces)} was made before "
+                    f"{', '.join(changed)} ran again; move it away and run again"
+                )
+        return True
 
     def _add_time(self, name: str, seconds: float, command: str) -> None:
         with _TIMES_LOCK:
@@ -56,24 +78,67 @@ class Stages:
         entry["command"] = command
         self.times_path.write_text(json.dumps(self.times, indent=1) + "\n", "utf-8")
 
-    def run(self, name: str, argv: list[str], *, produces: Path) -> None:
+    def run(
+        self,
+        name: str,
+        argv: list[str],
+        *,
+        produces: Path,
+        needs: Sequence[str] = (),
+        parts: Sequence[Sequence[str]] = (),
+        ready: Path | None = None,
+    ) -> None:
+        """Run ``argv`` unless done. With ``parts`` (a ``bench/table2.py`` stage): first one
+        process per part, side by side (``argv --cells PART``; the second starts once the first
+        has written ``ready``, so that they share one output folder), then ``argv`` itself,
+        which finds every cell done and writes the table."""
         command = shlex.join(argv)
-        if self.done(name, argv, produces):
+        if self.done(name, argv, produces, needs):
             print(f"[results] {name}: reusing {produces}", flush=True)
             return
+        if not output_folder(produces).exists():  # a fresh start: earlier times are not its own
+            with _TIMES_LOCK:
+                self.times.pop(name, None)
+        inputs = self._inputs(needs)
         print(f"[results] {name}: {command}", flush=True)
+        if parts:
+            print(f"[results] {name}: as {len(parts)} processes side by side (--cells)", flush=True)
         t0 = time.monotonic()
         try:
-            res = subprocess.run(_executable(argv), check=False, cwd=ROOT)
+            code = _run_parts(argv, parts, ready) if parts else 0
+            if code == 0:
+                code = subprocess.run(_executable(argv), check=False, cwd=ROOT).returncode
         finally:
             self._add_time(name, time.monotonic() - t0, command)
-        if res.returncode != 0:
-            raise SystemExit(f"[results] {name} failed with exit code {res.returncode}: {command}")
+        if code != 0:
+            raise SystemExit(f"[results] {name} failed with exit code {code}: {command}")
         if not produces.exists():
             raise SystemExit(f"[results] {name} finished without writing {produces}")
-        stamp = self.out / f".stage-{name}.json"
-        stamp.write_text(json.dumps({"command": command}) + "\n", "utf-8")
+        stamp = {"command": command, "finished": time.time(), "inputs": inputs}
+        (self.out / f".stage-{name}.json").write_text(json.dumps(stamp) + "\n", "utf-8")
         print(f"[results] {name}: done in {time.monotonic() - t0:.0f} s", flush=True)
+
+
+def output_folder(produces: Path) -> Path:
+    """The folder a stage writes: ``produces`` itself, or the folder of the file it names."""
+    return produces.parent if produces.suffix == ".json" else produces
+
+
+def _run_parts(argv: list[str], parts: Sequence[Sequence[str]], ready: Path | None) -> int:
+    """``argv --cells PART`` for every part at once; the first nonzero exit code, else 0."""
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        for part in parts:
+            procs.append(
+                subprocess.Popen([*_executable(argv), "--cells", ",".join(part)], cwd=ROOT)
+            )
+            while ready is not None and not ready.exists() and procs[-1].poll() is None:
+                time.sleep(0.2)
+        codes = [proc.wait() for proc in procs]
+    finally:
+        for proc in procs:  # interrupted: the parts get the terminal's signal too; reap them
+            proc.wait()
+    return next((c for c in codes if c != 0), 0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,17 +21,17 @@ WITH, WITHOUT = "grasp controller", "no grasp controller"
 
 # Cost model of one fill, for the printed estimate and the ETA (the ETA is re-fitted to the
 # wall times measured as cells finish). Simulated seconds around the fill phase, and simulated
-# seconds per wall second of a closed-loop fill; measured on the 2-core machine with
-# bench/results.py --size tiny (docs/results.md, "Wall time").
+# seconds per wall second of a closed-loop fill; fitted to the wall times of the 2-core
+# machine's full `make results` run of 2026-12-16 (its 136 Table 2 cells, one process per core).
 PRE_FILL_S = 2.2
 """Approach (baseline frames), close and lift before the pump starts."""
 POST_FILL_S = 1.2
 """Release after the hold."""
 CARRY_S = 4.5
 """The carry move's two legs and dwell (``CarryMove``)."""
-SIM_PER_WALL_CAMERA = 1.8
+SIM_PER_WALL_CAMERA = 3.9
 """A fused model at the ``cpu`` preset's 64 px on a rig that draws the camera."""
-SIM_PER_WALL_CAMERA_FREE = 45.0
+SIM_PER_WALL_CAMERA_FREE = 31.0
 """A tactile-only model on the camera-free rig."""
 
 

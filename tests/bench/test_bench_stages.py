@@ -1,0 +1,134 @@
+"""bench/results.py's stage runner: a stage runs once, a stale one stops the run, and the Table
+2 stages run as processes side by side that share one folder (real subprocesses, a small
+script standing in for a stage's command)."""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.bench.test_bench_results import _load
+
+results = _load("results")
+stages_mod = _load("results_stages")
+
+# Appends its arguments to OUT/calls; with --cells, waits for the other part to start (so the
+# parts must run at the same time), and writes OUT/cells/<part>; without, OUT/table.json. "fail" in
+# the cells exits 3.
+SCRIPT = """
+import sys, time
+from pathlib import Path
+out = Path(sys.argv[1])
+out.mkdir(exist_ok=True)
+with open(out / "calls", "a") as f:
+    f.write(" ".join(sys.argv[2:]) + "\\n")
+if "--cells" in sys.argv:
+    part = sys.argv[sys.argv.index("--cells") + 1]
+    (out / "cells").mkdir(exist_ok=True)
+    (out / "settings.json").write_text("{}")
+    (out / "cells" / part).write_text("")
+    if "fail" in part:
+        sys.exit(3)
+    deadline = time.monotonic() + 20
+    while len(list((out / "cells").iterdir())) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    (out / "cells" / (part + ".saw-both")).write_text(
+        str(len(list((out / "cells").iterdir())) >= 2))
+else:
+    (out / "table.json").write_text("{}")
+"""
+
+
+def _argv(tmp_path: Path, out: Path) -> list[str]:
+    script = tmp_path / "stage.py"
+    script.write_text(SCRIPT, "utf-8")
+    return [stages_mod.PYTHON, str(script), str(out)]
+
+
+def test_parts_run_side_by_side_then_the_whole_command_once(tmp_path: Path) -> None:
+    out = tmp_path / "t2"
+    st = stages_mod.Stages(tmp_path)
+    argv = _argv(tmp_path, out)
+    st.run("table2", argv, produces=out / "table.json", parts=[["a", "b"], ["c"]],
+           ready=out / "settings.json")  # fmt: skip
+    calls = (out / "calls").read_text().splitlines()
+    assert sorted(calls[:2]) == ["--cells a,b", "--cells c"] and calls[2] == ""
+    assert (out / "cells" / "a,b.saw-both").read_text() == "True"
+    assert (out / "cells" / "c.saw-both").read_text() == "True"
+    assert st.times["table2"]["invocations"] == 1
+    # done: not run again
+    st.run("table2", argv, produces=out / "table.json", parts=[["a", "b"], ["c"]])
+    assert len((out / "calls").read_text().splitlines()) == 3
+
+
+def test_a_failing_part_fails_the_stage_and_is_not_stamped(tmp_path: Path) -> None:
+    out = tmp_path / "t2"
+    st = stages_mod.Stages(tmp_path)
+    with pytest.raises(SystemExit, match="exit code 3"):
+        st.run("table2", _argv(tmp_path, out), produces=out / "table.json",
+               parts=[["fail"], ["c"]], ready=out / "settings.json")  # fmt: skip
+    assert not (tmp_path / ".stage-table2.json").exists()
+    assert not (out / "table.json").exists()  # the whole command did not run
+
+
+def test_a_stage_made_before_its_input_ran_again_stops_the_run(tmp_path: Path) -> None:
+    rec, lab = tmp_path / "rec", tmp_path / "lab"
+    st = stages_mod.Stages(tmp_path)
+    rec_argv, lab_argv = _argv(tmp_path, rec), _argv(tmp_path, lab)
+    st.run("record", rec_argv, produces=rec / "table.json")
+    st.run("label", lab_argv, produces=lab / "table.json", needs=["record"])
+    assert st.done("label", lab_argv, lab / "table.json", ["record"])
+    # the recording runs again with another command (more trials, say)
+    st.run("record", [*rec_argv, "more"], produces=rec / "table.json")
+    with pytest.raises(SystemExit, match=r"lab was made before record ran again; move it away"):
+        st.run("label", lab_argv, produces=lab / "table.json", needs=["record"])
+    assert (lab / "table.json").exists()  # nothing removed
+    # moved away: runs again from the new recording, and its time is its own
+    lab.rename(tmp_path / "lab-old")
+    st.run("label", lab_argv, produces=lab / "table.json", needs=["record"])
+    assert st.times["label"]["invocations"] == 1
+    stamp = json.loads((tmp_path / ".stage-label.json").read_text())
+    assert (
+        stamp["inputs"]["record"]
+        == json.loads((tmp_path / ".stage-record.json").read_text())["finished"]
+    )
+
+
+def test_the_table2_cells_split_into_two_disjoint_balanced_parts() -> None:
+    size = results.SIZES["full"]
+    for name, cells in results.table2_plans(size).items():
+        parts = results.split_cells(cells)
+        assert len(parts) == 2
+        names = [c.name for c in cells]
+        # every cell in exactly one part, and each name (a --cells pattern) matches only itself
+        assert sorted(n for part in parts for n in part) == sorted(names)
+        for part in parts:
+            for pattern in part:
+                assert [n for n in names if fnmatch.fnmatchcase(n, pattern)] == [pattern]
+        cost = {c.name: c.expected_wall_s(1.0) for c in cells}
+        loads = [sum(cost[n] for n in part) for part in parts]
+        assert abs(loads[0] - loads[1]) <= max(cost.values()), name
+    # a plan of one cell: one part
+    one = results.table2_plans(results.SIZES["tiny"])["table2-nograsp"][:1]
+    assert results.split_cells(one) == [[one[0].name]]
+
+
+def test_every_stage_that_reads_another_names_it() -> None:
+    size = results.SIZES["full"]
+    plan = results.commands(size, stages_mod.Paths(Path("runs/results")))
+    names = [n for n, _, _ in plan]
+    for name in names:
+        for need in results.needs(name, plan):
+            assert need in names and names.index(need) < names.index(name)
+    assert set(results.needs("label-closed-loop", plan)) >= {
+        "record-static",
+        "record-fill5-grip2.4",
+        "record-fill15-grip6.4",
+    }
+    assert results.needs("table2-nograsp", plan) == (
+        "train-closed-loop-tactile",
+        "train-closed-loop-fused",
+    )
