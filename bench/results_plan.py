@@ -45,8 +45,8 @@ SIZES = {
         folds=3,
         epochs=None,
         tasks="all",
-        # fills per cell of models that read the camera: 10, not the 20 asked for, so that the
-        # whole page regenerates in about an hour on 2 cores (camera fills run at ~2x real time)
+        # fills per cell: 20 for a model that reads the camera (its fills draw and encode every
+        # frame, about 4x real time a core), the paper's 50 for tactile-only models (camera-free)
         runs=20,
         runs_tactile=50,
         grasp_runs=50,

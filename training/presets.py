@@ -77,6 +77,9 @@ class Preset:
     """Training crops of image models get an exposure gain drawn from ``1 +- jitter`` and a
     white-balance gain per channel from ``1 +- jitter / 2`` (uniform; 0: none): the simulated
     (and a real) camera's lighting and white balance vary per trial."""
+    train_crop: str = setting("random", choices=("random", "centre"))
+    """Where image models' training crops sit in the resized image: ``random`` (the paper's
+    augmentation) or ``centre`` (the evaluation crop: no translation of the scene)."""
     warm_lr_scale: float = setting(0.1, above=0.0, high=1.0)
     """Learning-rate factor of a ``poly2`` branch's regression weights, which start at the ridge
     solution: at the full rate Adam's steps walk them away from it (docs/training.md)."""

@@ -307,6 +307,16 @@ def _train_step(
     return float(loss.detach()), pred.float().cpu().numpy(), volume.numpy()
 
 
+def crop_offsets(rng: np.random.Generator, n: int, margin: int, mode: str) -> np.ndarray:
+    """``(n, 2)`` training crop offsets (top, left) in ``[0, margin]``: drawn from ``rng``, or
+    for ``centre`` the evaluation crop's ``margin // 2`` (drawn all the same, so that the rest
+    of the epoch's plan does not change with the mode)."""
+    offsets = rng.integers(0, margin + 1, size=(n, 2))
+    if mode == "centre":
+        offsets[:] = margin // 2
+    return offsets
+
+
 def _epoch_loader(
     data: LoadedDataset,
     groups: list[np.ndarray],
@@ -323,7 +333,7 @@ def _epoch_loader(
     frames = spec.preset.frames_per_trial if spec.config.uses_image else None
     rows = epoch_rows(groups, frames_per_trial=frames, rng=rng)
     margin = info.resize_size - info.input_size
-    offsets = rng.integers(0, margin + 1, size=(len(rows), 2))
+    offsets = crop_offsets(rng, len(rows), margin, spec.preset.train_crop)
     jitter = spec.preset.photometric_jitter
     gains = None
     if jitter > 0 and spec.config.uses_image:

@@ -132,3 +132,33 @@ def test_every_stage_that_reads_another_names_it() -> None:
         "train-closed-loop-tactile",
         "train-closed-loop-fused",
     )
+
+
+def test_the_split_plans_the_cells_the_stage_commands_plan() -> None:
+    """The parts' cell names come from results_plan.table2_plans; the stage runs
+    bench/table2.py with its own argv: both must plan the same cells."""
+    table2_cli = _load("table2")
+    plan_cells = _load("table2_plan").plan_cells
+    for size in results.SIZES.values():
+        plan = results.commands(size, stages_mod.Paths(Path("runs/results")))
+        for name, argv, _ in plan:
+            if name not in results.TABLE2_STAGES:
+                continue
+            args = table2_cli._parser().parse_args(argv[2:])
+            cells = plan_cells(
+                args.variants,
+                runs=args.runs,
+                runs_tactile=args.runs_tactile,
+                targets=args.targets,
+                flows=args.flows,
+                interval=args.interval,
+                lead=args.lead,
+                confirm=args.confirm,
+                grasp_variant=args.grasp_variant or None,
+                grasp_runs=args.grasp_runs,
+                grasp_targets=args.grasp_targets,
+                grasp_forces=args.grasp_forces,
+                grasp_flow_ml_s=args.flows[0],
+            )
+            expected = [c.name for c in results.table2_plans(size)[name]]
+            assert [c.name for c in cells] == expected, name

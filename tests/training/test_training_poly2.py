@@ -133,3 +133,22 @@ def test_a_preset_file_with_an_impossible_jitter_is_refused(tmp_path: Path) -> N
     path.write_text('base = "cpu"\nphotometric_jitter = 1.5\n')
     with pytest.raises(ConfigError, match="photometric_jitter"):
         preset_from_toml(path)
+
+
+def test_centre_training_crops_are_the_evaluation_crop_and_keep_the_plan() -> None:
+    from training.preprocess import prepare_image, random_crop_image
+    from training.train import crop_offsets
+
+    rand = crop_offsets(np.random.default_rng(3), 50, 9, "random")
+    centre_rng = np.random.default_rng(3)
+    centre = crop_offsets(centre_rng, 50, 9, "centre")
+    assert rand.min() >= 0 and rand.max() <= 9 and len(np.unique(rand)) > 1
+    assert (centre == 4).all()
+    # the generator moved on as far as with random crops: later draws do not change
+    same = np.random.default_rng(3)
+    same.integers(0, 10, size=(50, 2))
+    assert centre_rng.random() == same.random()
+    # and a centre offset is what evaluation crops
+    img = np.random.default_rng(0).integers(0, 255, size=(80, 80, 3), dtype=np.uint8)
+    kw = {"input_size": 64, "stored_size": (80, 80), "image_fit": "squash"}
+    assert (random_crop_image(img, top=4, left=4, **kw) == prepare_image(img, **kw)).all()
