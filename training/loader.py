@@ -72,6 +72,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         stored_size: tuple[int, int],
         with_images: bool,
         offsets: np.ndarray | None = None,
+        pad: int = 0,
         image_fit: str = "squash",
         tactile_input: str = "raw",
         grip: bool = False,
@@ -86,6 +87,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         self.stored_size = stored_size
         self.with_images = with_images
         self.offsets = offsets
+        self.pad = pad
         self.gains = gains
         """``(len(rows), 3)`` per-channel photometric gains of training crops, or None."""
         self.image_fit = image_fit
@@ -113,6 +115,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
                 image_fit=self.image_fit,
                 top=top,
                 left=left,
+                pad=self.pad,
             )
             return crop if self.gains is None else jitter_image(crop, self.gains[i])
         except ValueError as exc:

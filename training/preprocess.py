@@ -133,15 +133,19 @@ def random_crop_image(
     top: int,
     left: int,
     roi_px: Sequence[int] | None = None,
+    pad: int = 0,
 ) -> Tensor:
-    """The training augmentation: as :func:`prepare_image` but crops at ``(top, left)``.
+    """The training augmentation: as :func:`prepare_image` but crops at ``(top, left)`` of the
+    resized image, first padded by ``pad`` px on each side with its edge pixels.
 
-    Offsets lie in ``[0, resize_size_for(input_size) - input_size]``; the caller draws them
-    (from a seeded generator, so an epoch's crops do not depend on loader workers).
+    Offsets lie in ``[0, resize_size_for(input_size) + 2 pad - input_size]``; the caller draws
+    them (from a seeded generator, so an epoch's crops do not depend on loader workers).
     """
     rgb = _resized(
         image, input_size=input_size, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px
     )
+    if pad:
+        rgb = np.pad(rgb, ((pad, pad), (pad, pad), (0, 0)), mode="edge")
     limit = rgb.shape[0] - input_size
     if not (0 <= top <= limit and 0 <= left <= limit):
         raise ValueError(f"crop offset ({top}, {left}) outside [0, {limit}]")

@@ -80,6 +80,10 @@ class Preset:
     train_crop: str = setting("random", choices=("random", "centre"))
     """Where image models' training crops sit in the resized image: ``random`` (the paper's
     augmentation) or ``centre`` (the evaluation crop: no translation of the scene)."""
+    crop_pad_px: int = setting(0, unit="px", low=0)
+    """Training crops are drawn from the resized image padded by this many pixels on each side
+    (its edge pixels repeated): shifts of up to ``(resize - input) / 2 + pad`` px instead of
+    ``(resize - input) / 2``; evaluation is unchanged."""
     warm_lr_scale: float = setting(0.1, above=0.0, high=1.0)
     """Learning-rate factor of a ``poly2`` branch's regression weights, which start at the ridge
     solution: at the full rate Adam's steps walk them away from it (docs/training.md)."""

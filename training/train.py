@@ -332,7 +332,8 @@ def _epoch_loader(
     # per frame, so it sees every frame
     frames = spec.preset.frames_per_trial if spec.config.uses_image else None
     rows = epoch_rows(groups, frames_per_trial=frames, rng=rng)
-    margin = info.resize_size - info.input_size
+    pad = spec.preset.crop_pad_px
+    margin = info.resize_size - info.input_size + 2 * pad
     offsets = crop_offsets(rng, len(rows), margin, spec.preset.train_crop)
     jitter = spec.preset.photometric_jitter
     gains = None
@@ -349,6 +350,7 @@ def _epoch_loader(
             stored_size=info.stored_size,
             with_images=spec.config.uses_image,
             offsets=offsets[mine],
+            pad=pad,
             image_fit=info.image_fit,
             tactile_input=info.tactile_input,
             grip=spec.config.tactile_inputs > N_CHANNELS,

@@ -152,3 +152,19 @@ def test_centre_training_crops_are_the_evaluation_crop_and_keep_the_plan() -> No
     img = np.random.default_rng(0).integers(0, 255, size=(80, 80, 3), dtype=np.uint8)
     kw = {"input_size": 64, "stored_size": (80, 80), "image_fit": "squash"}
     assert (random_crop_image(img, top=4, left=4, **kw) == prepare_image(img, **kw)).all()
+
+
+def test_padded_training_crops_shift_farther_and_keep_the_evaluation_crop_at_their_centre() -> None:
+    from training.preprocess import prepare_image, random_crop_image
+
+    img = np.random.default_rng(1).integers(0, 255, size=(80, 80, 3), dtype=np.uint8)
+    kw = {"input_size": 64, "stored_size": (80, 80), "image_fit": "squash"}
+    centre = prepare_image(img, **kw)  # resized to 73, cropped at 4
+    assert (random_crop_image(img, top=4 + 8, left=4 + 8, pad=8, **kw) == centre).all()
+    # 8 px beyond the unpadded range: the edge row and column repeated, the rest shifted
+    far = random_crop_image(img, top=0, left=0, pad=8, **kw)
+    inner = random_crop_image(img, top=0, left=0, **kw)
+    assert (far[:, 8:, 8:] == inner[:, :56, :56]).all()
+    assert (far[:, :8, 8] == inner[:, :1, 0]).all()
+    with pytest.raises(ValueError, match="outside"):
+        random_crop_image(img, top=9 + 16 + 1, left=0, pad=8, **kw)
