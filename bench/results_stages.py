@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shlex
+import signal
 import subprocess
 import sys
 import threading
@@ -125,8 +126,11 @@ def output_folder(produces: Path) -> Path:
 
 
 def _run_parts(argv: list[str], parts: Sequence[Sequence[str]], ready: Path | None) -> int:
-    """``argv --cells PART`` for every part at once; the first nonzero exit code, else 0."""
+    """``argv --cells PART`` for every part at once: 0 when all succeed, else the exit code of
+    the first to fail, whose siblings are then interrupted (SIGINT: a cell cut short is redone
+    by ``--resume``, finished cells are kept)."""
     procs: list[subprocess.Popen[bytes]] = []
+    failed = 0
     try:
         for part in parts:
             procs.append(
@@ -134,11 +138,18 @@ def _run_parts(argv: list[str], parts: Sequence[Sequence[str]], ready: Path | No
             )
             while ready is not None and not ready.exists() and procs[-1].poll() is None:
                 time.sleep(0.2)
-        codes = [proc.wait() for proc in procs]
+        while None in [proc.poll() for proc in procs]:  # every one polled
+            failed = next((p.returncode for p in procs if p.returncode), 0)
+            if failed:
+                for proc in procs:
+                    if proc.poll() is None:
+                        proc.send_signal(signal.SIGINT)
+                break
+            time.sleep(0.2)
     finally:
         for proc in procs:  # interrupted: the parts get the terminal's signal too; reap them
             proc.wait()
-    return next((c for c in codes if c != 0), 0)
+    return failed or next((p.returncode for p in procs if p.returncode), 0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -32,6 +32,10 @@ if "--cells" in sys.argv:
     (out / "cells" / part).write_text("")
     if "fail" in part:
         sys.exit(3)
+    if "slow" in part:
+        time.sleep(30)
+        (out / "cells" / (part + ".done")).write_text("")
+        sys.exit(0)
     deadline = time.monotonic() + 20
     while len(list((out / "cells").iterdir())) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -69,9 +73,11 @@ def test_a_failing_part_fails_the_stage_and_is_not_stamped(tmp_path: Path) -> No
     st = stages_mod.Stages(tmp_path)
     with pytest.raises(SystemExit, match="exit code 3"):
         st.run("table2", _argv(tmp_path, out), produces=out / "table.json",
-               parts=[["fail"], ["c"]], ready=out / "settings.json")  # fmt: skip
+               parts=[["slow"], ["fail"]], ready=out / "settings.json")  # fmt: skip
     assert not (tmp_path / ".stage-table2.json").exists()
     assert not (out / "table.json").exists()  # the whole command did not run
+    # the other part was interrupted, not waited for
+    assert (out / "cells" / "slow").exists() and not (out / "cells" / "slow.done").exists()
 
 
 def test_a_stage_made_before_its_input_ran_again_stops_the_run(tmp_path: Path) -> None:
