@@ -67,9 +67,10 @@ from bench.results_plan import (  # noqa: E402
     grip_fill_trials,
     needs,
     split_cells,
-    table2_plans,
 )
 from bench.results_stages import PYTHON, Paths, Stages  # noqa: E402
+from bench.table2 import parse_args as table2_args  # noqa: E402
+from bench.table2 import plan_of  # noqa: E402
 from bench.table2_tables import render_fills, render_grasp  # noqa: E402
 
 DOC = ROOT / "docs" / "results.md"
@@ -260,9 +261,22 @@ def estimate(size: Size) -> dict[str, float]:
     out["train-closed-loop-tactile"] = 2 * (k + 1) * TACTILE_FOLD_S
     # the fused model is its vision-only and tactile-only parts, trained here, composed
     out["train-closed-loop-fused"] = image_variant(n_cl, True) + (k + 1) * TACTILE_FOLD_S
-    for name, cells in table2_plans(size).items():
+    for name, (cells, _) in table2_plans(commands(size, Paths(ROOT / "runs" / "results"))).items():
         out[name] = table2.estimate_wall_s(cells, 1.0)
     return {name: seconds + PROCESS_S for name, seconds in out.items()}
+
+
+def table2_plans(
+    plan: list[tuple[str, list[str], Path]],
+) -> dict[str, tuple[list[table2.Cell], Path]]:
+    """Each Table 2 stage's cells and the file its first process writes before a second may
+    share its folder, as ``bench/table2.py`` reads them from the stage's own command."""
+    out: dict[str, tuple[list[table2.Cell], Path]] = {}
+    for name, argv, _ in plan:
+        if name in TABLE2_STAGES:
+            args = table2_args(argv[2:])
+            out[name] = (plan_of(args), ROOT / args.out / "settings.json")
+    return out
 
 
 # -- the page ------------------------------------------------------------------------------------
@@ -384,11 +398,9 @@ def main(argv: list[str] | None = None) -> int:
 
     # the Table 2 stages, the closed-loop lane's last and longest, as two processes: by the
     # time they start the Table 1 lane is done or nearly
-    split = {name: split_cells(cells) for name, cells in table2_plans(size).items()}
-    ready = {
-        "table2": p.table2 / "settings.json",
-        "table2-nograsp": p.table2_nograsp / "settings.json",
-    }
+    table2_stages = table2_plans(plan)
+    split = {name: split_cells(cells) for name, (cells, _) in table2_stages.items()}
+    ready = {name: settings for name, (_, settings) in table2_stages.items()}
 
     def run_lane(lane: list[tuple[str, list[str], Path]]) -> None:
         try:

@@ -1,6 +1,6 @@
 """What ``make results`` (bench/results.py) runs: its sizes, the closed-loop models and their
-training data at the grasp controller's grips, which stage reads which, and the Table 2
-stages' cells split between the two cores."""
+training data at the grasp controller's grips, which stage reads which, and how the Table 2
+stages' cells are split between the two cores."""
 
 from __future__ import annotations
 
@@ -114,32 +114,6 @@ def needs(name: str, plan: list[tuple[str, list[str], Path]]) -> tuple[str, ...]
     if name in TABLE2_STAGES:
         return tuple(n for n in names if n.startswith("train-closed-loop"))
     return ()
-
-
-def table2_plans(size: Size) -> dict[str, list[table2.Cell]]:
-    """The cells of the two Table 2 stages (as ``bench/table2.py`` plans them)."""
-    return {
-        "table2": table2.plan_cells(
-            CLOSED_LOOP,
-            runs=size.runs,
-            runs_tactile=size.runs_tactile,
-            targets=size.targets,
-            flows=size.flows,
-            interval=INTERVAL_VARIANTS,
-            lead=LEAD_VARIANTS,
-            grasp_runs=size.grasp_runs,
-            grasp_targets=size.grasp_targets,
-            grasp_flow_ml_s=size.flows[0],
-        ),
-        "table2-nograsp": table2.plan_cells(
-            CLOSED_LOOP,
-            runs=size.runs,
-            runs_tactile=size.runs_tactile,
-            targets=size.targets,
-            flows=size.flows[:1],
-            grasp_variant=None,
-        ),
-    }
 
 
 def split_cells(cells: list[table2.Cell], parts: int = 2) -> list[list[str]]:

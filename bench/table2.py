@@ -74,6 +74,7 @@ from bench.table2_plan import (  # noqa: E402
     STRESS_GRIP_N,
     TARGETS_ML,
     VARIANTS,
+    Cell,
     estimate_wall_s,
     plan_cells,
     sim_stop_lead_s,
@@ -276,6 +277,31 @@ def _settings(args: argparse.Namespace, models: dict[str, Path]) -> dict[str, An
     }
 
 
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    return _parser().parse_args(argv)
+
+
+def plan_of(args: argparse.Namespace, camera: dict[str, bool] | None = None) -> list[Cell]:
+    """The cells a command line asks for, in the order they run (``camera``: whether each
+    variant reads the camera, from its checkpoint; default: from its name)."""
+    return plan_cells(
+        args.variants,
+        camera=camera,
+        runs=args.runs,
+        runs_tactile=args.runs_tactile,
+        targets=args.targets,
+        flows=args.flows,
+        interval=args.interval,
+        lead=args.lead,
+        confirm=args.confirm,
+        grasp_variant=args.grasp_variant or None,
+        grasp_runs=args.grasp_runs,
+        grasp_targets=args.grasp_targets,
+        grasp_forces=args.grasp_forces,
+        grasp_flow_ml_s=args.flows[0],
+    )
+
+
 def _find_models(runs: Sequence[str], variants: Iterable[str]) -> dict[str, Path]:
     """Each variant's checkpoint: ``VARIANT/model.ckpt`` in the one ``--run`` folder that has it,
     or in the folder named for it (``--run VARIANT=RUN``: a ``--modality fused`` run also holds
@@ -355,23 +381,7 @@ def run(args: argparse.Namespace) -> int:
     for v in args.interval:
         if estimators[v].interval_ml is None:
             raise ConfigError(f"--interval {v}: its checkpoint carries no interval")
-    camera = {v: e.uses_image for v, e in estimators.items()}
-    plan = plan_cells(
-        args.variants,
-        camera=camera,
-        runs=args.runs,
-        runs_tactile=args.runs_tactile,
-        targets=args.targets,
-        flows=args.flows,
-        interval=args.interval,
-        lead=args.lead,
-        confirm=args.confirm,
-        grasp_variant=grasp_variant,
-        grasp_runs=args.grasp_runs,
-        grasp_targets=args.grasp_targets,
-        grasp_forces=args.grasp_forces,
-        grasp_flow_ml_s=args.flows[0],
-    )
+    plan = plan_of(args, camera={v: e.uses_image for v, e in estimators.items()})
     expected = estimate_wall_s(plan, args.hold_s)
     print(
         f"[table2] {len(plan)} cells, {sum(c.fills() for c in plan)} fills; estimated "
@@ -468,7 +478,7 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     from schemas.errors import VtError
 
-    args = _parser().parse_args(argv)
+    args = parse_args(argv)
     try:
         return run(args)
     except VtError as exc:

@@ -105,7 +105,8 @@ def test_a_stage_made_before_its_input_ran_again_stops_the_run(tmp_path: Path) -
 
 def test_the_table2_cells_split_into_two_disjoint_balanced_parts() -> None:
     size = results.SIZES["full"]
-    for name, cells in results.table2_plans(size).items():
+    plan = results.commands(size, stages_mod.Paths(Path("runs/results")))
+    for name, (cells, _) in results.table2_plans(plan).items():
         parts = results.split_cells(cells)
         assert len(parts) == 2
         names = [c.name for c in cells]
@@ -118,7 +119,8 @@ def test_the_table2_cells_split_into_two_disjoint_balanced_parts() -> None:
         loads = [sum(cost[n] for n in part) for part in parts]
         assert abs(loads[0] - loads[1]) <= max(cost.values()), name
     # a plan of one cell: one part
-    one = results.table2_plans(results.SIZES["tiny"])["table2-nograsp"][:1]
+    tiny = results.commands(results.SIZES["tiny"], stages_mod.Paths(Path("runs/results-tiny")))
+    one = results.table2_plans(tiny)["table2-nograsp"][0][:1]
     assert results.split_cells(one) == [[one[0].name]]
 
 
@@ -140,31 +142,23 @@ def test_every_stage_that_reads_another_names_it() -> None:
     )
 
 
-def test_the_split_plans_the_cells_the_stage_commands_plan() -> None:
-    """The parts' cell names come from results_plan.table2_plans; the stage runs
-    bench/table2.py with its own argv: both must plan the same cells."""
-    table2_cli = _load("table2")
-    plan_cells = _load("table2_plan").plan_cells
-    for size in results.SIZES.values():
-        plan = results.commands(size, stages_mod.Paths(Path("runs/results")))
-        for name, argv, _ in plan:
-            if name not in results.TABLE2_STAGES:
-                continue
-            args = table2_cli._parser().parse_args(argv[2:])
-            cells = plan_cells(
-                args.variants,
-                runs=args.runs,
-                runs_tactile=args.runs_tactile,
-                targets=args.targets,
-                flows=args.flows,
-                interval=args.interval,
-                lead=args.lead,
-                confirm=args.confirm,
-                grasp_variant=args.grasp_variant or None,
-                grasp_runs=args.grasp_runs,
-                grasp_targets=args.grasp_targets,
-                grasp_forces=args.grasp_forces,
-                grasp_flow_ml_s=args.flows[0],
-            )
-            expected = [c.name for c in results.table2_plans(size)[name]]
-            assert [c.name for c in cells] == expected, name
+def test_the_table2_stages_cells_and_folder_are_read_from_their_own_commands() -> None:
+    """The split and the second process's start come from each stage's command line, parsed
+    and planned by bench/table2.py itself (``plan_of``, what its run plans)."""
+    size = results.SIZES["full"]
+    p = stages_mod.Paths(Path("/x/results"))
+    plans = results.table2_plans(results.commands(size, p))
+    assert set(plans) == set(results.TABLE2_STAGES)
+    cells, ready = plans["table2"]
+    assert ready == p.table2 / "settings.json"
+    fills = [c for c in cells if c.kind == "fill"]
+    assert {c.flow_ml_s for c in fills} == set(size.flows)
+    assert {(c.variant, c.stop_rule) for c in fills} == {
+        ("tactile-multi", "estimate"), ("tactile-multi", "interval"), ("tactile-multi", "lead"),
+        ("fused-multi", "estimate"), ("fused-multi", "lead"),
+    }  # fmt: skip
+    assert len([c for c in cells if c.kind == "grasp"]) == 2 * len(size.grasp_targets)
+    cells, ready = plans["table2-nograsp"]
+    assert ready == p.table2_nograsp / "settings.json"
+    assert {c.kind for c in cells} == {"fill"} and {c.flow_ml_s for c in cells} == {size.flows[0]}
+    assert len(cells) == 2 * 2 * len(size.targets)  # two models, filter off / on
