@@ -258,7 +258,7 @@ def load_checkpoint(
     """
     info, tensors = read_info(Path(path))
     try:
-        model = build_model(info.config)
+        model = build_model(info.config, initialise=False)
     except (ValueError, TypeError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: the model it describes cannot be built ({exc})") from None
     expected = model.state_dict()
@@ -279,7 +279,7 @@ def load_checkpoint(
             f"{DTYPE_NAMES.get(tensors[k].dtype, tensors[k].dtype)}, the model's "
             f"{DTYPE_NAMES.get(expected[k].dtype, expected[k].dtype)})"
         )
-    model.load_state_dict(tensors, strict=True)
+    model.load_state_dict(tensors, strict=True, assign=True)
     return model.to(device).eval(), info
 
 

@@ -253,7 +253,7 @@ class VisuoTactileNet(nn.Module):
 
     fusion_weight: Tensor
 
-    def __init__(self, config: ModelConfig) -> None:
+    def __init__(self, config: ModelConfig, *, initialise: bool = True) -> None:
         super().__init__()
         self.config = config
         late = config.fusion == "late"
@@ -262,7 +262,11 @@ class VisuoTactileNet(nn.Module):
         self.image_fc: nn.Linear | None = None
         self.tactile_fc: nn.Linear | None = None
         if config.uses_image:
-            self.backbone = resnet34(num_classes=None)
+            if initialise:
+                self.backbone = resnet34(num_classes=None)
+            else:  # shapes only (no memory, no random init): weights are assigned from a file
+                with torch.device("meta"):
+                    self.backbone = resnet34(num_classes=None)
             self.image_fc = nn.Linear(RESNET_FEATURES, config.image_features)
             width += config.image_features
         self.tactile_poly: Poly2 | None = None
@@ -388,8 +392,12 @@ class VisuoTactileNet(nn.Module):
         self.tactile_reg.bias.fill_(float(y_mean))
 
 
-def build_model(config: ModelConfig) -> VisuoTactileNet:
-    return VisuoTactileNet(config)
+def build_model(config: ModelConfig, *, initialise: bool = True) -> VisuoTactileNet:
+    """The network ``config`` describes. ``initialise=False``: the ResNet's tensors are left
+    unallocated (meta device), for a caller that assigns every one of them from a state dict
+    (``load_state_dict(..., assign=True)``); it saves the backbone's random initialisation, most
+    of the time a checkpoint takes to load."""
+    return VisuoTactileNet(config, initialise=initialise)
 
 
 # -- ImageNet weights --------------------------------------------------------------------------

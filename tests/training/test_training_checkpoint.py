@@ -83,6 +83,13 @@ def test_a_checkpoint_round_trips_to_identical_predictions(
     assert got.bin_width_ml == 10.0 and got.max_volume_ml == 150.0 and got.n_classes == 15
     a, b = model.state_dict(), loaded.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
+    # the backbone is built without memory and assigned from the file: nothing is left unset,
+    # and the weights are ordinary trainable tensors (in-place updates work)
+    tensors = [*loaded.parameters(), *loaded.buffers()]
+    assert not any(t.is_meta for t in tensors)
+    assert all(p.requires_grad for p in loaded.parameters())
+    with torch.no_grad():
+        next(loaded.parameters()).add_(0.0)
     images = data.pairs.image_jpeg[:4]
     before = predict_batch(model, info, images, data.pairs.tactile_ut[:4])  # type: ignore[arg-type]
     after = predict_batch(loaded, got, images, data.pairs.tactile_ut[:4])
