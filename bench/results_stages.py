@@ -3,6 +3,7 @@ timed over every invocation; and where each stage writes under OUT/."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import signal
@@ -57,6 +58,13 @@ class Stages:
         stamp = self._stamp(name)
         if stamp is None or not produces.exists() or stamp.get("command") != shlex.join(argv):
             return False
+        changed_preset = preset_change(argv)
+        if changed_preset:
+            raise SystemExit(
+                f"[results] {name}: {output_folder(produces)} was trained with another "
+                f"{_option(argv, '--preset') or 'cpu'} preset than the one it names now "
+                f"({', '.join(changed_preset[:4])}); move it away and run again"
+            )
         made_from = stamp.get("inputs")
         if made_from is not None:
             now = self._inputs(needs)
@@ -118,6 +126,42 @@ class Stages:
         stamp = {"command": command, "finished": time.time(), "inputs": inputs}
         (self.out / f".stage-{name}.json").write_text(json.dumps(stamp) + "\n", "utf-8")
         print(f"[results] {name}: done in {time.monotonic() - t0:.0f} s", flush=True)
+
+
+def _option(argv: Sequence[str], flag: str) -> str | None:
+    return argv[argv.index(flag) + 1] if flag in argv[:-1] else None
+
+
+def preset_change(argv: Sequence[str]) -> list[str]:
+    """For a ``vt-train`` stage: the preset fields in which the run in its ``--out`` was
+    trained otherwise than its ``--preset`` (and ``--epochs``) resolve to now; empty for other
+    stages, or when no run is recorded there. The stamp compares commands, and ``--preset cpu``
+    reads the same after the ``cpu`` preset changed. A field the run's record lacks counts at
+    its default (fields are added with the earlier behaviour as their default)."""
+    if not argv or argv[0] != "vt-train" or _option(argv, "--out") is None:
+        return []
+    from training.presets import Preset, get_preset
+
+    record_path = ROOT / str(_option(argv, "--out")) / "run.json"
+    if not record_path.is_file():
+        return []
+    trained = json.loads(record_path.read_text("utf-8")).get("config", {}).get("preset", {})
+    epochs = _option(argv, "--epochs")
+    now = get_preset(
+        str(ROOT / p) if (p := _option(argv, "--preset") or "cpu").endswith(".toml") else p,
+        epochs=None if epochs is None else int(epochs),
+    )
+    wanted = json.loads(json.dumps(now.to_dict()))
+    defaults = {
+        f.name: json.loads(json.dumps(f.default))
+        for f in dataclasses.fields(Preset)
+        if f.default is not dataclasses.MISSING
+    }
+    return [
+        key
+        for key, value in wanted.items()
+        if trained.get(key, defaults.get(key, dataclasses.MISSING)) != value
+    ]
 
 
 def output_folder(produces: Path) -> Path:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import fnmatch
 import json
+import shlex
 from pathlib import Path
 
 import pytest
@@ -101,6 +102,44 @@ def test_a_stage_made_before_its_input_ran_again_stops_the_run(tmp_path: Path) -
         stamp["inputs"]["record"]
         == json.loads((tmp_path / ".stage-record.json").read_text())["finished"]
     )
+
+
+def test_a_training_stage_trained_with_another_preset_stops_the_run(tmp_path: Path) -> None:
+    """``--preset cpu`` reads the same after the cpu preset changed: the run's own record says
+    what it was trained with."""
+    from training.presets import cpu
+
+    out = tmp_path / "train"
+    out.mkdir()
+    argv = ["vt-train", "data", "--out", str(out), "--preset", "cpu", "--epochs", "3"]
+    produces = out / "metrics.json"
+    produces.write_text("{}")
+    stamp = {"command": shlex.join(argv), "finished": 1.0, "inputs": {}}
+    (tmp_path / ".stage-train.json").write_text(json.dumps(stamp))
+    st = stages_mod.Stages(tmp_path)
+
+    def trained_with(**changes: object) -> None:
+        preset = {**json.loads(json.dumps(cpu().to_dict())), "epochs": 3, **changes}
+        for key in [k for k, v in changes.items() if v is None]:
+            del preset[key]  # a field the record predates
+        (out / "run.json").write_text(json.dumps({"config": {"preset": preset}}))
+
+    trained_with()
+    assert st.done("train", argv, produces)
+    trained_with(lr=1e-3)
+    with pytest.raises(SystemExit, match=r"train was trained with another cpu preset .*\(lr\)"):
+        st.done("train", argv, produces)
+    trained_with(epochs=8)  # the command's --epochs is part of what it resolves to
+    with pytest.raises(SystemExit, match=r"\(epochs\)"):
+        st.done("train", argv, produces)
+    # a field added since, whose default is what the run did: not a change
+    trained_with(crop_pad_px=None)
+    assert st.done("train", argv, produces)
+    # one whose default is not what the preset now says: the run did the default
+    trained_with(fusion=None)
+    with pytest.raises(SystemExit, match=r"\(fusion\)"):
+        st.done("train", argv, produces)
+    assert stages_mod.preset_change(["vt-label", "x", "--out", str(out)]) == []
 
 
 def test_the_table2_cells_split_into_two_disjoint_balanced_parts() -> None:
