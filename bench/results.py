@@ -19,8 +19,9 @@ Stages, each one command a user can run (printed as it starts, and written into 
 It resumes: a stage whose output exists and was made by the same command is skipped, and an
 interrupted stage continues where its command stopped (vt-record --resume, vt-train and
 table2.py --resume pick up their own partial output). A stage whose output was made before a
-stage it reads ran again (a recording extended with more trials, say) stops the run with the
-folder to move away: nothing made is removed. The two Table 2 stages run as two processes each,
+stage it reads ran again (a recording extended with more trials, say), or a training stage
+whose run was trained with another preset than its ``--preset`` resolves to now, stops the run
+with the folder to move away: nothing made is removed. The two Table 2 stages run as two processes each,
 one per core, sharing their output folder (``bench/table2.py --cells``, the cells split by
 their expected time). Wall times are summed over every invocation of a stage, from the
 invocation that started its output. Output under ``runs/results/`` (``--out``). ``--estimate`` prints the plan and its
