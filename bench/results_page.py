@@ -7,13 +7,10 @@ import json
 import os
 import platform
 import re
-import subprocess
 from pathlib import Path
 from typing import Any
 
 from training.table import interval_rows
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def hms(seconds: float) -> str:
@@ -152,30 +149,29 @@ def machine() -> list[str]:
     ]
 
 
-def git_commit() -> str:
-    def git(*a: str) -> str:
-        r = subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, check=False)
-        return r.stdout.strip()
-
-    head = git("rev-parse", "--short", "HEAD")
-    dirty = git("status", "--porcelain", "--untracked-files=no")
-    return (head or "unknown") + (" with uncommitted changes" if dirty else "")
-
-
-def times_block(times: dict[str, Any], expected: dict[str, float], loads: list[str]) -> list[str]:
+def times_block(
+    times: dict[str, Any],
+    expected: dict[str, float],
+    loads: list[str],
+    commits: dict[str, str | None] | None = None,
+) -> list[str]:
+    """The wall-time table; ``commits``: the code each stage's output was made with (its stamp's
+    commit; None: made before stamps recorded it)."""
+    commits = commits or {}
     lines = [
-        "| stage | wall time | invocations | estimated beforehand |",
-        "|---|---:|---:|---:|",
+        "| stage | wall time | invocations | estimated beforehand | code (commit) |",
+        "|---|---:|---:|---:|---|",
     ]
     total = 0.0
     for name, est in expected.items():
         t = times.get(name)
+        code = commits.get(name) or "not recorded"
         if t is None:
-            lines.append(f"| {name} | - | - | {hms(est)} |")
+            lines.append(f"| {name} | - | - | {hms(est)} | - |")
             continue
         total += t["seconds"]
-        lines.append(f"| {name} | {hms(t['seconds'])} | {t['invocations']} | {hms(est)} |")
-    lines.append(f"| **all** | **{hms(total)}** | | {hms(sum(expected.values()))} |")
+        lines.append(f"| {name} | {hms(t['seconds'])} | {t['invocations']} | {hms(est)} | {code} |")
+    lines.append(f"| **all** | **{hms(total)}** | | {hms(sum(expected.values()))} | |")
     lines += ["", *loads]
     return lines
 

@@ -21,6 +21,16 @@ PYTHON = ".venv/bin/python"
 _TIMES_LOCK = threading.Lock()
 
 
+def git_commit() -> str:
+    def git(*a: str) -> str:
+        r = subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, check=False)
+        return r.stdout.strip()
+
+    head = git("rev-parse", "--short", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return (head or "unknown") + (" with uncommitted changes" if dirty else "")
+
+
 def _executable(argv: list[str]) -> list[str]:
     """A stage's command as it runs: console scripts and the interpreter of this venv."""
     head = argv[0]
@@ -46,6 +56,11 @@ class Stages:
     def _stamp(self, name: str) -> dict[str, Any] | None:
         path = self.out / f".stage-{name}.json"
         return json.loads(path.read_text("utf-8")) if path.is_file() else None
+
+    def commit_of(self, name: str) -> str | None:
+        """The code (git commit) the last invocation that finished ``name`` ran; None when it
+        is not stamped, or was stamped before stamps recorded it."""
+        return (self._stamp(name) or {}).get("commit")
 
     def _inputs(self, needs: Sequence[str]) -> dict[str, float | None]:
         """When each stage this one reads last finished (None: not stamped with a time)."""
@@ -109,6 +124,7 @@ class Stages:
             with _TIMES_LOCK:
                 self.times.pop(name, None)
         inputs = self._inputs(needs)
+        commit = git_commit()  # the code this invocation runs
         print(f"[results] {name}: {command}", flush=True)
         if parts:
             print(f"[results] {name}: as {len(parts)} processes side by side (--cells)", flush=True)
@@ -123,7 +139,7 @@ class Stages:
             raise SystemExit(f"[results] {name} failed with exit code {code}: {command}")
         if not produces.exists():
             raise SystemExit(f"[results] {name} finished without writing {produces}")
-        stamp = {"command": command, "finished": time.time(), "inputs": inputs}
+        stamp = {"command": command, "finished": time.time(), "inputs": inputs, "commit": commit}
         (self.out / f".stage-{name}.json").write_text(json.dumps(stamp) + "\n", "utf-8")
         print(f"[results] {name}: done in {time.monotonic() - t0:.0f} s", flush=True)
 

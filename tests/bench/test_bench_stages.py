@@ -142,6 +142,22 @@ def test_a_training_stage_trained_with_another_preset_stops_the_run(tmp_path: Pa
     assert stages_mod.preset_change(["vt-label", "x", "--out", str(out)]) == []
 
 
+def test_a_stamp_records_the_code_it_ran_and_the_wall_time_table_shows_it(tmp_path: Path) -> None:
+    out = tmp_path / "rec"
+    st = stages_mod.Stages(tmp_path)
+    st.run("record", _argv(tmp_path, out), produces=out / "table.json")
+    commit = st.commit_of("record")
+    assert commit is not None and commit == stages_mod.git_commit() and commit != "unknown"
+    assert st.commit_of("label") is None  # never run
+    page = _load("results_page")
+    lines = page.times_block(
+        st.times, {"record": 60.0, "label": 30.0}, [], {"record": commit, "label": None}
+    )
+    assert lines[0].endswith("| code (commit) |")
+    assert any(line.startswith("| record |") and line.endswith(f"| {commit} |") for line in lines)
+    assert any(line.startswith("| label | - | - |") and line.endswith("| - |") for line in lines)
+
+
 def test_the_table2_cells_split_into_two_disjoint_balanced_parts() -> None:
     size = results.SIZES["full"]
     plan = results.commands(size, stages_mod.Paths(Path("runs/results")))
