@@ -22,12 +22,15 @@ _TIMES_LOCK = threading.Lock()
 
 
 def git_commit() -> str:
+    """The checkout's commit, short, and whether code differs from it (docs/ is not code)."""
+
     def git(*a: str) -> str:
         r = subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True, check=False)
         return r.stdout.strip()
 
     head = git("rev-parse", "--short", "HEAD")
-    dirty = git("status", "--porcelain", "--untracked-files=no")
+    # the documentation (this page among it) does not change a number
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs")
     return (head or "unknown") + (" with uncommitted changes" if dirty else "")
 
 
