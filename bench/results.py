@@ -266,6 +266,17 @@ def estimate(size: Size) -> dict[str, float]:
     return {name: seconds + PROCESS_S for name, seconds in out.items()}
 
 
+def wall_estimate(size: Size) -> dict[str, float]:
+    """:func:`estimate` as each stage runs: a Table 2 stage's wall time is that of its longer
+    part (its cells split over two processes, :func:`split_cells`), then the render."""
+    out = estimate(size)
+    for name, (cells, _) in table2_plans(commands(size, Paths(ROOT / "runs" / "results"))).items():
+        by_name = {c.name: c for c in cells}
+        parts = [sum(by_name[n].expected_wall_s(1.0) for n in part) for part in split_cells(cells)]
+        out[name] = max(parts, default=0.0) + 2 * PROCESS_S
+    return out
+
+
 def table2_plans(
     plan: list[tuple[str, list[str], Path]],
 ) -> dict[str, tuple[list[table2.Cell], Path]]:
@@ -332,7 +343,10 @@ def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dic
         "grasp": "\n".join(render_grasp(record)),
         "times": "\n".join(
             times_block(
-                stages.times, estimate(size), loads, {n: stages.commit_of(n) for n in stages.times}
+                stages.times,
+                wall_estimate(size),
+                loads,
+                {n: stages.commit_of(n) for n in stages.times},
             )
         ),
     }
@@ -365,10 +379,11 @@ def main(argv: list[str] | None = None) -> int:
     doc = args.doc or (DOC if args.size == "full" else out / "results.md")
     p = Paths(out)
     expected = estimate(size)
+    walls = wall_estimate(size)  # a Table 2 stage as its two processes take it
     plan = commands(size, p)
     print(f"[results] plan ({args.size}), output under {_rel(out)}:", flush=True)
     for name, argv_, _ in plan:
-        print(f"  {name:<26} ~{hms(expected[name]):>12}  {shlex.join(argv_)}", flush=True)
+        print(f"  {name:<26} ~{hms(walls[name]):>12}  {shlex.join(argv_)}", flush=True)
     # Table 1 beside the closed loop's recording and training; then the Table 2 stages on
     # both cores
     table1_s = sum(expected[n] for n in expected if n in TABLE1_STAGES)

@@ -159,7 +159,7 @@ def times_block(
     commit; None: made before stamps recorded it)."""
     commits = commits or {}
     lines = [
-        "| stage | wall time | invocations | estimated beforehand | code (commit) |",
+        "| stage | wall time | invocations | wall time estimated beforehand | code (commit) |",
         "|---|---:|---:|---:|---|",
     ]
     total = 0.0

@@ -158,6 +158,14 @@ def test_a_stamp_records_the_code_it_ran_and_the_wall_time_table_shows_it(tmp_pa
     assert any(line.startswith("| label | - | - |") and line.endswith("| - |") for line in lines)
 
 
+def test_a_table2_stage_is_estimated_as_its_two_processes_take_it() -> None:
+    size = results.SIZES["full"]
+    work, wall = results.estimate(size), results.wall_estimate(size)
+    for name in results.TABLE2_STAGES:
+        assert 0.45 * work[name] < wall[name] < 0.6 * work[name]
+    assert all(wall[n] == work[n] for n in work if n not in results.TABLE2_STAGES)
+
+
 def test_the_table2_cells_split_into_two_disjoint_balanced_parts() -> None:
     size = results.SIZES["full"]
     plan = results.commands(size, stages_mod.Paths(Path("runs/results")))
