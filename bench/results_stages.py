@@ -3,7 +3,6 @@ timed over every invocation; and where each stage writes under OUT/."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shlex
 import signal
@@ -152,35 +151,13 @@ def _option(argv: Sequence[str], flag: str) -> str | None:
 
 
 def preset_change(argv: Sequence[str]) -> list[str]:
-    """For a ``vt-train`` stage: the preset fields in which the run in its ``--out`` was
-    trained otherwise than its ``--preset`` (and ``--epochs``) resolve to now; empty for other
-    stages, or when no run is recorded there. The stamp compares commands, and ``--preset cpu``
-    reads the same after the ``cpu`` preset changed. A field the run's record lacks counts at
-    its default (fields are added with the earlier behaviour as their default)."""
-    if not argv or argv[0] != "vt-train" or _option(argv, "--out") is None:
+    """For a ``vt-train`` stage: :func:`training.cli.preset_change_of` its command (paths
+    relative to the checkout); empty for other stages."""
+    if not argv or argv[0] != "vt-train":
         return []
-    from training.presets import Preset, get_preset
+    from training.cli import preset_change_of
 
-    record_path = ROOT / str(_option(argv, "--out")) / "run.json"
-    if not record_path.is_file():
-        return []
-    trained = json.loads(record_path.read_text("utf-8")).get("config", {}).get("preset", {})
-    epochs = _option(argv, "--epochs")
-    now = get_preset(
-        str(ROOT / p) if (p := _option(argv, "--preset") or "cpu").endswith(".toml") else p,
-        epochs=None if epochs is None else int(epochs),
-    )
-    wanted = json.loads(json.dumps(now.to_dict()))
-    defaults = {
-        f.name: json.loads(json.dumps(f.default))
-        for f in dataclasses.fields(Preset)
-        if f.default is not dataclasses.MISSING
-    }
-    return [
-        key
-        for key, value in wanted.items()
-        if trained.get(key, defaults.get(key, dataclasses.MISSING)) != value
-    ]
+    return preset_change_of(argv[1:], cwd=ROOT)
 
 
 def output_folder(produces: Path) -> Path:

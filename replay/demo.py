@@ -65,6 +65,16 @@ class _Stages:
         stamp = self.out / f".stage-{name}.json"
         command = shlex.join(argv)
         done = stamp.is_file() and json.loads(stamp.read_text()).get("command") == command
+        if done and produces.exists() and Path(argv[0]).name == "vt-train":
+            from training.cli import preset_change_of
+
+            changed = preset_change_of(argv[1:])
+            if changed:
+                raise SystemExit(
+                    f"[demo] {name}: {produces.parent} was trained with another preset than "
+                    f"the one it names now ({', '.join(changed[:4])}); `make clean-demo` (or "
+                    "--fresh) starts the demo over"
+                )
         if done and produces.exists():
             print(f"[demo] {name}: reusing {produces} (pass --fresh to start over)", flush=True)
             return

@@ -213,6 +213,20 @@ def train_parser() -> argparse.ArgumentParser:
     return p
 
 
+def preset_change_of(argv: Sequence[str], *, cwd: Path | None = None) -> list[str]:
+    """For a ``vt-train`` command line (its arguments, without the program): the preset fields
+    in which the run in its ``--out`` was trained otherwise than its ``--preset`` and
+    ``--epochs`` resolve to now (:func:`training.run_folder.preset_change`); relative paths are
+    taken against ``cwd`` (None: the working directory). For what reuses a run folder by its
+    command line (``make demo``, ``make results``)."""
+    from training.run_folder import preset_change
+
+    cfg = TrainConfig(**option_values(TrainConfig, train_parser().parse_args(list(argv))))
+    base = Path() if cwd is None else cwd
+    preset = str(base / cfg.preset) if cfg.preset.endswith(".toml") else cfg.preset
+    return preset_change(base / cfg.out, preset, epochs=cfg.epochs)
+
+
 def _main(argv: Sequence[str] | None) -> int:
     args = train_parser().parse_args(argv)
     cfg = TrainConfig(**option_values(TrainConfig, args))

@@ -12,6 +12,7 @@ once."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -31,7 +32,7 @@ from training.data import LoadedDataset
 from training.ddp import DistContext
 from training.jsonfile import write_json
 from training.plan import ExperimentPlan
-from training.presets import differences_from_paper
+from training.presets import Preset, differences_from_paper, get_preset
 
 RUN_RECORD = "run.json"
 
@@ -48,6 +49,31 @@ def read_run_record(path: Path) -> dict[str, Any] | None:
     except (FileReadError, ValueError, RecursionError):
         return None
     return record if isinstance(record, dict) else None
+
+
+def preset_change(out: Path, preset: str = "cpu", *, epochs: int | None = None) -> list[str]:
+    """The preset fields in which the run recorded in ``out`` (its ``run.json``) was trained
+    otherwise than ``preset`` (a name or a ``.toml`` file) and ``epochs`` resolve to now; empty
+    when no run is recorded there. What reuses a run folder by its command line alone (``make
+    demo``, ``make results``) checks this: ``--preset cpu`` reads the same after the ``cpu``
+    preset changed. A field the record predates counts at its default (fields are added with
+    the earlier behaviour as their default)."""
+    record = read_run_record(Path(out) / RUN_RECORD)
+    if record is None:
+        return []
+    trained = (record.get("config") or {}).get("preset") or {}
+    wanted = json.loads(json.dumps(get_preset(preset, epochs=epochs).to_dict()))
+    defaults = {
+        f.name: json.loads(json.dumps(f.default))
+        for f in dataclasses.fields(Preset)
+        if f.default is not dataclasses.MISSING
+    }
+    return [
+        key
+        for key, value in wanted.items()
+        if key != "name"  # a label: the same settings under another name train the same
+        and trained.get(key, defaults.get(key, dataclasses.MISSING)) != value
+    ]
 
 
 RUN_LOCK = ".vt-train.lock"

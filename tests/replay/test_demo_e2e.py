@@ -76,3 +76,20 @@ def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
     )
     assert again.returncode == 0, again.stderr[-2000:]
     assert again.stdout.count("reusing") == 9  # every stage
+
+    # The cpu preset changes after the models were trained (here: the run's record says another
+    # rate): the same command line no longer means the same models, and the demo says so.
+    record_path = out / "train" / "run.json"
+    record = json.loads(record_path.read_text())
+    record["config"]["preset"]["lr"] = 1e-4
+    record_path.write_text(json.dumps(record))
+    stale = subprocess.run(
+        [sys.executable, "-m", "replay.demo", "--size", "tiny", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert stale.returncode == 2, stale.stdout[-2000:] + stale.stderr[-2000:]
+    assert "was trained with another preset than the one it names now (lr)" in stale.stderr
+    assert "make clean-demo" in stale.stderr and "Traceback" not in stale.stderr
+    assert (out / "train" / "fused-multi" / "model.ckpt").is_file()  # nothing removed
