@@ -2,8 +2,10 @@
 
 record static trials -> record open-loop fill trials -> label both -> train (``cpu`` preset) -> closed-loop fills
 -> replay one fill into an .rrd -> pictures and a summary. Each stage runs only if its output is
-missing or was made by a different command line, so re-running reuses what is there;
-``--fresh`` starts over (the old output folder is moved aside, never deleted).
+missing or was made by a different command line, so re-running reuses what is there; models
+trained with another preset than the one the command names now stop the demo with a message
+(``--fresh``, ``make clean-demo``: start over; the old output folder is moved aside, never
+deleted).
 """
 
 from __future__ import annotations
