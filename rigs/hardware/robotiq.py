@@ -292,7 +292,14 @@ class Robotiq2F85:
                 ) from None
         if response.isError():
             raise DeviceError(f"{self.name}: status read refused ({response})")
-        return list(response.registers)
+        registers = list(getattr(response, "registers", None) or [])
+        if response.function_code != _READ_INPUT_REGISTERS or len(registers) != count:
+            raise DeviceError(
+                f"{self.name}: the answer does not fit the status read (function "
+                f"{response.function_code}, {len(registers)} registers): a late answer to an "
+                "earlier request?"
+            )
+        return registers
 
     def _require_client(self) -> ModbusSerialClient:
         if self._client is None:
@@ -302,3 +309,6 @@ class Robotiq2F85:
 
 def _fault_text(code: int) -> str:
     return f"fault 0x{code:02X} ({FAULTS.get(code, 'unknown')})"
+
+
+_READ_INPUT_REGISTERS = 0x04

@@ -7,6 +7,7 @@ and reply crosses a serial line as RTU frames with CRCs.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Iterator
 
@@ -172,6 +173,51 @@ def test_unplugged_gripper_is_a_device_error_naming_it(
         gripper.read_status()
     with pytest.raises(DeviceError, match=r"no answer to a request write"):
         gripper.open()
+
+
+def _rtu(frame: bytes) -> bytes:
+    """A Modbus RTU frame with its CRC (low byte first), written here from the standard's
+    polynomial (0xA001, initial 0xFFFF) rather than taken from the library under test."""
+    crc = 0xFFFF
+    for byte in frame:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
+    return frame + bytes([crc & 0xFF, crc >> 8])
+
+
+def test_a_late_answer_is_not_taken_for_the_next_one(
+    emulator: Robotiq2F85Emulator, gripper: Robotiq2F85
+) -> None:
+    """An answer that arrives after its request timed out sits in the port; RTU frames carry no
+    transaction id, so without care it is read as the answer to the next request, and every
+    answer after it comes one request late. (pymodbus discards what is waiting before it sends
+    a request; this holds the driver to it.)"""
+    now = gripper.read_status()
+    # a status answer from long ago (the fingers at count 77), then a write's acknowledgement
+    stale_status = _rtu(bytes([9, 0x04, 6, 0x31, 0x00, 0x00, 77, 0x00, 0x00]))
+    emulator.link.to_host(stale_status + _rtu(bytes([9, 0x10, 0x03, 0xE8, 0x00, 0x03])))
+    time.sleep(0.05)  # both are in the port before the next request goes out
+    got = gripper.read_status()
+    assert got.position_counts == now.position_counts != 77
+    gripper.command(position_m=0.0, speed_m_s=0.05, force_n=40.0)
+    closed = _wait_status(gripper, lambda s: s.object_detected == GOBJ_CONTACT_CLOSING)
+    assert closed.position_counts == OBJECT_COUNTS  # answers in step with their requests
+
+
+def test_an_answer_of_another_request_is_a_failed_read_not_a_status(
+    emulator: Robotiq2F85Emulator, gripper: Robotiq2F85
+) -> None:
+    """A late answer that arrives while the driver waits for its own (here: a write's
+    acknowledgement, the real answer never coming) is refused, not decoded as a status."""
+    emulator.unplug()
+    late = threading.Timer(
+        0.02, emulator.link.to_host, args=(_rtu(bytes([9, 0x10, 0x03, 0xE8, 0x00, 0x03])),)
+    )
+    late.start()
+    with pytest.raises(DeviceError, match=r"does not fit the status read \(function 16, 0 reg"):
+        gripper.read_status()
+    late.join()
 
 
 def test_wrong_unit_id_fails_connect_with_a_hint(emulator: Robotiq2F85Emulator) -> None:

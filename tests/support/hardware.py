@@ -27,7 +27,9 @@ Tuning = Mapping[str, Mapping[str, str]]
 QUICK_TUNING: Tuning = {
     "camera": {"jpeg_quality": "80", "timeout_s": "1.0"},
     "tactile": {"timeout_s": "0.5"},
-    "gripper": {"timeout_s": "0.1", "retries": "0", "poll_hz": "10.0", "max_failed_polls": "2"},
+    # an emulated gripper answers in a Python thread beside the rig's: 0.1 s was missed on a busy
+    # test machine, and an answer that comes after its request gave up fails the next poll too
+    "gripper": {"timeout_s": "0.3", "retries": "0", "poll_hz": "10.0", "max_failed_polls": "2"},
     "pump": {"timeout_s": "0.3"},
     "scale": {"tare_g": "30.0", "timeout_s": "0.3"},
 }

@@ -78,6 +78,11 @@ class NullModem:
         self._stop.set()
         self._thread.join(2.0)
 
+    def to_host(self, data: bytes) -> None:
+        """Bytes the host receives as if the device had sent them (e.g. a late answer to a
+        request the host has given up on)."""
+        self._host.write(data)
+
     def close(self) -> None:
         self.cut()
         self._device.close()
