@@ -38,6 +38,8 @@ logging.getLogger("pymodbus").addHandler(logging.NullHandler())
 
 REQUEST_ADDRESS: Final = 0x03E8
 STATUS_ADDRESS: Final = 0x07D0
+_READ_INPUT_REGISTERS = 0x04  # Modbus function codes of the two requests the driver makes
+_WRITE_MULTIPLE_REGISTERS = 0x10
 RACT: Final = 0x01
 RGTO: Final = 0x08
 GSTA_ACTIVE: Final = 3
@@ -277,6 +279,11 @@ class Robotiq2F85:
                 raise DeviceError(f"{self.name}: no answer to a request write ({exc})") from None
         if response.isError():
             raise DeviceError(f"{self.name}: request write refused ({response})")
+        if response.function_code != _WRITE_MULTIPLE_REGISTERS:
+            raise DeviceError(
+                f"{self.name}: the answer does not fit the request write (function "
+                f"{response.function_code}): a late answer to an earlier request?"
+            )
 
     def _read(self, address: int, count: int) -> list[int]:
         with self._lock:
@@ -309,6 +316,3 @@ class Robotiq2F85:
 
 def _fault_text(code: int) -> str:
     return f"fault 0x{code:02X} ({FAULTS.get(code, 'unknown')})"
-
-
-_READ_INPUT_REGISTERS = 0x04

@@ -218,6 +218,13 @@ def test_an_answer_of_another_request_is_a_failed_read_not_a_status(
     with pytest.raises(DeviceError, match=r"does not fit the status read \(function 16, 0 reg"):
         gripper.read_status()
     late.join()
+    # and a status answer arriving while a command waits for its acknowledgement
+    status = _rtu(bytes([9, 0x04, 6, 0x31, 0x00, 0x00, 77, 0x00, 0x00]))
+    late = threading.Timer(0.02, emulator.link.to_host, args=(status,))
+    late.start()
+    with pytest.raises(DeviceError, match=r"does not fit the request write \(function 4\)"):
+        gripper.open()
+    late.join()
 
 
 def test_wrong_unit_id_fails_connect_with_a_hint(emulator: Robotiq2F85Emulator) -> None:
