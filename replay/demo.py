@@ -67,17 +67,8 @@ class _Stages:
         stamp = self.out / f".stage-{name}.json"
         command = shlex.join(argv)
         done = stamp.is_file() and json.loads(stamp.read_text()).get("command") == command
-        if done and produces.exists() and Path(argv[0]).name == "vt-train":
-            from training.cli import preset_change_of
-
-            changed = preset_change_of(argv[1:])
-            if changed:
-                raise SystemExit(
-                    f"[demo] {name}: {produces.parent} was trained with another preset than "
-                    f"the one it names now ({', '.join(changed[:4])}); `make clean-demo` (or "
-                    "--fresh) starts the demo over"
-                )
         if done and produces.exists():
+            _refuse_another_preset(name, argv, produces.parent)
             print(f"[demo] {name}: reusing {produces} (pass --fresh to start over)", flush=True)
             return
         print(f"[demo] {name}: {command}", flush=True)
@@ -89,6 +80,21 @@ class _Stages:
         self.timings[name] = elapsed
         stamp.write_text(json.dumps({"command": command, "seconds": round(elapsed, 1)}) + "\n")
         print(f"[demo] {name}: done in {elapsed:.0f} s", flush=True)
+
+
+def _refuse_another_preset(name: str, argv: list[str], out: Path) -> None:
+    """A training stage about to be reused whose models the same command would now train with
+    another preset stops the demo (SystemExit)."""
+    if Path(argv[0]).name != "vt-train":
+        return
+    from training.cli import preset_change_of
+
+    changed = preset_change_of(argv[1:])
+    if changed:
+        raise SystemExit(
+            f"[demo] {name}: {out} was trained with another preset than the one it names now "
+            f"({', '.join(changed[:4])}); `make clean-demo` (or --fresh) starts the demo over"
+        )
 
 
 def _first_log(folder: Path) -> Path:
