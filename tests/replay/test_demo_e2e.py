@@ -17,15 +17,20 @@ from schemas.validate import check_log
 BIN = Path(sys.executable).parent
 
 
-@pytest.mark.slow
-def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
-    out = tmp_path / "demo"
-    res = subprocess.run(
+def _demo(out: Path, *, timeout_s: float) -> subprocess.CompletedProcess[str]:
+    """``make demo``'s program at the tiny size into ``out``."""
+    return subprocess.run(
         [sys.executable, "-m", "replay.demo", "--size", "tiny", "--out", str(out)],
         capture_output=True,
         text=True,
-        timeout=600,
+        timeout=timeout_s,
     )
+
+
+@pytest.mark.slow
+def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    res = _demo(out, timeout_s=600)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
 
     statics = sorted((out / "raw").glob("*.mcap"))
@@ -68,12 +73,7 @@ def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
     assert "open it with: rerun" in res.stdout
 
     # A second run reuses every stage.
-    again = subprocess.run(
-        [sys.executable, "-m", "replay.demo", "--size", "tiny", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    again = _demo(out, timeout_s=300)
     assert again.returncode == 0, again.stderr[-2000:]
     assert again.stdout.count("reusing") == 9  # every stage
 
@@ -83,12 +83,7 @@ def test_demo_chain_end_to_end_at_tiny_scale(tmp_path: Path) -> None:
     record = json.loads(record_path.read_text())
     record["config"]["preset"]["lr"] = 1e-4
     record_path.write_text(json.dumps(record))
-    stale = subprocess.run(
-        [sys.executable, "-m", "replay.demo", "--size", "tiny", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    stale = _demo(out, timeout_s=300)
     assert stale.returncode == 2, stale.stdout[-2000:] + stale.stderr[-2000:]
     assert "was trained with another preset than the one it names now (lr)" in stale.stderr
     assert "make clean-demo" in stale.stderr and "Traceback" not in stale.stderr
