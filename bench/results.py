@@ -172,12 +172,28 @@ def commands(size: Size, p: Paths) -> list[tuple[str, list[str], Path]]:
                     _rel(p.fill_raw(flow, grip)), *hold, "--resume", "-q"]
             # fmt: on
             out.append((f"record-fill{flow:g}-grip{grip:g}", argv, p.fill_raw(flow, grip)))
+    fill_folders = [
+        *(_rel(p.fill_raw(f)) for f in size.fill_flows),
+        *(_rel(p.fill_raw(f, g)) for g in GRASP_GRIPS_N for f in size.fill_flows),
+    ]
     out += [
+        # Table 1 again, every fold also trained on the fills (never held out): more grasps
+        (
+            "label-fills",
+            ["vt-label", *fill_folders, "--out", _rel(p.fills_dataset), "--jobs", "2", "-q"],
+            p.fills_dataset / "manifest.json",
+        ),
+        (
+            "train-table1-fills",
+            ["vt-train", _rel(p.static_dataset), "--train-also", _rel(p.fills_dataset), "--out",
+             _rel(p.table1_fills), *train, "--task", size.tasks, "--tactile", "tared",
+             "--no-final"],
+            p.table1_fills / "metrics.json",
+        ),
         (
             "label-closed-loop",
-            ["vt-label", _rel(p.static_raw), *(_rel(p.fill_raw(f)) for f in size.fill_flows),
-             *(_rel(p.fill_raw(f, g)) for g in GRASP_GRIPS_N for f in size.fill_flows),
-             "--out", _rel(p.cl_dataset), "--jobs", "2", "-q"],
+            ["vt-label", _rel(p.static_raw), *fill_folders, "--out", _rel(p.cl_dataset),
+             "--jobs", "2", "-q"],
             p.cl_dataset / "manifest.json",
         ),
         (
@@ -235,8 +251,8 @@ def estimate(size: Size) -> dict[str, float]:
     k = size.folds
     tasks = 3 if size.tasks == "all" else 1
 
-    def image_variant(trials: int, final: bool) -> float:
-        per_fold = epochs * FRAMES_PER_TRIAL * trials * (k - 1) / k
+    def image_variant(trials: int, final: bool, train_only: int = 0) -> float:
+        per_fold = epochs * FRAMES_PER_TRIAL * (trials * (k - 1) / k + train_only)
         images = k * per_fold + (epochs * FRAMES_PER_TRIAL * trials if final else 0)
         return images / IMAGES_PER_S + (k + final) * MODEL_OVERHEAD_S
 
@@ -257,6 +273,11 @@ def estimate(size: Size) -> dict[str, float]:
         for grip in GRASP_GRIPS_N:
             n = grip_fill_trials(size)
             out[f"record-fill{flow:g}-grip{grip:g}"] = n * sim / RECORD_FILL_SIM_PER_WALL
+    out["label-fills"] = LABEL_S_PER_SIM_S * all_fill_sim
+    image_models = tasks + (1 if tasks == 3 else 0)
+    out["train-table1-fills"] = image_models * image_variant(n_static, False, n_fill) + (
+        tasks * k * TACTILE_FOLD_S * (n_static + n_fill) / n_static
+    )
     out["label-closed-loop"] = LABEL_S_PER_SIM_S * (static_sim + all_fill_sim)
     out["train-closed-loop-tactile"] = 2 * (k + 1) * TACTILE_FOLD_S
     # the fused model is its vision-only and tactile-only parts, trained here, composed
@@ -423,9 +444,21 @@ def main(argv: list[str] | None = None) -> int:
     split = {name: split_cells(cells) for name, (cells, _) in table2_stages.items()}
     ready = {name: settings for name, (_, settings) in table2_stages.items()}
 
+    # a stage waits for the stages it reads that another running lane makes (Table 1's fills
+    # stages, for the closed loop's recordings); a lane that stops releases its waiters
+    running = {name for lane in (first, *lanes) for name, _, _ in lane}
+    finished = {name: threading.Event() for name, _, _ in plan}
+    for name, event in finished.items():
+        if name not in running:
+            event.set()
+
     def run_lane(lane: list[tuple[str, list[str], Path]]) -> None:
         try:
             for name, argv_, produces in lane:
+                for before in needs(name, plan):
+                    finished[before].wait()
+                if failures:
+                    return
                 stages.run(
                     name,
                     argv_,
@@ -434,8 +467,12 @@ def main(argv: list[str] | None = None) -> int:
                     parts=split.get(name, ()),
                     ready=ready.get(name),
                 )
+                finished[name].set()
         except SystemExit as exc:
             failures.append(str(exc))
+        finally:
+            for name, _, _ in lane:
+                finished[name].set()
 
     try:
         run_lane(first)

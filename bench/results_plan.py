@@ -95,7 +95,16 @@ def grip_fill_trials(size: Size) -> int:
     return max(1, int(size.fill_trials * GRIP_FILLS))
 
 
-TABLE1_STAGES = ("label-static", "train-table1", "train-table1-raw", "train-fc27")
+TABLE1_STAGES = (
+    "label-static",
+    "train-table1",
+    "train-table1-raw",
+    "train-fc27",
+    "label-fills",
+    "train-table1-fills",
+)
+"""The Table 1 lane; its last two read the closed-loop lane's fill recordings (and wait for
+them)."""
 TABLE2_STAGES = ("table2", "table2-nograsp")
 """Run as two processes each (``--cells``), one per core."""
 
@@ -105,10 +114,15 @@ def needs(name: str, plan: list[tuple[str, list[str], Path]]) -> tuple[str, ...]
     names = [n for n, _, _ in plan]
     if name == "label-static":
         return ("record-static",)
+    fills = tuple(n for n in names if n.startswith("record-fill"))
+    if name == "label-fills":
+        return fills
+    if name == "train-table1-fills":
+        return ("label-static", "label-fills")
     if name in TABLE1_STAGES:
         return ("label-static",)
     if name == "label-closed-loop":
-        return tuple(n for n in names if n.startswith("record-"))
+        return ("record-static", *fills)
     if name.startswith("train-closed-loop"):
         return ("label-closed-loop",)
     if name in TABLE2_STAGES:

@@ -217,6 +217,15 @@ class Paths:
         return self.out / "t1" / "train-fc27"
 
     @property
+    def fills_dataset(self) -> Path:
+        """The closed loop's open-loop fills alone, labelled: Table 1's train-only trials."""
+        return self.out / "t1" / "fills"
+
+    @property
+    def table1_fills(self) -> Path:
+        return self.out / "t1" / "train-fills"
+
+    @property
     def fc27_preset(self) -> Path:
         return self.out / "presets" / "cpu-fc27.toml"
 

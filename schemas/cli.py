@@ -231,6 +231,11 @@ def add_options(
                 kwargs.update(action="store_const", const=False, default=default)
             else:
                 kwargs.update(action="store_true")
+        elif typing.get_origin(kind) is tuple:  # tuple[X, ...]: the option once per value
+            item = typing.get_args(kind)[0]
+            kwargs.update(action="append", type=item if item in (int, float, Path) else str)
+            if s.limits.metavar is not None:
+                kwargs["metavar"] = s.limits.metavar
         else:
             origin = typing.get_origin(kind)
             choices = s.limits.choices
@@ -255,11 +260,15 @@ def add_options(
 
 def option_values(cls: type, args: argparse.Namespace, *, skip: Sequence[str] = ()) -> dict:
     """``{field: parsed value}`` for the options :func:`add_options` made for ``cls``."""
-    return {
+    values = {
         s.name: getattr(args, s.name)
         for s in settings_of(cls)
         if s.limits.cli and s.name not in skip
     }
+    for s in settings_of(cls):  # an option given once per value: its values, () when not given
+        if s.name in values and typing.get_origin(strip_none(s.kind)) is tuple:
+            values[s.name] = tuple(values[s.name] or ())
+    return values
 
 
 # -- the options tables of docs/commands.md, rendered from the parsers -------------------------

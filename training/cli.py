@@ -82,6 +82,15 @@ class TrainConfig:
         help="seed of the folds alone (default: --seed): other training seeds on the same folds",
     )
     """The folds' seed, when it differs from the training's (``--seed``)."""
+    train_also: tuple[Path, ...] = setting(
+        (),
+        metavar="DATASET",
+        help="a vt-label dataset to train on in every fold, never held out; once per dataset "
+        "(default: none)",
+    )
+    """Datasets whose pairs join the training side of every fold and the all-data models,
+    never the held-out side: fills, say, for a table of static grasps. Their labelling must be
+    the evaluated dataset's, and no trial may be in two of them."""
     workers: int | None = setting(
         None, metavar="N", help="DataLoader workers (default: the preset's)"
     )
@@ -118,7 +127,8 @@ class TrainConfig:
                 )
             return ("raw",)
         if "tared" in modes and any(m != "vision" for m in modalities):
-            _check_baselines(self.dataset)
+            for dataset in (self.dataset, *self.train_also):
+                _check_baselines(dataset)
         return modes
 
     def resolve(self, ctx: ddp.DistContext) -> ExperimentPlan:
@@ -168,6 +178,7 @@ class TrainConfig:
             final_models=self.final,
             threads=self.threads,
             fold_seed=self.fold_seed,
+            train_also=self.train_also,
             **extra,
         )
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
@@ -70,16 +71,36 @@ class Pairs:
         return len(self.volume_ml)
 
 
+@dataclass(frozen=True, slots=True)
+class TrainOnlySource:
+    """A dataset whose pairs are added to the training side of every fold and never held out
+    (``vt-train --train-also``)."""
+
+    root: Path
+    manifest_sha256: str
+    n_pairs: int
+    n_trials: int
+
+
 @dataclass(slots=True)
 class LoadedDataset:
     root: Path
     manifest: Manifest
     manifest_sha256: str
+    """The manifest's digest; with train-only sources, the digest of all the manifests'."""
     pairs: Pairs
+    train_only: tuple[TrainOnlySource, ...] = ()
+    """Datasets appended after the evaluated one's rows (:func:`with_train_only`)."""
 
     @property
     def n_trials(self) -> int:
+        """The trials of the evaluated dataset (train-only sources not counted)."""
         return len(self.manifest.trials)
+
+    @property
+    def n_eval_rows(self) -> int:
+        """The rows of the evaluated dataset: the first ones; the train-only rows follow."""
+        return len(self.pairs) - sum(s.n_pairs for s in self.train_only)
 
     def rows_by_trial(self, rows: np.ndarray | None = None) -> list[np.ndarray]:
         """Row indices grouped by trial (in first-seen order), restricted to ``rows`` if given."""
@@ -179,6 +200,70 @@ def load_dataset(root: Path) -> LoadedDataset:
     )
     _check_values(root, pairs, manifest)
     return LoadedDataset(root=root, manifest=manifest, manifest_sha256=sha, pairs=pairs)
+
+
+_SAME_LABELLING: Final = (
+    "max_volume_ml",
+    "bin_width_ml",
+    "n_classes",
+    "label_rule",
+    "image_size",
+    "image_fit",
+    "image_roi_px",
+    "grip_window_s",
+)
+"""What a train-only dataset must share with the evaluated one: the labels, the images' size,
+fit and camera region, and the grip input mean the same in both."""
+
+
+def with_train_only(data: LoadedDataset, roots: Sequence[Path]) -> LoadedDataset:
+    """``data`` with the pairs of the datasets at ``roots`` appended, to be trained on in every
+    fold and never held out. Refused (DatasetError, one line) where a dataset's labelling
+    differs (:data:`_SAME_LABELLING`) or where it shares a trial with another: a trial on both
+    sides would leak into its own held-out score."""
+    if not roots:
+        return data
+    parts = [data]
+    evaluated = set(data.pairs.trial_id.tolist())
+    seen = set(evaluated)
+    for root in roots:
+        extra = load_dataset(root)
+        for name in _SAME_LABELLING:
+            mine, theirs = getattr(data.manifest, name), getattr(extra.manifest, name)
+            if mine != theirs:
+                raise DatasetError(
+                    f"--train-also {root}: {name} is {theirs!r}, {data.root}'s is {mine!r}; "
+                    "label both with the same vt-label options"
+                )
+        shared = sorted(set(extra.pairs.trial_id.tolist()) & seen)
+        if shared:
+            raise DatasetError(
+                f"--train-also {root}: {len(shared)} of its trials (first {shared[0]}) are "
+                f"also in {data.root if shared[0] in evaluated else 'an earlier --train-also'}; "
+                "a trial cannot be both trained on and held out"
+            )
+        seen.update(extra.pairs.trial_id.tolist())
+        parts.append(extra)
+    pairs = Pairs(
+        trial_id=np.concatenate([p.pairs.trial_id for p in parts]),
+        pair_index=np.concatenate([p.pairs.pair_index for p in parts]),
+        image_jpeg=[b for p in parts for b in p.pairs.image_jpeg],
+        tactile_ut=np.concatenate([p.pairs.tactile_ut for p in parts]),
+        tactile_baseline_ut=np.concatenate([p.pairs.tactile_baseline_ut for p in parts]),
+        volume_ml=np.concatenate([p.pairs.volume_ml for p in parts]),
+        label=np.concatenate([p.pairs.label for p in parts]),
+        grip_force_n=_joined([p.pairs.grip_force_n for p in parts]),
+    )
+    digest = hashlib.sha256(":".join(p.manifest_sha256 for p in parts).encode()).hexdigest()
+    sources = tuple(
+        TrainOnlySource(p.root, p.manifest_sha256, len(p.pairs), p.n_trials) for p in parts[1:]
+    )
+    return LoadedDataset(data.root, data.manifest, digest, pairs, (*data.train_only, *sources))
+
+
+def _joined(columns: list[np.ndarray | None]) -> np.ndarray | None:
+    present = [c for c in columns if c is not None]
+    return np.concatenate(present) if len(present) == len(columns) else None
 
 
 def _is_number(value: object) -> bool:

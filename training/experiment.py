@@ -43,9 +43,9 @@ from schemas.tactile import N_CHANNELS
 from training.checkpoint import read_info, save_checkpoint
 from training.compose import compose_variant
 from training.curves import plot_curves
-from training.data import LoadedDataset, load_dataset
+from training.data import LoadedDataset, load_dataset, with_train_only
 from training.ddp import DistContext
-from training.folds import Fold, make_folds
+from training.folds import Fold, add_to_training, make_folds
 from training.held_out import (
     PREDICTIONS,
     FoldResult,
@@ -377,10 +377,17 @@ def run_experiment(plan: ExperimentPlan, ctx: DistContext) -> dict[str, list[Fol
     """Run every variant of ``plan``; returns per-variant fold metrics and writes RUN/."""
     t0 = time.perf_counter()
     _check_inputs(plan)
-    data = load_dataset(plan.dataset)  # bad input fails before anything else happens
+    # bad input fails before anything else happens
+    data = with_train_only(load_dataset(plan.dataset), plan.train_also)
+    n = data.n_eval_rows  # the folds split the evaluated rows; the train-only ones follow
     folds = make_folds(
-        plan.split, data.pairs.trial_id, data.pairs.volume_ml, k=plan.folds, seed=plan.split_seed
+        plan.split,
+        data.pairs.trial_id[:n],
+        data.pairs.volume_ml[:n],
+        k=plan.folds,
+        seed=plan.split_seed,
     )
+    folds = add_to_training(folds, np.arange(n, len(data.pairs)))
     # the references cost a second and fail early on a dataset their input cannot be made of
     refs = cross_validate_references(plan, data, folds)
     torch.set_num_threads(_choose_threads(plan))

@@ -85,3 +85,9 @@ def make_folds(
     if split == "random":
         return random_folds(len(trial_ids), k=k, seed=seed)
     raise ConfigError(f"--split {split!r}: choose one of {', '.join(SPLITS)}")
+
+
+def add_to_training(folds: list[Fold], rows: np.ndarray) -> list[Fold]:
+    """``folds`` with ``rows`` added to every training side; they are never held out."""
+    extra = np.asarray(rows, dtype=np.int64)
+    return [Fold(f.index, np.concatenate([f.train, extra]), f.test) for f in folds]

@@ -46,6 +46,8 @@ class ExperimentPlan:
     """torch intra-op threads; None keeps torch's default."""
     fold_seed: int | None = None
     """The seed of the folds (None: ``seed``, which also seeds the training)."""
+    train_also: tuple[Path, ...] = ()
+    """Datasets trained on in every fold and never held out (:func:`training.data.with_train_only`)."""
     tactile_inputs: tuple[str, ...] = ("raw",)
     """The tactile inputs to train (``raw``, ``tared``; :func:`training.data.tactile_inputs`).
     The first names the plain variants (``tactile-multi``); a second one trains the tactile and
@@ -129,4 +131,6 @@ class ExperimentPlan:
             record["tactile_inputs"] = list(self.tactile_inputs)
         if self.fold_seed is not None:  # and one from before --fold-seed
             record["fold_seed"] = self.fold_seed
+        if self.train_also:  # and one from before --train-also
+            record["train_also"] = [str(p) for p in self.train_also]
         return json.loads(json.dumps(record))

@@ -177,6 +177,21 @@ def prepare_run_dir(plan: ExperimentPlan, data: LoadedDataset, ctx: DistContext)
             "n_trials": data.n_trials,
             "n_classes": data.manifest.n_classes,
             "max_volume_ml": data.manifest.max_volume_ml,
+            **(
+                {
+                    "train_also": [
+                        {
+                            "path": str(t.root),
+                            "manifest_sha256": t.manifest_sha256,
+                            "n_pairs": t.n_pairs,
+                            "n_trials": t.n_trials,
+                        }
+                        for t in data.train_only
+                    ]
+                }
+                if data.train_only
+                else {}
+            ),
         },
         "preset_differences_from_paper": differences_from_paper(plan.preset),
         "software": {

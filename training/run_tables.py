@@ -73,8 +73,13 @@ def _captions(
         f"{plan.split} folds; preset `{plan.preset.name}`, seed {plan.seed}"
         + ("" if plan.fold_seed is None else f" (folds: seed {plan.fold_seed})")
         + ", "
-        f"{data.n_trials} trials, {len(data.pairs)} pairs. Tactile input `{first}` "
-        f"({INPUT_WORDS[first]})"
+        f"{data.n_trials} trials, {data.n_eval_rows} pairs"
+        + "".join(
+            f"; every fold also trains on {t.root} ({t.n_trials} trials, {t.n_pairs} pairs, "
+            "never held out)"
+            for t in data.train_only
+        )
+        + f". Tactile input `{first}` ({INPUT_WORDS[first]})"
     )
     caption += "".join(
         f"; columns marked ({o}): tactile input `{o}` ({INPUT_WORDS[o]})" for o in others

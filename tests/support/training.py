@@ -60,10 +60,12 @@ def write_dataset(
     seed: int = 0,
     volumes_ml: list[float] | None = None,
     without_baseline: frozenset[int] = frozenset(),
+    trial_prefix: str = "trial",
 ) -> Path:
     """Write DATASET at ``root`` (manifest.json + trials/*.parquet); returns ``root``.
 
-    ``without_baseline``: indices of trials with no pre-contact baseline (NaN, 0 frames).
+    ``without_baseline``: indices of trials with no pre-contact baseline (NaN, 0 frames);
+    ``trial_prefix``: the trials are named ``<prefix>-000``, ...
     """
     rng = np.random.default_rng(seed)
     baseline_rng = np.random.default_rng([seed, 1])  # its own stream: the pairs stay the same
@@ -75,7 +77,7 @@ def write_dataset(
         volumes_ml = [float(v) for v in np.linspace(0, max_volume_ml, n_trials).round()]
     entries, all_tactile = [], []
     for t, volume in enumerate(volumes_ml):
-        trial_id = f"trial-{t:03d}"
+        trial_id = f"{trial_prefix}-{t:03d}"
         baseline = (base + baseline_rng.normal(0, 2.0, N_CHANNELS)).astype(np.float32)
         if t in without_baseline:
             baseline = np.full(N_CHANNELS, np.nan, np.float32)
