@@ -8,7 +8,9 @@ Stages, each one command a user can run (printed as it starts, and written into 
    comparison (a preset file: ``cpu`` with ``tactile_branch = "fc"``, no grip force input);
 3. record open-loop fill trials to 150 ml at 5 and at 15 ml/s, label them with the static
    trials into one dataset, and train the closed-loop models on it (tactile-only, tared and
-   raw; fused, tared), with all-data models and their split-conformal intervals;
+   raw; fused, tared), with all-data models and their split-conformal intervals; and label
+   the fills alone, for Table 1 again with them trained on in every fold and never held out
+   (``vt-train --train-also``; the Table 1 lane waits for the recordings);
 4. Table 2 and the grasp-adjustment rates: ``bench/table2.py`` on those models; and Table 2's
    cells at the first flow again with the pump controller alone (``--no-grasp-controller``: no
    grip change during a fill), what the grasp controller's grip changes cost;
@@ -35,7 +37,6 @@ import argparse
 import os
 import shlex
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,7 @@ from bench.results_page import (  # noqa: E402
     machine,
     read_json,
     table1_block,
+    table1_fills_block,
     times_block,
 )
 from bench.results_plan import (  # noqa: E402
@@ -68,7 +70,7 @@ from bench.results_plan import (  # noqa: E402
     needs,
     split_cells,
 )
-from bench.results_stages import PYTHON, Paths, Stages, git_commit  # noqa: E402
+from bench.results_stages import PYTHON, Paths, Stages, git_commit, run_lanes  # noqa: E402
 from bench.table2 import parse_args as table2_args  # noqa: E402
 from bench.table2 import plan_of  # noqa: E402
 from bench.table2_tables import render_fills, render_grasp  # noqa: E402
@@ -358,6 +360,13 @@ def blocks(size: Size, p: Paths, stages: Stages, started: dict[str, Any]) -> dic
                 *table1_block(metrics, fc27),
             ]
         ),
+        "table1-fills": "\n".join(
+            table1_fills_block(
+                read_json(p.table1_fills / "metrics.json"),
+                metrics,
+                read_json(p.fills_dataset / "manifest.json"),
+            )
+        ),
         "closed-loop-models": "\n".join(closed_loop_block(cl_runs, cl_manifest)),
         "table2": "\n".join(render_fills(record)),
         "table2-nograsp": "\n".join(render_fills(alone)),
@@ -436,52 +445,19 @@ def main(argv: list[str] | None = None) -> int:
     ]
     if args.lane is not None:
         lanes = [lanes[0] if args.lane == "table1" else lanes[1]]
-    failures: list[str] = []
 
     # the Table 2 stages, the closed-loop lane's last and longest, as two processes: by the
     # time they start the Table 1 lane is done or nearly
     table2_stages = table2_plans(plan)
-    split = {name: split_cells(cells) for name, (cells, _) in table2_stages.items()}
-    ready = {name: settings for name, (_, settings) in table2_stages.items()}
-
-    # a stage waits for the stages it reads that another running lane makes (Table 1's fills
-    # stages, for the closed loop's recordings); a lane that stops releases its waiters
-    running = {name for lane in (first, *lanes) for name, _, _ in lane}
-    finished = {name: threading.Event() for name, _, _ in plan}
-    for name, event in finished.items():
-        if name not in running:
-            event.set()
-
-    def run_lane(lane: list[tuple[str, list[str], Path]]) -> None:
-        try:
-            for name, argv_, produces in lane:
-                for before in needs(name, plan):
-                    finished[before].wait()
-                if failures:
-                    return
-                stages.run(
-                    name,
-                    argv_,
-                    produces=produces,
-                    needs=needs(name, plan),
-                    parts=split.get(name, ()),
-                    ready=ready.get(name),
-                )
-                finished[name].set()
-        except SystemExit as exc:
-            failures.append(str(exc))
-        finally:
-            for name, _, _ in lane:
-                finished[name].set()
-
     try:
-        run_lane(first)
-        if not failures:
-            threads = [threading.Thread(target=run_lane, args=(lane,)) for lane in lanes]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
+        failures = run_lanes(
+            stages,
+            first,
+            lanes,
+            needs=lambda name: needs(name, plan),
+            parts={name: split_cells(cells) for name, (cells, _) in table2_stages.items()},
+            ready={name: settings for name, (_, settings) in table2_stages.items()},
+        )
     except KeyboardInterrupt:
         print("[results] interrupted; run the same command again to resume", file=sys.stderr)
         return 130

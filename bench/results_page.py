@@ -80,6 +80,48 @@ def table1_block(metrics: dict[str, Any], fc27: dict[str, Any] | None) -> list[s
     return lines
 
 
+def table1_fills_block(
+    fills: dict[str, Any], static: dict[str, Any], manifest: dict[str, Any]
+) -> list[str]:
+    """Table 1 with the fills trained on in every fold (``vt-train --train-also``), beside the
+    static-only cells of the same folds; its references and intervals."""
+    n_pairs = sum(int(t.get("n_pairs", 0)) for t in manifest["trials"])
+    lines = [
+        f"The same folds, every fold also trained on the closed-loop recordings' "
+        f"{len(manifest['trials'])} open-loop fill trials ({n_pairs} pairs, never held out); "
+        f"the held-out trials are the same static ones. Mean absolute volume error (ml), mean "
+        f"± standard error over {fills['folds']} {fills['split']} folds, preset "
+        f"`{fills['preset']}`; beside each cell, the static-only cell of the table above.",
+        "",
+        "| task \\ input | vision, + fills | vision, static only | tactile (tared), + fills | "
+        "tactile (tared), static only | fused (tared), + fills | fused (tared), static only |",
+        "|---|" + "---:|" * 6,
+    ]
+    for row in ROWS:
+        cells = [
+            _mae(m["rows"].get(row, {}).get(key))
+            for key in ("vision", "tactile", "fused")
+            for m in (fills, static)
+        ]
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    refs, before = fills.get("references") or {}, static.get("references") or {}
+    if refs:
+        lines += [
+            "",
+            "The reference estimators, trained with the fills too:",
+            "",
+            "| reference | input | MAE (ml), + fills | static only |",
+            "|---|---|---:|---:|",
+        ]
+        for kind, by_mode in refs.items():
+            for mode, entry in by_mode.items():
+                grip = " + grip force" if "grip_force_n" in (entry.get("features") or []) else ""
+                label = "image (small RGB grid)" if mode == "image" else f"tactile, {mode}{grip}"
+                old = (before.get(kind) or {}).get(mode)
+                lines.append(f"| {kind} | {label} | {_mae(entry)} | {_mae(old)} |")
+    return lines + interval_lines(fills)
+
+
 def interval_lines(metrics: dict[str, Any]) -> list[str]:
     intervals = metrics.get("intervals") or {}
     if not intervals:

@@ -10,7 +10,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -144,6 +144,62 @@ class Stages:
         stamp = {"command": command, "finished": time.time(), "inputs": inputs, "commit": commit}
         (self.out / f".stage-{name}.json").write_text(json.dumps(stamp) + "\n", "utf-8")
         print(f"[results] {name}: done in {time.monotonic() - t0:.0f} s", flush=True)
+
+
+Stage = tuple[str, list[str], Path]
+"""A stage: its name, its command, what it produces."""
+
+
+def run_lanes(
+    stages: Stages,
+    first: list[Stage],
+    lanes: list[list[Stage]],
+    *,
+    needs: Callable[[str], Sequence[str]],
+    parts: Mapping[str, Sequence[Sequence[str]]],
+    ready: Mapping[str, Path],
+) -> list[str]:
+    """Run ``first``, then the ``lanes`` side by side (a thread each, its stages in order);
+    returns why stages stopped (empty: all done). A stage first waits for the stages it reads
+    (``needs``) that a running lane makes; a lane that stops releases its waiters, which then
+    stop too. ``parts`` and ``ready``: :meth:`Stages.run`'s, by stage."""
+    failures: list[str] = []
+    running = {name for lane in (first, *lanes) for name, _, _ in lane}
+    finished: dict[str, threading.Event] = {}
+    for name in running:
+        finished[name] = threading.Event()
+
+    def run_lane(lane: list[Stage]) -> None:
+        try:
+            for name, argv, produces in lane:
+                for before in needs(name):
+                    if before in finished:
+                        finished[before].wait()
+                if failures:
+                    return
+                stages.run(
+                    name,
+                    argv,
+                    produces=produces,
+                    needs=needs(name),
+                    parts=parts.get(name, ()),
+                    ready=ready.get(name),
+                )
+                finished[name].set()
+        except SystemExit as exc:
+            failures.append(str(exc))
+        finally:
+            for name, _, _ in lane:
+                finished[name].set()
+
+    run_lane(first)
+    if not failures:
+        threads = [threading.Thread(target=run_lane, args=(lane,)) for lane in lanes]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    return failures
 
 
 def _option(argv: Sequence[str], flag: str) -> str | None:

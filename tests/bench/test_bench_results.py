@@ -340,3 +340,24 @@ def test_fills_without_the_grasp_controller_say_so_and_are_a_setting_only_when_a
     for extra, expected in (([], None), (["--no-grasp-controller"], False)):
         args = t2._parser().parse_args([*given, *extra])
         assert t2._settings(args, {}).get("grasp_controller", None) is expected
+
+
+def test_table1_with_fills_stands_beside_the_static_only_cells() -> None:
+    def entry(mae: float) -> dict[str, object]:
+        return {"variant": "x", "mae_ml_mean": mae, "mae_ml_se": 0.5, "folds": 3}
+
+    def run(vision: float, ref: float) -> dict[str, object]:
+        return {
+            "folds": 3,
+            "split": "grouped",
+            "preset": "cpu",
+            "rows": {"multi-task": {"vision": entry(vision), "tactile": entry(2.0)}},
+            "references": {"poly2-ridge": {"tared": {**entry(ref), "features": ["grip_force_n"]}}},
+        }
+
+    manifest = {"trials": [{"n_pairs": 10}, {"n_pairs": 12}]}
+    lines = results.table1_fills_block(run(4.0, 2.1), run(6.0, 2.0), manifest)
+    assert "2 open-loop fill trials (22 pairs, never held out)" in lines[0]
+    multi = next(line for line in lines if line.startswith("| multi-task"))
+    assert multi == "| multi-task | 4.00 ± 0.50 | 6.00 ± 0.50 | 2.00 ± 0.50 | 2.00 ± 0.50 | - | - |"
+    assert "| poly2-ridge | tactile, tared + grip force | 2.10 ± 0.50 | 2.00 ± 0.50 |" in lines

@@ -225,3 +225,31 @@ def test_the_table2_stages_cells_and_folder_are_read_from_their_own_commands() -
     assert ready == p.table2_nograsp / "settings.json"
     assert {c.kind for c in cells} == {"fill"} and {c.flow_ml_s for c in cells} == {size.flows[0]}
     assert len(cells) == 2 * 2 * len(size.targets)  # two models, filter off / on
+
+
+def test_a_stage_waits_for_what_another_lane_makes_and_stops_when_that_lane_fails(
+    tmp_path: Path,
+) -> None:
+    made, copy = tmp_path / "made.txt", tmp_path / "copy.txt"
+    slow = "import sys, time; time.sleep(1.0); open(sys.argv[1], 'w').write('made')"
+    use = "import sys; open(sys.argv[2], 'w').write(open(sys.argv[1]).read())"
+    # the reading stage is in the first lane: without the wait it would start at once
+    lanes = [
+        [("use", [stages_mod.PYTHON, "-c", use, str(made), str(copy)], copy)],
+        [("make", [stages_mod.PYTHON, "-c", slow, str(made)], made)],
+    ]
+
+    def run(st: object) -> list[str]:
+        return stages_mod.run_lanes(
+            st, [], lanes, needs=lambda n: ("make",) if n == "use" else (), parts={}, ready={}
+        )
+
+    assert run(stages_mod.Stages(tmp_path)) == []
+    assert copy.read_text() == "made"
+
+    made.unlink(), copy.unlink()
+    (tmp_path / ".stage-make.json").unlink()
+    lanes[1] = [("make", [stages_mod.PYTHON, "-c", "raise SystemExit(3)"], made)]
+    failures = run(stages_mod.Stages(tmp_path))
+    assert len(failures) == 1 and "make failed with exit code 3" in failures[0]
+    assert not copy.exists()  # the reader stopped rather than running on nothing
