@@ -119,7 +119,36 @@ def table1_fills_block(
                 label = "image (small RGB grid)" if mode == "image" else f"tactile, {mode}{grip}"
                 old = (before.get(kind) or {}).get(mode)
                 lines.append(f"| {kind} | {label} | {_mae(entry)} | {_mae(old)} |")
-    return lines + interval_lines(fills)
+    return lines + _interval_pairs(fills, static)
+
+
+def _interval_pairs(fills: dict[str, Any], static: dict[str, Any]) -> list[str]:
+    """The fills run's intervals beside the static-only run's, model by model."""
+    intervals, before = fills.get("intervals") or {}, static.get("intervals") or {}
+    if not intervals:
+        return []
+
+    def cells(check: dict[str, Any] | None) -> list[str]:
+        if not check:
+            return ["-", "-"]
+        width, mean = check.get("half_width_ml"), check.get("coverage_mean")
+        return [
+            "-" if width is None else f"{width:.2f}",
+            "-" if mean is None else f"{mean:.2f}",
+        ]
+
+    lines = [
+        "",
+        f"Split-conformal intervals at level {fills.get('interval_level'):g}, as above, of the "
+        "models trained with the fills and of the static-only ones:",
+        "",
+        "| model | half-width (ml), + fills | coverage, mean, + fills | half-width (ml), static "
+        "only | coverage, mean, static only |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name, check in intervals.items():
+        lines.append(f"| {name} | " + " | ".join(cells(check) + cells(before.get(name))) + " |")
+    return lines
 
 
 def interval_lines(metrics: dict[str, Any]) -> list[str]:

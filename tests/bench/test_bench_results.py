@@ -356,7 +356,12 @@ def test_table1_with_fills_stands_beside_the_static_only_cells() -> None:
         }
 
     manifest = {"trials": [{"n_pairs": 10}, {"n_pairs": 12}]}
-    lines = results.table1_fills_block(run(4.0, 2.1), run(6.0, 2.0), manifest)
+    fills, static = run(4.0, 2.1), run(6.0, 2.0)
+    check = {"half_width_ml": 8.0, "coverage_mean": 0.9, "coverage_per_fold": [0.9, 0.9]}
+    fills.update(interval_level=0.9, intervals={"vision-multi": check})
+    static["intervals"] = {"vision-multi": {**check, "half_width_ml": 11.0}}
+    lines = results.table1_fills_block(fills, static, manifest)
+    assert "| vision-multi | 8.00 | 0.90 | 11.00 | 0.90 |" in lines
     assert "2 open-loop fill trials (22 pairs, never held out)" in lines[0]
     multi = next(line for line in lines if line.startswith("| multi-task"))
     assert multi == "| multi-task | 4.00 ± 0.50 | 6.00 ± 0.50 | 2.00 ± 0.50 | 2.00 ± 0.50 | - | - |"
