@@ -70,6 +70,21 @@ class Pairs:
     def __len__(self) -> int:
         return len(self.volume_ml)
 
+    @staticmethod
+    def concat(parts: Sequence[Pairs]) -> Pairs:
+        """The rows of ``parts`` one after the other (no grip force where a part has none)."""
+        grips = [p.grip_force_n for p in parts if p.grip_force_n is not None]
+        return Pairs(
+            trial_id=np.concatenate([p.trial_id for p in parts]),
+            pair_index=np.concatenate([p.pair_index for p in parts]),
+            image_jpeg=[b for p in parts for b in p.image_jpeg],
+            tactile_ut=np.concatenate([p.tactile_ut for p in parts]),
+            tactile_baseline_ut=np.concatenate([p.tactile_baseline_ut for p in parts]),
+            volume_ml=np.concatenate([p.volume_ml for p in parts]),
+            label=np.concatenate([p.label for p in parts]),
+            grip_force_n=np.concatenate(grips) if len(grips) == len(parts) else None,
+        )
+
 
 @dataclass(frozen=True, slots=True)
 class TrainOnlySource:
@@ -137,7 +152,7 @@ def _floats(column: pa.ChunkedArray) -> np.ndarray:
     return flat.astype(np.float32).reshape(-1, N_CHANNELS)
 
 
-def _read_trial(path: Path, trial_id: str) -> dict[str, np.ndarray | list[bytes]]:
+def _read_trial(path: Path, trial_id: str) -> Pairs:
     has_baseline = _BASELINE in _check_schema(path).names
     try:
         table = pq.read_table(path, columns=[*_COLUMNS, *([_BASELINE] if has_baseline else [])])
@@ -153,16 +168,16 @@ def _read_trial(path: Path, trial_id: str) -> dict[str, np.ndarray | list[bytes]
         baseline = _floats(table.column(_BASELINE))
     else:
         baseline = np.full(tactile.shape, np.nan, dtype=np.float32)
-    return {
-        "trial_id": ids.astype(object),
-        "pair_index": table.column("pair_index").to_numpy().astype(np.int32),
-        "image_jpeg": table.column("image_jpeg").to_pylist(),
-        "tactile_ut": tactile,
-        _BASELINE: baseline,
-        "volume_ml": table.column("volume_ml").to_numpy().astype(np.float64),
-        "label": table.column("label").to_numpy().astype(np.int64),
-        "grip_force_n": table.column("grip_force_n").to_numpy().astype(np.float32),
-    }
+    return Pairs(
+        trial_id=ids.astype(object),
+        pair_index=table.column("pair_index").to_numpy().astype(np.int32),
+        image_jpeg=table.column("image_jpeg").to_pylist(),
+        tactile_ut=tactile,
+        tactile_baseline_ut=baseline,
+        volume_ml=table.column("volume_ml").to_numpy().astype(np.float64),
+        label=table.column("label").to_numpy().astype(np.int64),
+        grip_force_n=table.column("grip_force_n").to_numpy().astype(np.float32),
+    )
 
 
 def load_dataset(root: Path) -> LoadedDataset:
@@ -182,22 +197,13 @@ def load_dataset(root: Path) -> LoadedDataset:
     parts = []
     for path, entry in zip(files, manifest.trials, strict=True):
         part = _read_trial(path, entry.trial_id)
-        rows = len(part["volume_ml"])
+        rows = len(part)
         if rows != entry.n_pairs:
             raise DatasetError(
                 f"{root}: {entry.file} holds {rows} pairs, the manifest says {entry.n_pairs}"
             )
         parts.append(part)
-    pairs = Pairs(
-        trial_id=np.concatenate([p["trial_id"] for p in parts]),
-        pair_index=np.concatenate([p["pair_index"] for p in parts]),
-        image_jpeg=[b for p in parts for b in p["image_jpeg"]],
-        tactile_ut=np.concatenate([p["tactile_ut"] for p in parts]),
-        tactile_baseline_ut=np.concatenate([p[_BASELINE] for p in parts]),
-        volume_ml=np.concatenate([p["volume_ml"] for p in parts]),
-        label=np.concatenate([p["label"] for p in parts]),
-        grip_force_n=np.concatenate([p["grip_force_n"] for p in parts]),
-    )
+    pairs = Pairs.concat(parts)
     _check_values(root, pairs, manifest)
     return LoadedDataset(root=root, manifest=manifest, manifest_sha256=sha, pairs=pairs)
 
@@ -244,26 +250,12 @@ def with_train_only(data: LoadedDataset, roots: Sequence[Path]) -> LoadedDataset
             )
         seen.update(extra.pairs.trial_id.tolist())
         parts.append(extra)
-    pairs = Pairs(
-        trial_id=np.concatenate([p.pairs.trial_id for p in parts]),
-        pair_index=np.concatenate([p.pairs.pair_index for p in parts]),
-        image_jpeg=[b for p in parts for b in p.pairs.image_jpeg],
-        tactile_ut=np.concatenate([p.pairs.tactile_ut for p in parts]),
-        tactile_baseline_ut=np.concatenate([p.pairs.tactile_baseline_ut for p in parts]),
-        volume_ml=np.concatenate([p.pairs.volume_ml for p in parts]),
-        label=np.concatenate([p.pairs.label for p in parts]),
-        grip_force_n=_joined([p.pairs.grip_force_n for p in parts]),
-    )
+    pairs = Pairs.concat([p.pairs for p in parts])
     digest = hashlib.sha256(":".join(p.manifest_sha256 for p in parts).encode()).hexdigest()
     sources = tuple(
         TrainOnlySource(p.root, p.manifest_sha256, len(p.pairs), p.n_trials) for p in parts[1:]
     )
     return LoadedDataset(data.root, data.manifest, digest, pairs, (*data.train_only, *sources))
-
-
-def _joined(columns: list[np.ndarray | None]) -> np.ndarray | None:
-    present = [c for c in columns if c is not None]
-    return np.concatenate(present) if len(present) == len(columns) else None
 
 
 def _is_number(value: object) -> bool:
