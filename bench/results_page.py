@@ -73,11 +73,17 @@ def table1_block(metrics: dict[str, Any], fc27: dict[str, Any] | None) -> list[s
         ]
         for kind, by_mode in refs.items():
             for mode, entry in by_mode.items():
-                grip = " + grip force" if "grip_force_n" in (entry.get("features") or []) else ""
-                label = "image (small RGB grid)" if mode == "image" else f"tactile, {mode}{grip}"
-                lines.append(f"| {kind} | {label} | {_mae(entry)} |")
+                lines.append(f"| {kind} | {_reference_input(mode, entry)} | {_mae(entry)} |")
     lines += interval_lines(metrics)
     return lines
+
+
+def _reference_input(mode: str, entry: dict[str, Any]) -> str:
+    """A reference row's input: the image grid, or the tactile input (and the grip force)."""
+    if mode == "image":
+        return "image (small RGB grid)"
+    grip = " + grip force" if "grip_force_n" in (entry.get("features") or []) else ""
+    return f"tactile, {mode}{grip}"
 
 
 def table1_fills_block(
@@ -115,9 +121,8 @@ def table1_fills_block(
         ]
         for kind, by_mode in refs.items():
             for mode, entry in by_mode.items():
-                grip = " + grip force" if "grip_force_n" in (entry.get("features") or []) else ""
-                label = "image (small RGB grid)" if mode == "image" else f"tactile, {mode}{grip}"
                 old = (before.get(kind) or {}).get(mode)
+                label = _reference_input(mode, entry)
                 lines.append(f"| {kind} | {label} | {_mae(entry)} | {_mae(old)} |")
     return lines + _interval_pairs(fills, static)
 
