@@ -10,7 +10,8 @@ Stages, each one command a user can run (printed as it starts, and written into 
    trials into one dataset, and train the closed-loop models on it (tactile-only, tared and
    raw; fused, tared), with all-data models and their split-conformal intervals; and label
    the fills alone, for Table 1 again with them trained on in every fold and never held out
-   (``vt-train --train-also``; the Table 1 lane waits for the recordings);
+   (``vt-train --train-also``; the Table 1 lane waits for the recordings, and run alone
+   with ``--lane table1`` stops there until the closed-loop lane has made them);
 4. Table 2 and the grasp-adjustment rates: ``bench/table2.py`` on those models; and Table 2's
    cells at the first flow again with the pump controller alone (``--no-grasp-controller``: no
    grip change during a fill), what the grasp controller's grip changes cost;
@@ -400,8 +401,8 @@ def main(argv: list[str] | None = None) -> int:
         "--lane",
         choices=("table1", "closed-loop"),
         default=None,
-        help="run one lane only (another invocation runs the other; the page is written when "
-        "every stage is done)",
+        help="run one lane only (another invocation runs the other; table1's fills stages need "
+        "the closed-loop lane's recordings; the page is written when every stage is done)",
     )
     args = ap.parse_args(argv)
     size = SIZES[args.size]

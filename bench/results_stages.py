@@ -59,6 +59,10 @@ class Stages:
         path = self.out / f".stage-{name}.json"
         return json.loads(path.read_text("utf-8")) if path.is_file() else None
 
+    def finished(self, name: str) -> bool:
+        """Whether an invocation finished stage ``name`` here (its stamp is written)."""
+        return self._stamp(name) is not None
+
     def commit_of(self, name: str) -> str | None:
         """The code (git commit) the last invocation that finished ``name`` ran; None when it
         is not stamped, or was stamped before stamps recorded it."""
@@ -162,7 +166,8 @@ def run_lanes(
     """Run ``first``, then the ``lanes`` side by side (a thread each, its stages in order);
     returns why stages stopped (empty: all done). A stage first waits for the stages it reads
     (``needs``) that a running lane makes; a lane that stops releases its waiters, which then
-    stop too. ``parts`` and ``ready``: :meth:`Stages.run`'s, by stage."""
+    stop too. A stage reading what no running lane makes and no invocation has made stops its
+    lane, saying which lane to run first. ``parts`` and ``ready``: :meth:`Stages.run`'s, by stage."""
     failures: list[str] = []
     running = {name for lane in (first, *lanes) for name, _, _ in lane}
     finished: dict[str, threading.Event] = {}
@@ -176,6 +181,13 @@ def run_lanes(
                     if before in finished:
                         finished[before].wait()
                 if failures:
+                    return
+                missing = [n for n in needs(name) if n not in running and not stages.finished(n)]
+                if missing:
+                    failures.append(
+                        f"[results] {name} reads what {', '.join(missing)} makes, in the other "
+                        "lane: run that lane first (or both, without --lane)"
+                    )
                     return
                 stages.run(
                     name,

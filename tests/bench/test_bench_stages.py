@@ -253,3 +253,39 @@ def test_a_stage_waits_for_what_another_lane_makes_and_stops_when_that_lane_fail
     failures = run(stages_mod.Stages(tmp_path))
     assert len(failures) == 1 and "make failed with exit code 3" in failures[0]
     assert not copy.exists()  # the reader stopped rather than running on nothing
+
+
+def test_a_lane_run_alone_stops_at_a_stage_whose_input_the_other_lane_has_not_made(
+    tmp_path: Path,
+) -> None:
+    """``--lane table1`` before the closed loop's recordings exist: the stages before the one
+    that reads them run, that one stops its lane with a line naming what it lacks."""
+    made, copy, first = tmp_path / "made.txt", tmp_path / "copy.txt", tmp_path / "first.txt"
+    write = "import sys; open(sys.argv[1], 'w').write('made')"
+    use = "import sys; open(sys.argv[2], 'w').write(open(sys.argv[1]).read())"
+    lane = [
+        ("before", [stages_mod.PYTHON, "-c", write, str(first)], first),
+        ("use", [stages_mod.PYTHON, "-c", use, str(made), str(copy)], copy),
+    ]
+
+    def run() -> list[str]:
+        return stages_mod.run_lanes(
+            stages_mod.Stages(tmp_path),
+            [],
+            [lane],
+            needs=lambda n: ("make",) if n == "use" else (),
+            parts={},
+            ready={},
+        )
+
+    failures = run()
+    assert len(failures) == 1
+    assert "use reads what make makes, in the other lane: run that lane first" in failures[0]
+    assert first.read_text() == "made" and not copy.exists()
+
+    # the other lane's invocation made it: the same command goes on from there
+    stages_mod.Stages(tmp_path).run(
+        "make", [stages_mod.PYTHON, "-c", write, str(made)], produces=made
+    )
+    assert run() == []
+    assert copy.read_text() == "made"
