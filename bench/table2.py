@@ -19,7 +19,8 @@ The paper's error is ``E = |Ve - Vg|``: ``Ve`` the expected volume (the target),
 in the cup after the pump stopped (exact in the simulator), over every fill of the cell however
 it ended. Separately, the estimate's error when it stopped the pump (``|estimate - ground truth|``
 at the stopping frame, over the fills the controller stopped), and how every fill ended: stopped
-by the controller, by the protocol's 150 ml safety limit, or by its time limit.
+by the controller, by the protocol's safety limit (168 ml commanded: the labelled range
+and the pump's calibration margin), or by its time limit.
 
 **Grasp adjustment.** Fills followed by a carry move (``replay.fill.CarryMove``), each world run
 twice, with and without the grasp controller, ``--grasp-runs`` carries per arm and cell (default

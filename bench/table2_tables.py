@@ -10,10 +10,12 @@ from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
-from schemas.metadata import MAX_VOLUME_ML
+from recorder.protocol import ProtocolConfig
 
 Z95 = 1.959963984540054
 ENDINGS = ("controller", "volume_limit", "time_limit")
+_LIMIT_ML = ProtocolConfig().fill_safety_limit_ml()
+"""The protocol's fill safety limit (commanded volume, ml)."""
 
 
 # -- statistics ----------------------------------------------------------------------------------
@@ -187,8 +189,8 @@ def endings_lines(cells: Sequence[dict[str, Any]]) -> list[str]:
         below = t.get("below", 0)
         lines.append(
             f"- {variant}, stop rule {rule}: {lim} of {n} fills "
-            f"({100 * lim / n if n else math.nan:.1f} %) ended at the {MAX_VOLUME_ML:g} ml "
-            f"safety limit ({below} of them with the cup still below Ve, {lim - below} with "
+            f"({100 * lim / n if n else math.nan:.1f} %) ended at the safety limit "
+            f"({_LIMIT_ML:g} ml commanded; {below} of them with the cup still below Ve, {lim - below} with "
             f"the cup at or past Ve: {_read_low(rule)}), "
             f"{tim} ({100 * tim / n if n else math.nan:.1f} %) at the time limit."
         )

@@ -82,8 +82,8 @@ def test_e_is_target_against_final_volume_not_the_estimate() -> None:
     assert "1.5 ± 0.7 (n=2)" in row
     assert row.endswith("| 2 / 1 / 0 |")
     (line,) = table2.endings_lines([_fill_cell(runs)])
-    assert "1 of 3 fills (33.3 %) ended at the 150 ml safety limit" in line
-    assert "(0 of them with the cup still below Ve, 1 with the cup at or past Ve" in line
+    assert "1 of 3 fills (33.3 %) ended at the safety limit (168 ml commanded;" in line
+    assert "commanded; 0 of them with the cup still below Ve, 1 with the cup at or past Ve" in line
 
 
 def test_a_fill_the_limit_ended_below_its_target_is_told_apart() -> None:
@@ -98,7 +98,10 @@ def test_a_fill_the_limit_ended_below_its_target_is_told_apart() -> None:
     assert s["limit_below_target"] == 1
     assert table2.fill_table([_fill_cell(runs)])[2].endswith("| 1 / 2 (1 below Ve) / 0 |")
     (line,) = table2.endings_lines([_fill_cell(runs)])
-    assert "2 of 3 fills (66.7 %) ended at the 150 ml safety limit (1 of them with the cup " in line
+    assert (
+        "2 of 3 fills (66.7 %) ended at the safety limit (168 ml commanded; 1 of them with the cup "
+        in line
+    )
     assert "1 with the cup at or past Ve: an estimate that read low" in line
     # under the interval rule a fill stops late by design: its reason is the interval, not a bias
     (line,) = table2.endings_lines([{**_fill_cell(runs), "stop_rule": "interval"}])

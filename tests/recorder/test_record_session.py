@@ -3,6 +3,7 @@ closed-loop fill hook, stop requests, device faults, refusal before a trial star
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -126,7 +127,9 @@ def test_a_controller_that_never_finishes_is_stopped_at_the_safety_limit(
     spec = _spec(scenario="fill", volume_ml=100.0, target_ml=120.0, flow_ml_s=20.0, hold_s=0.0)
     result = record_trial(rig, spec, tmp_path / "f.mcap", fill_controller=lambda r, t, f: False)
     assert result.protocol is not None and result.protocol.fill_stop == "volume_limit"
-    assert result.protocol.pumped_ml == pytest.approx(50.0, abs=20.0 * 0.1 + 0.01)
+    limit_ml = ProtocolConfig().fill_safety_limit_ml()  # 150 ml x 1.12, the start included
+    assert limit_ml == pytest.approx(168.0)
+    assert result.protocol.pumped_ml == pytest.approx(limit_ml - 100.0, abs=20.0 * 0.1 + 0.01)
     log = open_log(result.path)
     notes = [
         m.message.text for m in log.messages([T.EVENTS]) if m.message.kind == TrialEvent.ANNOTATION
@@ -134,6 +137,49 @@ def test_a_controller_that_never_finishes_is_stopped_at_the_safety_limit(
     assert any("safety limit" in n for n in notes)
     pumps = [m.message for m in log.messages([T.PUMP_STATE])]
     assert isinstance(pumps[-1], PumpState) and not pumps[-1].on
+
+
+def test_a_pump_that_delivers_less_than_commanded_still_fills_to_a_target_near_the_top(
+    tmp_path: Path,
+) -> None:
+    """The safety limit counts the commanded volume: with a pump delivering 12-30 % less
+    than it is told (a simulated rig with a wide calibration spread, a seed drawn so), a
+    controller that stops on the cup's true volume reaches 145 ml from 100 before the limit,
+    which a limit at the labelled range alone (50 ml commanded, at most 44 ml delivered) would
+    have stopped short."""
+    cfg = SimConfig()
+    cfg = dataclasses.replace(cfg, pump=dataclasses.replace(cfg.pump, calibration_sd_frac=0.2))
+    r = SimRig(cfg, camera=False)
+    r.connect()
+    try:
+        seed = next(
+            s for s in range(50) if 0.70 < r.begin_trial(_spec(seed=s))["pump_calibration"] < 0.88
+        )
+        r.end_trial()
+        target_ml = 145.0
+
+        def controller(rig: Rig, log_time_ns: int, frame: TactileFrame) -> bool:
+            done = (rig.ground_truth_ml() or 0.0) >= target_ml
+            if done:
+                set_pump(rig, on=False, source="pump_controller")
+            return done
+
+        spec = _spec(
+            scenario="fill", volume_ml=100.0, target_ml=target_ml, flow_ml_s=15.0, hold_s=0.0,
+            seed=seed,
+        )  # fmt: skip
+        result = record_trial(r, spec, tmp_path / "f.mcap", fill_controller=controller)
+    finally:
+        r.disconnect()
+    assert result.protocol is not None and result.protocol.fill_stop == "controller"
+    assert 150.0 - 100.0 < result.protocol.pumped_ml < ProtocolConfig().fill_safety_limit_ml() - 100
+    assert log_final(result.path) >= target_ml
+
+
+def log_final(path: Path) -> float:
+    log = open_log(path)
+    assert log.outcome is not None and log.outcome.final_measured_volume_ml is not None
+    return float(log.outcome.final_measured_volume_ml)
 
 
 def test_a_stop_request_closes_the_trial_as_interrupted(rig: SimRig, tmp_path: Path) -> None:
