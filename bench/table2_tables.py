@@ -10,12 +10,14 @@ from collections import Counter
 from collections.abc import Sequence
 from typing import Any
 
-from recorder.protocol import ProtocolConfig
+from recorder.protocol import fill_safety_limit_ml
+from rigs.sim import SimConfig
+from schemas.metadata import MAX_VOLUME_ML
 
 Z95 = 1.959963984540054
 ENDINGS = ("controller", "volume_limit", "time_limit")
-_LIMIT_ML = ProtocolConfig().fill_safety_limit_ml()
-"""The protocol's fill safety limit (commanded volume, ml)."""
+_LIMIT_ML = fill_safety_limit_ml(MAX_VOLUME_ML, SimConfig().pump.calibration_tolerance_frac)
+"""The protocol's fill safety limit on the simulated rig the cells run on (commanded ml)."""
 
 
 # -- statistics ----------------------------------------------------------------------------------

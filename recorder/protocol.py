@@ -23,7 +23,7 @@ Static trials hold the cup for ``spec.hold_s``. Fill trials run the pump while h
   reaches the pump within one tactile period); it returns True when the fill is done. The pump is
   switched off when it says so. A safety limit (the commanded volume reaching the labelled
   range of the container plus the pump's calibration margin,
-  :meth:`ProtocolConfig.fill_safety_limit_ml`) and a time limit stop a controller that never
+  :func:`fill_safety_limit_ml`) and a time limit stop a controller that never
   does.
 
 Then the cup is held for ``spec.hold_s`` (settling), lowered and released.
@@ -125,11 +125,6 @@ class ProtocolConfig:
     """Pump flow of fill trials when the spec sets none."""
     fill_timeout_factor: float = 2.0
     """Closed loop: stop after this many times the open-loop fill time (plus 5 s)."""
-    fill_limit_margin_frac: float = 0.12
-    """Closed loop: the safety limit's room for a pump that delivers less than commanded
-    (:meth:`fill_safety_limit_ml`). 0.12 is 4 standard deviations of the simulated pump's
-    calibration error (3 %, docs/simulation.md); on a rig, size it from the pump's own
-    calibration tolerance."""
     lower_s: float = 0.7
     """Time given to lowering the cup back onto the table before the gripper opens."""
     release_s: float = 0.5
@@ -138,17 +133,6 @@ class ProtocolConfig:
     """Longest single wait: the stop signal is checked at least this often (rig time)."""
     tactile_timeout_s: float = 1.0
     """Closed loop: no tactile frame for this long during the fill is a vanished sensor."""
-
-    def fill_safety_limit_ml(self, max_volume_ml: float = MAX_VOLUME_ML) -> float:
-        """The commanded volume (start volume included) at which a closed-loop fill is
-        stopped whatever its controller says: the labelled range, the largest target, times
-        1 + :attr:`fill_limit_margin_frac`. The limit counts what the pump was told to deliver,
-        not what reached the cup: without the margin, a pump that delivers a few per cent less
-        than commanded trips it before the cup reaches a target near the top of the range,
-        with the estimate right. The container must hold this times the pump's largest
-        over-delivery (the simulated cup: 150 x 1.12 x 1.12 = 188 ml against 247 ml to the
-        brim)."""
-        return max_volume_ml * (1.0 + self.fill_limit_margin_frac)
 
 
 @dataclass(slots=True)
@@ -173,6 +157,19 @@ class ProtocolResult:
         return {name: (t - origin_ns) * 1e-9 for name, t in self.phases}
 
 
+def fill_safety_limit_ml(max_volume_ml: float, tolerance_frac: float) -> float:
+    """The commanded volume (start volume included) at which a closed-loop fill is stopped
+    whatever its controller says: the labelled range (``max_volume_ml``, the largest target)
+    times 1 + the pump's calibration tolerance (:attr:`rigs.rig.Pump.calibration_tolerance_frac`).
+
+    The limit counts what the pump was told to deliver, not what reached the cup: without the
+    margin, a pump that delivers a few per cent less than commanded trips it before the cup
+    reaches a target near the top of the range, with the estimate right. The container must
+    hold this times 1 + the tolerance (the simulated cup: 150 x 1.12 x 1.12 = 188 ml against
+    247 ml to the brim)."""
+    return max_volume_ml * (1.0 + tolerance_frac)
+
+
 def run_trial(
     rig: Rig,
     spec: TrialSpec,
@@ -191,7 +188,7 @@ def run_trial(
 
     ``trial_info``: what ``begin_trial`` returned (the start volume and perturbed grip force are
     read from it). ``max_volume_ml``: the largest fill target, which sets the fill safety limit
-    (:meth:`ProtocolConfig.fill_safety_limit_ml`). Raises :class:`TrialStopped` when
+    (:func:`fill_safety_limit_ml`). Raises :class:`TrialStopped` when
     ``stop`` is set, :class:`DeviceError` when a device fails or the grasp finds no object,
     :class:`ConfigError` for a fill trial on a rig without a pump or with an unreachable target.
     """
@@ -370,7 +367,8 @@ def _fill(
     start = result.start_volume_ml or 0.0
     assert spec.target_ml is not None  # checked by _validate_fill
     wanted_ml = spec.target_ml - start
-    limit_ml = cfg.fill_safety_limit_ml(max_volume_ml) - start
+    assert rig.pump is not None  # checked by _validate_fill
+    limit_ml = fill_safety_limit_ml(max_volume_ml, rig.pump.calibration_tolerance_frac) - start
     set_pump(rig, on=True, flow_ml_s=flow, source=PROTOCOL_SOURCE)
     pumped = _PumpIntegral(rig, flow)
     try:

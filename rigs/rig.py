@@ -80,6 +80,13 @@ class Pump(Protocol):
     @property
     def flow_ml_s(self) -> float: ...
 
+    @property
+    def calibration_tolerance_frac(self) -> float:
+        """How far the delivered flow may be from the commanded one, as a fraction: the room the
+        fill protocol's safety limit leaves above the labelled range
+        (:func:`recorder.protocol.fill_safety_limit_ml`), since it counts commanded volume."""
+        ...
+
 
 class Arm(Protocol):
     def lift(self, height_m: float) -> None:

@@ -163,6 +163,9 @@ class PumpConfig:
     """Flow set on connect (at most ``max_flow_ml_s``)."""
     max_flow_ml_s: float = setting(20.0, unit="ml/s", low=0.001, high=10_000.0)
     """Flows above this are refused before sending."""
+    calibration_tolerance_frac: float = setting(0.12, low=0.0, high=1.0)
+    """How far the delivered flow may be from the commanded one (fraction; weigh what the pump
+    delivers to know it): the fill safety limit stops at the labelled range times 1 + this."""
 
 
 @dataclass(frozen=True, slots=True)

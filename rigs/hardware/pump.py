@@ -55,6 +55,11 @@ class SerialPump:
         """The commanded flow, ml/s (also while off: the flow it runs at when switched on)."""
         return self._flow_ml_s
 
+    @property
+    def calibration_tolerance_frac(self) -> float:
+        """The config's ``calibration_tolerance_frac``."""
+        return self.config.calibration_tolerance_frac
+
     def connect(self) -> None:
         if self._port is not None:
             return

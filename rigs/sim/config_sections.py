@@ -99,6 +99,17 @@ class SimPumpConfig:
     """Nozzle tip from the cup axis, along the grasp axis (the jet lands off-centre)."""
     nozzle_diameter_mm: float = positive(3.0)
 
+    @property
+    def calibration_tolerance_frac(self) -> float:
+        """The tolerance the simulated pump states to the protocol: 4 standard deviations of
+        its calibration error (:data:`CALIBRATION_TOLERANCE_SD`; 0.12 at the default 3 %)."""
+        return CALIBRATION_TOLERANCE_SD * self.calibration_sd_frac
+
+
+CALIBRATION_TOLERANCE_SD = 4.0
+"""The simulated pump's stated calibration tolerance, in standard deviations of its per-trial
+calibration error: a world beyond it comes once in about 16,000."""
+
 
 @dataclass(slots=True)
 class SimGripperConfig:

@@ -97,6 +97,10 @@ class SimPump:
             world.pump.flow_ml_s if world is not None else self._rig.config.pump.nominal_flow_ml_s
         )
 
+    @property
+    def calibration_tolerance_frac(self) -> float:
+        return self._rig.config.pump.calibration_tolerance_frac
+
 
 class SimArm:
     def __init__(self, rig: SimDeviceHost) -> None:

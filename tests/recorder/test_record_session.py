@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 from google.protobuf.message import Message
 
-from recorder.protocol import ProtocolConfig, ProtocolResult, StopSignal, set_pump
+from recorder.protocol import (
+    ProtocolConfig,
+    ProtocolResult,
+    StopSignal,
+    fill_safety_limit_ml,
+    set_pump,
+)
 from recorder.session import RecordingConfig, record_trial, trial_metadata
 from rigs.rig import Rig, TrialSpec
 from rigs.sim import SimConfig, SimRig
@@ -127,7 +133,9 @@ def test_a_controller_that_never_finishes_is_stopped_at_the_safety_limit(
     spec = _spec(scenario="fill", volume_ml=100.0, target_ml=120.0, flow_ml_s=20.0, hold_s=0.0)
     result = record_trial(rig, spec, tmp_path / "f.mcap", fill_controller=lambda r, t, f: False)
     assert result.protocol is not None and result.protocol.fill_stop == "volume_limit"
-    limit_ml = ProtocolConfig().fill_safety_limit_ml()  # 150 ml x 1.12, the start included
+    assert rig.pump is not None
+    # 150 ml x (1 + 4 x the simulated pump's 3 % calibration spread), the start included
+    limit_ml = fill_safety_limit_ml(150.0, rig.pump.calibration_tolerance_frac)
     assert limit_ml == pytest.approx(168.0)
     assert result.protocol.pumped_ml == pytest.approx(limit_ml - 100.0, abs=20.0 * 0.1 + 0.01)
     log = open_log(result.path)
@@ -143,12 +151,12 @@ def test_a_pump_that_delivers_less_than_commanded_still_fills_to_a_target_near_t
     tmp_path: Path,
 ) -> None:
     """The safety limit counts the commanded volume: with a pump delivering 12-30 % less
-    than it is told (a simulated rig with a wide calibration spread, a seed drawn so), a
-    controller that stops on the cup's true volume reaches 145 ml from 100 before the limit,
-    which a limit at the labelled range alone (50 ml commanded, at most 44 ml delivered) would
-    have stopped short."""
+    than it is told, inside its stated tolerance (a simulated rig with a 10 % calibration spread,
+    so a 40 % tolerance, and a seed drawn so), a controller that stops on the cup's true volume
+    reaches 145 ml from 100 before the limit, which a limit at the labelled range alone (50 ml
+    commanded, at most 44 ml delivered) would have stopped short."""
     cfg = SimConfig()
-    cfg = dataclasses.replace(cfg, pump=dataclasses.replace(cfg.pump, calibration_sd_frac=0.2))
+    cfg = dataclasses.replace(cfg, pump=dataclasses.replace(cfg.pump, calibration_sd_frac=0.1))
     r = SimRig(cfg, camera=False)
     r.connect()
     try:
@@ -172,7 +180,7 @@ def test_a_pump_that_delivers_less_than_commanded_still_fills_to_a_target_near_t
     finally:
         r.disconnect()
     assert result.protocol is not None and result.protocol.fill_stop == "controller"
-    assert 150.0 - 100.0 < result.protocol.pumped_ml < ProtocolConfig().fill_safety_limit_ml() - 100
+    assert 150.0 - 100.0 < result.protocol.pumped_ml < fill_safety_limit_ml(150.0, 0.4) - 100
     assert log_final(result.path) >= target_ml
 
 

@@ -134,6 +134,10 @@ def _with(section: str, line: str) -> str:
             MINIMAL + '[pump]\nport = "/dev/ttyUSB1"\ndefault_flow_ml_s = 50\n',
             r"\[pump\] default_flow_ml_s must be from 0 to 20",
         ),
+        (
+            MINIMAL + '[pump]\nport = "/dev/ttyUSB1"\ncalibration_tolerance_frac = 1.5\n',
+            r"\[pump\] calibration_tolerance_frac must be from 0 to 1",
+        ),
         (MINIMAL + "[arm]\nspeed_m_s = 0.1\n", r"\[arm\] missing required key 'host'"),
         (MINIMAL + '[scale]\nport = "/dev/ttyUSB2"\ncommand = " "\n', r"\[scale\] command must be"),
         (MINIMAL + '[grippr]\nport = "x"\n', r"unknown table \[grippr\]; did you mean 'gripper'\?"),

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 from google.protobuf.message import Message
 
-from recorder.protocol import ProtocolResult, run_trial
+from recorder.protocol import ProtocolResult, fill_safety_limit_ml, run_trial
 from rigs.factory import make_rig
 from rigs.rig import Rig, TrialSpec
 from schemas import topics
@@ -229,6 +229,14 @@ def test_pump_set_publishes_the_state_on_each_change(rig: Rig) -> None:
         assert pump.flow_ml_s == 3.0
     finally:
         rig.end_trial()
+
+
+def test_the_pump_states_the_calibration_tolerance_the_safety_limit_allows_for(rig: Rig) -> None:
+    """Both rigs by default: 12 % (the hardware config's default; 4 x the simulated pump's 3 %
+    calibration spread), so the fill safety limit stands at 168 ml commanded."""
+    assert rig.pump is not None
+    assert rig.pump.calibration_tolerance_frac == pytest.approx(0.12)
+    assert fill_safety_limit_ml(150.0, rig.pump.calibration_tolerance_frac) == pytest.approx(168.0)
 
 
 def test_a_closed_rig_publishes_nothing_more(rig: Rig) -> None:
