@@ -21,10 +21,8 @@ Static trials hold the cup for ``spec.hold_s``. Fill trials run the pump while h
 - closed loop: ``fill_controller(rig, log_time_ns, frame)`` is called on every tactile frame,
   on the thread that runs the protocol, as soon as the frame is published (so a command it sends
   reaches the pump within one tactile period); it returns True when the fill is done. The pump is
-  switched off when it says so. A safety limit (the commanded volume reaching the labelled
-  range of the container plus the pump's calibration margin,
-  :func:`fill_safety_limit_ml`) and a time limit stop a controller that never
-  does.
+  switched off when it says so. A safety limit on the commanded volume
+  (:func:`fill_safety_limit_ml`) and a time limit stop a controller that never does.
 
 Then the cup is held for ``spec.hold_s`` (settling), lowered and released.
 
@@ -158,15 +156,11 @@ class ProtocolResult:
 
 
 def fill_safety_limit_ml(max_volume_ml: float, tolerance_frac: float) -> float:
-    """The commanded volume (start volume included) at which a closed-loop fill is stopped
-    whatever its controller says: the labelled range (``max_volume_ml``, the largest target)
-    times 1 + the pump's calibration tolerance (:attr:`rigs.rig.Pump.calibration_tolerance_frac`).
-
-    The limit counts what the pump was told to deliver, not what reached the cup: without the
-    margin, a pump that delivers a few per cent less than commanded trips it before the cup
-    reaches a target near the top of the range, with the estimate right. The container must
-    hold this times 1 + the tolerance (the simulated cup: 150 x 1.12 x 1.12 = 188 ml against
-    247 ml to the brim)."""
+    """The commanded volume (start included) that stops a closed-loop fill whatever its
+    controller says: the labelled range (the largest target) times 1 + the pump's calibration
+    tolerance (:attr:`rigs.rig.Pump.calibration_tolerance_frac`), so that a pump delivering less
+    than told does not stop a right estimate short of a target near the top. The cup must hold
+    this times 1 + the tolerance (simulated: 150 x 1.12 x 1.12 = 188 ml, 247 to the brim)."""
     return max_volume_ml * (1.0 + tolerance_frac)
 
 
