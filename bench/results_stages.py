@@ -185,8 +185,8 @@ def run_lanes(
                 missing = [n for n in needs(name) if n not in running and not stages.finished(n)]
                 if missing:
                     failures.append(
-                        f"[results] {name} reads what {', '.join(missing)} makes, in the other "
-                        "lane: run that lane first (or both, without --lane)"
+                        f"[results] {name} needs the output of {', '.join(missing)}, made in "
+                        "the other lane: run that lane first (or both, without --lane)"
                     )
                     return
                 stages.run(

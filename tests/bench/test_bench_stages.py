@@ -280,7 +280,9 @@ def test_a_lane_run_alone_stops_at_a_stage_whose_input_the_other_lane_has_not_ma
 
     failures = run()
     assert len(failures) == 1
-    assert "use reads what make makes, in the other lane: run that lane first" in failures[0]
+    assert (
+        "use needs the output of make, made in the other lane: run that lane first" in failures[0]
+    )
     assert first.read_text() == "made" and not copy.exists()
 
     # the other lane's invocation made it: the same command goes on from there
