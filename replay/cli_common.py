@@ -208,3 +208,17 @@ def check_view_target(rerun: Path | None, *, spawn: bool, serve: bool) -> None:
         raise ConfigError(f"--rerun {rerun}: the recording file must end in .rrd")
     if rerun is not None and rerun.exists():
         raise OutputExistsError(rerun, "pass another --rerun path")
+
+
+FILL_STOP_WORDS: Final = {
+    "open_loop": "open loop",
+    "controller": "controller",
+    "volume_limit": "safety limit",
+    "time_limit": "time limit",
+}
+"""How the summaries name each way a fill ended (``recorder.protocol.ProtocolResult.fill_stop``)."""
+
+
+def fill_stop_words(fill_stop: str) -> str:
+    """``fill_stop`` as the summaries say it; an unknown one with spaces for underscores."""
+    return FILL_STOP_WORDS.get(fill_stop, fill_stop.replace("_", " "))

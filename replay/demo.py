@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from replay.cli_common import fill_stop_words
 from schemas.cli import EXIT_BAD_INPUT, EXIT_OK
 from schemas.metadata import MAX_VOLUME_ML
 
@@ -178,7 +179,7 @@ def _summary(out: Path) -> str:
     for variant in fills.get("variants", {}).values():
         for how, n in variant.get("stopped_by", {}).items():
             stopped_by[how] = stopped_by.get(how, 0) + n
-    ways = ", ".join(f"{n} by {how.replace('_', ' ')}" for how, n in sorted(stopped_by.items()))
+    ways = ", ".join(f"{n} by {fill_stop_words(how)}" for how, n in sorted(stopped_by.items()))
     runs = fills.get("runs_detail", [])
     within = sum(1 for r in runs if r.get("error_ml") is not None and r["error_ml"] <= 3.0)
     lines.append(
@@ -191,7 +192,8 @@ def _summary(out: Path) -> str:
         if r.get("final_ml") is not None:
             lines.append(
                 f"  {Path(r['log']).name}: stopped at {r['final_ml']:.1f} ml "
-                f"(E {r['error_ml']:.1f} ml, {r.get('fill_stop') or r.get('status')})"
+                f"(E {r['error_ml']:.1f} ml, "
+                f"{fill_stop_words(r['fill_stop']) if r.get('fill_stop') else r.get('status')})"
             )
     variants: dict[str, Any] = fills.get("variants", {})
     first: dict[str, Any] = next(iter(variants.values()), {})

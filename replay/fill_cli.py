@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from replay import cli_common
-from replay.cli_common import fmt
+from replay.cli_common import fill_stop_words, fmt
 from rigs.factory import check_rig_options
 from schemas.cli import (
     EXIT_BAD_INPUT,
@@ -312,7 +312,7 @@ def _after_stop_line(v: dict[str, Any]) -> str:
 
 def _variant_line(name: str, v: dict[str, Any]) -> str:
     e, o, a = v["error_ml"], v["overshoot_ml"], v["estimate_error_at_stop_ml"]
-    ways = ", ".join(f"{n} {how.replace('_', ' ')}" for how, n in v["stopped_by"].items())
+    ways = ", ".join(f"{n} {fill_stop_words(how)}" for how, n in v["stopped_by"].items())
     inside = v["truth_in_interval_at_stop"]
     return (
         f"{name}: {v['complete']}/{v['runs']} complete (stopped by: {ways or 'n/a'})\n"
@@ -336,7 +336,7 @@ def _variant_line(name: str, v: dict[str, Any]) -> str:
 def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
     """``-v``: one line per fill of this invocation."""
     return [
-        f"  {r['path']}: {r['status']}, stopped by {r['fill_stop'].replace('_', ' ')}, "
+        f"  {r['path']}: {r['status']}, stopped by {fill_stop_words(r['fill_stop'])}, "
         f"grasp plans: {', '.join(r['plan_changes']) or 'none'}"
         for r in runs
     ]

@@ -283,3 +283,22 @@ def test_the_priority_is_vt_fills_and_reaches_the_estimator(
     argv += ["--json", str(summary), "--priority", "normal", "--threads", "1", "--batch", "1"]
     assert replay_main(argv) == 0
     assert json.loads(summary.read_text())["priority"] == "normal"
+
+
+def test_summaries_name_each_fill_ending_as_the_docs_do() -> None:
+    """vt-fill's and the demo's summaries say "safety limit" where the protocol records
+    ``volume_limit`` (docs/results.md, docs/format.md), and every ending the protocol documents
+    for ``ProtocolResult.fill_stop`` has its words."""
+    import re
+
+    import recorder.protocol
+    from replay.cli_common import FILL_STOP_WORDS, fill_stop_words
+
+    source = Path(recorder.protocol.__file__).read_text(encoding="utf-8")
+    documented = re.search(r'"""How the fill ended: (.*?)\(', source)
+    assert documented is not None
+    endings = set(re.findall(r'"(\w+)"', documented.group(1)))
+    assert endings == {"open_loop", "controller", "volume_limit", "time_limit"}
+    assert set(FILL_STOP_WORDS) == endings
+    assert fill_stop_words("volume_limit") == "safety limit"
+    assert fill_stop_words("something_new") == "something new"
