@@ -181,10 +181,10 @@ def test_a_pump_that_delivers_less_than_commanded_still_fills_to_a_target_near_t
         r.disconnect()
     assert result.protocol is not None and result.protocol.fill_stop == "controller"
     assert 150.0 - 100.0 < result.protocol.pumped_ml < fill_safety_limit_ml(150.0, 0.4) - 100
-    assert log_final(result.path) >= target_ml
+    assert _final_ml(result.path) >= target_ml
 
 
-def log_final(path: Path) -> float:
+def _final_ml(path: Path) -> float:
     log = open_log(path)
     assert log.outcome is not None and log.outcome.final_measured_volume_ml is not None
     return float(log.outcome.final_measured_volume_ml)
