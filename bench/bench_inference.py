@@ -46,15 +46,13 @@ from replay.estimator import Estimator
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.metadata import MAX_VOLUME_ML
-from training.checkpoint import load_checkpoint, save_checkpoint
+from training.calibration import N_CALIBRATION
+from training.checkpoint import load_calibrated, save_checkpoint
 from training.data import load_dataset
 from training.inference import model_image, predict_batch
 from training.loader import spaced_rows
 from training.model import ModelConfig, build_model
-from training.preprocess import (
-    normalise_images,
-)
-from training.runtime_names import CALIBRATED, RUNTIMES
+from training.runtime_names import RUNTIMES
 from training.runtimes import build_runner, fresh_model, onnx_available
 
 PERIOD_S = 0.100
@@ -68,11 +66,15 @@ def _load() -> str:
     return "load average " + ", ".join(f"{v:.1f}" for v in os.getloadavg())
 
 
-def paper_checkpoint(folder: Path) -> Path:
-    """Freshly initialised fused multi-task weights at 224 px, fp32, channels-last."""
+def paper_checkpoint(folder: Path, frames: list[bytes]) -> Path:
+    """Freshly initialised fused multi-task weights at 224 px, fp32, channels-last, carrying
+    :data:`N_CALIBRATION` of ``frames`` (evenly spaced) as its calibration images, as a
+    trained checkpoint carries its training frames."""
     model, info = fresh_model(224)
     path = folder / "paper-224.ckpt"
-    save_checkpoint(path, model, info)
+    picked = np.linspace(0, len(frames) - 1, N_CALIBRATION).round().astype(int)
+    images = torch.stack([model_image(frames[i], info) for i in picked])
+    save_checkpoint(path, model, info, calibration=images)
     return path
 
 
@@ -157,7 +159,7 @@ def busy_load(schedule: str) -> Iterator[None]:
 
 def sim_frame(root: Path) -> tuple[bytes, np.ndarray, list[bytes]]:
     """A 640 x 480 camera frame JPEG, a tactile frame and every camera frame of a simulated
-    fill (the int8 runtime's calibration images)."""
+    fill (the fresh checkpoint's calibration images)."""
     run_batch(
         RecordConfig(
             out=root / "raw", rig="sim", trials=1, seed=3, fill_to_ml=40, flow_ml_s=10,
@@ -191,21 +193,11 @@ def estimator_call(
     threads: int,
     jpeg: bytes,
     tactile: np.ndarray,
-    frames: list[bytes],
     priority: str = "normal",
 ) -> tuple[Callable[[], object], float]:
-    """``Estimator.estimate`` on the frame, and the seconds its load (runtime build) took; a
-    calibrated runtime is calibrated on ``frames`` (the fill's camera frames)."""
+    """``Estimator.estimate`` on the frame, and the seconds its load (runtime build) took."""
     t0 = time.perf_counter()
-    if runtime in CALIBRATED:
-        est = Estimator.load(ckpt, threads=threads, runtime="fp32")
-        calibration = [
-            normalise_images(torch.stack([model_image(f, est.info) for f in frames[i : i + 4]]))
-            for i in range(0, min(len(frames), 16), 4)
-        ]
-        est.runner = build_runner(est.model, est.info, runtime, calibration=calibration)
-    else:
-        est = Estimator.load(ckpt, threads=threads, runtime=runtime, priority=priority)
+    est = Estimator.load(ckpt, threads=threads, runtime=runtime, priority=priority)
     built = time.perf_counter() - t0
     baseline = np.zeros(27, np.float32)
 
@@ -216,7 +208,7 @@ def estimator_call(
 
 
 def runtimes() -> list[str]:
-    names = [*RUNTIMES, *CALIBRATED]
+    names = list(RUNTIMES)
     if not onnx_available():
         print("onnx: onnx / onnxruntime not installed, skipped")
         names.remove("onnx")
@@ -232,23 +224,23 @@ def accuracy(
     """Held-out MAE per runtime and its difference to fp32, every frame at batch 1.
 
     A trial the checkpoint was trained on is skipped by id (``runs/...`` checkpoints record
-    their dataset; a dataset other than the training one is held out whole). The int8
-    calibration uses the first frames of the skipped (training) trials, else the first rows."""
+    their dataset; a dataset other than the training one is held out whole). int8 is
+    calibrated on the checkpoint's own calibration images; a checkpoint without them (from
+    before they were stored) on the first frames of the skipped (training) trials, else the
+    first rows."""
     data = load_dataset(dataset)
-    _, info = load_checkpoint(ckpt)
+    _, info, stored = load_calibrated(ckpt)
     groups = data.rows_by_trial()
     same = data.manifest_sha256 == info.dataset_sha256
     held = (groups[1::2] if same else groups)[:trials]
     rows = spaced_rows(held, frames_per_trial=frames)
     train_rows = np.concatenate(groups[0::2])[:calib] if same else rows[:calib]
     p = data.pairs
-    calibration = [
-        normalise_images(
-            torch.stack([model_image(p.image_jpeg[r], info) for r in train_rows[i : i + 4]]),
-            channels_last=True,
-        )
-        for i in range(0, len(train_rows), 4)
-    ]
+    calibration = (
+        stored
+        if stored is not None
+        else torch.stack([model_image(p.image_jpeg[r], info) for r in train_rows])
+    )
     preds: dict[str, np.ndarray] = {}
     result: dict[str, Any] = {
         "checkpoint": str(ckpt),
@@ -256,10 +248,11 @@ def accuracy(
         "held_out": "odd-numbered trials" if same else "another dataset (all trials)",
         "frames": int(rows.size),
         "input_size": info.input_size,
+        "calibration": "the checkpoint's" if stored is not None else f"{len(train_rows)} rows",
         "runtimes": {},
     }
     for name in names:
-        model, info = load_checkpoint(ckpt)
+        model, info, _ = load_calibrated(ckpt)
         runner = build_runner(model, info, name, calibration=calibration)
         out = np.empty(rows.size)
         for i, r in enumerate(rows):
@@ -329,8 +322,8 @@ def main() -> None:
     print(f"{os.cpu_count()} CPUs, {_load()}, torch {torch.__version__}", flush=True)
 
     with tempfile.TemporaryDirectory() as tmp:
-        ckpt = args.checkpoint or paper_checkpoint(Path(tmp))
         jpeg, tactile, frames = sim_frame(Path(tmp))
+        ckpt = args.checkpoint or paper_checkpoint(Path(tmp), frames)
         budget = args.samples * PERIOD_S * 3
 
         def measure(key: str, call: Callable[[], object], floor: dict | None) -> dict:
@@ -350,7 +343,7 @@ def main() -> None:
                     floors[(condition, threads)] = floor
                     chosen = names if condition == "quiet" else (args.load_runtimes or names)
                     for name in chosen:
-                        call, built = estimator_call(ckpt, name, threads, jpeg, tactile, frames)
+                        call, built = estimator_call(ckpt, name, threads, jpeg, tactile)
                         s = measure(f"{condition} t{threads} {name}", call, floor)
                         s["build_s"] = built
                 print(f"  ({_load()})", flush=True)
@@ -360,7 +353,7 @@ def main() -> None:
                 for sched in args.schedules:
                     priority = "fifo" if sched == "priority-fifo" else "normal"
                     call, _ = estimator_call(
-                        ckpt, args.schedule_runtime, threads, jpeg, tactile, frames, priority
+                        ckpt, args.schedule_runtime, threads, jpeg, tactile, priority
                     )
                     with busy_load(sched):
                         measure(

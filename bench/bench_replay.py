@@ -3,9 +3,10 @@
 Measured in one run, on the machine it runs on, for a fused multi-task checkpoint with the paper
 preset's settings (224 px, fp32, channels-last) and one with the ``cpu`` preset's (64 px, bf16
 autocast, channels-last; :mod:`training.presets`), each on the estimator's runtime as
-``vt-replay`` loads it with ``--runtime``: by default the one that computes as the preset says
-(``fp32`` for the paper's, ``bf16`` for the cpu preset's; vt-replay's own default ``auto`` picks
-``bf16`` for both on a CPU with bf16 instructions):
+``vt-replay`` loads it with ``--runtime``: by default vt-replay's own default, ``auto`` (``int8``
+for these checkpoints, which carry calibration images as trained ones do; ``--runtime preset``:
+the one that computes as the preset says, ``fp32`` for the paper's, ``bf16`` for the cpu
+preset's):
 
 - the bound: the network's throughput at a batch of 32 (``training.inference.forward_batch`` on
   uint8 images of the input size, normalisation included; images/s) divided by the 10 Hz tactile
@@ -32,8 +33,9 @@ Only the steps while the cup is held are estimated (the estimator does not run d
 approach and the lift), so a replay can pass the bound; the bound is what a log estimated at
 every step would reach. The weights are freshly initialised (speed does not depend on their
 values), the frames are cut to the log's camera region as a model trained on ``vt-label``'s
-default dataset has them; the checkpoints go through ``save_checkpoint`` / ``Estimator.load``
-like trained ones.
+default dataset has them, and the checkpoints carry 32 of the log's frames as calibration images
+(a trained one carries 32 of its training frames); they go through ``save_checkpoint`` /
+``Estimator.load`` like trained ones.
 Each model is measured on every torch thread count of ``--threads`` (default 1 and 2) at batch
 32 and the faster runs the rest (on a loaded machine one thread can be several times faster
 than two). Run: ``.venv/bin/python bench/bench_replay.py`` (a few minutes on 2 idle cores;
@@ -66,8 +68,9 @@ from replay.player import play
 from replay.replayer import BATCH_STEPS
 from schemas import topics as T
 from schemas.log import open_log
+from training.calibration import N_CALIBRATION
 from training.checkpoint import save_checkpoint
-from training.inference import forward_batch, predict_batch
+from training.inference import forward_batch, model_image, predict_batch
 from training.presets import Preset, cpu, paper
 from training.runtimes import fresh_model
 
@@ -93,10 +96,13 @@ class Model:
         )
 
 
-def make_checkpoint(folder: Path, preset: Preset, roi_px: list[int] | None = None) -> Path:
+def make_checkpoint(
+    folder: Path, preset: Preset, frames: list[bytes], roi_px: list[int] | None = None
+) -> Path:
     """A fused multi-task checkpoint with fresh weights (:func:`training.runtimes.fresh_model`)
     and ``preset``'s input size, autocast and layout, its frames cut to ``roi_px`` as a model
-    trained on ``vt-label``'s default dataset (``--image-roi log``) has them."""
+    trained on ``vt-label``'s default dataset (``--image-roi log``) has them, carrying
+    :data:`N_CALIBRATION` of ``frames`` (camera frames, evenly spaced) as calibration images."""
     model, info = fresh_model(preset.input_size)
     info = replace(
         info,
@@ -106,7 +112,9 @@ def make_checkpoint(folder: Path, preset: Preset, roi_px: list[int] | None = Non
         image_roi_px=roi_px,
     )
     path = folder / f"fused-{preset.name}-{preset.input_size}.ckpt"
-    save_checkpoint(path, model, info)
+    picked = np.linspace(0, len(frames) - 1, N_CALIBRATION).round().astype(int)
+    images = torch.stack([model_image(frames[i], info) for i in picked])
+    save_checkpoint(path, model, info, calibration=images)
     return path
 
 
@@ -203,7 +211,9 @@ def record_fill(root: Path, *, fill_to_ml: float) -> Path:
 def bench_model(
     model: Model, root: Path, log_path: Path, jpegs: list[bytes], args: argparse.Namespace
 ) -> dict[str, Any]:
-    ckpt = make_checkpoint(root, model.preset, open_log(log_path).metadata.camera_roi_px)
+    log = open_log(log_path)
+    frames = [bytes(m.message.data) for m in log.messages([T.CAMERA])]
+    ckpt = make_checkpoint(root, model.preset, frames, log.metadata.camera_roi_px)
     repeats = args.repeats
     by_threads = {}
     for n in args.threads:
@@ -290,9 +300,9 @@ def main() -> None:
     )
     parser.add_argument(
         "--runtime",
-        default=PRESET_RUNTIME,
-        help="the estimator's runtime, vt-replay's --runtime (default: the preset's arithmetic, "
-        "fp32 or bf16)",
+        default="auto",
+        help="the estimator's runtime, vt-replay's --runtime (default auto, vt-replay's; "
+        "'preset': the preset's arithmetic, fp32 or bf16)",
     )
     parser.add_argument("--fill-to", type=float, default=80.0, help="simulated fill, ml")
     parser.add_argument("--repeats", type=int, default=3, help="batches per throughput")

@@ -90,9 +90,10 @@ THREADS_OPTION: Final[dict[str, Any]] = {
 """``--threads N``: torch intra-op threads (None: torch's choice)."""
 RUNTIME_OPTION: Final[dict[str, Any]] = {
     "choices": RUNTIME_CHOICES,
-    "help": "inference runtime: auto (the checkpoint's precision, on the fastest runtime "
-    "measured for it: jit-bf16 for a bf16-evaluated image model on a CPU with bf16 "
-    "instructions), " + ", ".join(RUNTIMES),
+    "help": "inference runtime: auto (the fastest runtime measured for the checkpoint: int8 for "
+    "an image model whose checkpoint carries calibration images, on a CPU; else jit-bf16 for a "
+    "bf16-evaluated image model on a CPU with bf16 instructions, else its own precision), "
+    + ", ".join(RUNTIMES),
 }
 """``--runtime``: how the estimator's forward pass runs (:mod:`training.runtimes`)."""
 PRIORITY_OPTION: Final[dict[str, Any]] = {

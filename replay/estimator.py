@@ -1,6 +1,6 @@
 """The estimator: a vt-train checkpoint turned into ``(image, tactile) -> volume``.
 
-It loads the checkpoint with :func:`training.checkpoint.load_checkpoint` and predicts with
+It loads the checkpoint with :func:`training.checkpoint.load_calibrated` and predicts with
 :func:`training.inference.predict`, which applies the evaluation preprocessing of
 :mod:`training.preprocess`; nothing here resizes, crops or normalises on its own, so what a replay
 or a closed-loop fill sees is what the model was evaluated on.
@@ -39,7 +39,7 @@ import torch
 from labeling.contract import IMAGE_FITS
 from schemas.errors import CheckpointError, ConfigError
 from schemas.tactile import N_CHANNELS
-from training.checkpoint import ModelInfo, load_checkpoint
+from training.checkpoint import ModelInfo, load_calibrated
 from training.inference import predict
 from training.model import VisuoTactileNet
 from training.preprocess import resize_size_for
@@ -208,10 +208,10 @@ class Estimator:
                 f"{torch.get_num_threads() - 1} worker thread(s) would stay under the normal "
                 "policy and hold every layer up on a busy CPU"
             )
-        model, info = load_checkpoint(path)
+        model, info, calibration = load_calibrated(path)
         _check_info(path, info)
         try:
-            runner = build_runner(model, info, runtime)
+            runner = build_runner(model, info, runtime, calibration=calibration)
         except ValueError as exc:
             raise ConfigError(f"--runtime {runtime}: {exc}") from None
         except RuntimeError as exc:

@@ -8,6 +8,13 @@ tensor bytes. The header's ``__metadata__`` holds ``format`` (``vt-liquid-model`
 tactile statistics, label scheme, provenance) and ``weights_sha256``, the weights' digest that
 the model id's 12 hex digits begin. ``vt-replay`` needs nothing else.
 
+A model with an image branch also carries its calibration images (format version 2): the
+tensor ``calibration/images``, uint8 ``(N, 3, S, S)``, a few training frames as the network
+sees them (:mod:`training.calibration`), from which the ``int8`` runtime measures its
+activation ranges when it is built. They are not weights: the weights' digest and the model id
+leave them out, and ``calibration_sha256`` in the metadata is their own digest. A version-1
+file (no calibration images) still loads.
+
 Loading never runs code from the file: :mod:`training.tensorfile` reads it (refusing zip
 archives and pickles before anything is parsed, checking the header entry by entry) and the
 weights are checked against their digest here: a damaged checkpoint is a one-line
@@ -45,7 +52,9 @@ from training.tensorfile import (
 )
 
 CHECKPOINT_FORMAT: Final = "vt-liquid-model"
-CHECKPOINT_FORMAT_VERSION: Final = 1
+CHECKPOINT_FORMAT_VERSION: Final = 2
+READABLE_FORMAT_VERSIONS: Final = (1, 2)
+"""Version 2 added the calibration images; a version-1 checkpoint is the same without them."""
 TRAIN_STATE_FORMAT: Final = "vt-liquid-train-state"
 TRAIN_STATE_FORMAT_VERSION: Final = 1
 
@@ -149,6 +158,9 @@ class ModelInfo:
 
 DIGEST_KEY: Final = "weights_sha256"
 """The ``__metadata__`` key of the weights' full sha256 (:func:`tensors_digest`)."""
+CALIBRATION_KEY: Final = "calibration/images"
+"""The tensor name of the calibration images (no module of the model has this name)."""
+CALIBRATION_DIGEST_KEY: Final = "calibration_sha256"
 
 
 def tensors_digest(tensors: dict[str, Tensor]) -> str:
@@ -165,11 +177,15 @@ def weights_digest(model: torch.nn.Module) -> str:
     return tensors_digest(dict(model.state_dict()))
 
 
-def save_checkpoint(path: Path, model: VisuoTactileNet, info: ModelInfo) -> ModelInfo:
+def save_checkpoint(
+    path: Path, model: VisuoTactileNet, info: ModelInfo, *, calibration: Tensor | None = None
+) -> ModelInfo:
     """Write ``model`` and ``info`` to ``path``; returns the info with ``model_id`` filled in.
 
     The header's metadata holds the weights' full sha256 (``weights_sha256``); the model id
-    carries its first 12 hex digits. Both are checked on load."""
+    carries its first 12 hex digits. Both are checked on load. ``calibration``: the model's
+    calibration images, uint8 ``(N, 3, input_size, input_size)`` (ValueError for another
+    shape or dtype, or for a model without an image branch), stored beside the weights."""
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
     digest = tensors_digest(tensors)
     info.model_id = f"{info.variant}-{digest[:12]}"
@@ -180,8 +196,29 @@ def save_checkpoint(path: Path, model: VisuoTactileNet, info: ModelInfo) -> Mode
         "info": json.dumps(info.to_dict(), sort_keys=True),
         DIGEST_KEY: digest,
     }
+    if calibration is not None:
+        images = calibration.detach().to("cpu").contiguous()
+        _check_calibration(images, info, Path(path))
+        tensors[CALIBRATION_KEY] = images
+        metadata[CALIBRATION_DIGEST_KEY] = tensors_digest({CALIBRATION_KEY: images})
     write_tensor_file(Path(path), tensors, metadata)
     return info
+
+
+def _check_calibration(images: Tensor, info: ModelInfo, path: Path) -> None:
+    side = info.input_size
+    if not info.config.uses_image:
+        raise ValueError(f"{path}: a {info.variant} model reads no images to calibrate on")
+    if (
+        images.dtype != torch.uint8
+        or images.ndim != 4
+        or images.shape[0] < 1
+        or tuple(images.shape[1:]) != (3, side, side)
+    ):
+        raise ValueError(
+            f"{path}: calibration images are {DTYPE_NAMES.get(images.dtype, images.dtype)} "
+            f"{tuple(images.shape)}, not uint8 (N, 3, {side}, {side})"
+        )
 
 
 _MODEL_ID_DIGEST: Final = re.compile(r"-([0-9a-f]{12})$")
@@ -222,18 +259,24 @@ def _verify_digest(
 
 
 def read_info(path: Path) -> tuple[ModelInfo, dict[str, Tensor]]:
-    """The checkpoint's :class:`ModelInfo` and its tensors, checked for format, version and the
-    weights' digest."""
-    tensors, meta = read_tensor_file_with_metadata(Path(path))
+    """The checkpoint's :class:`ModelInfo` and its weights, checked for format, version and the
+    weights' digest (the calibration images, checked as well, are left out)."""
+    info, tensors, _ = _read(Path(path))
+    return info, tensors
+
+
+def _read(path: Path) -> tuple[ModelInfo, dict[str, Tensor], Tensor | None]:
+    tensors, meta = read_tensor_file_with_metadata(path)
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(
             f"{path}: not a vt-liquid model checkpoint (format {meta.get('format')!r})"
         )
     version = meta.get("format_version", "?")
-    if version != str(CHECKPOINT_FORMAT_VERSION):
+    if version not in {str(v) for v in READABLE_FORMAT_VERSIONS}:
         raise CheckpointError(
-            f"{path}: checkpoint format version {version}, this software reads version "
-            f"{CHECKPOINT_FORMAT_VERSION}; retrain with this vt-train or use a matching vt-liquid"
+            f"{path}: checkpoint format version {version}, this software reads versions "
+            f"{' and '.join(str(v) for v in READABLE_FORMAT_VERSIONS)}; retrain with this "
+            "vt-train or use a matching vt-liquid"
         )
     try:
         raw = json.loads(meta["info"])
@@ -244,8 +287,30 @@ def read_info(path: Path) -> tuple[ModelInfo, dict[str, Tensor]]:
         raise CheckpointError(f"{path}: checkpoint info is unreadable ({exc})") from None
     if not isinstance(info.model_id, str) or not isinstance(info.variant, str):
         raise CheckpointError(f"{path}: checkpoint info is unreadable (model id or variant)")
-    _verify_digest(Path(path), info, meta, tensors)
-    return info, tensors
+    calibration = _calibration(path, info, meta, tensors.pop(CALIBRATION_KEY, None))
+    _verify_digest(path, info, meta, tensors)
+    return info, tensors, calibration
+
+
+def _calibration(
+    path: Path, info: ModelInfo, meta: dict[str, str], images: Tensor | None
+) -> Tensor | None:
+    """The stored calibration images, checked against their digest, shape and dtype."""
+    stored = meta.get(CALIBRATION_DIGEST_KEY)
+    if images is None:
+        if stored is not None:
+            raise CheckpointError(f"{path}: {CALIBRATION_DIGEST_KEY} without calibration images")
+        return None
+    if stored is None or tensors_digest({CALIBRATION_KEY: images}) != stored:
+        raise CheckpointError(
+            f"{path}: the calibration images are damaged (their sha256 does not match the "
+            "checkpoint's); retrain or restore the file"
+        )
+    try:
+        _check_calibration(images, info, path)
+    except ValueError as exc:
+        raise CheckpointError(str(exc)) from None
+    return images
 
 
 def load_checkpoint(
@@ -256,7 +321,16 @@ def load_checkpoint(
     Raises :class:`CheckpointError` for a missing, foreign, pickled, other-version, damaged or
     inconsistent file.
     """
-    info, tensors = read_info(Path(path))
+    model, info, _ = load_calibrated(path, device=device)
+    return model, info
+
+
+def load_calibrated(
+    path: Path, *, device: str | torch.device = "cpu"
+) -> tuple[VisuoTactileNet, ModelInfo, Tensor | None]:
+    """:func:`load_checkpoint`, and the checkpoint's calibration images (uint8
+    ``(N, 3, S, S)`` on the CPU; None in a checkpoint without them)."""
+    info, tensors, calibration = _read(Path(path))
     try:
         model = build_model(info.config, initialise=False)
     except (ValueError, TypeError, RuntimeError) as exc:
@@ -280,7 +354,7 @@ def load_checkpoint(
             f"{DTYPE_NAMES.get(expected[k].dtype, expected[k].dtype)})"
         )
     model.load_state_dict(tensors, strict=True, assign=True)
-    return model.to(device).eval(), info
+    return model.to(device).eval(), info, calibration
 
 
 # -- training state (resume) -------------------------------------------------------------------

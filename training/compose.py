@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from schemas.errors import ConfigError
-from training.checkpoint import ModelInfo, load_checkpoint, save_checkpoint
+from training.checkpoint import ModelInfo, load_calibrated, save_checkpoint
 from training.data import LoadedDataset
 from training.ddp import DistContext
 from training.folds import Fold
@@ -165,12 +165,13 @@ def compose_variant(
 def _compose_final(plan: ExperimentPlan, variant: Variant, result: VariantResult) -> None:
     """``<variant>/model.ckpt``: its parts' all-data models composed at the weight over all
     folds, with the interval of its own held-out errors."""
-    parts = [load_checkpoint(plan.out / p.name / "model.ckpt") for p in plan.parts_of(variant)]
+    parts = [load_calibrated(plan.out / p.name / "model.ckpt") for p in plan.parts_of(variant)]
     model, info = compose_late(
-        parts[0], parts[1], weight=float(result.fusion_weight or 0.0), variant=variant.name
+        parts[0][:2], parts[1][:2], weight=float(result.fusion_weight or 0.0), variant=variant.name
     )
     interval = result.interval
     if interval is not None and math.isfinite(interval.half_width_ml):
         info.interval_ml = float(interval.half_width_ml)
         info.interval_level = float(interval.level)
-    save_checkpoint(plan.out / variant.name / "model.ckpt", model, info)
+    # the image branch is the vision part's: so are its calibration images
+    save_checkpoint(plan.out / variant.name / "model.ckpt", model, info, calibration=parts[0][2])

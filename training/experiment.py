@@ -40,6 +40,7 @@ import torch
 
 from schemas.errors import ConfigError, DiskFullError
 from schemas.tactile import N_CHANNELS
+from training.calibration import calibration_images
 from training.checkpoint import read_info, save_checkpoint
 from training.compose import compose_variant
 from training.curves import plot_curves
@@ -278,7 +279,9 @@ def _final_model(
     if fusion_weight is not None and spec.config.fusion == "late":
         model.fusion_weight.fill_(fusion_weight)
     if ctx.is_main:
-        save_checkpoint(ckpt, model, info)
+        save_checkpoint(
+            ckpt, model, info, calibration=calibration_images(data.pairs, all_rows, info)
+        )
         last = history[-1] if history else {}
         metrics = FoldMetrics(
             fold=-1,

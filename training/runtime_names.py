@@ -5,12 +5,9 @@ from __future__ import annotations
 
 from typing import Final
 
-RUNTIMES: Final = ("fp32", "bf16", "jit", "jit-bf16", "onnx")
-"""The runtimes an estimator can be loaded with (``--runtime``)."""
-CALIBRATED: Final = ("int8",)
-"""Runtimes that need calibration images as well (:func:`training.runtimes.build_runner`'s
-``calibration``): the benchmark builds them; a checkpoint carries no images, so an estimator
-cannot."""
+RUNTIMES: Final = ("fp32", "bf16", "jit", "jit-bf16", "onnx", "int8")
+"""The runtimes an estimator can be loaded with (``--runtime``); ``int8`` needs the calibration
+images a checkpoint carries (:mod:`training.calibration`)."""
 AUTO: Final = "auto"
 """The default: :func:`training.runtimes.auto_runtime` picks one of :data:`RUNTIMES` for the
 model's device."""

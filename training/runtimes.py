@@ -10,8 +10,9 @@ done, and so in latency and in the last digits of the result:
 - ``jit``: ``torch.jit.trace`` + ``torch.jit.freeze`` in float32 (constant-folded batch-norms,
   oneDNN convolutions), channels-last;
 - ``jit-bf16``: the same graph traced under bf16 autocast;
-- ``int8``: the image backbone statically quantised (FX graph mode, x86 backend) from a few
-  calibration images, the heads in float32;
+- ``int8``: the image backbone statically quantised (FX graph mode, x86 backend), its
+  activation ranges measured on the calibration images the checkpoint carries
+  (:mod:`training.calibration`), the heads in float32;
 - ``onnx``: the model exported to ONNX and run by ONNX Runtime (not a dependency:
   ``pip install onnx onnxruntime``).
 
@@ -22,8 +23,7 @@ on a CPU with bf16 instructions: 0.6-0.7x the eager bf16 forward pass alone, aga
 for eager bf16, held-out MAE within 0.03 ml of fp32 on the same weights. An fp32 checkpoint (the
 ``paper`` preset) stays on ``fp32``: ``jit-bf16`` is 2.5-3x faster there too, but its held-out
 MAE moved by -0.19 and +0.11 ml on two 224 px samples, not shown to stay within 0.1 ml
-(``--runtime jit-bf16`` chooses it). ``int8`` was faster still but needs calibration images,
-which a checkpoint does not carry. A runtime is built once per loaded model (:func:`build_runner`); building a
+(``--runtime jit-bf16`` chooses it). A runtime is built once per loaded model (:func:`build_runner`); building a
 traced one costs a trace (seconds), an ONNX one an export.
 """
 
@@ -42,7 +42,8 @@ from torch import Tensor, nn
 
 from training.checkpoint import ModelInfo
 from training.model import VisuoTactileNet
-from training.runtime_names import AUTO, CALIBRATED, RUNTIME_CHOICES
+from training.preprocess import normalise_images
+from training.runtime_names import AUTO, RUNTIME_CHOICES
 
 Forward = Callable[[Tensor | None, Tensor | None], dict[str, Tensor]]
 """``(image, tactile) -> {"logits": ..., "volume": ...}`` on normalised inputs, as
@@ -72,13 +73,22 @@ def bf16_supported(device: torch.device) -> bool:
     return bool(check()) if check is not None else False
 
 
-def auto_runtime(info: ModelInfo, device: torch.device) -> str:
+def int8_supported(device: torch.device) -> bool:
+    """The device runs PyTorch's int8 kernels: a CPU with the x86 quantisation engine."""
+    return device.type == "cpu" and "x86" in torch.backends.quantized.supported_engines
+
+
+def auto_runtime(info: ModelInfo, device: torch.device, *, calibrated: bool = False) -> str:
     """What ``auto`` stands for with this checkpoint on ``device`` (see the module docstring):
-    the precision the checkpoint was evaluated in, on the fastest runtime measured for it. A
-    checkpoint evaluated under bf16 autocast (``info.autocast_bf16``, the ``cpu`` preset) with an
-    image branch runs ``jit-bf16`` on a CPU with bf16 instructions, ``bf16`` elsewhere (a
-    tactile-only forward pass takes microseconds: tracing it buys nothing); an fp32 checkpoint
-    (the ``paper`` preset) runs ``fp32``."""
+    ``int8`` for a model with an image branch whose checkpoint carries calibration images
+    (``calibrated``) on a CPU with the x86 engine. Otherwise the precision the checkpoint was
+    evaluated in, on the fastest runtime measured for it: a checkpoint evaluated under bf16
+    autocast (``info.autocast_bf16``, the ``cpu`` preset) with an image branch runs ``jit-bf16``
+    on a CPU with bf16 instructions, ``bf16`` elsewhere (a tactile-only forward pass takes
+    microseconds: tracing it buys nothing); an fp32 checkpoint (the ``paper`` preset) runs
+    ``fp32``."""
+    if calibrated and info.config.uses_image and int8_supported(device):
+        return "int8"
     if not info.autocast_bf16:
         return "fp32"
     fast = info.config.uses_image and device.type == "cpu" and bf16_supported(device)
@@ -90,10 +100,9 @@ def onnx_available() -> bool:
     return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxruntime"))
 
 
-def check_runtime(name: str, *, calibrated: bool = False) -> str:
-    """``name`` if it is one of :data:`RUNTIME_CHOICES` (or of :data:`CALIBRATED` when
-    ``calibrated``), else ValueError (one line)."""
-    if name not in RUNTIME_CHOICES and not (calibrated and name in CALIBRATED):
+def check_runtime(name: str) -> str:
+    """``name`` if it is one of :data:`RUNTIME_CHOICES`, else ValueError (one line)."""
+    if name not in RUNTIME_CHOICES:
         raise ValueError(f"unknown runtime {name!r}; choose one of {', '.join(RUNTIME_CHOICES)}")
     if name == "onnx" and not onnx_available():
         raise ValueError(
@@ -223,8 +232,13 @@ def _traced(model: VisuoTactileNet, info: ModelInfo, *, bf16: bool) -> Forward:
     return _as_dict(wrapper, frozen)
 
 
-def _int8(model: VisuoTactileNet, calibration: Sequence[Tensor]) -> Forward:
-    """The backbone quantised to int8 (FX static, x86); everything after it in float32."""
+CALIBRATION_BATCH = 8
+
+
+def _int8(model: VisuoTactileNet, calibration: Tensor | None) -> Forward:
+    """The backbone quantised to int8 (FX static, x86), its activation ranges observed on the
+    calibration images (uint8, run in batches of :data:`CALIBRATION_BATCH`); everything after
+    it in float32."""
     with warnings.catch_warnings():
         # torch.ao.quantization is deprecated for torchao (not a dependency); its observers
         # warn about their own defaults
@@ -232,19 +246,28 @@ def _int8(model: VisuoTactileNet, calibration: Sequence[Tensor]) -> Forward:
         return _int8_fx(model, calibration)
 
 
-def _int8_fx(model: VisuoTactileNet, calibration: Sequence[Tensor]) -> Forward:
+def _int8_fx(model: VisuoTactileNet, calibration: Tensor | None) -> Forward:
     from torch.ao.quantization import get_default_qconfig_mapping
     from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
 
     if model.backbone is None:
         return _eager(model, bf16=False)  # nothing to quantise: a tactile-only model
-    if not calibration:
-        raise ValueError("runtime int8 needs calibration images (normalised, (B, 3, H, W))")
+    if calibration is None:
+        raise ValueError(
+            "runtime int8 needs the calibration images a checkpoint of this vt-train carries; "
+            "this one has none (saved before they were stored): retrain it, or choose another "
+            "runtime"
+        )
     torch.backends.quantized.engine = "x86"
-    example = (calibration[0][:1],)
-    prepared = prepare_fx(model.backbone.eval(), get_default_qconfig_mapping("x86"), example)
+    batches = [
+        normalise_images(calibration[i : i + CALIBRATION_BATCH], channels_last=True)
+        for i in range(0, calibration.shape[0], CALIBRATION_BATCH)
+    ]
+    prepared = prepare_fx(
+        model.backbone.eval(), get_default_qconfig_mapping("x86"), (batches[0][:1],)
+    )
     with torch.no_grad():
-        for batch in calibration:
+        for batch in batches:
             prepared(batch)
     backbone = convert_fx(prepared)
     quantised = _BackboneSwapped(model, backbone).eval()
@@ -315,19 +338,20 @@ def build_runner(
     info: ModelInfo,
     runtime: str = AUTO,
     *,
-    calibration: Sequence[Tensor] = (),
+    calibration: Tensor | None = None,
 ) -> Runner:
     """The runtime ``runtime`` (one of :data:`RUNTIME_CHOICES`) for an eval-mode ``model``.
 
-    ``calibration``: normalised image batches, which ``int8`` needs (ignored otherwise).
-    ValueError for an unknown runtime or one this installation lacks; ``onnx`` and ``int8`` run
-    on the CPU only.
+    ``calibration``: the checkpoint's calibration images (uint8 ``(N, 3, S, S)``,
+    :func:`training.checkpoint.load_calibrated`), which ``int8`` needs and ``auto`` looks for.
+    ValueError for an unknown runtime, one this installation lacks, or ``int8`` without
+    calibration images; ``onnx`` and ``int8`` run on the CPU only.
     """
-    name = check_runtime(runtime, calibrated=bool(calibration))
+    name = check_runtime(runtime)
     model.eval()
     device = next(model.parameters()).device
     if name == AUTO:
-        name = auto_runtime(info, device)
+        name = auto_runtime(info, device, calibrated=calibration is not None)
     if name in ("onnx", "int8") and device.type != "cpu":
         raise ValueError(f"runtime {name} runs on the CPU; the model is on {device}")
     threads = torch.get_num_threads()

@@ -18,16 +18,12 @@ from replay.estimator import Estimator
 from schemas.errors import ConfigError
 from schemas.metadata import MAX_VOLUME_ML
 from tests.support.replay import sim_tactile_checkpoint
-from training.checkpoint import save_checkpoint
+from training.checkpoint import load_checkpoint, save_checkpoint
 from training.inference import model_image
-from training.preprocess import (
-    normalise_images,
-)
-from training.runtime_names import AUTO, CALIBRATED, RUNTIMES
+from training.runtime_names import AUTO, RUNTIMES
 from training.runtimes import (
     auto_runtime,
     bf16_supported,
-    build_runner,
     fresh_model,
     onnx_available,
 )
@@ -51,8 +47,21 @@ def fresh(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _observations(n: int) -> tuple[list[np.ndarray], np.ndarray]:
-    rng = np.random.default_rng(1)
+@pytest.fixture(scope="module")
+def calibrated(fresh: Path) -> Path:
+    """The same weights in a checkpoint that carries calibration images (other frames than
+    those estimated below)."""
+    model, info = load_checkpoint(fresh)
+    images, _ = _observations(8, seed=2)
+    path = fresh.with_name("calibrated.ckpt")
+    save_checkpoint(
+        path, model, info, calibration=torch.stack([model_image(im, info) for im in images])
+    )
+    return path
+
+
+def _observations(n: int, seed: int = 1) -> tuple[list[np.ndarray], np.ndarray]:
+    rng = np.random.default_rng(seed)
     images = [rng.integers(0, 256, (*IMAGE_SIZE, 3), dtype=np.uint8) for _ in range(n)]
     return images, rng.normal(0.0, 50.0, (n, 27)).astype(np.float32)
 
@@ -70,18 +79,11 @@ def _runtimes() -> list[str]:
     return [r for r in RUNTIMES if r != "onnx" or onnx_available()]
 
 
-@pytest.mark.parametrize("runtime", [*_runtimes(), *CALIBRATED])
-def test_every_runtime_agrees_with_fp32_on_the_same_weights(fresh: Path, runtime: str) -> None:
+@pytest.mark.parametrize("runtime", _runtimes())
+def test_every_runtime_agrees_with_fp32_on_the_same_weights(calibrated: Path, runtime: str) -> None:
     images, tactile = _observations(6)
-    reference = _volumes(Estimator.load(fresh, threads=1, runtime="fp32"), images, tactile)
-    if runtime in CALIBRATED:
-        est = Estimator.load(fresh, threads=1, runtime="fp32")
-
-        batch = torch.stack([model_image(im, est.info) for im in images])
-        calibration = [normalise_images(batch, channels_last=True)]
-        est.runner = build_runner(est.model, est.info, runtime, calibration=calibration)
-    else:
-        est = Estimator.load(fresh, threads=1, runtime=runtime)
+    reference = _volumes(Estimator.load(calibrated, threads=1, runtime="fp32"), images, tactile)
+    est = Estimator.load(calibrated, threads=1, runtime=runtime)
     assert est.runtime == runtime
     got = _volumes(est, images, tactile)
     assert 20.0 < reference.mean() < MAX_VOLUME_ML - 20.0  # mid-range, not clipped
@@ -89,16 +91,23 @@ def test_every_runtime_agrees_with_fp32_on_the_same_weights(fresh: Path, runtime
     assert got.std() > 0 or reference.std() == 0
 
 
-def test_auto_is_the_measured_choice_and_both_are_recorded(fresh: Path) -> None:
-    est = Estimator.load(fresh, threads=1)
-    assert est.runtime == auto_runtime(est.info, torch.device("cpu")) == "fp32"  # an fp32 ckpt
+def test_auto_is_the_measured_choice_and_both_are_recorded(fresh: Path, calibrated: Path) -> None:
     cpu = torch.device("cpu")
+    # calibration images in the checkpoint: int8, whatever precision it was evaluated in
+    with_images = Estimator.load(calibrated, threads=1)
+    assert with_images.runtime == auto_runtime(with_images.info, cpu, calibrated=True) == "int8"
+    assert with_images.describe()["runtime"] == "int8"
+    # without them (a checkpoint from before they were stored): the checkpoint's precision
+    est = Estimator.load(fresh, threads=1)
+    assert est.runtime == auto_runtime(est.info, cpu) == "fp32"  # an fp32 ckpt
     bf16_info = dataclasses.replace(est.info, autocast_bf16=True)
     assert auto_runtime(bf16_info, cpu) == ("jit-bf16" if bf16_supported(cpu) else "bf16")
     tactile = dataclasses.replace(
         bf16_info, config=dataclasses.replace(est.info.config, modality="tactile")
     )
     assert auto_runtime(tactile, cpu) == "bf16"  # its own precision: tracing buys nothing
+    assert auto_runtime(tactile, cpu, calibrated=True) == "bf16"  # no backbone to quantise
+    assert auto_runtime(bf16_info, torch.device("meta"), calibrated=True) == "bf16"  # no x86 int8
     assert AUTO not in RUNTIMES
     assert est.describe() == {
         "runtime": est.runtime,
@@ -111,7 +120,7 @@ def test_auto_is_the_measured_choice_and_both_are_recorded(fresh: Path) -> None:
 def test_an_unknown_runtime_is_a_config_error(fresh: Path) -> None:
     with pytest.raises(ConfigError, match="unknown runtime 'tensorrt'"):
         Estimator.load(fresh, runtime="tensorrt")
-    with pytest.raises(ConfigError, match="int8"):  # needs calibration images: bench only
+    with pytest.raises(ConfigError, match=r"int8 needs the calibration images .* has none"):
         Estimator.load(fresh, runtime="int8")
 
 

@@ -20,11 +20,14 @@ from schemas.errors import CheckpointError
 from tests.support.training import draw_frame, write_dataset
 from tests.training.tiny import tiny_spec
 from training.checkpoint import (
+    CALIBRATION_KEY,
     CHECKPOINT_FORMAT_VERSION,
     DIGEST_KEY,
     ModelInfo,
+    load_calibrated,
     load_checkpoint,
     load_train_state,
+    read_info,
     save_checkpoint,
     save_train_state,
     tensors_digest,
@@ -182,7 +185,7 @@ def test_another_format_version_or_a_foreign_file_is_refused(
     )
     with pytest.raises(
         CheckpointError,
-        match=f"format version {CHECKPOINT_FORMAT_VERSION + 1}, this software reads version {CHECKPOINT_FORMAT_VERSION}",
+        match=f"format version {CHECKPOINT_FORMAT_VERSION + 1}, this software reads versions 1 and 2",
     ):
         load_checkpoint(newer)
     with pytest.raises(CheckpointError, match="not a vt-liquid model checkpoint"):
@@ -239,10 +242,62 @@ def test_a_checkpoint_is_a_plain_safetensors_file_other_tools_open(
         tensors = {k: f.get_tensor(k) for k in keys}
     assert keys == set(model.state_dict())
     assert all(torch.equal(tensors[k], v) for k, v in model.state_dict().items())
-    assert meta["format"] == "vt-liquid-model" and meta["format_version"] == "1"
+    assert meta["format"] == "vt-liquid-model" and meta["format_version"] == "2"
     assert json.loads(meta["info"])["model_id"] == saved.model_id
     assert meta[DIGEST_KEY] == tensors_digest(tensors)
     assert saved.model_id.endswith("-" + meta[DIGEST_KEY][:12])
+
+
+def _calibration(info: ModelInfo, n: int = 5) -> torch.Tensor:
+    g = torch.Generator().manual_seed(3)
+    side = info.input_size
+    return torch.randint(0, 256, (n, 3, side, side), generator=g, dtype=torch.uint8)
+
+
+def test_calibration_images_travel_beside_the_weights_and_leave_the_model_id_alone(
+    data: LoadedDataset, tmp_path: Path
+) -> None:
+    from safetensors import safe_open
+
+    model, info = _info(data, "fused", "multi")
+    plain = save_checkpoint(tmp_path / "plain.ckpt", model, info).model_id  # type: ignore[arg-type]
+    images = _calibration(info)
+    path = tmp_path / "model.ckpt"
+    saved = save_checkpoint(path, model, info, calibration=images)  # type: ignore[arg-type]
+    assert saved.model_id == plain  # not weights: the digest leaves them out
+    with safe_open(str(path), framework="pt") as f:
+        assert set(f.keys()) == {*model.state_dict(), CALIBRATION_KEY}
+        assert torch.equal(f.get_tensor(CALIBRATION_KEY), images)
+    loaded, got, calibration = load_calibrated(path)
+    assert got == saved and calibration is not None and torch.equal(calibration, images)
+    assert all(torch.equal(loaded.state_dict()[k], v) for k, v in model.state_dict().items())
+    assert set(read_info(path)[1]) == set(model.state_dict())
+    assert load_calibrated(tmp_path / "plain.ckpt")[2] is None
+    # one changed pixel is refused, like a changed weight
+    raw = bytearray(path.read_bytes())
+    (n,) = struct.unpack("<Q", raw[:8])
+    start, _ = json.loads(raw[8 : 8 + n])[CALIBRATION_KEY]["data_offsets"]
+    raw[8 + n + start] ^= 0x01
+    damaged = tmp_path / "damaged.ckpt"
+    damaged.write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match=r"damaged\.ckpt: the calibration images are damaged"):
+        load_calibrated(damaged)
+
+
+def test_calibration_images_of_the_wrong_kind_are_refused_when_saved(
+    data: LoadedDataset, tmp_path: Path
+) -> None:
+    model, info = _info(data, "fused", "multi")
+    with pytest.raises(ValueError, match=r"calibration images are F32 \(5, 3, 16, 16\), not uint8"):
+        save_checkpoint(tmp_path / "a.ckpt", model, info, calibration=_calibration(info).float())  # type: ignore[arg-type]
+    side = info.input_size
+    odd = torch.zeros(2, 3, side + 1, side + 1, dtype=torch.uint8)
+    with pytest.raises(ValueError, match=f"not uint8 \\(N, 3, {side}, {side}\\)"):
+        save_checkpoint(tmp_path / "b.ckpt", model, info, calibration=odd)  # type: ignore[arg-type]
+    tactile, t_info = _info(data, "tactile", "reg")
+    with pytest.raises(ValueError, match="tactile-reg model reads no images"):
+        save_checkpoint(tmp_path / "c.ckpt", tactile, t_info, calibration=_calibration(info))  # type: ignore[arg-type]
+    assert not any(tmp_path.iterdir())
 
 
 def _old_layout(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:

@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from training.checkpoint import ModelInfo, load_checkpoint
+from training.calibration import N_CALIBRATION, calibration_images
+from training.checkpoint import ModelInfo, load_calibrated
 from training.cli import main
 from training.compose import compose_late
+from training.data import load_dataset
 from training.held_out import HeldOut, late_fusion_weight
 from training.model import ModelConfig, build_model
 from training.runtimes import fresh_model
@@ -90,9 +92,17 @@ def test_a_separate_fused_run_is_made_of_its_own_vision_and_tactile_rows(
         assert record["parts"] == ["vision-multi", "tactile-multi"]
         assert record["metrics"]["mae_ml"] == pytest.approx(np.abs(f.pred_ml - f.true_ml).mean())
     assert "made of the vision and tactile rows" in (run / "table.md").read_text()
-    fused, info = load_checkpoint(run / "fused-multi" / "model.ckpt")
-    vision, _ = load_checkpoint(run / "vision-multi" / "model.ckpt")
-    tactile, t_info = load_checkpoint(run / "tactile-multi" / "model.ckpt")
+    fused, info, f_images = load_calibrated(run / "fused-multi" / "model.ckpt")
+    vision, v_info, v_images = load_calibrated(run / "vision-multi" / "model.ckpt")
+    tactile, t_info, t_images = load_calibrated(run / "tactile-multi" / "model.ckpt")
+    # the all-data image model carries its training frames as the network sees them, evenly
+    # spaced over the rows; the composed model its vision part's, a tactile model none
+    data = load_dataset(tiny_dataset)
+    expected = calibration_images(data.pairs, np.arange(len(data.pairs)), v_info)
+    assert expected is not None and expected.shape[0] == min(N_CALIBRATION, len(data.pairs))
+    assert v_images is not None and torch.equal(v_images, expected)
+    assert f_images is not None and torch.equal(f_images, expected)
+    assert t_images is None
     overall = table["fusion_weights"]["fused-multi"]["all_folds"]
     assert float(fused.fusion_weight) == pytest.approx(overall, abs=1e-6)
     assert info.interval_ml is not None and info.tactile_mean == t_info.tactile_mean

@@ -1,0 +1,39 @@
+"""The calibration images a checkpoint carries, and the ``int8`` runtime's use of them.
+
+Static int8 quantisation (:mod:`training.runtimes`, ``int8``) fixes each layer's activation
+range from a few inputs run through the network before it is converted. Those inputs have to
+look like what the model will see, so they come from its own training data: when a model with
+an image branch is saved at the end of training, :data:`N_CALIBRATION` of its training frames,
+evenly spaced over the training rows (every trial, empty to full), are stored in the checkpoint
+as the network sees them (the evaluation preprocessing, uint8). The runtime is then built from
+the checkpoint alone, the same way on every machine: the same images give the same int8 model.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from training.checkpoint import ModelInfo
+from training.data import Pairs
+from training.inference import model_image
+
+N_CALIBRATION: Final = 32
+"""Images stored per checkpoint: 32 x 3 x 224 x 224 bytes = 4.8 MB at the paper's input size
+(a ResNet-34 checkpoint is ~85 MB), 0.4 MB at the ``cpu`` preset's 64 px."""
+
+
+def calibration_images(
+    pairs: Pairs, rows: np.ndarray, info: ModelInfo, *, n: int = N_CALIBRATION
+) -> Tensor | None:
+    """uint8 ``(min(n, len(rows)), 3, S, S)``: the model inputs of ``n`` of ``rows`` spaced
+    evenly over them (rows in dataset order: trial by trial); None for a model without an
+    image branch or no rows."""
+    rows = np.asarray(rows, dtype=np.int64)
+    if not info.config.uses_image or rows.size == 0:
+        return None
+    idx = np.unique(np.linspace(0, rows.size - 1, min(n, rows.size)).round().astype(np.int64))
+    return torch.stack([model_image(pairs.image_jpeg[int(r)], info) for r in rows[idx]])
