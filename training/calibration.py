@@ -3,9 +3,10 @@
 Static int8 quantisation (:mod:`training.runtimes`, ``int8``) fixes each layer's activation
 range from a few inputs run through the network before it is converted. Those inputs have to
 look like what the model will see, so they come from its own training data: when a model with
-an image branch is saved at the end of training, :data:`N_CALIBRATION` of its training frames,
-evenly spaced over the training rows (every trial, empty to full), are stored in the checkpoint
-as the network sees them (the evaluation preprocessing, uint8). The runtime is then built from
+an image branch is saved at the end of training, :data:`N_CALIBRATION` of its training frames
+are stored in the checkpoint as the network sees them (the evaluation preprocessing, uint8):
+one frame from each of 32 trials spread over the training set, at spread points of their
+trials. The runtime is then built from
 the checkpoint alone, the same way on every machine: the same images give the same int8 model.
 """
 
@@ -29,11 +30,25 @@ N_CALIBRATION: Final = 32
 def calibration_images(
     pairs: Pairs, rows: np.ndarray, info: ModelInfo, *, n: int = N_CALIBRATION
 ) -> Tensor | None:
-    """uint8 ``(min(n, len(rows)), 3, S, S)``: the model inputs of ``n`` of ``rows`` spaced
-    evenly over them (rows in dataset order: trial by trial); None for a model without an
-    image branch or no rows."""
+    """uint8 ``(<= n, 3, S, S)``: the model inputs of ``n`` of ``rows``, one per trial of ``n``
+    trials spaced evenly over them (in order of appearance; trials repeat when there are fewer
+    than ``n``), each at its own point of its trial (the golden-ratio sequence of fractions, so
+    that empty, half-full and full frames all occur whatever the trials' order), the way the
+    trainer samples a few frames of every trial rather than every frame; None for a model
+    without an image branch or no rows."""
     rows = np.asarray(rows, dtype=np.int64)
     if not info.config.uses_image or rows.size == 0:
         return None
-    idx = np.unique(np.linspace(0, rows.size - 1, min(n, rows.size)).round().astype(np.int64))
-    return torch.stack([model_image(pairs.image_jpeg[int(r)], info) for r in rows[idx]])
+    groups: dict[object, list[int]] = {}
+    for r in rows.tolist():
+        groups.setdefault(pairs.trial_id[r], []).append(r)
+    trials = list(groups.values())
+    k = min(n, rows.size)
+    which = (np.arange(k) * len(trials)) // k
+    where = (np.arange(k) * _GOLDEN) % 1.0
+    picked = [trials[t][int(f * len(trials[t]))] for t, f in zip(which, where, strict=True)]
+    chosen = list(dict.fromkeys(picked))  # a one-frame trial picked twice counts once
+    return torch.stack([model_image(pairs.image_jpeg[r], info) for r in chosen])
+
+
+_GOLDEN = (5**0.5 - 1) / 2

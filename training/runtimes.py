@@ -16,15 +16,20 @@ done, and so in latency and in the last digits of the result:
 - ``onnx``: the model exported to ONNX and run by ONNX Runtime (not a dependency:
   ``pip install onnx onnxruntime``).
 
-``auto`` (:func:`auto_runtime`) is the default: the checkpoint's own precision on the fastest
-runtime docs/benchmarks.md ("Estimator runtimes") measured for it at the estimator's batch of
-one. A checkpoint evaluated in bf16 (the ``cpu`` preset) with an image branch runs ``jit-bf16``
-on a CPU with bf16 instructions: 0.6-0.7x the eager bf16 forward pass alone, against 1.0-1.1x
-for eager bf16, held-out MAE within 0.03 ml of fp32 on the same weights. An fp32 checkpoint (the
-``paper`` preset) stays on ``fp32``: ``jit-bf16`` is 2.5-3x faster there too, but its held-out
-MAE moved by -0.19 and +0.11 ml on two 224 px samples, not shown to stay within 0.1 ml
-(``--runtime jit-bf16`` chooses it). A runtime is built once per loaded model (:func:`build_runner`); building a
-traced one costs a trace (seconds), an ONNX one an export.
+``auto`` (:func:`auto_runtime`) is the default: the fastest runtime docs/benchmarks.md
+("Estimator runtimes", "int8 from the checkpoint's calibration images") measured for the
+checkpoint that keeps its held-out MAE within 0.1 ml of fp32. A model with an image branch
+whose checkpoint carries calibration images (every one ``vt-train`` saves) runs ``int8`` on a
+CPU: at 224 px about 0.2-0.3x eager fp32 and 0.6x ``jit-bf16`` at a batch of one, 2.4x the
+throughput of ``jit-bf16`` at 64 px in batches, and its held-out MAE within 0.02 ml of fp32 on
+the fused models measured (``jit-bf16``: +0.05 to +0.08 ml). A checkpoint without them (saved
+before they were stored) keeps the earlier choice: evaluated in bf16 (the ``cpu`` preset) with
+an image branch, ``jit-bf16`` on a CPU with bf16 instructions (0.6-0.7x the eager bf16 forward
+pass alone); in fp32 (the ``paper`` preset), ``fp32``, because ``jit-bf16``'s held-out MAE moved
+by -0.19 and +0.11 ml on two 224 px samples (``--runtime jit-bf16`` chooses it). A tactile-only
+model stays eager in its own precision. A runtime is built once per loaded model
+(:func:`build_runner`); building a traced one costs a trace (seconds), an int8 one the
+calibration (about a second at 64 px, 4-5 s at 224 px on 2 cores), an ONNX one an export.
 """
 
 from __future__ import annotations

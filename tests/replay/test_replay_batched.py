@@ -2,8 +2,9 @@
 same estimates, to float precision, and the same decisions, on simulated logs with read glitches
 in the skin's frames, a camera slower than the skin, and models on images, on the tared tactile
 input and on the grip force. The image models run in float32 (batched and single results agree
-to its last bits); the others on the default runtime (bf16 where the CPU has it: a batch runs
-other kernels, agreeing to bf16's precision)."""
+to its last bits) and in int8 (activations quantised with the checkpoint's fixed scales); the
+others on the default runtime (bf16 where the CPU has it: a batch runs other kernels, agreeing
+to bf16's precision)."""
 
 from __future__ import annotations
 
@@ -36,6 +37,8 @@ from tests.support.replay import (
     with_interval,
 )
 from tests.support.training import one_thread  # noqa: F401  (one torch thread in this module)
+from training.checkpoint import load_checkpoint, save_checkpoint
+from training.inference import model_image
 
 GLITCH_UT = 250.0
 """A read glitch: one channel jumps by this much for one frame (schemas.tactile.despike)."""
@@ -154,6 +157,18 @@ def test_an_image_model_batched_matches_one_step_at_a_time(fill_log: Path, work:
     _assert_same(log, est)
     _, pipe, _ = _replay(log, est, batch=8, filtered=True)
     assert pipe.glitches >= 3  # the glitches reached the despiking, in both paths
+
+
+def test_an_int8_model_batched_matches_one_step_at_a_time(fill_log: Path, work: Path) -> None:
+    model, info = load_checkpoint(tiny_checkpoint(work))
+    frames = [bytes(m.message.data) for m in open_log(fill_log).messages([T.CAMERA])][::10]
+    path = work / "int8.ckpt"
+    save_checkpoint(
+        path, model, info, calibration=torch.stack([model_image(f, info) for f in frames])
+    )
+    est = Estimator.load(path, threads=1)
+    assert est.runtime == "int8"
+    _assert_same(_rewrite(fill_log, work / "glitched8.mcap", glitches=3), est)
 
 
 def test_each_camera_frame_is_decoded_once_when_steps_share_it(
