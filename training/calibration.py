@@ -30,12 +30,14 @@ N_CALIBRATION: Final = 32
 def calibration_images(
     pairs: Pairs, rows: np.ndarray, info: ModelInfo, *, n: int = N_CALIBRATION
 ) -> Tensor | None:
-    """uint8 ``(<= n, 3, S, S)``: the model inputs of ``n`` of ``rows``, one per trial of ``n``
-    trials spaced evenly over them (in order of appearance; trials repeat when there are fewer
-    than ``n``), each at its own point of its trial (the golden-ratio sequence of fractions, so
-    that empty, half-full and full frames all occur whatever the trials' order), the way the
-    trainer samples a few frames of every trial rather than every frame; None for a model
-    without an image branch or no rows."""
+    """uint8 ``(<= n, 3, S, S)``: the model inputs of ``min(n, len(rows))`` of ``rows``, spread
+    over the trials (in order of appearance) before over the frames: ``n`` trials evenly spaced
+    when there are more, else every trial with an equal share of the frames; within a trial its
+    frames evenly spaced from a point of its own (the golden-ratio sequence over the picks, so
+    that empty, half-full and full frames all occur whatever the trials' order). So a long
+    trial among short ones counts as one trial, the way the trainer samples a few frames of
+    every trial rather than every frame. Fewer images only where a trial has fewer frames than
+    its share. None for a model without an image branch or no rows."""
     rows = np.asarray(rows, dtype=np.int64)
     if not info.config.uses_image or rows.size == 0:
         return None
@@ -45,9 +47,14 @@ def calibration_images(
     trials = list(groups.values())
     k = min(n, rows.size)
     which = (np.arange(k) * len(trials)) // k
-    where = (np.arange(k) * _GOLDEN) % 1.0
-    picked = [trials[t][int(f * len(trials[t]))] for t, f in zip(which, where, strict=True)]
-    chosen = list(dict.fromkeys(picked))  # a one-frame trial picked twice counts once
+    picked: list[int] = []
+    for t in np.unique(which):
+        first = int(np.flatnonzero(which == t)[0])
+        share = int((which == t).sum())
+        frames = trials[t]
+        phase = (first * _GOLDEN) % 1.0
+        picked += [frames[int((phase + j) / share * len(frames))] for j in range(share)]
+    chosen = list(dict.fromkeys(picked))  # a trial shorter than its share gives fewer
     return torch.stack([model_image(pairs.image_jpeg[r], info) for r in chosen])
 
 
