@@ -41,7 +41,7 @@ import torch
 from schemas.errors import ConfigError, DiskFullError
 from schemas.tactile import N_CHANNELS
 from training.calibration import calibration_images
-from training.checkpoint import read_info, save_checkpoint
+from training.checkpoint import load_calibrated, read_info, save_checkpoint
 from training.compose import compose_variant
 from training.curves import plot_curves
 from training.data import LoadedDataset, load_dataset, with_train_only
@@ -253,6 +253,9 @@ def _final_model(
     done = read_fold_metrics(fdir / "metrics.json")
     if done is not None and ckpt.exists():
         read_info(ckpt)  # a damaged checkpoint raises rather than being reported as done
+        if ctx.is_main:
+            _add_calibration(ckpt, data)
+        ctx.barrier()
         job.skip(model_kind(spec.config.modality), plan.preset.epochs)
         return done[1]
     if ctx.is_main:
@@ -303,6 +306,19 @@ def _final_model(
         (fdir / "last.pt").unlink(missing_ok=True)
     ctx.barrier()
     return history
+
+
+def _add_calibration(ckpt: Path, data: LoadedDataset) -> None:
+    """A finished all-data image model saved before checkpoints carried calibration images
+    gains them, from the rows it was trained on (every row of ``data``), as training stores them
+    now; its weights and model id stay as they were (the file is replaced atomically)."""
+    model, info, calibration = load_calibrated(ckpt)
+    if calibration is not None or not info.config.uses_image:
+        return
+    images = calibration_images(data.pairs, np.arange(len(data.pairs)), info)
+    save_checkpoint(ckpt, model, info, calibration=images)
+    n = 0 if images is None else images.shape[0]
+    print(f"{ckpt}: added its {n} calibration images (weights unchanged)", file=sys.stderr)
 
 
 def job_progress(plan: ExperimentPlan, n_folds: int) -> JobProgress:

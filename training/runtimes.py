@@ -260,8 +260,8 @@ def _int8_fx(model: VisuoTactileNet, calibration: Tensor | None) -> Forward:
     if calibration is None:
         raise ValueError(
             "runtime int8 needs the calibration images a checkpoint of this vt-train carries; "
-            "this one has none (saved before they were stored): retrain it, or choose another "
-            "runtime"
+            "this one has none (saved before they were stored): run its vt-train command again "
+            "to add them (nothing is retrained), or choose another runtime"
         )
     torch.backends.quantized.engine = "x86"
     batches = [

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from training.calibration import N_CALIBRATION, calibration_images
-from training.checkpoint import ModelInfo, load_calibrated
+from training.checkpoint import ModelInfo, load_calibrated, load_checkpoint, save_checkpoint
 from training.cli import main
 from training.compose import compose_late
 from training.data import load_dataset
@@ -111,8 +111,19 @@ def test_a_separate_fused_run_is_made_of_its_own_vision_and_tactile_rows(
         out = fused(image, touch)
         torch.testing.assert_close(out["volume_image"], vision(image, None)["volume"])
         torch.testing.assert_close(out["volume_touch"], tactile(None, touch)["volume"])
+    # a run whose checkpoints were saved without calibration images (an earlier vt-train):
+    # running its command again adds them, the weights and model ids as they were
+    for name in ("vision-multi", "fused-multi"):
+        path = run / name / "model.ckpt"
+        model, old = load_checkpoint(path)
+        save_checkpoint(path, model, old)
+        assert load_calibrated(path)[2] is None
     # resuming the finished run composes the same rows again
     assert main([*argv, "--modality", "fused", "--task", "multi", "--seed", "5"]) == 0
+    for name, before in (("vision-multi", v_info), ("fused-multi", info)):
+        _, after, images = load_calibrated(run / name / "model.ckpt")
+        assert after.model_id == before.model_id
+        assert images is not None and torch.equal(images, expected)
     assert (
         json.loads((run / "metrics.json").read_text())["fusion_weights"] == table["fusion_weights"]
     )
