@@ -36,9 +36,11 @@ values), the frames are cut to the log's camera region as a model trained on ``v
 default dataset has them, and the checkpoints carry 32 of the log's frames as calibration images
 (a trained one carries 32 of its training frames); they go through ``save_checkpoint`` /
 ``Estimator.load`` like trained ones.
-Each model is measured on every torch thread count of ``--threads`` (default 1 and 2) at batch
-32 and the faster runs the rest (on a loaded machine one thread can be several times faster
-than two). Run: ``.venv/bin/python bench/bench_replay.py`` (a few minutes on 2 idle cores;
+Each model's network is measured on every torch thread count of ``--threads`` (default 1 and 2)
+at batch 32 and the faster gives the bound (on a loaded machine one thread can be several
+times faster than two); the batched replay runs on every count too (it prepares the frames on
+its threads as well, so the network's faster count need not be the replay's), and its faster
+count runs the other replays. Run: ``.venv/bin/python bench/bench_replay.py`` (a few minutes on 2 idle cores;
 ``--threads``, ``--runtime``, ``--json``).
 """
 
@@ -221,16 +223,30 @@ def bench_model(
         by_threads[n] = network_rate(est, repeats=repeats)
     best = max(by_threads, key=lambda n: by_threads[n])  # the faster setting in this run
     est = Estimator.load(ckpt, threads=best, runtime=model.runtime)
-    threads = str(best)
     row: dict[str, Any] = {"model": model.name, "what": model.what, "runtime": est.runtime}
     row["network_img_s_by_threads"] = by_threads
     row["threads"] = best
     row["network_img_s_before"] = by_threads[best]
     row["pipeline_img_s"] = pipeline_rate(est, jpegs, repeats=repeats)
     row["load_before"] = os.getloadavg()
-    common = ("--threads", threads, "--runtime", model.runtime)
+    # the replay prepares its frames on its torch threads too, so the thread count that runs
+    # the network fastest need not run the replay fastest: the batched replay on each count,
+    # and the faster of them runs the other variants
+    batched = {
+        n: replay_rtf(
+            log_path, ckpt, root / f"r1-{n}", "--threads", str(n), "--runtime", model.runtime,
+            times=args.replays,
+        )
+        for n in args.threads
+    }  # fmt: skip
+    replay_threads = max(batched, key=lambda n: batched[n]["realtime_factor"])
+    row["replay_threads"] = replay_threads
+    row["batched_realtime_factor_by_threads"] = {
+        n: r["realtime_factor"] for n, r in batched.items()
+    }
+    common = ("--threads", str(replay_threads), "--runtime", model.runtime)
     runs = {
-        "batched": replay_rtf(log_path, ckpt, root / "r1", *common, times=args.replays),
+        "batched": batched[replay_threads],
         "batched_32": replay_rtf(
             log_path, ckpt, root / "r4", *common, "--batch", "32", times=args.replays
         ),
@@ -244,6 +260,7 @@ def bench_model(
             log_path, ckpt, root / "r3", *common, "--batch", "1", times=args.replays
         )
     row["load_after"] = os.getloadavg()
+    torch.set_num_threads(best)  # each replay set its own
     row["network_img_s_after"] = network_rate(est, repeats=repeats)
     img_s = (row["network_img_s_before"] + row["network_img_s_after"]) / 2
     row["bound_x"] = img_s / TACTILE_HZ
@@ -265,9 +282,14 @@ def bench_model(
 def _print_row(row: dict[str, Any], span_s: float) -> None:
     before, after = row["network_img_s_before"], row["network_img_s_after"]
     tried = ", ".join(f"{v:.1f} on {n}" for n, v in row["network_img_s_by_threads"].items())
+    replays = ", ".join(
+        f"{v:.1f}x on {n}" for n, v in row["batched_realtime_factor_by_threads"].items()
+    )
     print(
         f"\n{row['model']} ({row['what']}):\n"
         f"  network at batch {BATCH}, img/s by torch threads: {tried}; {row['threads']} used\n"
+        f"  vt-replay (batches of {BATCH_STEPS}) by torch threads: {replays}; "
+        f"{row['replay_threads']} used for the replays\n"
         f"  network at batch {BATCH}: {before:.1f} img/s before the replays, {after:.1f} after "
         f"-> bound {row['bound_x']:.1f}x real time ({row['estimated_steps']} of the log's steps "
         f"held: estimated); with the preprocessing from JPEG "
