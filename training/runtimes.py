@@ -259,9 +259,9 @@ def _int8_fx(model: VisuoTactileNet, calibration: Tensor | None) -> Forward:
         return _eager(model, bf16=False)  # nothing to quantise: a tactile-only model
     if calibration is None:
         raise ValueError(
-            "runtime int8 needs the calibration images a checkpoint of this vt-train carries; "
-            "this one has none (saved before they were stored): run its vt-train command again "
-            "to add them (nothing is retrained), or choose another runtime"
+            "this checkpoint has no calibration images (saved before checkpoints carried "
+            "them), which int8 is built from: run its vt-train command again to add them "
+            "(nothing is retrained), or choose another runtime"
         )
     torch.backends.quantized.engine = "x86"
     batches = [

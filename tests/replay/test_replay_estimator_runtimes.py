@@ -120,7 +120,10 @@ def test_auto_is_the_measured_choice_and_both_are_recorded(fresh: Path, calibrat
 def test_an_unknown_runtime_is_a_config_error(fresh: Path) -> None:
     with pytest.raises(ConfigError, match="unknown runtime 'tensorrt'"):
         Estimator.load(fresh, runtime="tensorrt")
-    with pytest.raises(ConfigError, match=r"int8 needs the calibration images .* has none"):
+    with pytest.raises(
+        ConfigError,
+        match=r"--runtime int8: this checkpoint has no calibration images .* vt-train command again",
+    ):
         Estimator.load(fresh, runtime="int8")
 
 
