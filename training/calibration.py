@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from training.checkpoint import ModelInfo
-from training.data import Pairs
+from training.data import LoadedDataset
 from training.inference import model_image
 
 N_CALIBRATION: Final = 32
@@ -28,7 +28,7 @@ N_CALIBRATION: Final = 32
 
 
 def calibration_images(
-    pairs: Pairs, rows: np.ndarray, info: ModelInfo, *, n: int = N_CALIBRATION
+    data: LoadedDataset, rows: np.ndarray, info: ModelInfo, *, n: int = N_CALIBRATION
 ) -> Tensor | None:
     """uint8 ``(<= n, 3, S, S)``: the model inputs of ``min(n, len(rows))`` of ``rows``, spread
     over the trials (in order of appearance) before over the frames: ``n`` trials evenly spaced
@@ -41,10 +41,7 @@ def calibration_images(
     rows = np.asarray(rows, dtype=np.int64)
     if not info.config.uses_image or rows.size == 0:
         return None
-    groups: dict[object, list[int]] = {}
-    for r in rows.tolist():
-        groups.setdefault(pairs.trial_id[r], []).append(r)
-    trials = list(groups.values())
+    trials = data.rows_by_trial(rows)
     k = min(n, rows.size)
     which = (np.arange(k) * len(trials)) // k
     picked: list[int] = []
@@ -53,9 +50,9 @@ def calibration_images(
         share = int((which == t).sum())
         frames = trials[t]
         phase = (first * _GOLDEN) % 1.0
-        picked += [frames[int((phase + j) / share * len(frames))] for j in range(share)]
+        picked += [int(frames[int((phase + j) / share * len(frames))]) for j in range(share)]
     chosen = list(dict.fromkeys(picked))  # a trial shorter than its share gives fewer
-    return torch.stack([model_image(pairs.image_jpeg[r], info) for r in chosen])
+    return torch.stack([model_image(data.pairs.image_jpeg[r], info) for r in chosen])
 
 
 _GOLDEN = (5**0.5 - 1) / 2

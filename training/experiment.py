@@ -282,9 +282,7 @@ def _final_model(
     if fusion_weight is not None and spec.config.fusion == "late":
         model.fusion_weight.fill_(fusion_weight)
     if ctx.is_main:
-        save_checkpoint(
-            ckpt, model, info, calibration=calibration_images(data.pairs, all_rows, info)
-        )
+        save_checkpoint(ckpt, model, info, calibration=calibration_images(data, all_rows, info))
         last = history[-1] if history else {}
         metrics = FoldMetrics(
             fold=-1,
@@ -315,7 +313,7 @@ def _add_calibration(ckpt: Path, data: LoadedDataset) -> None:
     model, info, calibration = load_calibrated(ckpt)
     if calibration is not None or not info.config.uses_image:
         return
-    images = calibration_images(data.pairs, np.arange(len(data.pairs)), info)
+    images = calibration_images(data, np.arange(len(data.pairs)), info)
     save_checkpoint(ckpt, model, info, calibration=images)
     n = 0 if images is None else images.shape[0]
     print(f"{ckpt}: added its {n} calibration images (weights unchanged)", file=sys.stderr)

@@ -33,7 +33,7 @@ def test_one_frame_per_trial_spread_over_the_trials_and_over_each_trials_course(
     rows = np.arange(len(data.pairs))
     info = make_info(data, rows, tiny_spec(data, "fused", "multi"))
     trial = data.pairs.trial_id
-    four = calibration_images(data.pairs, rows, info, n=4)
+    four = calibration_images(data, rows, info, n=4)
     assert four is not None and four.dtype == torch.uint8
     assert tuple(four.shape) == (4, 3, info.input_size, info.input_size)
     picked = _rows_of(four, data, info)
@@ -41,20 +41,20 @@ def test_one_frame_per_trial_spread_over_the_trials_and_over_each_trials_course(
     position = [int(r - np.flatnonzero(trial == trial[r])[0]) for r in picked]
     assert len(set(position)) >= 3  # not the same point of every trial
     # more images asked than trials: trials repeat, at other points; never more than the rows
-    many = calibration_images(data.pairs, rows, info, n=12)
+    many = calibration_images(data, rows, info, n=12)
     assert many is not None and many.shape[0] == 12
     assert len(set(_rows_of(many, data, info))) == 12
-    every = calibration_images(data.pairs, rows, info, n=100)
+    every = calibration_images(data, rows, info, n=100)
     assert every is not None and every.shape[0] <= len(rows)
     # only the rows given (a fold's training rows), and nothing for a model without images
     first_two = rows[np.isin(trial, np.unique(trial)[:2])]
-    part = calibration_images(data.pairs, first_two, info, n=4)
+    part = calibration_images(data, first_two, info, n=4)
     assert part is not None and set(_rows_of(part, data, info)) <= set(first_two.tolist())
     # a long trial among short ones (a fill among static trials) is one trial, not most rows
     starts = [int(np.flatnonzero(trial == t)[0]) for t in np.unique(trial)]
     uneven = np.array([*range(starts[0], starts[0] + 6), *starts[1:]])
-    spread = calibration_images(data.pairs, uneven, info, n=4)
+    spread = calibration_images(data, uneven, info, n=4)
     assert spread is not None and len({trial[r] for r in _rows_of(spread, data, info)}) == 4
     tactile = make_info(data, rows, tiny_spec(data, "tactile", "reg"))
-    assert calibration_images(data.pairs, rows, tactile) is None
-    assert calibration_images(data.pairs, rows[:0], info) is None
+    assert calibration_images(data, rows, tactile) is None
+    assert calibration_images(data, rows[:0], info) is None

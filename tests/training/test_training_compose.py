@@ -98,7 +98,7 @@ def test_a_separate_fused_run_is_made_of_its_own_vision_and_tactile_rows(
     # the all-data image model carries its training frames as the network sees them, evenly
     # spaced over the rows; the composed model its vision part's, a tactile model none
     data = load_dataset(tiny_dataset)
-    expected = calibration_images(data.pairs, np.arange(len(data.pairs)), v_info)
+    expected = calibration_images(data, np.arange(len(data.pairs)), v_info)
     assert expected is not None and expected.shape[0] == min(N_CALIBRATION, len(data.pairs))
     assert v_images is not None and torch.equal(v_images, expected)
     assert f_images is not None and torch.equal(f_images, expected)
