@@ -261,11 +261,13 @@ def _verify_digest(
 def read_info(path: Path) -> tuple[ModelInfo, dict[str, Tensor]]:
     """The checkpoint's :class:`ModelInfo` and its weights, checked for format, version and the
     weights' digest (the calibration images, checked as well, are left out)."""
-    info, tensors, _ = _read(Path(path))
+    info, tensors, _ = read_checkpoint(Path(path))
     return info, tensors
 
 
-def _read(path: Path) -> tuple[ModelInfo, dict[str, Tensor], Tensor | None]:
+def read_checkpoint(path: Path) -> tuple[ModelInfo, dict[str, Tensor], Tensor | None]:
+    """:func:`read_info`, and the calibration images (None in a checkpoint without them)."""
+    path = Path(path)
     tensors, meta = read_tensor_file_with_metadata(path)
     if meta.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(
@@ -330,7 +332,7 @@ def load_calibrated(
 ) -> tuple[VisuoTactileNet, ModelInfo, Tensor | None]:
     """:func:`load_checkpoint`, and the checkpoint's calibration images (uint8
     ``(N, 3, S, S)`` on the CPU; None in a checkpoint without them)."""
-    info, tensors, calibration = _read(Path(path))
+    info, tensors, calibration = read_checkpoint(Path(path))
     try:
         model = build_model(info.config, initialise=False)
     except (ValueError, TypeError, RuntimeError) as exc:

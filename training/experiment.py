@@ -41,7 +41,7 @@ import torch
 from schemas.errors import ConfigError, DiskFullError
 from schemas.tactile import N_CHANNELS
 from training.calibration import calibration_images
-from training.checkpoint import load_calibrated, read_info, save_checkpoint
+from training.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from training.compose import compose_variant
 from training.curves import plot_curves
 from training.data import LoadedDataset, load_dataset, with_train_only
@@ -252,8 +252,9 @@ def _final_model(
     ckpt = vdir / "model.ckpt"
     done = read_fold_metrics(fdir / "metrics.json")
     if done is not None and ckpt.exists():
-        read_info(ckpt)  # a damaged checkpoint raises rather than being reported as done
-        if ctx.is_main:
+        # a damaged checkpoint raises rather than being reported as done
+        info, _, calibration = read_checkpoint(ckpt)
+        if ctx.is_main and calibration is None and info.config.uses_image:
             _add_calibration(ckpt, data)
         ctx.barrier()
         job.skip(model_kind(spec.config.modality), plan.preset.epochs)
@@ -310,9 +311,7 @@ def _add_calibration(ckpt: Path, data: LoadedDataset) -> None:
     """A finished all-data image model saved before checkpoints carried calibration images
     gains them, from the rows it was trained on (every row of ``data``), as training stores them
     now; its weights and model id stay as they were (the file is replaced atomically)."""
-    model, info, calibration = load_calibrated(ckpt)
-    if calibration is not None or not info.config.uses_image:
-        return
+    model, info = load_checkpoint(ckpt)
     images = calibration_images(data, np.arange(len(data.pairs)), info)
     save_checkpoint(ckpt, model, info, calibration=images)
     n = 0 if images is None else images.shape[0]
