@@ -39,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
 import torch
 
+from bench.bench_replay import frames_calibration
 from labeling.contract import n_classes
 from recorder.batch import run_batch
 from recorder.config import RecordConfig
@@ -46,7 +47,6 @@ from replay.estimator import Estimator
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.metadata import MAX_VOLUME_ML
-from training.calibration import N_CALIBRATION
 from training.checkpoint import load_calibrated, save_checkpoint
 from training.data import load_dataset
 from training.inference import model_image, predict_batch
@@ -72,9 +72,7 @@ def paper_checkpoint(folder: Path, frames: list[bytes]) -> Path:
     trained checkpoint carries its training frames."""
     model, info = fresh_model(224)
     path = folder / "paper-224.ckpt"
-    picked = np.linspace(0, len(frames) - 1, N_CALIBRATION).round().astype(int)
-    images = torch.stack([model_image(frames[i], info) for i in picked])
-    save_checkpoint(path, model, info, calibration=images)
+    save_checkpoint(path, model, info, calibration=frames_calibration(frames, info))
     return path
 
 

@@ -71,7 +71,7 @@ from replay.replayer import BATCH_STEPS
 from schemas import topics as T
 from schemas.log import open_log
 from training.calibration import N_CALIBRATION
-from training.checkpoint import save_checkpoint
+from training.checkpoint import ModelInfo, save_checkpoint
 from training.inference import forward_batch, model_image, predict_batch
 from training.presets import Preset, cpu, paper
 from training.runtimes import fresh_model
@@ -114,10 +114,15 @@ def make_checkpoint(
         image_roi_px=roi_px,
     )
     path = folder / f"fused-{preset.name}-{preset.input_size}.ckpt"
-    picked = np.linspace(0, len(frames) - 1, N_CALIBRATION).round().astype(int)
-    images = torch.stack([model_image(frames[i], info) for i in picked])
-    save_checkpoint(path, model, info, calibration=images)
+    save_checkpoint(path, model, info, calibration=frames_calibration(frames, info))
     return path
+
+
+def frames_calibration(frames: list[bytes], info: ModelInfo) -> torch.Tensor:
+    """:data:`N_CALIBRATION` of a log's camera frames, evenly spaced, as the network sees them:
+    a fresh checkpoint's calibration images (a trained one carries its training frames)."""
+    picked = np.linspace(0, len(frames) - 1, N_CALIBRATION).round().astype(int)
+    return torch.stack([model_image(frames[i], info) for i in picked])
 
 
 def _median_s(call: Any, repeats: int) -> float:
