@@ -1,6 +1,6 @@
 """Speed of the simulated rig: CPU time per simulated second, against real time.
 
-    .venv/bin/python bench/bench_sim.py [--seconds 10] [--repeats 3]
+    .venv/bin/python bench/bench_sim.py [--seconds 10] [--repeats 3] [--calls N]
 
 One simulated second of a trial publishes 30 rendered, JPEG-encoded 640x480 frames, 10 tactile
 frames, 10 ground-truth and 10 gripper samples, after 600 physics steps. The target is at least
@@ -15,11 +15,17 @@ fill phase of the rig alone with and without the camera (same seeds), and whole 
 trials recorded through ``record_trial`` (protocol, writer thread, fsync) with and without it,
 as CPU time of the process (all threads) and wall time per simulated second; the ratios are
 the camera-free speed-up.
+
+``--calls N`` instead splits the rendering of ``N`` fill frames: every OpenCV call the frames
+make is recorded and replayed alone on a copy of its own arguments, so what OpenCV's pixel work
+costs can be set against the rendering's time in place (the rest is the Python and numpy code
+around the calls, and the memory traffic).
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import statistics
 import sys
@@ -120,6 +126,71 @@ def _recorded_fill(seed: int, folder: Path, *, camera: bool, target_ml: float) -
     return {"cpu": cpu / sim_s, "wall": wall / sim_s, "sim_s": sim_s, "mib": size / 2**20}
 
 
+def _opencv_calls(seed: int, frames: int) -> None:
+    """Every OpenCV call of ``frames`` fill frames, replayed alone, against rendering in place
+    (timed on a second rig of the same seed, whose frames are the same, with no recording)."""
+    originals = {
+        name: fn
+        for name in dir(cv2)
+        if type(fn := getattr(cv2, name)).__name__ == "builtin_function_or_method"
+    }
+    calls: list[tuple[str, tuple[object, ...], dict[str, object]]] = []
+
+    def recording(name: str, fn: Callable[..., object]) -> Callable[..., object]:
+        def call(*args: object, **kwargs: object) -> object:
+            calls.append((name, copy.deepcopy(args), copy.deepcopy(kwargs)))
+            return fn(*args, **kwargs)
+
+        return call
+
+    in_place = 0.0
+    for record in (False, True):
+        rig = SimRig()
+        rig.subscribe(lambda *_msg: None)
+        _ready_trial(rig, seed, fill=True)
+        rig.wait(0.5)
+        renderer = rig.renderer
+        assert renderer is not None
+        render = _Timed(renderer, "render")
+        first = renderer.frames
+        if record:
+            for name, fn in originals.items():
+                setattr(cv2, name, recording(name, fn))
+        try:
+            rig.wait(frames / rig.config.camera.fps)
+        finally:
+            for name, fn in originals.items():
+                setattr(cv2, name, fn)
+        shown = max(renderer.frames - first, 1)
+        if not record:
+            in_place = render.cpu_s / shown
+    alone: dict[str, float] = {}
+    count: dict[str, int] = {}
+    for name, args, kwargs in calls:
+        fn = originals[name]
+        best = float("inf")
+        for _ in range(5):
+            a, k = copy.deepcopy(args), copy.deepcopy(kwargs)
+            t0 = time.perf_counter()
+            for _ in range(20):
+                fn(*a, **k)
+            best = min(best, (time.perf_counter() - t0) / 20)
+        alone[name] = alone.get(name, 0.0) + best
+        count[name] = count.get(name, 0) + 1
+    print(
+        f"OpenCV calls of {shown} fill frames (seed {seed}), each replayed alone (best of 5 x 20)"
+    )
+    print(f"{'':16s} {'calls/frame':>12s} {'us/frame':>9s}")
+    for name in sorted(alone, key=alone.__getitem__, reverse=True):
+        print(f"{name:16s} {count[name] / shown:12.2f} {alone[name] / shown * 1e6:9.1f}")
+    drawing = sum(v for k, v in alone.items() if k != "imencode") / shown
+    print(
+        f"drawing calls alone {drawing * 1e6:.0f} us a frame; rendering in place "
+        f"{in_place * 1e6:.0f} us a frame (CPU, the same frames): OpenCV's pixel work is "
+        f"{drawing / in_place:.2f} of it"
+    )
+
+
 def _camera_free(args: argparse.Namespace) -> None:
     print()
     print("camera-free fills (same seeds, same run): x real time with / without the camera")
@@ -166,8 +237,19 @@ def main() -> int:
     parser.add_argument(
         "--no-camera-free", action="store_true", help="skip the camera-free comparison"
     )
+    parser.add_argument(
+        "--calls",
+        type=int,
+        metavar="N",
+        help="only split the rendering of N fill frames into OpenCV's calls and the rest",
+    )
     args = parser.parse_args()
     cv2.setNumThreads(1)
+    if args.calls is not None:
+        if args.calls < 1:
+            parser.error("--calls needs at least 1 frame")
+        _opencv_calls(100, args.calls)
+        return 0
 
     rig = SimRig()
     t0 = time.process_time()
