@@ -126,9 +126,31 @@ def _recorded_fill(seed: int, folder: Path, *, camera: bool, target_ml: float) -
     return {"cpu": cpu / sim_s, "wall": wall / sim_s, "sim_s": sim_s, "mib": size / 2**20}
 
 
+_DRAWING = (
+    "add",
+    "addWeighted",
+    "blur",
+    "fillConvexPoly",
+    "fillPoly",
+    "GaussianBlur",
+    "polylines",
+    "scaleAdd",
+)
+"""The OpenCV calls that write pixels while a frame is rendered (what ``--calls`` skips)."""
+
+
+def _skip_drawing(name: str) -> Callable[..., object]:
+    """A stand-in for a drawing call that writes nothing; the blur returns its input (the
+    renderer uses the blurred window it returns)."""
+    if name == "GaussianBlur":
+        return lambda src, *_args, **_kwargs: src
+    return lambda *_args, **_kwargs: None
+
+
 def _opencv_calls(seed: int, frames: int) -> None:
     """Every OpenCV call of ``frames`` fill frames, replayed alone, against rendering in place
-    (timed on a second rig of the same seed, whose frames are the same, with no recording)."""
+    and against rendering with the drawing calls doing nothing; three rigs of the same seed,
+    whose worlds are the same (the camera's draws do not depend on the pixels)."""
     originals = {
         name: fn
         for name in dir(cv2)
@@ -143,8 +165,11 @@ def _opencv_calls(seed: int, frames: int) -> None:
 
         return call
 
-    in_place = 0.0
-    for record in (False, True):
+    # the same frames three times: as they are, with every call recorded, and with the drawing
+    # calls doing nothing (what the Python and numpy code around them costs on its own)
+    skipped = {name: _skip_drawing(name) for name in _DRAWING}
+    cpu: dict[str, float] = {}
+    for mode in ("in place", "recorded", "no drawing"):
         rig = SimRig()
         rig.subscribe(lambda *_msg: None)
         _ready_trial(rig, seed, fill=True)
@@ -153,17 +178,19 @@ def _opencv_calls(seed: int, frames: int) -> None:
         assert renderer is not None
         render = _Timed(renderer, "render")
         first = renderer.frames
-        if record:
+        if mode == "recorded":
             for name, fn in originals.items():
                 setattr(cv2, name, recording(name, fn))
+        elif mode == "no drawing":
+            for name, fn in skipped.items():
+                setattr(cv2, name, fn)
         try:
             rig.wait(frames / rig.config.camera.fps)
         finally:
             for name, fn in originals.items():
                 setattr(cv2, name, fn)
         shown = max(renderer.frames - first, 1)
-        if not record:
-            in_place = render.cpu_s / shown
+        cpu[mode] = render.cpu_s / shown
     alone: dict[str, float] = {}
     count: dict[str, int] = {}
     for name, args, kwargs in calls:
@@ -183,11 +210,14 @@ def _opencv_calls(seed: int, frames: int) -> None:
     print(f"{'':16s} {'calls/frame':>12s} {'us/frame':>9s}")
     for name in sorted(alone, key=alone.__getitem__, reverse=True):
         print(f"{name:16s} {count[name] / shown:12.2f} {alone[name] / shown * 1e6:9.1f}")
-    drawing = sum(v for k, v in alone.items() if k != "imencode") / shown
+    drawing = sum(v for k, v in alone.items() if k in _DRAWING) / shown
+    in_place, glue = cpu["in place"], cpu["no drawing"]
     print(
-        f"drawing calls alone {drawing * 1e6:.0f} us a frame; rendering in place "
-        f"{in_place * 1e6:.0f} us a frame (CPU, the same frames): OpenCV's pixel work is "
-        f"{drawing / in_place:.2f} of it"
+        f"rendering in place {in_place * 1e6:.0f} us a frame (CPU); its drawing calls alone "
+        f"{drawing * 1e6:.0f} us ({drawing / in_place:.2f}); the rendering with the drawing calls "
+        f"doing nothing {glue * 1e6:.0f} us ({glue / in_place:.2f}); the rest, "
+        f"{(in_place - drawing - glue) * 1e6:.0f} us ({(in_place - drawing - glue) / in_place:.2f}), "
+        "is what the calls cost in place beyond their time alone"
     )
 
 
