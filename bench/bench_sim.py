@@ -212,13 +212,14 @@ def _opencv_calls(seed: int, frames: int) -> None:
         print(f"{name:16s} {count[name] / shown:12.2f} {alone[name] / shown * 1e6:9.1f}")
     drawing = sum(v for k, v in alone.items() if k in _DRAWING) / shown
     in_place, glue = cpu["in place"], cpu["no drawing"]
-    print(
-        f"rendering in place {in_place * 1e6:.0f} us a frame (CPU); its drawing calls alone "
-        f"{drawing * 1e6:.0f} us ({drawing / in_place:.2f}); the rendering with the drawing calls "
-        f"doing nothing {glue * 1e6:.0f} us ({glue / in_place:.2f}); the rest, "
-        f"{(in_place - drawing - glue) * 1e6:.0f} us ({(in_place - drawing - glue) / in_place:.2f}), "
-        "is what the calls cost in place beyond their time alone"
-    )
+    print(f"{'the rendering of one frame (CPU)':44s} {'us':>6s} {'share':>6s}")
+    for label, value in (
+        ("as it is", in_place),
+        ("its drawing calls, each alone", drawing),
+        ("the code around them (calls skipped)", glue),
+        ("the calls in place beyond their time alone", in_place - drawing - glue),
+    ):
+        print(f"  {label:42s} {value * 1e6:6.0f} {value / in_place:6.2f}")
 
 
 def _camera_free(args: argparse.Namespace) -> None:
