@@ -47,7 +47,7 @@ from replay.estimator import Estimator
 from schemas import topics as T
 from schemas.log import open_log
 from schemas.metadata import MAX_VOLUME_ML
-from training.checkpoint import load_calibrated, save_checkpoint
+from training.checkpoint import load_calibrated, load_checkpoint, save_checkpoint
 from training.data import load_dataset
 from training.inference import model_image, predict_batch
 from training.loader import spaced_rows
@@ -250,7 +250,7 @@ def accuracy(
         "runtimes": {},
     }
     for name in names:
-        model, info, _ = load_calibrated(ckpt)
+        model, info = load_checkpoint(ckpt)
         runner = build_runner(model, info, name, calibration=calibration)
         out = np.empty(rows.size)
         for i, r in enumerate(rows):

@@ -16,10 +16,11 @@ trials recorded through ``record_trial`` (protocol, writer thread, fsync) with a
 as CPU time of the process (all threads) and wall time per simulated second; the ratios are
 the camera-free speed-up.
 
-``--calls N`` instead splits the rendering of ``N`` fill frames: every OpenCV call the frames
-make is recorded and replayed alone on a copy of its own arguments, so what OpenCV's pixel work
-costs can be set against the rendering's time in place (the rest is the Python and numpy code
-around the calls, and the memory traffic).
+``--calls N`` instead splits the rendering of ``N`` fill frames, rendered three times by rigs
+of the same seed: as they are; with every OpenCV call recorded, then replayed alone on a copy
+of its own arguments (OpenCV's pixel work); and with the drawing calls doing nothing (the
+Python and numpy code around them). What is left is what the calls cost in place beyond their
+time alone.
 """
 
 from __future__ import annotations
