@@ -196,6 +196,9 @@ class TrialEntry:
     """Per-trial accounting: ``tactile = pairs + unpaired + filtered`` (see docs/dataset.md)."""
     rig: str = ""
     container: str = ""
+    sensor_id: str = ""
+    """The tactile skin the trial was recorded with (its frames' ``sensor_id``; several, comma
+    separated, if the skin was swapped mid-log); "" in datasets from before it was kept."""
     batch_index: int | None = None
     max_volume_ml: float = MAX_VOLUME_ML
     format_version: str = ""
@@ -244,8 +247,16 @@ class Manifest:
     """As ``tactile_mean``/``tactile_std`` for the tared input ``tactile_ut -
     tactile_baseline_ut``, over the pairs of the trials that have a baseline (empty: none)."""
 
+    @property
+    def sensor_ids(self) -> list[str]:
+        """The skins the dataset's trials were recorded with, sorted (see
+        :attr:`TrialEntry.sensor_id`)."""
+        return sorted({s for t in self.trials for s in t.sensor_id.split(",") if s})
+
     def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
+        out = asdict(self)
+        out["sensor_ids"] = self.sensor_ids
+        return json.dumps(out, indent=2, sort_keys=True) + "\n"
 
     @classmethod
     def from_json(cls, text: str, *, source: object = "manifest") -> Manifest:

@@ -62,6 +62,8 @@ class _Streams:
     bad_tactile: int = 0
     duplicate_tactile: int = 0
     """Tactile messages with the log time or the sensor sequence number of an earlier one."""
+    sensor_ids: set[str] = field(default_factory=set)
+    """The skins the tactile frames name (``TactileFrame.sensor_id``)."""
     camera: list[RawMessage] = field(default_factory=list)
     grip_ns: list[int] = field(default_factory=list)
     grip_force_n: list[float] = field(default_factory=list)
@@ -126,6 +128,7 @@ def _read_streams(log: TrialLog) -> _Streams:
             s.pump_on.append(state.on)
             flow = state.commanded_flow_ml_s
             s.pump_flow.append(flow if math.isfinite(flow) else 0.0)
+    s.sensor_ids = {sensor for _, sensor, _, _ in tactile}
     keep = unique_tactile([(t, sensor, seq) for t, sensor, seq, _ in tactile])
     s.duplicate_tactile = len(tactile) - len(keep)
     for i in keep:
@@ -421,6 +424,7 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTri
         counts=counts,
         rig=meta.rig,
         container=meta.container,
+        sensor_id=",".join(sorted(s.sensor_ids)),
         batch_index=meta.batch_index,
         max_volume_ml=float(max_volume_ml),
         format_version=meta.format_version,

@@ -63,6 +63,20 @@ class TrialStopped(VtError):
     """The trial was asked to end early (Ctrl-C, a failed writer); the message says why."""
 
 
+class FillStopped(Exception):
+    """Raised by a fill controller to stop the pump for a safety reason (the estimate disagrees
+    with the pump, is unfamiliar, or a sensor froze): the fill ends with the pump off and
+    ``fill_stop`` ``"safety"``, the reason goes into an event and the trial's outcome, and the
+    trial goes on to its hold and release, so the cup is set down as after any fill."""
+
+    def __init__(self, reason: str, *, fault: bool = False) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.fault = fault
+        """A sensor failed (a ``FAULT`` event, which ends the log's stable part), rather than
+        an estimate the loop does not trust (an annotation)."""
+
+
 class StopSignal:
     """Asks a running trial to end at its next step. Thread-safe; the first request wins.
 
@@ -129,8 +143,9 @@ class ProtocolConfig:
     """Gripper opening, before ``done``."""
     step_s: float = 0.1
     """Longest single wait: the stop signal is checked at least this often (rig time)."""
-    tactile_timeout_s: float = 1.0
-    """Closed loop: no tactile frame for this long during the fill is a vanished sensor."""
+    tactile_timeout_s: float = 0.5
+    """Closed loop: no tactile frame for this long (5 periods at 10 Hz) during the fill is a
+    silent sensor: the pump stops (``fill_stop`` ``"safety"``)."""
 
 
 @dataclass(slots=True)
@@ -142,7 +157,10 @@ class ProtocolResult:
     pumped_ml: float = 0.0
     """Integral of the commanded flow while the pump ran, ml."""
     fill_stop: str = ""
-    """How the fill ended: "open_loop", "controller", "volume_limit", "time_limit" ("" static)."""
+    """How the fill ended: "open_loop", "controller", "safety", "volume_limit", "time_limit"
+    ("" static)."""
+    fill_stop_reason: str = ""
+    """Why a fill stopped early ("safety" or a limit), in words; "" otherwise."""
     grip_force_n: float = 0.0
 
     def phase_start_ns(self, phase: str) -> int | None:
@@ -153,6 +171,15 @@ class ProtocolResult:
         """Each entered phase's start in seconds of log time after ``origin_ns`` (e.g. the
         trial's ``start_time_ns``), in the order entered (each phase is entered once)."""
         return {name: (t - origin_ns) * 1e-9 for name, t in self.phases}
+
+
+def fill_bound_ml(target_ml: float, start_ml: float, tolerance_frac: float) -> float:
+    """The commanded volume (start excluded) that stops a closed-loop fill to ``target_ml``
+    whatever its controller says: what the target needs, ``target - start``, times 1 + the
+    pump's stated calibration tolerance. A pump delivering less than told within its tolerance
+    still reaches the target; a controller that never stops pours at most the tolerance over it
+    (the fixed :func:`fill_safety_limit_ml` bounds the labelled range as well)."""
+    return max(target_ml - start_ml, 0.0) * (1.0 + tolerance_frac)
 
 
 def fill_safety_limit_ml(max_volume_ml: float, tolerance_frac: float) -> float:
@@ -189,7 +216,7 @@ def run_trial(
     cfg = config or ProtocolConfig()
     stop = stop or StopSignal()
     info = trial_info or {}
-    result = ProtocolResult(start_volume_ml=_start_volume(spec, info))
+    result = ProtocolResult(start_volume_ml=start_volume(spec, info))
     result.grip_force_n = _grip_force(rig, spec, info, cfg)
     if spec.scenario == "fill":
         _validate_fill(rig, spec, result.start_volume_ml, max_volume_ml)
@@ -362,7 +389,11 @@ def _fill(
     assert spec.target_ml is not None  # checked by _validate_fill
     wanted_ml = spec.target_ml - start
     assert rig.pump is not None  # checked by _validate_fill
-    limit_ml = fill_safety_limit_ml(max_volume_ml, rig.pump.calibration_tolerance_frac) - start
+    tolerance = rig.pump.calibration_tolerance_frac
+    limit_ml = min(
+        fill_safety_limit_ml(max_volume_ml, tolerance) - start,
+        fill_bound_ml(spec.target_ml, start, tolerance),
+    )
     set_pump(rig, on=True, flow_ml_s=flow, source=PROTOCOL_SOURCE)
     pumped = _PumpIntegral(rig, flow)
     try:
@@ -374,7 +405,9 @@ def _fill(
                 pumped.update()
             result.fill_stop = "open_loop"
         else:
-            result.fill_stop = _closed_loop(rig, controller, pumped, stop, cfg, wanted_ml, limit_ml)
+            result.fill_stop, result.fill_stop_reason = _closed_loop(
+                rig, controller, pumped, stop, cfg, wanted_ml, limit_ml
+            )
     finally:
         set_pump(rig, on=False, source=PROTOCOL_SOURCE)
         pumped.update()
@@ -389,27 +422,44 @@ def _closed_loop(
     cfg: ProtocolConfig,
     wanted_ml: float,
     limit_ml: float,
-) -> str:
+) -> tuple[str, str]:
+    """Run the controller on every tactile frame until it, a safety stop or a limit ends the
+    fill; returns ``(fill_stop, reason)`` (the pump is switched off by the caller)."""
     open_loop_s = wanted_ml / max(pumped.flow_ml_s, 1e-9)
     deadline = rig.clock.now_ns() + _ns(cfg.fill_timeout_factor * open_loop_s + 5.0)
     while True:
         stop.check()
         sample = rig.wait_for(TACTILE, timeout_s=cfg.tactile_timeout_s)
         pumped.update()
-        if sample is None:
-            raise DeviceError(
-                f"tactile sensor: no frame for {cfg.tactile_timeout_s:g} s during the fill"
-            )
-        log_time_ns, frame = sample
-        if controller(rig, log_time_ns, frame):
-            return "controller"
+        try:
+            if sample is None:
+                raise FillStopped(
+                    f"tactile sensor silent: no frame for {cfg.tactile_timeout_s:g} s during "
+                    "the fill",
+                    fault=True,
+                )
+            log_time_ns, frame = sample
+            if controller(rig, log_time_ns, frame):
+                return "controller", ""
+        except FillStopped as exc:
+            set_pump(rig, on=False, source=PROTOCOL_SOURCE)
+            pumped.update()
+            reason = f"{exc.reason} ({pumped.ml:.1f} ml pumped)"
+            kind = TrialEvent.FAULT if exc.fault else TrialEvent.ANNOTATION
+            _annotate(rig, f"pump stopped: {reason}", kind=kind)
+            return "safety", reason
         pumped.update()
         if pumped.ml >= limit_ml:
-            _annotate(rig, f"fill stopped at the safety limit ({pumped.ml:.1f} ml pumped)")
-            return "volume_limit"
+            reason = (
+                f"the pump delivered its bound ({pumped.ml:.1f} ml pumped, the target's "
+                f"{wanted_ml:.1f} ml plus the pump's tolerance) before the estimate reached the "
+                "target"
+            )
+            _annotate(rig, f"fill stopped: {reason}")
+            return "volume_limit", reason
         if rig.clock.now_ns() >= deadline:
             _annotate(rig, "fill stopped at the time limit")
-            return "time_limit"
+            return "time_limit", "the fill ran past its time limit"
 
 
 class _PumpIntegral:
@@ -440,11 +490,9 @@ class _PumpIntegral:
         self._last_ns = now
 
 
-def _annotate(rig: Rig, text: str) -> None:
+def _annotate(rig: Rig, text: str, *, kind: int = TrialEvent.ANNOTATION) -> None:
     now = rig.clock.now_ns()
-    rig.publish(
-        EVENTS, now, now, TrialEvent(event_time_ns=now, kind=TrialEvent.ANNOTATION, text=text)
-    )
+    rig.publish(EVENTS, now, now, TrialEvent(event_time_ns=now, kind=kind, text=text))
 
 
 def _wait(rig: Rig, seconds: float, stop: StopSignal, cfg: ProtocolConfig) -> None:
@@ -467,7 +515,9 @@ def _pump_off_quietly(rig: Rig) -> None:
 # -- set points --------------------------------------------------------------------------------
 
 
-def _start_volume(spec: TrialSpec, info: Mapping[str, Any]) -> float | None:
+def start_volume(spec: TrialSpec, info: Mapping[str, Any]) -> float | None:
+    """The volume in the cup when the trial starts: the rig's premeasured one (its trial info),
+    else the spec's; None when neither says."""
     value = info.get("premeasured_volume_ml", spec.volume_ml)
     return None if value is None else float(value)
 

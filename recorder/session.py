@@ -195,6 +195,8 @@ def record_trial(
         _finish(rig, pipe, observers, "incomplete", f"internal error: {exc!r}")
         raise
 
+    if status == "complete" and result is not None and result.fill_stop_reason:
+        reason = result.fill_stop_reason  # the pump stopped early; the log is whole
     end_status, outcome_path, end_error = _finish(rig, pipe, observers, status, reason)
     if end_error is not None:
         error = end_error

@@ -136,7 +136,9 @@ def _replay(argv: Sequence[str] | None) -> int:
     from replay.pipeline import Pipeline
     from replay.player import grasp_force_n, require_topics
     from replay.replayer import replay_log
+    from replay.safety import pour_guard
     from replay.views import ReplayView, ViewTarget
+    from rigs.factory import pump_tolerance_frac
     from schemas import topics as T
     from schemas.log import open_log
     from schemas.metadata import TrialOutcome
@@ -155,8 +157,19 @@ def _replay(argv: Sequence[str] | None) -> int:
     if estimator.needs_baseline:
         require_baseline(log, model_id=estimator.model_id)
     target = cfg.target_ml if cfg.target_ml is not None else log.metadata.target_volume_ml
+    guard = None
+    tolerance = pump_tolerance_frac(log.metadata.rig, log.metadata.rig_config)
+    if log.metadata.scenario == "fill" and tolerance is not None:
+        guard = pour_guard(
+            uses_tactile=estimator.uses_tactile,
+            uses_image=estimator.uses_image,
+            interval_ml=estimator.interval_ml,
+            start_ml=log.metadata.premeasured_volume_ml or 0.0,
+            tolerance_frac=tolerance,
+        )
     pipeline = Pipeline(
         estimator,
+        guard=guard,
         target_ml=target,
         plans=grasp_plans_from_config(log.metadata.rig_config, nominal_force_n=grasp_force_n(log)),
         filter_config=FilterConfig() if cfg.filter else None,

@@ -9,7 +9,7 @@ import math
 import os
 import types
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final, cast
 
@@ -214,12 +214,33 @@ def check_view_target(rerun: Path | None, *, spawn: bool, serve: bool) -> None:
 FILL_STOP_WORDS: Final = {
     "open_loop": "open loop",
     "controller": "controller",
+    "safety": "safety stop",
     "volume_limit": "safety limit",
     "time_limit": "time limit",
 }
 """How the summaries name each way a fill ended (``recorder.protocol.ProtocolResult.fill_stop``)."""
 
 
+EARLY_STOPS: Final = ("safety", "volume_limit", "time_limit")
+"""Fill endings that are not the controller reaching the target: the pump was stopped because
+something was wrong (vt-fill exits 1 and says why for each)."""
+
+
 def fill_stop_words(fill_stop: str) -> str:
     """``fill_stop`` as the summaries say it; an unknown one with spaces for underscores."""
     return FILL_STOP_WORDS.get(fill_stop, fill_stop.replace("_", " "))
+
+
+def skin_line(estimator: Any, skins: Iterable[str]) -> str:
+    """One line when some of ``skins`` (a log's or a dataset's ``sensor_id``) are not among the
+    skins the estimator's model was trained on; "" otherwise (docs/replay.md, "You replaced the
+    skin")."""
+    new = estimator.unfamiliar_skins(list(skins))
+    if not new:
+        return ""
+    known = ", ".join(estimator.skins)
+    return (
+        f"skin {', '.join(new)} is not among the skins {estimator.model_id} was trained on "
+        f"({known}): expect its estimates to be flagged as novel; adapt the model with "
+        "vt-train --finetune"
+    )

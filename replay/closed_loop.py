@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from google.protobuf.message import Message
 
-from recorder.protocol import command_gripper, set_pump
+from recorder.protocol import FillStopped, command_gripper, set_pump
 from replay.pipeline import FILL_PHASE, Decision, Pipeline
 from replay.player import Step
 from replay.replayer import estimate_message
@@ -201,6 +201,8 @@ class ClosedLoop:
         if decision.pump_command is False:
             set_pump(rig, on=False, source=PUMP_SOURCE)
             self.stop_command_ns = rig.clock.now_ns()
+            if decision.guard_stop is not None:
+                raise FillStopped(decision.guard_stop.reason, fault=decision.guard_stop.fault)
             return True
         return False
 

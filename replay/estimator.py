@@ -42,7 +42,8 @@ from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo, load_calibrated
 from training.inference import predict
 from training.model import VisuoTactileNet
-from training.preprocess import resize_size_for
+from training.novelty import Novelty
+from training.preprocess import prepare_tactile, resize_size_for
 from training.runtime_names import AUTO, PRIORITIES
 from training.runtimes import Runner, build_runner
 
@@ -67,6 +68,12 @@ class Estimate:
     none, or no volume)."""
     high_ml: float = math.nan
     """Upper end of the interval."""
+    novelty: float = math.nan
+    """How unlike the model's training input this observation is (:mod:`training.novelty`;
+    NaN: the checkpoint has no novelty calibration, or no volume)."""
+    novel: bool = False
+    """``novelty`` is above the checkpoint's calibrated threshold: the estimate is not to be
+    trusted."""
 
 
 def _check_info(path: Path, info: ModelInfo) -> None:
@@ -176,6 +183,9 @@ class Estimator:
         self.min_latency_s = min_latency_s
         """Every estimate takes at least this long (wall clock, s): the latency of a slower
         computer, to see what a missed tactile period does (0: as fast as it runs)."""
+        self.novelty = None if info.novelty is None else Novelty.from_dict(info.novelty)
+        """The checkpoint's novelty calibration (None: it has none; every estimate's novelty
+        is NaN and none is flagged)."""
 
     @classmethod
     def load(
@@ -291,6 +301,41 @@ class Estimator:
         top = self.info.max_volume_ml
         return min(max(volume_ml - h, 0.0), top), min(max(volume_ml + h, 0.0), top)
 
+    @property
+    def skins(self) -> list[str]:
+        """The skins (``sensor_id``) the model was trained on; empty: not known."""
+        return list(self.info.skins)
+
+    def unfamiliar_skins(self, skins: set[str] | list[str] | tuple[str, ...]) -> list[str]:
+        """Those of ``skins`` the model was not trained on (none when it does not read the
+        skin, or its training skins are not known)."""
+        if not self.uses_tactile or not self.info.skins:
+            return []
+        return sorted(set(skins) - set(self.info.skins) - {""})
+
+    def novelty_of(
+        self,
+        tactile_ut: np.ndarray,
+        baseline_ut: np.ndarray | None,
+        grip_force_n: np.ndarray | float | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Novelty scores and flags of ``(N, 27)`` tactile frames (:mod:`training.novelty`),
+        the input prepared as the model's tactile branch gets it; NaN and False without a
+        calibration."""
+        frames = np.atleast_2d(np.asarray(tactile_ut, dtype=np.float32))
+        if self.novelty is None or not self.uses_tactile:
+            return np.full(len(frames), math.nan), np.zeros(len(frames), bool)
+        x = prepare_tactile(
+            frames,
+            baseline_ut if self.needs_baseline else None,
+            mode=self.info.tactile_input,
+            mean=self.info.tactile_mean,
+            std=self.info.tactile_std,
+            grip_force_n=grip_force_n if self.reads_grip_force else None,
+        ).numpy()
+        scores = self.novelty.scores(x)
+        return scores, ~(scores <= self.novelty.threshold)
+
     def _warm_up(self) -> None:
         side = self.info.stored_size
         image = np.zeros((side[0], side[1], 3), np.uint8) if self.uses_image else None
@@ -342,4 +387,8 @@ class Estimator:
             time.sleep(self.min_latency_s - latency / 1e9)
             latency = time.perf_counter_ns() - t0
         low, high = self.interval(volume_ml)
-        return Estimate(volume_ml, probs, latency, input_time_ns, low, high)
+        novelty, novel = math.nan, False
+        if tactile_ut is not None and math.isfinite(volume_ml):
+            scores, flags = self.novelty_of(tactile_ut, baseline_ut, grip_force_n)
+            novelty, novel = float(scores[0]), bool(flags[0])
+        return Estimate(volume_ml, probs, latency, input_time_ns, low, high, novelty, novel)

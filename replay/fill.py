@@ -41,7 +41,7 @@ from recorder.batch_folder import (
     sigint_stops,
     write_settings_file,
 )
-from recorder.protocol import Manipulation, ProtocolResult, StopSignal, run_trial
+from recorder.protocol import Manipulation, ProtocolResult, StopSignal, run_trial, start_volume
 from recorder.session import RecordingConfig, TrialResult, record_trial
 from replay.closed_loop import GRASP_SOURCE as GRASP_SOURCE
 from replay.closed_loop import GRIP_SPEED_M_S as GRIP_SPEED_M_S
@@ -56,6 +56,7 @@ from replay.fill_results import StepTimer, event_counts, log_ground_truth, run_l
 from replay.fill_results import summarise as summarise
 from replay.filters import FilterConfig
 from replay.pipeline import Pipeline
+from replay.safety import pour_guard
 from rigs.rig import Rig, TrialSpec
 from schemas import topics as T
 from schemas.cli import CountProgress
@@ -130,10 +131,20 @@ def run_fill(
 
     def protocol(rig_: Rig, spec_: TrialSpec, **kwargs: Any) -> ProtocolResult:
         nonlocal loop, timer
+        info = kwargs.get("trial_info") or {}
+        assert rig_.pump is not None  # a fill spec runs on a rig with a pump
+        guard = pour_guard(
+            uses_tactile=estimator.uses_tactile,
+            uses_image=estimator.uses_image,
+            interval_ml=estimator.interval_ml,
+            start_ml=start_volume(spec_, info) or 0.0,
+            tolerance_frac=rig_.pump.calibration_tolerance_frac,
+        )
         pipeline = Pipeline(
             estimator,
+            guard=guard,
             target_ml=spec_.target_ml,
-            plans=plans_for(kwargs.get("trial_info") or {}),
+            plans=plans_for(info),
             filter_config=filter_config,
             stop_rule=stop_rule,
             stop_lead_s=stop_lead_s,
@@ -178,7 +189,11 @@ def run_fill(
         filtered=filter_config is not None,
         flow_ml_s=spec.flow_ml_s,
         plan_changes=changes,
-        reason="" if result.ok else (str(result.error) if result.error else result.outcome.reason),
+        reason=(
+            (result.protocol.fill_stop_reason if result.protocol else "")
+            if result.ok
+            else (str(result.error) if result.error else result.outcome.reason)
+        ),
         final_source=source,
         stop_ground_truth_ml=at_stop,
         stop_low_ml=None if pump is None else pump.stopped_at_low_ml,

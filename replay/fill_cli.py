@@ -19,12 +19,13 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from replay import cli_common
-from replay.cli_common import fill_stop_words, fmt
+from replay.cli_common import EARLY_STOPS, fill_stop_words, fmt
 from rigs.factory import check_rig_options
 from schemas.cli import (
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    EXIT_PROBLEMS,
     ArgumentParser,
     option_values,
     run,
@@ -278,7 +279,14 @@ def _fill(argv: Sequence[str] | None) -> int:
     if stopped is None:
         if not summary["runs_detail"]:
             print(f"vt-fill: nothing to do: {cfg.out} already holds the batch", file=sys.stderr)
-        return EXIT_OK
+        early = [r for r in summary["runs_detail"] if r["fill_stop"] in EARLY_STOPS]
+        for r in early:
+            print(
+                f"vt-fill: {r['log']}: pump stopped early ({fill_stop_words(r['fill_stop'])}): "
+                f"{r['reason']}",
+                file=sys.stderr,
+            )
+        return EXIT_PROBLEMS if early else EXIT_OK
     if stopped["status"] == "interrupted":
         where = (
             " before the next fill"
@@ -336,7 +344,7 @@ def _variant_line(name: str, v: dict[str, Any]) -> str:
 def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
     """``-v``: one line per fill of this invocation."""
     return [
-        f"  {r['path']}: {r['status']}, stopped by {fill_stop_words(r['fill_stop'])}, "
+        f"  {r['log']}: {r['status']}, stopped by {fill_stop_words(r['fill_stop'])}, "
         f"grasp plans: {', '.join(r['plan_changes']) or 'none'}"
         for r in runs
     ]

@@ -103,7 +103,9 @@ class FillRun:
     flow_ml_s: float | None
     plan_changes: list[str] = field(default_factory=list)
     reason: str = ""
-    """Why a trial that did not complete ended (the device or write error, the interrupt)."""
+    """Why a trial that did not complete ended (the device or write error, the interrupt), or
+    why a complete one's pump was stopped before the controller reached the target (a safety
+    stop or a limit)."""
     final_source: str = ""
     """Where Vg comes from: ``rig`` (the trial outcome's measured volume: the simulator's exact
     one), ``log`` (the log's last ground-truth sample), "" (none)."""
@@ -317,4 +319,5 @@ def run_line(trial_id: str, run: FillRun) -> str:
         f"{f(run.stop_estimate_ml)}{interval} ml against {f(run.stop_ground_truth_ml)} ml "
         f"(error {f(run.estimate_error_at_stop_ml)} ml); slips {run.slips}, "
         f"deformation {run.deformations}; missed periods {run.missed_periods}/{run.steps}"
+        + (f"; {run.reason}" if run.reason else "")
     )

@@ -39,6 +39,7 @@ from replay.controllers import GraspController, GraspPlan, GraspPlans, PumpContr
 from replay.estimator import Estimate, Estimator
 from replay.filters import FilterConfig, VolumeKalman
 from replay.player import Step
+from replay.safety import GuardStop, PourGuard
 from schemas.tactile import BASELINE_PHASE, GLITCH_JUMP_UT, despike
 from training.inference import forward_batch, model_image, volumes_from_outputs
 
@@ -75,6 +76,8 @@ class StepInputs:
     """(27,) float32 microtesla (None for a model without tactile input)."""
     baseline_ut: np.ndarray | None = None
     """The grasp's ``(27,)`` pre-contact baseline, microtesla (a model on the tared input)."""
+    sensor_stop: GuardStop | None = None
+    """A frozen sensor seen at this fill step (:meth:`replay.safety.PourGuard.sensors`)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +98,11 @@ class Decision:
     control_low_ml: float = math.nan
     """The checkpoint's interval around ``control_ml`` (NaN without one)."""
     control_high_ml: float = math.nan
+    guard_stop: GuardStop | None = None
+    """Why the pour's guard stopped the pump at this step (:mod:`replay.safety`); the pump
+    command is then False."""
+    delivered_ml: float = math.nan
+    """What the pump had delivered since the fill started (commanded flow x time), ml."""
 
     @property
     def estimated(self) -> bool:
@@ -117,8 +125,14 @@ class Pipeline:
         stop_lead_s: float = 0.0,
         stop_confirm: int = 1,
         grip_settle_s: float = GRIP_SETTLE_S,
+        guard: PourGuard | None = None,
     ) -> None:
         self.estimator = estimator
+        self.guard = guard
+        """The pour's safety checks during the fill (None: the pump law alone)."""
+        self.delivered_ml = 0.0
+        """The commanded flow integrated over the fill's steps while the pump ran, ml."""
+        self._delivered_ns: int | None = None
         self.pump = (
             None
             if target_ml is None
@@ -205,15 +219,18 @@ class Pipeline:
         the model reads has been logged. Raises :class:`NoBaselineError` at a held step of a
         tared model whose grasp has no pre-contact baseline.
         """
+        sensor_stop = None
+        if self.guard is not None and step.phase == FILL_PHASE:
+            sensor_stop = self.guard.sensors(step.tactile_ut, step.image)
         step = self._despike(step)
         self.observe(step)
         est = self.estimator
         if step.phase not in HELD_PHASES:
-            return StepInputs(step, runs=False)
+            return StepInputs(step, runs=False, sensor_stop=sensor_stop)
         if est.uses_image and step.image is None:
-            return StepInputs(step, runs=False)
+            return StepInputs(step, runs=False, sensor_stop=sensor_stop)
         if est.reads_grip_force and not math.isfinite(step.grip_force_n):
-            return StepInputs(step, runs=False)
+            return StepInputs(step, runs=False, sensor_stop=sensor_stop)
         baseline = None
         if est.needs_baseline:
             baseline = self.baseline.baseline_ut()
@@ -229,6 +246,7 @@ class Pipeline:
             image=step.image if est.uses_image else None,
             tactile_ut=step.tactile_ut if est.uses_tactile else None,
             baseline_ut=baseline,
+            sensor_stop=sensor_stop,
         )
 
     def estimate(self, inputs: StepInputs) -> Estimate:
@@ -292,6 +310,9 @@ class Pipeline:
         probs = None
         if info.config.has_cls:
             probs = torch.softmax(heads["logits"].float(), dim=1).cpu().numpy()
+        novelty, novel = np.full(len(runs), math.nan), np.zeros(len(runs), bool)
+        if est.uses_tactile and tactile is not None:
+            novelty, novel = est.novelty_of(tactile.numpy(), baseline, grip)
         latency = (time.perf_counter_ns() - t0) // len(runs)
         made = iter(range(len(runs)))
         out = []
@@ -303,7 +324,18 @@ class Pipeline:
             volume = float(volumes[k])
             low, high = est.interval(volume)
             row = None if probs is None else probs[k]
-            out.append(Estimate(volume, row, latency, i.step.time_ns, low, high))
+            out.append(
+                Estimate(
+                    volume,
+                    row,
+                    latency,
+                    i.step.time_ns,
+                    low,
+                    high,
+                    float(novelty[k]),
+                    bool(novel[k]),
+                )
+            )
         return out
 
     def _images(self, jpegs: list[bytes]) -> torch.Tensor:
@@ -346,10 +378,23 @@ class Pipeline:
             control = estimate.volume_ml
         low, high = self.estimator.interval(control)
         pump_command = None
+        guard_stop = None
+        delivered = math.nan
+        if step.phase == FILL_PHASE:
+            delivered = self._deliver(step)
+            if self.guard is not None:
+                guard_stop = self.guard.step(
+                    sensor_stop=inputs.sensor_stop,
+                    estimate_ml=estimate.volume_ml,
+                    novel=estimate.novel,
+                    delivered_ml=delivered,
+                )
         if self.pump is not None and step.phase == FILL_PHASE:
             pump_command = self.pump.step(
                 control, time_ns=step.time_ns, low_ml=low, high_ml=high, flow_ml_s=step.flow_ml_s
             )
+            if self.guard is not None and self.guard.stopped is not None:
+                pump_command = False  # the guard's stop holds for the rest of the fill
         change = None
         if held and math.isfinite(control):
             change = self.grasp.step(control, time_ns=step.time_ns)
@@ -357,8 +402,30 @@ class Pipeline:
                 self._plan_changed_ns = step.time_ns
                 self._coast_ml, self._coast_ns = control, step.time_ns
         return Decision(
-            step, estimate, filtered, control, pump_command, change, self.grasp.current, low, high
+            step,
+            estimate,
+            filtered,
+            control,
+            pump_command,
+            change,
+            self.grasp.current,
+            low,
+            high,
+            guard_stop,
+            delivered,
         )
+
+    def _deliver(self, step: Step) -> float:
+        """:attr:`delivered_ml` after this fill step: the commanded flow of the pump state
+        published before it, over the time since the previous fill step (a step's pump state
+        holds from the step before)."""
+        since = self._delivered_ns
+        if since is None:  # the fill's first step: from the fill's phase event on
+            since = step.phase_since_ns if step.phase_since_ns is not None else step.time_ns
+        if step.pump_on and math.isfinite(step.flow_ml_s):
+            self.delivered_ml += max(step.flow_ml_s, 0.0) * max(step.time_ns - since, 0) * 1e-9
+        self._delivered_ns = step.time_ns
+        return self.delivered_ml
 
     def _coast(self, step: Step) -> float:
         """The volume at the last plan change plus the commanded flow since, while the pump

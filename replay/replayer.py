@@ -54,6 +54,10 @@ def estimate_message(decision: Decision, *, model_id: str) -> VolumeEstimate:
         class_probabilities=[] if est.class_probabilities is None else est.class_probabilities,
         model_id=model_id,
         latency_ns=est.latency_ns,
+        low_ml=est.low_ml,
+        high_ml=est.high_ml,
+        novelty=est.novelty,
+        novel=est.novel,
     )
 
 
@@ -92,6 +96,22 @@ class ReplayResult:
     baseline_short: bool = False
     batch: int = 1
     """Estimator steps per network call (1: one step at a time)."""
+    novelty: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Each step's novelty score (NaN: not estimated, or no novelty calibration)."""
+    novel: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    """Each step's novelty flag."""
+    guard_stop: str | None = None
+    """Why the pour's guard would have stopped the pump (:mod:`replay.safety`), or None."""
+    guard_stop_time_ns: int | None = None
+    skins: tuple[str, ...] = ()
+    """The log's skin ids (its tactile frames' ``sensor_id``)."""
+
+    def novel_fraction(self) -> float | None:
+        """Share of the stable estimated steps flagged as novel (None: none, or no calibration)."""
+        if self.novelty.shape != self.estimate_ml.shape:
+            return None
+        mask = self.stable & np.isfinite(self.novelty)
+        return float(np.mean(self.novel[mask])) if mask.any() else None
 
     @property
     def stop_ground_truth_ml(self) -> float | None:
@@ -149,6 +169,11 @@ class ReplayResult:
             "interval_ml": self.interval_ml,
             "interval_level": self.interval_level,
             "interval_coverage": self.coverage(),
+            "novel_fraction": self.novel_fraction(),
+            "guard_stop": self.guard_stop,
+            "guard_stop_time_s": None
+            if self.guard_stop_time_ns is None
+            else (self.guard_stop_time_ns - int(self.times_ns[0])) / 1e9,
             "tactile_input": self.tactile_input,
             "baseline_frames": self.baseline_frames,
             "baseline_short": self.baseline_short,
@@ -185,6 +210,9 @@ def show_decision(view: ReplayView, decision: Decision, *, target_ml: float | No
         view.class_probabilities(CLASS_PROBS, t, est.class_probabilities)
     if decision.estimate.latency_ns:
         view.scalar("/estimator/latency_ms", t, decision.estimate.latency_ns / 1e6)
+    if math.isfinite(est.novelty):
+        view.scalar("/estimator/novelty", t, est.novelty)
+        view.scalar("/estimator/novel", t, 1.0 if est.novel else 0.0)
 
 
 BATCH_STEPS = 128
@@ -210,9 +238,12 @@ class _Collected:
     gt_ml: list[float] = field(default_factory=list)
     events: list[EventMark] = field(default_factory=list)
     last_ml: float = 0.0
+    skins: set[str] = field(default_factory=set)
 
     def message(self, item: LogMessage) -> None:
-        if item.topic == T.GROUND_TRUTH:
+        if item.topic == T.TACTILE:
+            self.skins.add(item.message.sensor_id)
+        elif item.topic == T.GROUND_TRUTH:
             self.gt_times.append(item.log_time_ns)
             self.gt_ml.append(item.message.volume_ml)
         elif item.topic == T.EVENTS:
@@ -336,4 +367,9 @@ def replay_log(
         baseline_frames=pipeline.baseline.frames,
         baseline_short=pipeline.baseline.short,
         batch=1 if one_by_one else batch,
+        novelty=np.asarray([d.estimate.novelty for d in decisions], dtype=np.float64),
+        novel=np.asarray([d.estimate.novel for d in decisions], dtype=bool),
+        guard_stop=next((d.guard_stop.reason for d in decisions if d.guard_stop), None),
+        guard_stop_time_ns=next((d.step.time_ns for d in decisions if d.guard_stop), None),
+        skins=tuple(sorted(run.skins)),
     )

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from rigs.rig import Rig
 from schemas.errors import ConfigError
@@ -62,3 +63,20 @@ def make_rig(
     from rigs.hardware import HardwareRig
 
     return HardwareRig(rig_config)
+
+
+def pump_tolerance_frac(rig: str, rig_config: Mapping[str, Any]) -> float | None:
+    """The stated calibration tolerance of the pump a trial log's rig config describes
+    (:attr:`rigs.rig.Pump.calibration_tolerance_frac`): the hardware ``[pump]
+    calibration_tolerance_frac``, or the simulated pump's from its calibration spread. None
+    when the config names no pump."""
+    pump = rig_config.get("pump")
+    if not isinstance(pump, Mapping):
+        return None
+    if rig == "sim":
+        from rigs.sim.config_sections import CALIBRATION_TOLERANCE_SD
+
+        sd = pump.get("calibration_sd_frac")
+        return CALIBRATION_TOLERANCE_SD * float(sd) if isinstance(sd, int | float) else None
+    value = pump.get("calibration_tolerance_frac")
+    return float(value) if isinstance(value, int | float) else None

@@ -110,17 +110,25 @@ class VolumeSample(_message.Message):
     def __init__(self, sample_time_ns: _Optional[int] = ..., volume_ml: _Optional[float] = ..., source: _Optional[_Union[VolumeSample.Source, str]] = ...) -> None: ...
 
 class VolumeEstimate(_message.Message):
-    __slots__ = ("input_time_ns", "volume_ml", "filtered_volume_ml", "class_probabilities", "model_id", "latency_ns")
+    __slots__ = ("input_time_ns", "volume_ml", "filtered_volume_ml", "class_probabilities", "model_id", "latency_ns", "low_ml", "high_ml", "novelty", "novel")
     INPUT_TIME_NS_FIELD_NUMBER: _ClassVar[int]
     VOLUME_ML_FIELD_NUMBER: _ClassVar[int]
     FILTERED_VOLUME_ML_FIELD_NUMBER: _ClassVar[int]
     CLASS_PROBABILITIES_FIELD_NUMBER: _ClassVar[int]
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     LATENCY_NS_FIELD_NUMBER: _ClassVar[int]
+    LOW_ML_FIELD_NUMBER: _ClassVar[int]
+    HIGH_ML_FIELD_NUMBER: _ClassVar[int]
+    NOVELTY_FIELD_NUMBER: _ClassVar[int]
+    NOVEL_FIELD_NUMBER: _ClassVar[int]
     input_time_ns: int
     volume_ml: float
     filtered_volume_ml: float
     class_probabilities: _containers.RepeatedScalarFieldContainer[float]
     model_id: str
     latency_ns: int
-    def __init__(self, input_time_ns: _Optional[int] = ..., volume_ml: _Optional[float] = ..., filtered_volume_ml: _Optional[float] = ..., class_probabilities: _Optional[_Iterable[float]] = ..., model_id: _Optional[str] = ..., latency_ns: _Optional[int] = ...) -> None: ...
+    low_ml: float
+    high_ml: float
+    novelty: float
+    novel: bool
+    def __init__(self, input_time_ns: _Optional[int] = ..., volume_ml: _Optional[float] = ..., filtered_volume_ml: _Optional[float] = ..., class_probabilities: _Optional[_Iterable[float]] = ..., model_id: _Optional[str] = ..., latency_ns: _Optional[int] = ..., low_ml: _Optional[float] = ..., high_ml: _Optional[float] = ..., novelty: _Optional[float] = ..., novel: _Optional[bool] = ...) -> None: ...

@@ -42,6 +42,7 @@ from torch import Tensor
 from schemas.errors import CheckpointError, DiskFullError
 from schemas.grip import check_window
 from training.model import ModelConfig, VisuoTactileNet, build_model
+from training.novelty import Novelty
 from training.preprocess import TACTILE_INPUTS
 from training.tensorfile import (
     DTYPE_NAMES,
@@ -120,6 +121,14 @@ class ModelInfo:
     n_train_pairs: int = 0
     n_train_trials: int = 0
     epochs: int = 0
+    skins: list[str] = field(default_factory=list)
+    """The tactile skins (``sensor_id``) of the training trials; empty: not known."""
+    novelty: dict[str, Any] | None = None
+    """The novelty calibration (:class:`training.novelty.Novelty` as a dict): the training
+    input's Gaussian and the threshold from held-out folds. None: the model has none."""
+    parent_model_id: str = ""
+    """The model this one was fine-tuned from (``vt-train --finetune``); "" for one trained
+    from scratch."""
     software_version: str = field(default_factory=software_version)
 
     @property
@@ -147,6 +156,8 @@ class ModelInfo:
             isinstance(roi, list) and len(roi) == 4 and all(isinstance(v, int) for v in roi)
         ):
             raise ValueError(f"camera region {roi!r} is not [x, y, width, height]")
+        if raw.get("novelty") is not None:
+            Novelty.from_dict(raw["novelty"])  # ValueError for a damaged calibration
         raw["config"] = ModelConfig.from_dict(raw["config"])
         raw["stored_size"] = tuple(raw["stored_size"])
         raw["image_mean"] = tuple(raw["image_mean"])

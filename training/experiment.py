@@ -31,6 +31,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,10 +42,10 @@ import torch
 from schemas.errors import ConfigError, DiskFullError
 from schemas.tactile import N_CHANNELS
 from training.calibration import calibration_images
-from training.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from training.checkpoint import ModelInfo, load_checkpoint, read_checkpoint, save_checkpoint
 from training.compose import compose_variant
 from training.curves import plot_curves
-from training.data import LoadedDataset, load_dataset, with_train_only
+from training.data import LoadedDataset, load_dataset, tactile_inputs, with_train_only
 from training.ddp import DistContext
 from training.folds import Fold, add_to_training, make_folds
 from training.held_out import (
@@ -62,8 +63,9 @@ from training.held_out import (
 from training.jsonfile import write_json
 from training.metrics import FoldMetrics, IntervalCheck
 from training.model import ModelConfig
+from training.novelty import Novelty
 from training.plan import ExperimentPlan, Variant
-from training.preprocess import TACTILE_INPUTS
+from training.preprocess import TACTILE_INPUTS, normalise_tactile
 from training.progress import JobProgress, model_kind
 from training.reference import ReferenceResult
 from training.run_folder import (
@@ -131,6 +133,7 @@ def _run_variant(
             job,
             result.interval,
             fusion_weight=result.fusion_weight,
+            folds=folds,
         )
         _model_done(plan, ctx, job)
     if ctx.is_main:
@@ -244,6 +247,7 @@ def _final_model(
     interval: IntervalCheck | None = None,
     *,
     fusion_weight: float | None = None,
+    folds: Sequence[Fold] = (),
 ) -> list[dict[str, Any]]:
     """The variant trained on all data, saved as ``<variant>/model.ckpt`` with the
     cross-validated interval's half-width (``interval_ml``, None when it is not finite or
@@ -282,6 +286,7 @@ def _final_model(
         info.interval_level = float(interval.level)
     if fusion_weight is not None and spec.config.fusion == "late":
         model.fusion_weight.fill_(fusion_weight)
+    describe_inputs(info, data, folds)
     if ctx.is_main:
         save_checkpoint(ckpt, model, info, calibration=calibration_images(data, all_rows, info))
         last = history[-1] if history else {}
@@ -465,3 +470,16 @@ def _run_all(
     if ctx.is_main:
         write_tables(plan, data, results, refs)
     return results
+
+
+def describe_inputs(info: ModelInfo, data: LoadedDataset, folds: Sequence[Fold]) -> None:
+    """What a checkpoint says about its training input beyond the statistics: the skins it was
+    recorded with, and for a model with a tactile branch the novelty calibration of that
+    input on ``folds`` (:mod:`training.novelty`; none without folds)."""
+    info.skins = data.manifest.sensor_ids
+    if not info.config.uses_tactile or not folds:
+        return
+    grip = info.config.tactile_inputs == N_CHANNELS + 1
+    raw = tactile_inputs(data.pairs, None, info.tactile_input, grip=grip)
+    x = normalise_tactile(raw, info.tactile_mean, info.tactile_std).numpy()
+    info.novelty = Novelty.build(x, [(f.train, f.test) for f in folds]).to_dict()

@@ -13,7 +13,7 @@ from recorder.cli import check_main
 from replay.cli import fill_main, replay_main
 from schemas.log import open_log
 from schemas.validate import check_log, find_logs
-from tests.support.replay import record_sim_fill, tiny_checkpoint
+from tests.support.replay import FILLED, record_sim_fill, tiny_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def test_a_fill_batch_folder_passes(
 ) -> None:
     out = tmp_path / "fills"
     argv = ["--model", str(ckpt), "--target-ml", "20", "--flow-ml-s", "15", "--hold-s", "0"]
-    assert fill_main([*argv, "--out", str(out), "-q"]) == 0
+    assert fill_main([*argv, "--out", str(out), "-q"]) in FILLED
     capsys.readouterr()
     assert check_main([str(out), "-q"]) == 0
     assert capsys.readouterr().out == ""

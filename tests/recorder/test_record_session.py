@@ -17,6 +17,7 @@ from recorder.protocol import (
     ProtocolConfig,
     ProtocolResult,
     StopSignal,
+    fill_bound_ml,
     fill_safety_limit_ml,
     set_pump,
 )
@@ -127,22 +128,28 @@ def test_fill_controller_sees_every_tactile_frame_and_reaches_the_pump_at_once(
     assert target_ml <= log.outcome.final_measured_volume_ml < target_ml + 10.0
 
 
-def test_a_controller_that_never_finishes_is_stopped_at_the_safety_limit(
+def test_a_controller_that_never_finishes_is_stopped_at_the_pumps_bound(
     rig: SimRig, tmp_path: Path
 ) -> None:
     spec = _spec(scenario="fill", volume_ml=100.0, target_ml=120.0, flow_ml_s=20.0, hold_s=0.0)
     result = record_trial(rig, spec, tmp_path / "f.mcap", fill_controller=lambda r, t, f: False)
     assert result.protocol is not None and result.protocol.fill_stop == "volume_limit"
     assert rig.pump is not None
-    # 150 ml x (1 + 4 x the simulated pump's 3 % calibration spread), the start included
-    limit_ml = fill_safety_limit_ml(150.0, rig.pump.calibration_tolerance_frac)
-    assert limit_ml == pytest.approx(168.0)
-    assert result.protocol.pumped_ml == pytest.approx(limit_ml - 100.0, abs=20.0 * 0.1 + 0.01)
+    tolerance = rig.pump.calibration_tolerance_frac
+    # the fixed limit: 150 ml x (1 + 4 x the simulated pump's 3 % calibration spread)
+    assert fill_safety_limit_ml(150.0, tolerance) == pytest.approx(168.0)
+    # the bound relative to the target is lower here: 20 ml to go, times 1.12
+    bound = fill_bound_ml(120.0, 100.0, tolerance)
+    assert bound == pytest.approx(22.4)
+    assert result.protocol.pumped_ml == pytest.approx(bound, abs=20.0 * 0.1 + 0.01)
+    assert "delivered its bound" in result.protocol.fill_stop_reason
     log = open_log(result.path)
     notes = [
         m.message.text for m in log.messages([T.EVENTS]) if m.message.kind == TrialEvent.ANNOTATION
     ]
-    assert any("safety limit" in n for n in notes)
+    assert any("delivered its bound" in n for n in notes)
+    assert log.outcome is not None and log.outcome.status == "complete"
+    assert "delivered its bound" in log.outcome.reason
     pumps = [m.message for m in log.messages([T.PUMP_STATE])]
     assert isinstance(pumps[-1], PumpState) and not pumps[-1].on
 

@@ -11,7 +11,7 @@ import pytest
 from recorder.batch import trial_seed
 from replay.cli import fill_main
 from schemas.log import open_log
-from tests.support.replay import sim_tactile_checkpoint
+from tests.support.replay import FILLED, sim_tactile_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -30,8 +30,8 @@ def _argv(ckpt: Path, out: Path, *extra: str) -> list[str]:
 def test_fill_ids_name_the_batch_so_two_batches_never_collide(work: Path) -> None:
     ckpt = sim_tactile_checkpoint(work)
     a, b = work / "a", work / "b"
-    assert fill_main(_argv(ckpt, a, "--target", "20", "--seed", "3")) == 0
-    assert fill_main(_argv(ckpt, b, "--target", "30", "--seed", "3")) == 0
+    assert fill_main(_argv(ckpt, a, "--target", "20", "--seed", "3")) in FILLED
+    assert fill_main(_argv(ckpt, b, "--target", "30", "--seed", "3")) in FILLED
     meta_a, meta_b = (
         open_log(a / "fill_0000.mcap").metadata,
         open_log(b / "fill_0000.mcap").metadata,
@@ -51,7 +51,7 @@ def test_resume_continues_the_batch_and_refuses_other_settings(
 ) -> None:
     ckpt = sim_tactile_checkpoint(work)
     out = work / "resumed"
-    assert fill_main(_argv(ckpt, out, "--target", "20", "--seed", "5")) == 0
+    assert fill_main(_argv(ckpt, out, "--target", "20", "--seed", "5")) in FILLED
     first = (out / "fill_0000.mcap").stat().st_mtime_ns
     capsys.readouterr()
     # without --resume the folder is refused; with other settings too
@@ -65,7 +65,7 @@ def test_resume_continues_the_batch_and_refuses_other_settings(
     assert "--filter contradicts" in capsys.readouterr().err
     # options left out take the batch's values
     argv = ["--model", str(ckpt), "--out", str(out), "--runs", "2", "--resume", "--threads", "1"]
-    assert fill_main([*argv, "--json", str(work / "resumed.json")]) == 0
+    assert fill_main([*argv, "--json", str(work / "resumed.json")]) in FILLED
     # the fill's line counts what this run does (the one pending fill) and gives the ETA
     shown = capsys.readouterr().out
     assert "[1/1] " in shown and "; ETA 0s" in shown, shown
@@ -76,14 +76,14 @@ def test_resume_continues_the_batch_and_refuses_other_settings(
     assert second.trial_id == f"{summary['batch_id']}-0001" and second.seed == trial_seed(5, 1)
     assert second.target_volume_ml == 20.0
     capsys.readouterr()
-    assert fill_main([*argv]) == 0
+    assert fill_main([*argv]) in FILLED
     assert "nothing to do" in capsys.readouterr().err
 
 
 def test_resume_stops_at_a_fill_cut_short(work: Path, capsys: pytest.CaptureFixture[str]) -> None:
     ckpt = sim_tactile_checkpoint(work)
     out = work / "cut"
-    assert fill_main(_argv(ckpt, out, "--target", "20")) == 0
+    assert fill_main(_argv(ckpt, out, "--target", "20")) in FILLED
     (out / ".fill_0001.mcap.partial").write_bytes(b"\x89MCAP0\r\n")
     assert fill_main(_argv(ckpt, out, "--runs", "2", "--resume")) == 2
     err = capsys.readouterr().err
@@ -122,7 +122,7 @@ def _beside_the_papers_law(
     for out, extra in zip(outs, ((), law), strict=True):
         summary = work / f"{out.name}.json"
         argv = _argv(ckpt, out, "--target", "30", "--seed", "4", "--json", str(summary), *extra)
-        assert fill_main(argv) == 0
+        assert fill_main(argv) in FILLED
         summaries.append(json.loads(summary.read_text()))
     return outs, summaries
 

@@ -26,7 +26,12 @@ from schemas.errors import CheckpointError
 from schemas.log import open_log
 from schemas.metadata import TrialOutcome
 from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES, pre_contact_baseline
-from tests.support.replay import sim_grip_checkpoint, sim_tactile_checkpoint, tared_checkpoint
+from tests.support.replay import (
+    FILLED,
+    sim_grip_checkpoint,
+    sim_tactile_checkpoint,
+    tared_checkpoint,
+)
 from tests.support.training import one_thread  # noqa: F401  (one torch thread in this module)
 from training.inference import predict
 
@@ -153,7 +158,7 @@ def test_a_closed_loop_fill_captures_the_baseline_live_as_a_replay_does(
         "--model", str(tared), "--target", "40", "--flow-ml-s", "10", "--hold-s", "0.3",
         "--out", str(out), "--threads", "1", "--seed", "5", "--json", str(summary),
     ]  # fmt: skip
-    assert fill_main(argv) == 0
+    assert fill_main(argv) in FILLED
     (run,) = json.loads(summary.read_text())["runs_detail"]
     live_log = out / "fill_0000.mcap"
     log = open_log(live_log)
@@ -270,7 +275,7 @@ def test_a_closed_loop_fill_feeds_the_grip_force_a_replay_would(work: Path) -> N
         "--model", str(ckpt), "--target", "40", "--flow-ml-s", "10", "--hold-s", "0.3",
         "--out", str(out), "--threads", "1", "--seed", "5",
     ]  # fmt: skip
-    assert fill_main(argv) == 0
+    assert fill_main(argv) in FILLED
     live_log = out / "fill_0000.mcap"
     replayed = work / "grip_replayed.mcap"
     argv = [str(live_log), "--model", str(ckpt), "--out", str(replayed), "--threads", "1"]

@@ -17,7 +17,7 @@ from replay.cli import fill_main
 from replay.estimator import Estimator
 from schemas.errors import ConfigError
 from schemas.metadata import MAX_VOLUME_ML
-from tests.support.replay import sim_tactile_checkpoint
+from tests.support.replay import FILLED, sim_tactile_checkpoint
 from training.checkpoint import load_checkpoint, save_checkpoint
 from training.inference import model_image
 from training.runtime_names import AUTO, RUNTIMES
@@ -150,7 +150,7 @@ def _fill(ckpt: Path, root: Path, *extra: str) -> dict:
         "--model", str(ckpt), "--target", "20", "--flow-ml-s", "10", "--hold-s", "0.2",
         "--out", str(root / "fills"), "--json", str(summary), "--threads", "1", "-q", *extra,
     ]  # fmt: skip
-    assert fill_main(argv) == 0
+    assert fill_main(argv) in FILLED
     return json.loads(summary.read_text())
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from replay.cli import fill_main, replay_main
+from replay.cli_common import EARLY_STOPS
 from replay.player import ground_truth_at, ground_truth_series
 from schemas import topics as T
 from schemas.log import open_log
@@ -40,11 +41,16 @@ def fills(work: Path) -> tuple[Path, dict]:
     out, summary = work / "fills", work / "fills.json"
     argv = [
         "--rig", "sim", "--model", str(ckpt), "--target", str(TARGET_ML), "--runs", "2",
-        "--flow-ml-s", "10", "--hold-s", "0.5", "--out", str(out), "--seed", "4",
+        "--flow-ml-s", "15", "--hold-s", "0.5", "--out", str(out), "--seed", "4",
         "--json", str(summary), "--threads", "1",
     ]  # fmt: skip
-    assert fill_main(argv) == 0
-    return out, json.loads(summary.read_text())
+    code = fill_main(argv)
+    result = json.loads(summary.read_text())
+    # the tiny model may leave a fill to the pump's bound: vt-fill then says so with exit 1
+    early = [r for r in result["runs_detail"] if r["fill_stop"] in EARLY_STOPS]
+    assert code == (1 if early else 0)
+    assert all(r["reason"] for r in early)
+    return out, result
 
 
 def test_fills_are_ordinary_logs_that_pass_vt_check(fills: tuple[Path, dict]) -> None:
@@ -186,9 +192,11 @@ def test_camera_options_override_the_choice(work: Path, capsys: pytest.CaptureFi
         "--model", str(ckpt), "--target", "20", "--flow-ml-s", "15", "--hold-s", "0",
         "--out", str(out), "--threads", "1", "--camera", "--json", str(summary),
     ]  # fmt: skip
-    assert fill_main(argv) == 0
+    code = fill_main(argv)
+    result = json.loads(summary.read_text())
+    assert code == (1 if result["runs_detail"][0]["fill_stop"] in EARLY_STOPS else 0)
     assert "camera off" not in capsys.readouterr().out
-    assert json.loads(summary.read_text())["camera"] is True
+    assert result["camera"] is True
     assert open_log(out / "fill_0000.mcap").counts()[T.CAMERA] > 10
     image_model = tiny_checkpoint(work)
     argv = ["--model", str(image_model), "--target", "20", "--out", str(work / "nocam")]

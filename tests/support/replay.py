@@ -32,6 +32,11 @@ a tenth of the rate), whatever the ``cpu`` preset's is: a few epochs on two tria
 model whose output moves with each of its inputs."""
 
 BIN = Path(sys.executable).parent
+
+FILLED = (0, 1)
+"""vt-fill's exit codes when it ran its fills: 1 when the pump's guard or bound stopped one
+early. The tiny test models underestimate at some volumes, and tests of the batch machinery
+do not judge the model (tests/replay/test_replay_safety.py judges the stops)."""
 _CACHE: dict[tuple[str, str, int], Path] = {}
 
 
