@@ -23,6 +23,7 @@ from rigs.sim.config_sections import (
     LiquidConfig,
     SimArmConfig,
     SimCameraConfig,
+    SimFaultsConfig,
     SimGripperConfig,
     SimPumpConfig,
     SkinConfig,
@@ -39,6 +40,7 @@ __all__ = [
     "SimArmConfig",
     "SimCameraConfig",
     "SimConfig",
+    "SimFaultsConfig",
     "SimGripperConfig",
     "SimPumpConfig",
     "SkinConfig",
@@ -66,6 +68,8 @@ class SimConfig:
     skin: SkinConfig = field(default_factory=SkinConfig)
     arm: SimArmConfig = field(default_factory=SimArmConfig)
     camera: SimCameraConfig = field(default_factory=SimCameraConfig)
+    faults: SimFaultsConfig = field(default_factory=SimFaultsConfig)
+    """Injected sensor faults (``rigs.sim.faults``); none by default."""
 
     @classmethod
     def from_dict(
@@ -148,3 +152,11 @@ def _validate(c: SimConfig, source: str, table: str) -> None:
         if not ok:
             value = getattr(getattr(c, section), key)
             raise fail(source, where(section), key, problem, value)
+    faults = c.faults
+    for key, other, what in (
+        ("skin_silent_s", "skin_silent_after_s", "how long no tactile frame comes"),
+        ("skin_silent_after_s", "skin_silent_s", "when the silence starts"),
+    ):
+        if getattr(faults, key) is None and getattr(faults, other) is not None:
+            problem = f"is needed with {other}: write {key} = SECONDS ({what}), or leave both out"
+            raise fail(source, where("faults"), key, problem)

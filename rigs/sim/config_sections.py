@@ -240,3 +240,29 @@ class SimCameraConfig:
     cup_color_bgr: tuple[int, int, int] = setting((225, 228, 230), low=0, high=255)
     cup_opacity: float = fraction(0.3)
     frame_id: str = "camera"
+
+
+def fault_time(default: float | None = None) -> Any:
+    """A fault's start, seconds after the trial's pump is first switched on; None (TOML:
+    ``"off"``, or the key left out) = the fault never happens."""
+    return setting(default, low=0, none_word="off")
+
+
+@dataclass(slots=True)
+class SimFaultsConfig:
+    """Sensor faults injected into a trial, to test the closed loop's fail-safes; all off.
+
+    Times are seconds after the pump is first switched on in the trial (the log time of the
+    first ``PumpState`` with ``on``); a trial whose pump never runs has no faults. With every
+    key off the rig is the rig without faults, byte for byte."""
+
+    skin_freeze_after_s: float | None = fault_time()
+    """From then on every tactile frame repeats the last one before it (frozen firmware)."""
+    skin_silent_after_s: float | None = fault_time()
+    """No tactile frame is published for ``skin_silent_s`` from then on (a stalled link)."""
+    skin_silent_s: float | None = setting(None, above=0, none_word="off")
+    """How long the skin stays silent; goes with ``skin_silent_after_s``."""
+    skin_glitch_after_s: float | None = fault_time()
+    """One second of frames with several taxels at the ADC's full scale (a loose bus line)."""
+    camera_freeze_after_s: float | None = fault_time()
+    """From then on every camera frame repeats the JPEG bytes of the last one before it."""

@@ -26,6 +26,7 @@ from rigs.sim.camera import CameraRenderer
 from rigs.sim.config import SimConfig
 from rigs.sim.cup import CupGeometry
 from rigs.sim.devices import SimArm, SimCamera, SimGripper, SimPump, SimTactile, finite
+from rigs.sim.faults import TrialFaults
 from rigs.sim.roi import camera_roi_px
 from rigs.sim.skin import SkinSensor, SkinTrial
 from rigs.sim.world import Draws, World
@@ -47,8 +48,10 @@ SEED_NAMES: Final = (
     "camera",
     "scene",
     "gripper",
+    "faults",
 )
-"""Named sub-seeds drawn from a trial's seed, one generator per subsystem."""
+"""Named sub-seeds drawn from a trial's seed, one generator per subsystem (a name added at the
+end leaves the others' seeds as they were: ``SeedSequence.spawn`` numbers its children)."""
 
 _EVENT_KINDS: Final = {"slip": pb.TrialEvent.SLIP, "deformation": pb.TrialEvent.DEFORMATION}
 
@@ -119,6 +122,7 @@ class SimRig(Rig):
         self._skin: SkinTrial | None = None
         self._renderer: CameraRenderer | None = None
         self._grip_rng: np.random.Generator | None = None
+        self._faults: TrialFaults | None = None
         self._wall0 = 0.0
         self._connected = False
 
@@ -208,6 +212,7 @@ class SimRig(Rig):
         self._published_n = -1
         self._world, self._skin, self._renderer = world, skin, renderer
         self._grip_rng = rngs["gripper"]
+        self._faults = TrialFaults(cfg.faults, rngs["faults"])
         self._pump_source = "protocol"
         self._wall0 = time.monotonic()
         info: dict[str, Any] = {
@@ -253,6 +258,7 @@ class SimRig(Rig):
         self._world = None
         self._skin = None
         self._renderer = None
+        self._faults = None
         return out
 
     def ground_truth_ml(self) -> float | None:
@@ -336,7 +342,9 @@ class SimRig(Rig):
         if self._camera_on and n % self._steps_per_frame == 0:
             hit = self._emit(CAMERA, t_ns, self._camera_msg(t_ns), topic, hit)
         if n % self._steps_per_tactile == 0:
-            hit = self._emit(TACTILE, t_ns, self._tactile_msg(t_ns), topic, hit)
+            tactile = self._tactile_msg(t_ns)
+            if tactile is not None:  # None: an injected silence (rigs.sim.faults)
+                hit = self._emit(TACTILE, t_ns, tactile, topic, hit)
             gt = pb.VolumeSample(
                 sample_time_ns=t_ns, volume_ml=world.volume_ml, source=pb.VolumeSample.SIMULATOR
             )
@@ -363,6 +371,8 @@ class SimRig(Rig):
         """Publish the pump's state now, saying who commanded it (``source``)."""
         t_ns = self._time_ns(self._n)
         self._pump_source = source
+        if self.world_or_fail().pump.on and self._faults is not None:
+            self._faults.pump_switched_on(t_ns)  # the injected faults' clock starts here
         self.publish(PUMP_STATE, t_ns, t_ns, self._pump_msg(t_ns))
 
     def _pump_msg(self, t_ns: int) -> pb.PumpState:
@@ -375,19 +385,21 @@ class SimRig(Rig):
         )
 
     def _camera_msg(self, t_ns: int) -> CompressedImage:
-        world = self._world
         renderer = self._renderer
-        assert world is not None and renderer is not None
-        data = renderer.encode(renderer.render())
+        faults = self._faults
+        assert renderer is not None and faults is not None
+        data = faults.camera(t_ns, lambda: renderer.encode(renderer.render()))
         stamp = Timestamp(seconds=t_ns // 1_000_000_000, nanos=t_ns % 1_000_000_000)
         return CompressedImage(
             timestamp=stamp, frame_id=self.config.camera.frame_id, data=data, format="jpeg"
         )
 
-    def _tactile_msg(self, t_ns: int) -> pb.TactileFrame:
+    def _tactile_msg(self, t_ns: int) -> pb.TactileFrame | None:
+        """The skin's frame at ``t_ns``; None while an injected fault silences it."""
         world = self._world
         skin = self._skin
-        assert world is not None and skin is not None
+        faults = self._faults
+        assert world is not None and skin is not None and faults is not None
         seq = skin.sequence
         flux = skin.frame(
             normal_n=world.creep_normal_n,
@@ -397,11 +409,14 @@ class SimRig(Rig):
             in_contact=world.force_n > 0.0,
             dt_s=1.0 / self.config.skin.rate_hz,
         )
+        published = faults.tactile(t_ns, flux)
+        if published is None:
+            return None
         return pb.TactileFrame(
             capture_time_ns=t_ns,
             sensor_id=self.config.skin.sensor_id,
             sequence=seq,
-            flux_ut=flux.tolist(),
+            flux_ut=published.tolist(),
         )
 
     def _gripper_msg(self, t_ns: int) -> pb.GripperState:

@@ -171,6 +171,8 @@ def _doc_value(cell: str) -> Any:
         return tuple(float(v) for v in cell.strip("()").split(","))
     if cell in ("true", "false"):
         return cell == "true"
+    if cell == '"off"':
+        return None  # a setting's none_word: the injected faults are off by default
     if cell.startswith('"'):
         return cell.strip('"')
     return float(cell)
