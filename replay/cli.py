@@ -32,6 +32,7 @@ from replay.cli_common import (
     check_view_target,
     fmt,
     serve_until_interrupted,
+    skin_line,
     write_json_new,
 )
 from replay.fill_cli import fill_main as fill_main  # the vt-fill entry point (pyproject.toml)
@@ -208,6 +209,8 @@ def _replay(argv: Sequence[str] | None) -> int:
     summary = result.summary()
     summary.update(log=str(cfg.log), model=str(cfg.model), rrd=None if rrd is None else str(rrd))
     summary.update(estimator.describe())
+    summary["unfamiliar_skins"] = estimator.unfamiliar_skins(result.skins)
+    summary["skin_line"] = skin_line(estimator, result.skins)
     if cfg.plots is not None:
         from replay.plots import plot_replay
 
@@ -243,6 +246,19 @@ def _replay_lines(s: dict[str, Any]) -> str:
             "ground truth inside it on "
             + ("n/a" if cover is None else f"{100 * cover:.0f} %")
             + " of the stable steps"
+        )
+    novel = s.get("novel_fraction")
+    if novel is not None:
+        lines.append(
+            f"  novelty: {100 * novel:.0f} % of the stable steps flagged as unlike the model's "
+            "training input"
+        )
+    if s.get("skin_line"):
+        lines.append(f"  {s['skin_line']}")
+    if s.get("guard_stop"):
+        lines.append(
+            f"  pump guard: would stop the pump at {s['guard_stop_time_s']:.1f} s: "
+            f"{s['guard_stop']}"
         )
     if s["tactile_input"] == "tared":
         lines.append(

@@ -39,7 +39,7 @@ class EvalConfig:
     datasets: tuple[Path, ...] = setting(option="", metavar="DATASET", help="vt-label outputs")
     model: Path = setting(metavar="CKPT", help="the model.ckpt to score")
     json: Path | None = setting(None, metavar="FILE", help="write the report as JSON (new file)")
-    threads: int | None = setting(None, low=1, none_word="torch's default", help="torch threads")
+    threads: int | None = setting(None, low=1, metavar="N", help="torch threads (default: torch's)")
 
     def validate(self) -> EvalConfig:
         if self.json is not None and self.json.exists():

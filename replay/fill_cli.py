@@ -248,6 +248,9 @@ def _fill(argv: Sequence[str] | None) -> int:
         camera=camera if cfg.rig == "sim" else None,
     )
     with rig:
+        unfamiliar = cli_common.skin_line(estimator, [rig.tactile.sensor_id])
+        if unfamiliar:
+            print(f"vt-fill: {unfamiliar}", file=sys.stderr)
         summary = run_fill_batch(
             rig=rig,
             estimator=estimator,

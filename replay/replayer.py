@@ -170,6 +170,7 @@ class ReplayResult:
             "interval_level": self.interval_level,
             "interval_coverage": self.coverage(),
             "novel_fraction": self.novel_fraction(),
+            "skins": list(self.skins),
             "guard_stop": self.guard_stop,
             "guard_stop_time_s": None
             if self.guard_stop_time_ns is None

@@ -99,7 +99,15 @@ class TactileConfig:
     baudrate: int = _baud(115200)
     format: TactileFormat = setting("binary")
     """"ascii": 27 numbers per line; "binary": 0xAA 0x55, 27 float32 LE, CRC-16/CCITT-FALSE."""
-    sensor_id: str = setting("skin0", help="written into each TactileFrame's sensor_id")
+    sensor_id: str = setting(
+        "", help="the skin unit's identity, written into each TactileFrame's sensor_id"
+    )
+    """Name each hand-made skin (e.g. the date it was cast: "skin-2026-03-a") and change it when
+    the skin is replaced: models remember the skins they were trained on, and vt-replay, vt-fill
+    and vt-eval say when a log's skin is not among them. "" (the default): the USB serial
+    number of the port's adapter (``usb-<serial>``) where the system reports one, else
+    ``port-<device path>`` with a warning at connect, since two skins on one port would share
+    it."""
     rate_hz: float = setting(10.0, unit="Hz", low=0.1, high=10_000.0)
     """The rate the firmware streams at (nominal; ``timeout_s`` should span several periods)."""
     scale_ut_per_count: tuple[float, ...] = setting((1.0,), unit="uT/count")

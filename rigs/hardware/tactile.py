@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import time
 
 import serial
@@ -26,7 +28,7 @@ class SerialTactileSensor:
 
     def __init__(self, config: TactileConfig) -> None:
         self.config = config
-        self.sensor_id = config.sensor_id
+        self.sensor_id = config.sensor_id or _default_sensor_id(config.port)
         self.rate_hz = config.rate_hz
         self._parser: FrameParser = make_parser(config.format)
         self._port: serial.Serial | None = None
@@ -92,3 +94,24 @@ class SerialTactileSensor:
             self._port.write(data)
         except SERIAL_ERRORS as exc:
             raise DeviceError(f"{self.name}: write failed ({error_text(exc)})") from None
+
+
+def _default_sensor_id(port: str) -> str:
+    """The id of a skin whose config names none: its USB adapter's serial number, or the port
+    (with a warning: another skin on the same port would get the same id)."""
+    try:
+        from serial.tools import list_ports
+
+        serial_number = next(
+            (p.serial_number for p in list_ports.comports() if p.device == port), None
+        )
+    except (ImportError, OSError):
+        serial_number = None
+    if serial_number:
+        return f"usb-{serial_number}"
+    print(
+        f"note: [tactile] sensor_id is not set and {port} reports no USB serial number: the skin "
+        f"is named port-{port}; set sensor_id so that a replaced skin gets another name",
+        file=sys.stderr,
+    )
+    return f"port-{port}"

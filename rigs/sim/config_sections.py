@@ -153,7 +153,10 @@ class ContactConfig:
 class SkinConfig:
     """The magnetic skin: a 3x3 Hall array under a magnetized film on silicone, on one finger."""
 
-    sensor_id: str = "sim-skin-0"
+    sensor_id: str = ""
+    """The skin unit's identity in the log's tactile frames; "" (the default): derived from
+    ``sensor_seed`` (:attr:`skin_id`), because the seed is what makes the physical unit, so that
+    another unit always gets another id."""
     rate_hz: float = positive(10.0)
     pad_size_mm: float = positive(18.0)
     taxel_pitch_mm: float = positive(6.0)
@@ -192,6 +195,11 @@ class SkinConfig:
     grasp_residual_shear_sd_mm: float = non_negative(0.012)
     """Per-grasp residual displacement of the film, present while in contact (hysteresis)."""
     grasp_residual_compression_sd_mm: float = non_negative(0.005)
+
+    @property
+    def skin_id(self) -> str:
+        """``sensor_id``, or ``sim-skin-<sensor_seed>`` when it is not set."""
+        return self.sensor_id or f"sim-skin-{self.sensor_seed}"
 
 
 @dataclass(slots=True)

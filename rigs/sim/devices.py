@@ -40,7 +40,7 @@ class SimCamera:
 
 class SimTactile:
     def __init__(self, rig: SimDeviceHost) -> None:
-        self.sensor_id = rig.config.skin.sensor_id
+        self.sensor_id = rig.config.skin.skin_id
         self.rate_hz = rig.config.skin.rate_hz
 
     @property

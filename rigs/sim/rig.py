@@ -414,7 +414,7 @@ class SimRig(Rig):
             return None
         return pb.TactileFrame(
             capture_time_ns=t_ns,
-            sensor_id=self.config.skin.sensor_id,
+            sensor_id=self.config.skin.skin_id,
             sequence=seq,
             flux_ut=published.tolist(),
         )

@@ -14,6 +14,7 @@ import pytest
 from labeling.cli import label_parser
 from recorder.cli import check_parser, record_main, record_parser, recover_parser
 from replay.cli import replay_parser
+from replay.eval_cli import eval_parser
 from replay.fill_cli import fill_parser
 from replay.view_cli import view_parser
 from schemas.cli import RENAMED, ArgumentParser, options_table, refresh_options_tables
@@ -30,6 +31,7 @@ PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "vt-replay": replay_parser,
     "vt-fill": fill_parser,
     "vt-view": view_parser,
+    "vt-eval": eval_parser,
 }
 VERSION = importlib.metadata.version("vt-liquid")
 

@@ -75,7 +75,7 @@ def test_streams_rates_order_and_clock(short_sim_trial: Recording) -> None:
         start + 100_000_000,
     ]
     for i, (t, m) in enumerate(tac):
-        assert m.capture_time_ns == t and m.sequence == i and m.sensor_id == "sim-skin-0"
+        assert m.capture_time_ns == t and m.sequence == i and m.sensor_id == "sim-skin-20260101"
         assert len(m.flux_ut) == N_CHANNELS and np.all(np.isfinite(m.flux_ut))
     for t, m in gt:
         assert (

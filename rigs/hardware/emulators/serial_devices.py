@@ -24,6 +24,15 @@ class TactileEmulator:
 
     ``sent`` keeps every frame written, in order; :meth:`inject` writes raw bytes (garbage,
     partial or damaged frames) between frames; :meth:`unplug` closes the device end.
+
+    Two sensor faults, counted in frame slots (one per period, ``slots`` so far, whether
+    written or not), each settable while streaming:
+
+    - ``freeze_after`` = N: from slot N on, every frame is the same bytes as the last frame
+      written before it (a frozen firmware repeating one line; with N = 0, the first frame);
+    - ``silent_after`` = N: from slot N on, nothing is written for ``silent_frames`` slots
+      (None: for good), with the port still open (a stalled firmware, a dead link), then the
+      stream resumes with the frame of the slot it is at.
     """
 
     def __init__(
@@ -33,12 +42,20 @@ class TactileEmulator:
         fmt: str,
         rate_hz: float = 10.0,
         frame: FrameSource = default_frame,
+        freeze_after: int | None = None,
+        silent_after: int | None = None,
+        silent_frames: int | None = None,
     ) -> None:
         self.port = port
         self.fmt = fmt
         self.rate_hz = rate_hz
         self.frame = frame
+        self.freeze_after = freeze_after
+        self.silent_after = silent_after
+        self.silent_frames = silent_frames
         self.sent: list[tuple[float, ...]] = []
+        self.slots = 0
+        """Frame periods elapsed (the index of the next slot)."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="tactile emulator", daemon=True)
 
@@ -63,18 +80,28 @@ class TactileEmulator:
         self._stop.set()
         self._thread.join(2.0)
 
+    def _silent(self, slot: int) -> bool:
+        after, length = self.silent_after, self.silent_frames
+        return after is not None and slot >= after and (length is None or slot < after + length)
+
     def _run(self) -> None:
         period_s = 1.0 / self.rate_hz
         due = time.monotonic()
-        index = 0
+        held: tuple[bytes, tuple[float, ...]] | None = None
         while not self._stop.is_set():
-            values = tuple(float(v) for v in self.frame(index))
-            try:
-                self.port.write(self.encode(values))
-            except OSError:
-                return
-            self.sent.append(values)
-            index += 1
+            slot = self.slots
+            if not self._silent(slot):
+                frozen = self.freeze_after is not None and slot >= self.freeze_after
+                if not frozen or held is None:
+                    values = tuple(float(v) for v in self.frame(slot))
+                    held = (self.encode(values), values)
+                data, values = held
+                try:
+                    self.port.write(data)
+                except OSError:
+                    return
+                self.sent.append(values)
+            self.slots = slot + 1
             due += period_s
             self._stop.wait(max(0.0, due - time.monotonic()))
 
