@@ -42,12 +42,14 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, cast
 
+from recorder.pour import FillStopped as FillStopped
+from recorder.pour import PumpIntegral, fill_bound_ml, fill_safety_limit_ml
 from rigs.rig import LIFT_HEIGHT_M, Rig, TrialSpec
 from schemas.errors import ConfigError, DeviceError, VtError
-from schemas.messages import GripperCommand, PumpState, TactileFrame, TrialEvent
+from schemas.messages import GripperCommand, TactileFrame, TrialEvent
 from schemas.metadata import MAX_VOLUME_ML
 from schemas.tactile import BASELINE_PHASE, MIN_BASELINE_FRAMES
-from schemas.topics import EVENTS, GRIPPER_COMMAND, GRIPPER_STATE, PUMP_STATE, TACTILE
+from schemas.topics import EVENTS, GRIPPER_COMMAND, GRIPPER_STATE, TACTILE
 
 FillController = Callable[[Rig, int, TactileFrame], bool]
 """``(rig, log_time_ns, frame) -> done``: called on every tactile frame of the fill phase."""
@@ -61,20 +63,6 @@ PROTOCOL_SOURCE = "protocol"
 
 class TrialStopped(VtError):
     """The trial was asked to end early (Ctrl-C, a failed writer); the message says why."""
-
-
-class FillStopped(Exception):
-    """Raised by a fill controller to stop the pump for a safety reason (the estimate disagrees
-    with the pump, is unfamiliar, or a sensor froze): the fill ends with the pump off and
-    ``fill_stop`` ``"safety"``, the reason goes into an event and the trial's outcome, and the
-    trial goes on to its hold and release, so the cup is set down as after any fill."""
-
-    def __init__(self, reason: str, *, fault: bool = False) -> None:
-        super().__init__(reason)
-        self.reason = reason
-        self.fault = fault
-        """A sensor failed (a ``FAULT`` event, which ends the log's stable part), rather than
-        an estimate the loop does not trust (an annotation)."""
 
 
 class StopSignal:
@@ -171,24 +159,6 @@ class ProtocolResult:
         """Each entered phase's start in seconds of log time after ``origin_ns`` (e.g. the
         trial's ``start_time_ns``), in the order entered (each phase is entered once)."""
         return {name: (t - origin_ns) * 1e-9 for name, t in self.phases}
-
-
-def fill_bound_ml(target_ml: float, start_ml: float, tolerance_frac: float) -> float:
-    """The commanded volume (start excluded) that stops a closed-loop fill to ``target_ml``
-    whatever its controller says: what the target needs, ``target - start``, times 1 + the
-    pump's stated calibration tolerance. A pump delivering less than told within its tolerance
-    still reaches the target; a controller that never stops pours at most the tolerance over it
-    (the fixed :func:`fill_safety_limit_ml` bounds the labelled range as well)."""
-    return max(target_ml - start_ml, 0.0) * (1.0 + tolerance_frac)
-
-
-def fill_safety_limit_ml(max_volume_ml: float, tolerance_frac: float) -> float:
-    """The commanded volume (start included) that stops a closed-loop fill whatever its
-    controller says: the labelled range (the largest target) times 1 + the pump's calibration
-    tolerance (:attr:`rigs.rig.Pump.calibration_tolerance_frac`), so that a pump delivering less
-    than told does not stop a right estimate short of a target near the top. The cup must hold
-    this times 1 + the tolerance (simulated: 150 x 1.12 x 1.12 = 188 ml, 247 to the brim)."""
-    return max_volume_ml * (1.0 + tolerance_frac)
 
 
 def run_trial(
@@ -395,7 +365,7 @@ def _fill(
         fill_bound_ml(spec.target_ml, start, tolerance),
     )
     set_pump(rig, on=True, flow_ml_s=flow, source=PROTOCOL_SOURCE)
-    pumped = _PumpIntegral(rig, flow)
+    pumped = PumpIntegral(rig, flow)
     try:
         if controller is None:
             while pumped.ml < wanted_ml - 1e-9:
@@ -417,7 +387,7 @@ def _fill(
 def _closed_loop(
     rig: Rig,
     controller: FillController,
-    pumped: _PumpIntegral,
+    pumped: PumpIntegral,
     stop: StopSignal,
     cfg: ProtocolConfig,
     wanted_ml: float,
@@ -460,34 +430,6 @@ def _closed_loop(
         if rig.clock.now_ns() >= deadline:
             _annotate(rig, "fill stopped at the time limit")
             return "time_limit", "the fill ran past its time limit"
-
-
-class _PumpIntegral:
-    """Integrates the commanded flow (ml/s) over rig time while the pump is on.
-
-    On and flow are read from the newest published ``PumpState`` (a controller may change
-    them), falling back to the pump's own ``flow_ml_s`` while none has been published."""
-
-    def __init__(self, rig: Rig, flow_ml_s: float) -> None:
-        self._rig = rig
-        self._last_ns = rig.clock.now_ns()
-        self.ml = 0.0
-        self.flow_ml_s = flow_ml_s
-
-    def _state(self) -> tuple[bool, float]:
-        latest = self._rig.latest(PUMP_STATE)
-        if latest is not None and isinstance(latest[1], PumpState):
-            return latest[1].on, latest[1].commanded_flow_ml_s
-        pump = self._rig.pump
-        return True, pump.flow_ml_s if pump is not None else 0.0
-
-    def update(self) -> None:
-        now = self._rig.clock.now_ns()
-        on, flow = self._state()
-        if on:
-            self.ml += flow * (now - self._last_ns) / 1e9
-            self.flow_ml_s = flow
-        self._last_ns = now
 
 
 def _annotate(rig: Rig, text: str, *, kind: int = TrialEvent.ANNOTATION) -> None:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from recorder.view_server import BIND_OPTION, LOOPBACK, check_bind
 from replay.cli_common import (
     JSON_OPTION,
     MODEL_OPTION,
@@ -61,6 +62,8 @@ class ReplayConfig:
     """Stream to a spawned Rerun viewer."""
     serve: bool = setting(False, help="serve to a web viewer (gRPC), until Ctrl-C")
     """Serve over gRPC with a web viewer; keeps serving until Ctrl-C."""
+    bind: str = setting(LOOPBACK, **BIND_OPTION)
+    """The address ``--serve`` and ``--spawn`` listen on (:mod:`recorder.view_server`)."""
     out: Path | None = setting(None, metavar="EST.mcap", help="write the estimates as a log")
     """Write the estimates as an MCAP log (/estimate/volume) to this path (must not exist)."""
     json: Path | None = setting(None, **JSON_OPTION)
@@ -104,6 +107,7 @@ class ReplayConfig:
         look at the paths."""
         check_config(self)
         check_view_target(self.rerun, spawn=self.spawn, serve=self.serve)
+        check_bind(self.bind)
         if self.out is not None and self.out.suffix != ".mcap":
             raise ConfigError(f"--out {self.out}: the estimate log must end in .mcap")
         for option, path in (("--out", self.out), ("--json", self.json)):
@@ -166,6 +170,7 @@ def _replay(argv: Sequence[str] | None) -> int:
             uses_image=estimator.uses_image,
             interval_ml=estimator.interval_ml,
             start_ml=log.metadata.premeasured_volume_ml or 0.0,
+            late_fused=estimator.late_fused,
             tolerance_frac=tolerance,
         )
     pipeline = Pipeline(
@@ -178,7 +183,7 @@ def _replay(argv: Sequence[str] | None) -> int:
         stop_lead_s=cfg.stop_lead_s,
         stop_confirm=cfg.stop_confirm,
     )
-    target_view = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve)
+    target_view = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve, bind=cfg.bind)
     view = ReplayView(
         target_view,
         recording_name=f"{log.metadata.trial_id} ({estimator.model_id})",
@@ -221,8 +226,8 @@ def _replay(argv: Sequence[str] | None) -> int:
     print("\n".join(lines[:2] if quiet else lines))
     if verbose:
         print("\n".join(f"  {k}: {v}" for k, v in sorted(summary.items())))
-    if cfg.serve and view.server_url is not None:
-        serve_until_interrupted(view.server_url)
+    if cfg.serve and view.server is not None:
+        serve_until_interrupted(view.server)
     return EXIT_OK
 
 

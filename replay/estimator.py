@@ -302,6 +302,23 @@ class Estimator:
         return min(max(volume_ml - h, 0.0), top), min(max(volume_ml + h, 0.0), top)
 
     @property
+    def late_fused(self) -> bool:
+        """A fused model with a volume head per branch: each branch can stand alone, so an
+        unfamiliar touch leaves the image head's volume and a frozen camera the touch's."""
+        cfg = self.info.config
+        return cfg.modality == "fused" and cfg.fusion == "late" and cfg.has_reg
+
+    def image_weight(self, novel: bool, *, camera_ok: bool = True) -> float | None:
+        """The image head's weight for one observation of a late-fused model, in place of its
+        own: 0 when the camera is not to be trusted, 1 when the touch is unfamiliar (and the
+        camera is), None (the model's own) otherwise or for another model."""
+        if not self.late_fused:
+            return None
+        if not camera_ok:
+            return 0.0
+        return 1.0 if novel else None
+
+    @property
     def skins(self) -> list[str]:
         """The skins (``sensor_id``) the model was trained on; empty: not known."""
         return list(self.info.skins)
@@ -361,17 +378,28 @@ class Estimator:
         input_time_ns: int,
         baseline_ut: np.ndarray | None = None,
         grip_force_n: float = math.nan,
+        camera_ok: bool = True,
     ) -> Estimate:
         """Volume for one observation: ``image`` JPEG bytes or BGR uint8 (None for tactile-only
         models), ``tactile_ut`` 27 values in microtesla as logged (None for vision-only models),
         ``baseline_ut`` the grasp's ``(27,)`` pre-contact baseline (used by a tared model, which
         raises ValueError without one), ``grip_force_n`` the measured grip force (used by a
-        model that reads it). The preprocessing, the baseline's subtraction included, is
-        :func:`training.inference.predict`'s."""
+        model that reads it), ``camera_ok`` False when the camera is known to be frozen (a
+        late-fused model then estimates from touch alone). The preprocessing, the baseline's
+        subtraction included, is :func:`training.inference.predict`'s. A late-fused model
+        whose touch is flagged as novel estimates from its image head alone
+        (:meth:`image_weight`); the estimate still carries the touch's novelty."""
         extra: dict[str, float] = {}
         if self.reads_grip_force:
             extra[GRIP_FORCE_KEYWORD] = float(grip_force_n)
         t0 = time.perf_counter_ns()
+        novelty, novel = math.nan, False
+        if tactile_ut is not None:
+            scores, flags = self.novelty_of(tactile_ut, baseline_ut, grip_force_n)
+            novelty, novel = float(scores[0]), bool(flags[0])
+        weight = self.image_weight(novel, camera_ok=camera_ok)
+        if weight is not None:
+            extra["image_weight"] = weight
         with _scheduled(self.priority):
             volume_ml, probs = predict(
                 self.model,
@@ -387,8 +415,4 @@ class Estimator:
             time.sleep(self.min_latency_s - latency / 1e9)
             latency = time.perf_counter_ns() - t0
         low, high = self.interval(volume_ml)
-        novelty, novel = math.nan, False
-        if tactile_ut is not None and math.isfinite(volume_ml):
-            scores, flags = self.novelty_of(tactile_ut, baseline_ut, grip_force_n)
-            novelty, novel = float(scores[0]), bool(flags[0])
         return Estimate(volume_ml, probs, latency, input_time_ns, low, high, novelty, novel)

@@ -138,6 +138,7 @@ def run_fill(
             uses_image=estimator.uses_image,
             interval_ml=estimator.interval_ml,
             start_ml=start_volume(spec_, info) or 0.0,
+            late_fused=estimator.late_fused,
             tolerance_frac=rig_.pump.calibration_tolerance_frac,
         )
         pipeline = Pipeline(

@@ -78,6 +78,8 @@ class StepInputs:
     """The grasp's ``(27,)`` pre-contact baseline, microtesla (a model on the tared input)."""
     sensor_stop: GuardStop | None = None
     """A frozen sensor seen at this fill step (:meth:`replay.safety.PourGuard.sensors`)."""
+    camera_ok: bool = True
+    """False once the camera has frozen (a late-fused model then estimates from touch)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -220,8 +222,10 @@ class Pipeline:
         tared model whose grasp has no pre-contact baseline.
         """
         sensor_stop = None
+        camera_ok = True
         if self.guard is not None and step.phase == FILL_PHASE:
             sensor_stop = self.guard.sensors(step.tactile_ut, step.image)
+            camera_ok = not self.guard.camera_frozen
         step = self._despike(step)
         self.observe(step)
         est = self.estimator
@@ -247,6 +251,7 @@ class Pipeline:
             tactile_ut=step.tactile_ut if est.uses_tactile else None,
             baseline_ut=baseline,
             sensor_stop=sensor_stop,
+            camera_ok=camera_ok,
         )
 
     def estimate(self, inputs: StepInputs) -> Estimate:
@@ -261,6 +266,7 @@ class Pipeline:
             input_time_ns=step.time_ns,
             baseline_ut=inputs.baseline_ut,
             grip_force_n=step.grip_force_n,
+            camera_ok=inputs.camera_ok,
         )
 
     def estimate_batch(self, inputs: Sequence[StepInputs]) -> list[Estimate]:
@@ -287,6 +293,16 @@ class Pipeline:
             tactile = torch.as_tensor(np.stack([_given(i.tactile_ut) for i in runs]))
         baseline = np.stack([_given(i.baseline_ut) for i in runs]) if est.needs_baseline else None
         grip = np.array([i.step.grip_force_n for i in runs]) if est.reads_grip_force else None
+        novelty, novel = np.full(len(runs), math.nan), np.zeros(len(runs), bool)
+        if est.uses_tactile and tactile is not None:
+            novelty, novel = est.novelty_of(tactile.numpy(), baseline, grip)
+        weights = None
+        if est.late_fused:
+            chosen = [
+                est.image_weight(bool(n), camera_ok=i.camera_ok)
+                for n, i in zip(novel, runs, strict=True)
+            ]
+            weights = np.asarray([math.nan if w is None else w for w in chosen], np.float32)
         est.model.eval()
         heads = forward_batch(
             est.model,
@@ -303,6 +319,7 @@ class Pipeline:
                 config=info.config,
                 max_volume_ml=info.max_volume_ml,
                 bin_width_ml=info.bin_width_ml,
+                image_weight=weights,
             )
             .cpu()
             .numpy()
@@ -310,9 +327,6 @@ class Pipeline:
         probs = None
         if info.config.has_cls:
             probs = torch.softmax(heads["logits"].float(), dim=1).cpu().numpy()
-        novelty, novel = np.full(len(runs), math.nan), np.zeros(len(runs), bool)
-        if est.uses_tactile and tactile is not None:
-            novelty, novel = est.novelty_of(tactile.numpy(), baseline, grip)
         latency = (time.perf_counter_ns() - t0) // len(runs)
         made = iter(range(len(runs)))
         out = []
@@ -390,9 +404,18 @@ class Pipeline:
                     delivered_ml=delivered,
                 )
         if self.pump is not None and step.phase == FILL_PHASE:
-            pump_command = self.pump.step(
-                control, time_ns=step.time_ns, low_ml=low, high_ml=high, flow_ml_s=step.flow_ml_s
-            )
+            if estimate.novel and not self.estimator.late_fused and not self.pump.stopped:
+                # an estimate the model does not know its input for is not acted on; a run of
+                # them stops the pump through the guard (replay.safety.NOVEL_STEPS)
+                pump_command = True
+            else:
+                pump_command = self.pump.step(
+                    control,
+                    time_ns=step.time_ns,
+                    low_ml=low,
+                    high_ml=high,
+                    flow_ml_s=step.flow_ml_s,
+                )
             if self.guard is not None and self.guard.stopped is not None:
                 pump_command = False  # the guard's stop holds for the rest of the fill
         change = None

@@ -123,6 +123,11 @@ class PourGuard:
     _camera: _Repeats = field(default_factory=_Repeats)
     _novel: int = 0
 
+    @property
+    def camera_frozen(self) -> bool:
+        """The newest camera frame has been the same for :data:`FROZEN_FRAMES` steps or more."""
+        return self._camera.count >= FROZEN_FRAMES
+
     def sensors(self, tactile_ut: np.ndarray, image: bytes | None) -> GuardStop | None:
         """A frozen sensor at this fill step (call on every fill step, in log order, with the
         raw tactile frame and the newest camera frame's bytes)."""
@@ -173,13 +178,15 @@ def pour_guard(
     interval_ml: float | None,
     start_ml: float,
     tolerance_frac: float,
+    late_fused: bool = False,
 ) -> PourGuard:
     """The guard of a fill by a model with these inputs and interval, from ``start_ml`` with a
     pump of this stated tolerance: the band is twice the interval's half-width
-    (:data:`DEFAULT_BAND_ML` without one)."""
+    (:data:`DEFAULT_BAND_ML` without one). A late-fused model (``late_fused``) carries on from
+    its touch head when the camera freezes, so a frozen camera does not stop it."""
     band = DEFAULT_BAND_ML if interval_ml is None else 2.0 * interval_ml
     return PourGuard(
         PourCheck(start_ml=start_ml, tolerance_frac=tolerance_frac, band_ml=band),
         watch_tactile=uses_tactile,
-        watch_camera=uses_image,
+        watch_camera=uses_image and not late_fused,
     )

@@ -33,11 +33,25 @@ Baseline = Tensor | np.ndarray | Sequence[float] | Sequence[Sequence[float]]
 
 
 def volumes_from_outputs(
-    out: dict[str, Tensor], *, config: ModelConfig, max_volume_ml: float, bin_width_ml: float
+    out: dict[str, Tensor],
+    *,
+    config: ModelConfig,
+    max_volume_ml: float,
+    bin_width_ml: float,
+    image_weight: Tensor | np.ndarray | None = None,
 ) -> Tensor:
-    """Predicted volumes (B,) in millilitres, float32, from a forward pass's outputs."""
+    """Predicted volumes (B,) in millilitres, float32, from a forward pass's outputs.
+
+    ``image_weight``: for a late-fused model, the image head's weight per observation in place
+    of the model's own (NaN: the model's own): 1 where the touch is unfamiliar, 0 where the
+    camera is not to be trusted (the estimator's choice, docs/safety.md)."""
     if config.has_reg:
-        return (out["volume"].float() * max_volume_ml).clamp(0.0, max_volume_ml)
+        volume = out["volume"].float()
+        if image_weight is not None and "volume_image" in out and "volume_touch" in out:
+            w = torch.as_tensor(np.asarray(image_weight, np.float32), device=volume.device)
+            touch, image = out["volume_touch"].float(), out["volume_image"].float()
+            volume = torch.where(torch.isnan(w), volume, touch + w * (image - touch))
+        return (volume * max_volume_ml).clamp(0.0, max_volume_ml)
     labels = out["logits"].argmax(dim=1).float()
     return bin_width_ml * labels + bin_width_ml / 2
 
@@ -131,6 +145,7 @@ def predict_batch(
     baseline_ut: Baseline | None = None,
     grip_force_n: np.ndarray | Sequence[float] | float | None = None,
     runner: Runner | None = None,
+    image_weight: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Volumes (N,) in ml and class probabilities (N, n_classes) or None, for N observations.
 
@@ -140,7 +155,8 @@ def predict_batch(
     ``tactile_ut`` is ``(N, 27)`` microtesla in schemas.tactile order (ignored, may be None,
     for vision-only models); ``baseline_ut`` the grasp's pre-contact baseline, ``(27,)`` for
     all or ``(N, 27)``, required when ``info.tactile_input`` is ``tared`` (ValueError without).
-    ``runner``: the runtime of the forward pass (:func:`forward_batch`).
+    ``runner``: the runtime of the forward pass (:func:`forward_batch`). ``image_weight``: see
+    :func:`volumes_from_outputs`.
     """
     cfg = info.config
     images_u8 = None
@@ -160,7 +176,11 @@ def predict_batch(
         runner=runner,
     )
     volumes = volumes_from_outputs(
-        out, config=cfg, max_volume_ml=info.max_volume_ml, bin_width_ml=info.bin_width_ml
+        out,
+        config=cfg,
+        max_volume_ml=info.max_volume_ml,
+        bin_width_ml=info.bin_width_ml,
+        image_weight=image_weight,
     )
     probs = torch.softmax(out["logits"].float(), dim=1).cpu().numpy() if cfg.has_cls else None
     return volumes.cpu().numpy().astype(np.float64), probs
@@ -175,6 +195,7 @@ def predict(
     baseline_ut: np.ndarray | Sequence[float] | None = None,
     grip_force_n: float | None = None,
     runner: Runner | None = None,
+    image_weight: float | None = None,
 ) -> tuple[float, np.ndarray | None]:
     """One observation: ``(volume_ml, class_probs or None)``; see :func:`predict_batch`
     (``baseline_ut``: the grasp's ``(27,)`` pre-contact baseline, for a tared model;
@@ -188,5 +209,6 @@ def predict(
         baseline_ut=baseline_ut,
         grip_force_n=None if grip_force_n is None else [grip_force_n],
         runner=runner,
+        image_weight=None if image_weight is None else np.asarray([image_weight]),
     )
     return float(volumes[0]), None if probs is None else probs[0]

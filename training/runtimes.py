@@ -125,7 +125,17 @@ class _Positional(nn.Module):
         self.model = model
         cfg = model.config
         self.uses_image, self.uses_tactile = cfg.uses_image, cfg.uses_tactile
-        self.keys = tuple(k for k, on in (("logits", cfg.has_cls), ("volume", cfg.has_reg)) if on)
+        late = cfg.fusion == "late" and cfg.has_reg
+        self.keys = tuple(
+            k
+            for k, on in (
+                ("logits", cfg.has_cls),
+                ("volume", cfg.has_reg),
+                ("volume_image", late),
+                ("volume_touch", late),
+            )
+            if on
+        )
 
     def inputs(self, image: Tensor | None, tactile: Tensor | None) -> tuple[Tensor, ...]:
         return tuple(

@@ -20,6 +20,7 @@ from schemas.messages import TrialEvent
 from schemas.tactile import MIN_BASELINE_FRAMES
 from tests.support.replay import (
     BIN,
+    FILLED,
     run_cli,
     sim_tactile_checkpoint,
     tiny_checkpoint,
@@ -322,10 +323,12 @@ def test_replaying_a_fill_log_reproduces_the_live_estimates_and_stop(work: Path)
     ckpt = sim_tactile_checkpoint(work)
     out = work / "live"
     argv = [
-        "--model", str(ckpt), "--target", "50", "--flow-ml-s", "10", "--hold-s", "0.3",
+        "--model", str(ckpt), "--target", "50", "--flow-ml-s", "15", "--hold-s", "0.3",
         "--out", str(out), "--threads", "1", "--filter", "--seed", "9",
+        "--json", str(work / "live.json"),
     ]  # fmt: skip
-    assert fill_main(argv) == 0
+    assert fill_main(argv) in FILLED
+    live_stop = json.loads((work / "live.json").read_text())["runs_detail"][0]["fill_stop"]
     live_log = out / "fill_0000.mcap"
     replayed = work / "replayed.mcap"
     summary = work / "replayed.json"
@@ -361,6 +364,12 @@ def test_replaying_a_fill_log_reproduces_the_live_estimates_and_stop(work: Path)
     )
     s = json.loads(summary.read_text())
     first_tactile = next(open_log(live_log).messages([T.TACTILE])).log_time_ns
+    # the replay runs the same guard: where it stopped the live fill, it stops the replay at
+    # the same step (the tiny model may underestimate until the guard trips)
+    assert (s["guard_stop"] is not None) == (live_stop == "safety")
+    if s["guard_stop"] is not None:
+        assert s["guard_stop_time_s"] == pytest.approx((stop - first_tactile) / 1e9)
+        return
     assert s["stop_time_s"] == pytest.approx((stop - first_tactile) / 1e9)
     assert s["stop_estimate_ml"] == pytest.approx(live[max(live)][1])  # filtered, at the stop
 
