@@ -275,7 +275,7 @@ def _run_locked(
                 enabled=not cfg.quiet,
                 hold_s=plan.settings.hold_s,
             )
-            live = LiveView.start(cfg.rerun, stderr=err) if cfg.rerun else None
+            live = LiveView.start(cfg.rerun, stderr=err, bind=cfg.bind) if cfg.rerun else None
             observers = [live.sink] if live is not None else []
 
             def record(index: int) -> TrialResult:

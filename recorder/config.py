@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from recorder.view_server import BIND_OPTION, LOOPBACK, check_bind
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S
 from rigs.factory import RigKind, check_rig_options
 from schemas.errors import ConfigError
@@ -66,6 +67,8 @@ class RecordConfig:
     )
     rerun: str | None = setting(None, cli=False)
     """Live view: "spawn" (a viewer), a path ending .rrd, or a rerun+http:// URL; None = off."""
+    bind: str = setting(LOOPBACK, **BIND_OPTION)
+    """The address the viewer ``--rerun`` spawns listens on (:mod:`recorder.view_server`)."""
     quiet: bool = setting(False, flags=("-q",), help="no progress display")
 
     def validate(self) -> None:
@@ -101,6 +104,7 @@ class RecordConfig:
             raise ConfigError(
                 f"--flush-interval must lie in 0.001..60 s, got {self.flush_interval_s:g}"
             )
+        check_bind(self.bind)
 
 
 def _check_regular(path: Path, option: str, what: str) -> None:

@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, TextIO
 
 from google.protobuf.message import Message
 
+from recorder.view_server import LOOPBACK
 from schemas.topics import CAMERA
 
 if TYPE_CHECKING:
@@ -45,13 +46,15 @@ class LiveView:
         self._thread.start()
 
     @classmethod
-    def start(cls, destination: str, *, stderr: TextIO) -> LiveView | None:
-        """``destination``: "spawn" (start a viewer), a path ending ``.rrd``, or a
-        ``rerun+http://`` URL of a running viewer. Returns None (with a warning) on failure."""
+    def start(cls, destination: str, *, stderr: TextIO, bind: str = LOOPBACK) -> LiveView | None:
+        """``destination``: "spawn" (start a viewer, listening on ``bind``), a path ending
+        ``.rrd``, or a ``rerun+http://`` URL of a running viewer. Returns None (with a warning)
+        on failure."""
         live: LiveView | None = None
         try:
             # Imported here: vt-record without --rerun never loads the Rerun SDK.
             from recorder.view import TrialView, default_blueprint, open_stream
+            from recorder.view_server import spawn
 
             def stopped(text: str) -> None:
                 if live is not None:
@@ -63,7 +66,7 @@ class LiveView:
             rec = open_stream("vt-record live view")
             blueprint = default_blueprint(estimates=False)  # the rig logs no estimates
             if destination == "spawn":
-                rec.spawn(default_blueprint=blueprint)
+                spawn(rec, blueprint=blueprint, bind=bind)
             elif destination.startswith(("rerun://", "rerun+http://", "rerun+https://")):
                 rec.connect_grpc(destination, default_blueprint=blueprint)
             else:

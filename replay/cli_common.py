@@ -13,6 +13,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final, cast
 
+from recorder.view_server import Server
 from replay.controllers import MAX_CONFIRM_STEPS, MAX_LEAD_S
 from replay.controllers import STOP_RULES as STOP_RULES
 from schemas.cli import add_options, shown_option_name
@@ -114,17 +115,20 @@ MIN_LATENCY_OPTION: Final[dict[str, Any]] = {
 """``--min-latency S``: the estimator waits until each estimate has taken ``S`` s."""
 
 
-def serve_until_interrupted(url: str) -> None:
-    """Say where the gRPC server is and keep the process (and so the server) alive until
-    Ctrl-C, which ends it normally (exit 0): serving is what was asked."""
+def serve_until_interrupted(server: Server) -> None:
+    """Say where the gRPC server and the web viewer are and keep the process (and so the
+    server) alive until Ctrl-C, which ends it normally (exit 0): serving is what was asked.
+    The web viewer is stopped then."""
     import time
 
-    print(f"serving {url}; Ctrl-C to stop", flush=True)
+    print(f"serving {server.grpc_url}, web viewer {server.web_url}; Ctrl-C to stop", flush=True)
     try:
         while True:
             time.sleep(1.0)
     except KeyboardInterrupt:
         pass
+    finally:
+        server.stop()
 
 
 def check_interval(rule: str, estimator: Any) -> None:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from recorder.view_server import BIND_OPTION, LOOPBACK, check_bind
 from replay import cli_common
 from schemas.cli import EXIT_OK, ArgumentParser, option_values, run
 from schemas.errors import ConfigError, OutputExistsError, VtError
@@ -32,7 +33,7 @@ from schemas.log import TrialLog, open_log
 from schemas.settings import setting
 
 if TYPE_CHECKING:
-    from replay.views import ViewTarget
+    from replay.views import ReplayView, ViewTarget
 
 PROG = "vt-view"
 
@@ -49,11 +50,14 @@ class ViewConfig:
     """Stream to a spawned Rerun viewer."""
     serve: bool = setting(False, help="serve to a web viewer (gRPC), until Ctrl-C")
     """Serve over gRPC with a web viewer (one log); keeps serving until Ctrl-C."""
+    bind: str = setting(LOOPBACK, **BIND_OPTION)
+    """The address ``--serve`` and ``--spawn`` listen on (:mod:`recorder.view_server`)."""
     strict_view: bool = setting(False, help="raise on Rerun errors (testing)")
     """Raise on a Rerun error instead of warning (tests)."""
 
     def validate(self) -> ViewConfig:
         cli_common.check_view_target(self.rerun, spawn=self.spawn, serve=self.serve)
+        check_bind(self.bind)
         if not (self.rerun is not None or self.spawn or self.serve):
             raise ConfigError("give one of --rerun OUT.rrd, --spawn, --serve")
         if self.serve and len(self.logs) > 1:
@@ -101,23 +105,24 @@ def _main(argv: Sequence[str] | None) -> int:
     logs = [open_log(path) for path in cfg.logs]  # every log is read before anything is written
     if cfg.rerun is not None and len(logs) > 1:
         _write_joined(logs, cfg.rerun, strict=cfg.strict_view)
-        urls: list[str | None] = []
+        views: list[ReplayView] = []
         shown = f"{cfg.rerun} (open with: rerun {cfg.rerun})"
     else:
-        target = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve)
-        urls = [show_log(log, target, strict=cfg.strict_view) for log in logs]
+        target = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve, bind=cfg.bind)
+        views = [show_log(log, target, strict=cfg.strict_view) for log in logs]
         shown = f"{cfg.rerun} (open with: rerun {cfg.rerun})" if cfg.rerun else "the viewer"
     for log in [] if args.quiet else logs:
         print(f"{log.metadata.trial_id}: {len(log.raw)} messages, {_span_s(log):.1f} s -> {shown}")
         if args.verbose:
             print("\n".join(f"  {t}: {n}" for t, n in sorted(log.counts().items())))
-    if cfg.serve and urls and urls[0] is not None:
-        serve_until_interrupted(urls[0])
+    if cfg.serve and views and views[0].server is not None:
+        serve_until_interrupted(views[0].server)  # the view holds the recording, and its server
     return EXIT_OK
 
 
-def show_log(log: TrialLog, target: ViewTarget, *, strict: bool = False) -> str | None:
-    """One log as one recording named by its trial id; returns the server URL when serving."""
+def show_log(log: TrialLog, target: ViewTarget, *, strict: bool = False) -> ReplayView:
+    """One log as one recording named by its trial id; returns the closed view, whose
+    recording a server serves for as long as the view lives."""
     from replay.views import ReplayView
     from schemas.topics import ESTIMATE
 
@@ -129,7 +134,7 @@ def show_log(log: TrialLog, target: ViewTarget, *, strict: bool = False) -> str 
         for m in log.messages():
             view.raw(m.topic, m.log_time_ns, m.message)
         view.hold_states(log.end_time_ns)
-    return view.server_url
+    return view
 
 
 def _write_joined(logs: list[TrialLog], out: Path, *, strict: bool) -> None:

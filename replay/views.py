@@ -18,7 +18,9 @@ the failure policy) with what only a replay (or a closed-loop fill) has:
 =================================  ============================================================
 
 and where the recording goes (:class:`ViewTarget`): an .rrd is written under a temporary name
-and published whole when the replay ends (never over a file), or removed when it fails.
+and published whole when the replay ends (never over a file), or removed when it fails; a
+server or a spawned viewer listens on the target's ``bind`` address, the loopback unless told
+otherwise (:mod:`recorder.view_server`).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from recorder.view import (
     default_blueprint,
     open_stream,
 )
+from recorder.view_server import LOOPBACK, Server, serve, spawn
 from schemas.errors import OutputExistsError
 
 __all__ = ["REPLAY_STYLES", "ReplayView", "ViewTarget", "ViewWarning"]
@@ -69,6 +72,8 @@ class ViewTarget:
     serve: bool = False
     memory: bool = False
     """Keep the recording in memory (tests, benchmarks)."""
+    bind: str = LOOPBACK
+    """The address the server or the spawned viewer listens on (:mod:`recorder.view_server`)."""
 
     @property
     def enabled(self) -> bool:
@@ -93,7 +98,8 @@ class ReplayView(TrialView):
         super().__init__(strict=strict, flush_every_ns=flush_every_ns)
         self.class_bin_ml = BIN_WIDTH_ML
         self.target = target
-        self.server_url: str | None = None
+        self.server: Server | None = None
+        """The gRPC and web servers of ``serve`` (:func:`recorder.view_server.serve`)."""
         self._partial: Path | None = None
         self.memory: rr.MemoryRecording | None = None
         if target.rrd is not None and target.rrd.exists():
@@ -109,10 +115,9 @@ class ReplayView(TrialView):
                 self._partial.unlink(missing_ok=True)
                 rec.save(self._partial, default_blueprint=blueprint)
             elif target.spawn:
-                rec.spawn(default_blueprint=blueprint)
+                spawn(rec, blueprint=blueprint, bind=target.bind)
             elif target.serve:
-                self.server_url = rec.serve_grpc(default_blueprint=blueprint)
-                rr.serve_web_viewer(connect_to=self.server_url, open_browser=False)
+                self.server = serve(rec, blueprint=blueprint, bind=target.bind)
             else:
                 self.memory = rec.memory_recording()
                 rec.send_blueprint(blueprint)
@@ -150,8 +155,15 @@ class ReplayView(TrialView):
         self._partial.unlink()
         return final
 
+    @property
+    def server_url(self) -> str | None:
+        """The gRPC URL of ``serve``."""
+        return None if self.server is None else self.server.grpc_url
+
     def discard(self) -> None:
-        """Stop without publishing: a partial .rrd is removed."""
+        """Stop without publishing: a partial .rrd is removed, a server stopped."""
+        if self.server is not None:
+            self.server.stop()
         if self.rec is not None:
             with self._guard("close the recording"):
                 self.rec.disconnect()
