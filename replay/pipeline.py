@@ -400,7 +400,8 @@ class Pipeline:
                 guard_stop = self.guard.step(
                     sensor_stop=inputs.sensor_stop,
                     estimate_ml=estimate.volume_ml,
-                    novel=estimate.novel,
+                    # while the skin settles to a new grip its estimates are not used, nor judged
+                    novel=estimate.novel and not settling,
                     delivered_ml=delivered,
                 )
         if self.pump is not None and step.phase == FILL_PHASE:

@@ -106,8 +106,7 @@ class TactileConfig:
     the skin is replaced: models remember the skins they were trained on, and vt-replay, vt-fill
     and vt-eval say when a log's skin is not among them. "" (the default): the USB serial
     number of the port's adapter (``usb-<serial>``) where the system reports one, else
-    ``port-<device path>`` with a warning at connect, since two skins on one port would share
-    it."""
+    ``port-<device path>``, which two skins on one port would share: name the skin."""
     rate_hz: float = setting(10.0, unit="Hz", low=0.1, high=10_000.0)
     """The rate the firmware streams at (nominal; ``timeout_s`` should span several periods)."""
     scale_ut_per_count: tuple[float, ...] = setting((1.0,), unit="uT/count")

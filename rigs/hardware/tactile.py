@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import time
 
 import serial
@@ -97,7 +96,8 @@ class SerialTactileSensor:
 
 def _default_sensor_id(port: str) -> str:
     """The id of a skin whose config names none: its USB adapter's serial number, or the port
-    (with a warning: another skin on the same port would get the same id)."""
+    (``port-<device>``: another skin on the same port gets the same id, so the docs ask for a
+    ``sensor_id``)."""
     try:
         from serial.tools import list_ports
 
@@ -108,9 +108,4 @@ def _default_sensor_id(port: str) -> str:
         serial_number = None
     if serial_number:
         return f"usb-{serial_number}"
-    print(
-        f"note: [tactile] sensor_id is not set and {port} reports no USB serial number: the skin "
-        f"is named port-{port}; set sensor_id so that a replaced skin gets another name",
-        file=sys.stderr,
-    )
     return f"port-{port}"
