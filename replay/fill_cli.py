@@ -286,8 +286,7 @@ def _fill(argv: Sequence[str] | None) -> int:
         for r in early:
             print(
                 f"vt-fill: {r['log']}: pump stopped early ({fill_stop_words(r['fill_stop'])}): "
-                f"{r['reason']}",
-                file=sys.stderr,
+                f"{r['reason']}"
             )
         return EXIT_PROBLEMS if early else EXIT_OK
     if stopped["status"] == "interrupted":

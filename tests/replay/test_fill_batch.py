@@ -115,13 +115,13 @@ def test_resume_without_a_batch_needs_the_target(
 def _beside_the_papers_law(
     ckpt: Path, work: Path, name: str, *law: str
 ) -> tuple[tuple[Path, Path], list[dict[str, Any]]]:
-    """One fill to 30 ml in the same world (seed 4) with eq. 4.1 and with the pump-law options
+    """One fill to 40 ml in the same world (seed 4) with eq. 4.1 and with the pump-law options
     ``law``: the two batch folders and their summaries."""
     outs = (work / f"{name}0", work / f"{name}1")
     summaries = []
     for out, extra in zip(outs, ((), law), strict=True):
         summary = work / f"{out.name}.json"
-        argv = _argv(ckpt, out, "--target", "30", "--seed", "4", "--json", str(summary), *extra)
+        argv = _argv(ckpt, out, "--target", "40", "--seed", "4", "--json", str(summary), *extra)
         assert fill_main(argv) in FILLED
         summaries.append(json.loads(summary.read_text()))
     return outs, summaries
@@ -154,8 +154,10 @@ def test_the_stop_confirmation_is_a_batch_setting_and_stops_the_same_world_later
     )
     assert "reaches the target on 3 consecutive steps" in capsys.readouterr().out
     runs = [s["runs_detail"][0] for s in summaries]
-    # the same world at 15 ml/s (1.5 ml a tactile step): two more steps before the stop
-    assert runs[1]["stop_ground_truth_ml"] > runs[0]["stop_ground_truth_ml"] + 2.0
+    # the same world at 15 ml/s (1.5 ml a tactile step): two more steps before the stop, or
+    # none before the pump's bound (the tiny model's estimates hover at the target)
+    assert runs[0]["fill_stop"] == "controller"
+    assert runs[1]["final_ml"] > runs[0]["final_ml"] + 2.0
     assert [s["stop_confirm"] for s in summaries] == [1, 3]
     settings = [json.loads((d / "batch.json").read_text()) for d in (paper, confirmed)]
     assert settings[1]["stop_confirm"] == 3 and settings[0]["stop_confirm"] == 1

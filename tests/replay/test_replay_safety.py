@@ -128,7 +128,7 @@ def test_a_frozen_skin_in_a_fill_stops_the_pump_with_the_reason_in_log_and_summa
     assert code == 1
     run = summary["runs_detail"][0]
     assert run["fill_stop"] == "safety" and "tactile sensor frozen" in run["reason"]
-    assert "pump stopped early" in capsys.readouterr().err
+    assert "pump stopped early" in capsys.readouterr().out
     log = open_log(path)
     assert log.outcome is not None and log.outcome.status == "complete"
     assert "tactile sensor frozen" in log.outcome.reason
