@@ -11,6 +11,7 @@ import dataclasses
 import importlib
 import importlib.metadata
 import re
+import signal
 import sys
 import time
 import typing
@@ -18,14 +19,13 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Final, Literal, NoReturn
 
+from schemas.cli_exit import EXIT_BAD_INPUT as EXIT_BAD_INPUT
+from schemas.cli_exit import EXIT_INTERRUPTED as EXIT_INTERRUPTED
+from schemas.cli_exit import EXIT_OK as EXIT_OK
+from schemas.cli_exit import EXIT_PROBLEMS as EXIT_PROBLEMS
+from schemas.cli_exit import Ending, end_process, exit_status
 from schemas.errors import VtError
 from schemas.settings import Setting, settings_of, strip_none
-
-EXIT_OK = 0
-EXIT_PROBLEMS = 1
-EXIT_BAD_INPUT = 2
-EXIT_INTERRUPTED = 130
-
 
 PACKAGE: Final = "vt-liquid"
 """The distribution whose installed version ``--version`` prints."""
@@ -149,13 +149,46 @@ def run(
     interrupted: str = "interrupted",
 ) -> int:
     """Run ``main(argv)``, turning our errors into one line on stderr and exit code 2;
-    ``interrupted`` is the line printed after Ctrl-C (exit code 130)."""
+    ``interrupted`` is the line printed after Ctrl-C (exit code 130).
+
+    ``argv`` None is the process's own command line (a console script, ``python -m``): the
+    call then ends the process (:mod:`schemas.cli_exit`), so that a Ctrl-C at any moment until
+    it is gone is exit 130 and one line, and a process started with SIGINT ignored (a
+    background job of a shell without job control) gets Python's Ctrl-C handler, as the batch
+    commands always gave it one (:func:`recorder.batch_folder.sigint_stops`). A list ``argv``
+    is a call from a program (tests, the demo), which owns its process: the exit code is
+    returned, and argparse's SystemExit goes through."""
+    if argv is not None:
+        return _outcome(prog, main, argv, interrupted)
+    ending = Ending(f"{prog}: {interrupted}")
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        try:
+            ending.code = _outcome(prog, main, None, interrupted, ending)
+        except SystemExit as exc:  # --help, --version, usage errors (argparse)
+            ending.code = exit_status(exc)
+        signal.signal(signal.SIGINT, ending.on_sigint)
+    except KeyboardInterrupt:  # a second Ctrl-C as the first was reported, or one at the return
+        signal.signal(signal.SIGINT, ending.on_sigint)
+        ending.code = ending.interrupted()
+    end_process(ending)
+
+
+def _outcome(
+    prog: str,
+    main: Callable[[Sequence[str] | None], int],
+    argv: Sequence[str] | None,
+    interrupted: str,
+    ending: Ending | None = None,
+) -> int:
     try:
         return main(argv)
     except VtError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
+        if ending is not None:
+            return ending.interrupted()
         print(f"{prog}: {interrupted}", file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:
