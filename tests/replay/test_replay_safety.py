@@ -158,3 +158,36 @@ def test_a_silent_skin_in_a_fill_stops_the_pump(work: Path) -> None:
     run = summary["runs_detail"][0]
     assert run["fill_stop"] == "safety" and "silent" in run["reason"]
     assert run["final_ml"] < 80.0
+
+
+def test_a_late_fused_volume_takes_the_weight_the_estimator_chooses() -> None:
+    import torch
+
+    from training.inference import volumes_from_outputs
+    from training.model import ModelConfig
+
+    out = {
+        "volume": torch.tensor([0.5, 0.5, 0.5]),
+        "volume_touch": torch.tensor([0.2, 0.2, 0.2]),
+        "volume_image": torch.tensor([0.6, 0.6, 0.6]),
+    }
+    config = ModelConfig(modality="fused", task="reg", n_classes=15)
+    weights = np.asarray([math.nan, 1.0, 0.0], np.float32)  # own, image alone, touch alone
+    got = volumes_from_outputs(
+        out, config=config, max_volume_ml=100.0, bin_width_ml=10.0, image_weight=weights
+    )
+    np.testing.assert_allclose(got.numpy(), [50.0, 60.0, 20.0], rtol=1e-6)
+
+
+def test_the_guard_knows_a_frozen_camera_without_stopping_a_model_that_can_go_on() -> None:
+    guard = pour_guard(
+        uses_tactile=True,
+        uses_image=True,
+        interval_ml=4.0,
+        start_ml=0.0,
+        tolerance_frac=0.1,
+        late_fused=True,
+    )
+    for _ in range(FROZEN_FRAMES):
+        assert guard.sensors(_frame(), b"same") is None
+    assert guard.camera_frozen
