@@ -159,6 +159,7 @@ COMMANDS: dict[str, Args] = {
     "vt-view": lambda i, out: [i.log, "--rerun", out / "view.rrd", "-q"],
     "vt-export": lambda i, out: [i.dataset, "--format", "lerobot", "--out", out / "lerobot", "-q"],
     "vt-train": train,
+    "vt-eval": lambda i, out: [i.dataset, "--model", i.model, "-q"],
 }
 """The commands with one input and few moments: interrupted as they load and at exit."""
 
@@ -170,6 +171,7 @@ LOADING: dict[str, str] = {
     "vt-view": "import:replay.views",
     "vt-export": "open:manifest.json",
     "vt-train": "import:training.experiment",
+    "vt-eval": "import:replay.estimator",
 }
 """Where each command of :data:`COMMANDS` is paused as it loads (after its imports at start)."""
 
