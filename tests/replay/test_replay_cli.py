@@ -295,10 +295,10 @@ def test_summaries_name_each_fill_ending_as_the_docs_do() -> None:
     from replay.cli_common import FILL_STOP_WORDS, fill_stop_words
 
     source = Path(recorder.protocol.__file__).read_text(encoding="utf-8")
-    documented = re.search(r'"""How the fill ended: (.*?)\(', source)
+    documented = re.search(r'"""How the fill ended: (.*?)\(', source, re.DOTALL)
     assert documented is not None
     endings = set(re.findall(r'"(\w+)"', documented.group(1)))
-    assert endings == {"open_loop", "controller", "volume_limit", "time_limit"}
+    assert endings == {"open_loop", "controller", "safety", "volume_limit", "time_limit"}
     assert set(FILL_STOP_WORDS) == endings
     assert fill_stop_words("volume_limit") == "safety limit"
     assert fill_stop_words("something_new") == "something new"
