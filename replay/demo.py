@@ -143,7 +143,8 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
     stages.run("fill", [
         _bin("vt-fill"), "--rig", "sim", "--model", str(model), "--target-ml", "80",
         "--runs", str(size.fills), "--out", str(fills), "--seed", str(seed + 2),
-        "--json", str(out / "fills.json")], produces=out / "fills.json")
+        "--json", str(out / "fills.json")], produces=out / "fills.json",
+        ok_codes=(0, 1))  # 1: a fill's pump was stopped early, which the summary says
     rrd = out / "replay.rrd"
     stages.run("replay", [
         _bin("vt-replay"), str(_first_log(fills)), "--model", str(model), "--rerun", str(rrd),
