@@ -109,12 +109,9 @@ def methods_table(w: Path, static: Path, n_shifts: int) -> None:
     from training.novelty import Gaussian, calibrate, zmax
     from training.preprocess import normalise_tactile
 
-    def inputs(root: Path, mean: np.ndarray | None = None, std: np.ndarray | None = None):
+    def inputs(root: Path) -> tuple[np.ndarray, Any]:
         p = load_dataset(root).pairs
-        raw = np.concatenate(
-            [tactile_inputs(p, None, "tared"), p.grip_force_n[:, None]], axis=1
-        ).astype(np.float32)
-        return raw, p
+        return tactile_inputs(p, None, "tared", grip=True), p
 
     raw, pairs = inputs(static)
     mean, std = raw.mean(axis=0), raw.std(axis=0) + 1e-6

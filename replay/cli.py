@@ -141,7 +141,7 @@ def _replay(argv: Sequence[str] | None) -> int:
     from replay.pipeline import Pipeline
     from replay.player import grasp_force_n, require_topics
     from replay.replayer import replay_log
-    from replay.safety import pour_guard
+    from replay.safety import guard_for
     from replay.views import ReplayView, ViewTarget
     from rigs.factory import pump_tolerance_frac
     from schemas import topics as T
@@ -165,13 +165,8 @@ def _replay(argv: Sequence[str] | None) -> int:
     guard = None
     tolerance = pump_tolerance_frac(log.metadata.rig, log.metadata.rig_config)
     if log.metadata.scenario == "fill" and tolerance is not None:
-        guard = pour_guard(
-            uses_tactile=estimator.uses_tactile,
-            uses_image=estimator.uses_image,
-            interval_ml=estimator.interval_ml,
-            start_ml=log.metadata.premeasured_volume_ml or 0.0,
-            late_fused=estimator.late_fused,
-            tolerance_frac=tolerance,
+        guard = guard_for(
+            estimator, start_ml=log.metadata.premeasured_volume_ml or 0.0, tolerance_frac=tolerance
         )
     pipeline = Pipeline(
         estimator,

@@ -308,15 +308,14 @@ class Estimator:
         cfg = self.info.config
         return cfg.modality == "fused" and cfg.fusion == "late" and cfg.has_reg
 
-    def image_weight(self, novel: bool, *, camera_ok: bool = True) -> float | None:
-        """The image head's weight for one observation of a late-fused model, in place of its
-        own: 0 when the camera is not to be trusted, 1 when the touch is unfamiliar (and the
-        camera is), None (the model's own) otherwise or for another model."""
+    def image_weights(self, novel: np.ndarray, camera_ok: np.ndarray) -> np.ndarray | None:
+        """The image head's weight per observation of a late-fused model, in place of its own:
+        0 where the camera is not to be trusted, 1 where the touch is unfamiliar (and the camera
+        is), NaN (the model's own) elsewhere; None for another model."""
         if not self.late_fused:
             return None
-        if not camera_ok:
-            return 0.0
-        return 1.0 if novel else None
+        weights = np.where(np.asarray(novel, bool), 1.0, math.nan)
+        return np.where(np.asarray(camera_ok, bool), weights, 0.0).astype(np.float32)
 
     @property
     def skins(self) -> list[str]:
@@ -388,7 +387,7 @@ class Estimator:
         late-fused model then estimates from touch alone). The preprocessing, the baseline's
         subtraction included, is :func:`training.inference.predict`'s. A late-fused model
         whose touch is flagged as novel estimates from its image head alone
-        (:meth:`image_weight`); the estimate still carries the touch's novelty."""
+        (:meth:`image_weights`); the estimate still carries the touch's novelty."""
         extra: dict[str, float] = {}
         if self.reads_grip_force:
             extra[GRIP_FORCE_KEYWORD] = float(grip_force_n)
@@ -397,9 +396,9 @@ class Estimator:
         if tactile_ut is not None:
             scores, flags = self.novelty_of(tactile_ut, baseline_ut, grip_force_n)
             novelty, novel = float(scores[0]), bool(flags[0])
-        weight = self.image_weight(novel, camera_ok=camera_ok)
-        if weight is not None:
-            extra["image_weight"] = weight
+        weights = self.image_weights(np.asarray([novel]), np.asarray([camera_ok]))
+        if weights is not None:
+            extra["image_weight"] = float(weights[0])
         with _scheduled(self.priority):
             volume_ml, probs = predict(
                 self.model,

@@ -56,7 +56,7 @@ from replay.fill_results import StepTimer, event_counts, log_ground_truth, run_l
 from replay.fill_results import summarise as summarise
 from replay.filters import FilterConfig
 from replay.pipeline import Pipeline
-from replay.safety import pour_guard
+from replay.safety import guard_for
 from rigs.rig import Rig, TrialSpec
 from schemas import topics as T
 from schemas.cli import CountProgress
@@ -133,12 +133,9 @@ def run_fill(
         nonlocal loop, timer
         info = kwargs.get("trial_info") or {}
         assert rig_.pump is not None  # a fill spec runs on a rig with a pump
-        guard = pour_guard(
-            uses_tactile=estimator.uses_tactile,
-            uses_image=estimator.uses_image,
-            interval_ml=estimator.interval_ml,
+        guard = guard_for(
+            estimator,
             start_ml=start_volume(spec_, info) or 0.0,
-            late_fused=estimator.late_fused,
             tolerance_frac=rig_.pump.calibration_tolerance_frac,
         )
         pipeline = Pipeline(

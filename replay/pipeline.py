@@ -103,8 +103,6 @@ class Decision:
     guard_stop: GuardStop | None = None
     """Why the pour's guard stopped the pump at this step (:mod:`replay.safety`); the pump
     command is then False."""
-    delivered_ml: float = math.nan
-    """What the pump had delivered since the fill started (commanded flow x time), ml."""
 
     @property
     def estimated(self) -> bool:
@@ -296,13 +294,7 @@ class Pipeline:
         novelty, novel = np.full(len(runs), math.nan), np.zeros(len(runs), bool)
         if est.uses_tactile and tactile is not None:
             novelty, novel = est.novelty_of(tactile.numpy(), baseline, grip)
-        weights = None
-        if est.late_fused:
-            chosen = [
-                est.image_weight(bool(n), camera_ok=i.camera_ok)
-                for n, i in zip(novel, runs, strict=True)
-            ]
-            weights = np.asarray([math.nan if w is None else w for w in chosen], np.float32)
+        weights = est.image_weights(novel, np.asarray([i.camera_ok for i in runs]))
         est.model.eval()
         heads = forward_batch(
             est.model,
@@ -393,7 +385,6 @@ class Pipeline:
         low, high = self.estimator.interval(control)
         pump_command = None
         guard_stop = None
-        delivered = math.nan
         if step.phase == FILL_PHASE:
             delivered = self._deliver(step)
             if self.guard is not None:
@@ -436,7 +427,6 @@ class Pipeline:
             low,
             high,
             guard_stop,
-            delivered,
         )
 
     def _deliver(self, step: Step) -> float:

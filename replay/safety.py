@@ -37,6 +37,8 @@ from typing import Final
 
 import numpy as np
 
+from replay.estimator import Estimator
+
 DISAGREE_STEPS: Final = 10
 """Consecutive fill steps on which the estimate and the pump must part before the pump stops."""
 FROZEN_FRAMES: Final = 3
@@ -189,4 +191,16 @@ def pour_guard(
         PourCheck(start_ml=start_ml, tolerance_frac=tolerance_frac, band_ml=band),
         watch_tactile=uses_tactile,
         watch_camera=uses_image and not late_fused,
+    )
+
+
+def guard_for(estimator: Estimator, *, start_ml: float, tolerance_frac: float) -> PourGuard:
+    """:func:`pour_guard` for the model an estimator serves (what vt-fill and vt-replay run)."""
+    return pour_guard(
+        uses_tactile=estimator.uses_tactile,
+        uses_image=estimator.uses_image,
+        interval_ml=estimator.interval_ml,
+        start_ml=start_ml,
+        tolerance_frac=tolerance_frac,
+        late_fused=estimator.late_fused,
     )

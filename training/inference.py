@@ -200,7 +200,8 @@ def predict(
     """One observation: ``(volume_ml, class_probs or None)``; see :func:`predict_batch`
     (``baseline_ut``: the grasp's ``(27,)`` pre-contact baseline, for a tared model;
     ``grip_force_n``: the gripper's measured force, for a model that reads it; ``runner``: the
-    runtime of the forward pass)."""
+    runtime of the forward pass; ``image_weight``: see :func:`volumes_from_outputs`, NaN
+    the model's own)."""
     volumes, probs = predict_batch(
         model,
         info,
