@@ -1,8 +1,9 @@
 """Console entry point ``vt-label``.
 
-Exit codes: 0 every log labeled; 1 the dataset was written but some logs were skipped (one
-line each on stderr) or the trials disagree; 2 bad arguments, no inputs or an unusable
-``--out`` (one line, nothing written).
+Exit codes: 0 every log labeled; 1 the dataset was written but some logs were skipped, or
+trials labeled with other settings were left out of the manifest (one line each on stderr), or
+the trials disagree; 2 bad arguments, no inputs or an unusable ``--out`` (one line, nothing
+written).
 """
 
 from __future__ import annotations
@@ -22,9 +23,11 @@ def label_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog=PROG,
         description="Pair tactile frames with camera frames, give each pair its ground-truth "
-        "volume and 10 ml class, and write a Parquet dataset with a manifest. Re-running "
-        "skips logs already labeled with the same settings. Exit 0: every log labeled; 1: some "
-        "logs skipped (one line each); 2: bad arguments or output folder.",
+        "volume and 10 ml class, and write a Parquet dataset with a manifest. Labeling into an "
+        "existing dataset adds and updates trials: logs already labeled with the same settings "
+        "are skipped, and trials whose logs are not among the inputs stay (--prune removes "
+        "them). Exit 0: every log labeled; 1: some logs skipped or trials left out of the "
+        "manifest (one line each); 2: bad arguments or output folder.",
         quiet_help="print only problems and the summary",
         verbose_help="also print every trial's accounting (tactile frames = pairs + unpaired + "
         "filtered)",
@@ -46,6 +49,9 @@ def _main(argv: Sequence[str] | None) -> int:
         config=config,
         on_trial=None if args.quiet else (lambda line: print(line, flush=True)),
     )
+    if not args.quiet:
+        for name in report.removed:
+            print(f"removed {name}: its log is not among the inputs (--prune)")
     for line in report.notes:
         print(f"{PROG}: note: {line}", file=sys.stderr)
     for line in report.problems:
@@ -55,8 +61,10 @@ def _main(argv: Sequence[str] | None) -> int:
         f"{len(m.trials)} trials, {m.n_pairs} pairs, {m.n_classes} classes -> {args.out} "
         f"({len(report.labeled)} labeled, {len(report.unchanged)} unchanged"
     )
+    if report.kept:
+        summary += f", {len(report.kept)} kept whose logs are not among the inputs"
     if report.removed:
-        summary += f", {len(report.removed)} stale trial files removed"
+        summary += f", {len(report.removed)} removed by --prune"
     if report.problems:
         summary += f", {len(report.problems)} problems"
     if args.verbose:

@@ -52,6 +52,12 @@ class LabelConfig:
     jpeg_quality: int = setting(JPEG_QUALITY, cli=False)
     jobs: int = setting(1, flags=("-j",), metavar="N")
     """Worker processes, one log each at a time (does not change the output)."""
+    prune: bool = setting(
+        False,
+        help="remove the dataset's trials whose logs are not among the inputs (default off: they stay)",
+    )
+    """Remove the trial files no input of the run produced; without it they stay in the
+    dataset (does not change the output of the trials labeled)."""
     row_group_rows: int = setting(256, cli=False)
     """Rows per Parquet row group (fixed, so the bytes do not depend on the machine)."""
 
@@ -102,9 +108,10 @@ class LabelConfig:
         return round(self.event_window_s * 1e9)
 
     def output_key(self) -> str:
-        """A digest of everything that decides a trial file's bytes (not ``jobs``)."""
+        """A digest of everything that decides a trial file's bytes (not ``jobs``, ``prune``)."""
         fields = asdict(self)
         fields.pop("jobs")
+        fields.pop("prune")
         fields["dataset_version"] = DATASET_VERSION
         fields["labeler_version"] = LABELER_VERSION
         text = json.dumps(fields, sort_keys=True)

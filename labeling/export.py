@@ -10,10 +10,12 @@ A run has two passes over the inputs (sorted by resolved path):
    manifest; the new one is written at the end, so a manifest always matches the files.
 
 Two logs with the same trial id: the one whose path sorts first is kept, the other reported.
-Trial files that no input produced are removed, and the manifest is rebuilt from the footers
-of the files kept, in trial id order: it holds nothing about the run itself (no times, no
-counts of what was skipped), so a run, a rerun, and a killed run followed by a rerun all give
-the same bytes.
+Trial files that no input produced (their logs are not among this run's inputs) stay, and stay
+in the manifest, unless ``LabelConfig.prune`` removes them; one labeled with other settings cannot be
+described by this run's manifest, so it stays on disk, is left out of the manifest and
+reported. The manifest is rebuilt from the footers of the files kept, in trial id order: it
+holds nothing about the run itself (no times, no counts of what was skipped), so a run, a
+rerun, and a killed run followed by a rerun all give the same bytes.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ from labeling.store import (
 )
 from labeling.trial import label_bytes
 from schemas.cli import CountProgress
-from schemas.errors import ConfigError, LogError, OutputExistsError
+from schemas.errors import ConfigError, DatasetError, LogError, OutputExistsError
 from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
 from schemas.metadata import MAX_VOLUME_ML
 from schemas.validate import logs_in_folder
@@ -68,8 +70,10 @@ class RunReport:
     """One line per log that could not be used, and per dataset-wide inconsistency."""
     notes: list[str] = field(default_factory=list)
     """One line per trial labeled with less certainty (truncated, not rescaled)."""
+    kept: list[str] = field(default_factory=list)
+    """Trial ids kept from an earlier run whose logs are not among this run's inputs."""
     removed: list[str] = field(default_factory=list)
-    """Trial files removed because no input produced them any more."""
+    """Trial files removed (``prune``) because no input produced them."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,6 +100,9 @@ class _KeptLog:
     footer: Footer
     fresh: bool
     """Labeled in this run (False: kept from an earlier one)."""
+    source_log: str | None = None
+    """The manifest's ``source_log`` of a trial whose log is not among the inputs (None: the
+    path of ``path`` relative to the dataset)."""
 
 
 # -- inputs and output folder -----------------------------------------------------------------
@@ -297,6 +304,7 @@ def label_dataset(
     """Label ``inputs`` into the dataset folder ``out``; see the module docstring.
 
     ``on_trial`` receives one line per trial as it is finished (for progress output).
+    ``config.prune``: remove the trial files no input produced (default: keep them).
     Raises :class:`ConfigError` / :class:`OutputExistsError` / :class:`DatasetError` before any
     work for bad arguments; problems with single logs are collected in the report instead.
     """
@@ -320,6 +328,7 @@ def _run(
 ) -> RunReport:
     report = RunReport(Manifest())
     key = config.output_key()
+    sources = _sources(out)
     existing: dict[str, Footer] = {}
     for path in sorted(trials_dir.glob("*.parquet")):
         footer = read_footer(path)
@@ -355,18 +364,74 @@ def _run(
 
     for k in sorted(kept.values(), key=lambda k: k.footer.entry.trial_id):
         (report.labeled if k.fresh else report.unchanged).append(k.footer.entry.trial_id)
-    wanted = set(kept)
-    for path in sorted(trials_dir.glob("*.parquet")):
-        name = f"{TRIALS_DIR}/{path.name}"
-        if name not in wanted:
-            files.remove(name)
-            report.removed.append(name)
+        was, now = sources.get(k.footer.entry.file), _relative(k.path, out)
+        if k.fresh and was and was != now:
+            report.notes.append(
+                f"{k.footer.entry.file}: labeled from {now}, which replaces the trial of the "
+                f"same id labeled from {was}"
+            )
+    _others(
+        kept,
+        report,
+        files=files,
+        trials_dir=trials_dir,
+        key=key,
+        sources=sources,
+        prune=config.prune,
+    )
     report.manifest = _manifest(kept, out=out, config=config, report=report)
     write_text_atomic(out / MANIFEST_NAME, report.manifest.to_json())
     write_card(out, report.manifest)
     fsync_dir(trials_dir)
     fsync_dir(out)
     return report
+
+
+def _sources(out: Path) -> dict[str, str]:
+    """``{trial file: source_log}`` of the dataset's manifest ({} without one: a run was
+    stopped, and trials kept from before it name no source)."""
+    try:
+        return {e.file: e.source_log for e in read_manifest(out).trials}
+    except DatasetError:
+        return {}
+
+
+def _others(
+    kept: dict[str, _KeptLog],
+    report: RunReport,
+    *,
+    files: _Files,
+    trials_dir: Path,
+    key: str,
+    sources: dict[str, str],
+    prune: bool,
+) -> None:
+    """The trial files no input of this run produced: removed with ``prune``; else kept, in the
+    manifest when they were labeled with this run's settings, and reported when not."""
+    outside = []
+    for path in sorted(trials_dir.glob("*.parquet")):
+        name = f"{TRIALS_DIR}/{path.name}"
+        if name in kept:
+            continue
+        if prune:
+            files.remove(name)
+            report.removed.append(name)
+            continue
+        footer = read_footer(path)
+        if footer is None or footer.output_key != key or footer.entry.file != name:
+            outside.append(name)
+            continue
+        kept[name] = _KeptLog(-1, path, footer, fresh=False, source_log=sources.get(name, ""))
+        report.kept.append(footer.entry.trial_id)
+    if outside:
+        shown = ", ".join(outside[:3]) + (
+            f", ... ({len(outside)} in all)" if len(outside) > 3 else ""
+        )
+        report.problems.append(
+            f"left out of the manifest: {shown}: labeled with other settings (or by another "
+            "version), and their logs are not among the inputs; label them again with their "
+            "logs, or pass --prune to remove them"
+        )
 
 
 def _commit(
@@ -406,7 +471,7 @@ def _manifest(
     entries = []
     for k in chosen:
         entry = Footer.from_json(k.footer.to_json()).entry  # a copy
-        entry.source_log = _relative(k.path, out)
+        entry.source_log = k.source_log if k.source_log is not None else _relative(k.path, out)
         entries.append(entry)
     max_volumes = sorted({e.max_volume_ml for e in entries})
     if len(max_volumes) > 1:

@@ -257,10 +257,13 @@ def test_changed_config_relabels_and_changed_inputs_prune(
     assert strict.tolerance_ms == 20.0
     for entry in strict.trials:
         assert entry.n_pairs == len(expected_pairs(synths[entry.trial_id], 20 * MS))
-    # Fewer inputs: the dataset follows them; the other trial files go.
+    # Fewer inputs keep the other trials; --prune removes them.
     assert main([str(raw / "hw"), "--out", str(out), "--tolerance-ms", "20"]) == 0
+    assert "0 labeled, 2 unchanged, 3 kept whose logs" in capsys.readouterr().out
+    assert len(read_manifest(out).trials) == len(synths)
+    assert main([str(raw / "hw"), "--out", str(out), "--tolerance-ms", "20", "--prune"]) == 0
     captured = capsys.readouterr().out
-    assert "0 labeled, 2 unchanged, 3 stale trial files removed" in captured
+    assert "0 labeled, 2 unchanged, 3 removed by --prune)" in captured
     assert sorted(p.name for p in (out / "trials").iterdir() if not p.name.startswith(".")) == [
         "hw_fill.parquet",
         "hw_static.parquet",
