@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from recorder.pour import check_fill_target
 from recorder.view_server import BIND_OPTION, LOOPBACK, check_bind
 from recorder.writer import DEFAULT_FLUSH_INTERVAL_S
 from rigs.factory import RigKind, check_rig_options
@@ -83,26 +84,21 @@ class RecordConfig:
             raise ConfigError(f"--seed must be a non-negative integer below 2**63, got {self.seed}")
         if self.volume_ml is not None and not 0.0 <= self.volume_ml <= MAX_VOLUME_ML:
             raise ConfigError(
-                f"--volume must lie in 0..{MAX_VOLUME_ML:g} ml, got {self.volume_ml:g}"
+                f"--volume-ml must lie in 0..{MAX_VOLUME_ML:g} ml, got {self.volume_ml:g}"
             )
         if self.fill_to_ml is not None:
-            start = self.volume_ml or 0.0
-            if not start < self.fill_to_ml <= MAX_VOLUME_ML:
-                raise ConfigError(
-                    f"--fill-to must lie above the start volume ({start:g} ml) and at most "
-                    f"{MAX_VOLUME_ML:g} ml, got {self.fill_to_ml:g}"
-                )
+            check_fill_target(self.fill_to_ml, start_ml=self.volume_ml or 0.0, what="--fill-to-ml")
         elif self.flow_ml_s is not None:
-            raise ConfigError("--flow applies to fill trials only (add --fill-to ML)")
+            raise ConfigError("--flow-ml-s applies to fill trials only (add --fill-to-ml ML)")
         if self.flow_ml_s is not None and self.flow_ml_s <= 0:
-            raise ConfigError(f"--flow must be positive, got {self.flow_ml_s:g} ml/s")
+            raise ConfigError(f"--flow-ml-s must be positive, got {self.flow_ml_s:g} ml/s")
         if self.grip_force_n is not None and not 0.0 < self.grip_force_n <= 1000.0:
-            raise ConfigError(f"--grip-force must lie in (0, 1000] N, got {self.grip_force_n:g}")
+            raise ConfigError(f"--grip-force-n must lie in (0, 1000] N, got {self.grip_force_n:g}")
         if self.hold_s is not None and not 0.0 <= self.hold_s <= 3600.0:
-            raise ConfigError(f"--hold must lie in 0..3600 s, got {self.hold_s:g}")
+            raise ConfigError(f"--hold-s must lie in 0..3600 s, got {self.hold_s:g}")
         if not 0.001 <= self.flush_interval_s <= 60.0:
             raise ConfigError(
-                f"--flush-interval must lie in 0.001..60 s, got {self.flush_interval_s:g}"
+                f"--flush-interval-s must lie in 0.001..60 s, got {self.flush_interval_s:g}"
             )
         check_bind(self.bind)
 

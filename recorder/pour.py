@@ -1,7 +1,8 @@
 """The pour's bounds: what stops a closed-loop fill whatever its controller says, the pump's
 delivered volume it is measured by, and the exception a controller stops the pump with.
 
-:func:`fill_bound_ml` bounds the commanded volume relative to the target (the target plus the
+:func:`check_fill_target` is the one rule for the target a fill may be given, in every command
+that takes one. :func:`fill_bound_ml` bounds the commanded volume relative to the target (the target plus the
 pump's stated calibration tolerance), :func:`fill_safety_limit_ml` relative to the labelled
 range; the protocol stops the fill at the lower of the two. :class:`PumpIntegral` is the
 commanded flow integrated over rig time, the volume both are compared with.
@@ -9,8 +10,12 @@ commanded flow integrated over rig time, the volume both are compared with.
 
 from __future__ import annotations
 
+import math
+
 from rigs.rig import Rig
+from schemas.errors import ConfigError
 from schemas.messages import PumpState
+from schemas.metadata import MAX_VOLUME_ML
 from schemas.topics import PUMP_STATE
 
 
@@ -26,6 +31,24 @@ class FillStopped(Exception):
         self.fault = fault
         """A sensor failed (a ``FAULT`` event, which ends the log's stable part), rather than
         an estimate the loop does not trust (an annotation)."""
+
+
+def check_fill_target(
+    target_ml: float,
+    *,
+    start_ml: float = 0.0,
+    max_volume_ml: float = MAX_VOLUME_ML,
+    what: str = "--target-ml",
+) -> None:
+    """Refuse a fill target that is not above the start volume or exceeds the labelled range
+    ``max_volume_ml`` (the largest volume the labels, the models and the pour's bounds know):
+    the rule of ``vt-record --fill-to-ml``, ``vt-fill --target-ml``, ``vt-replay --target-ml``
+    and the trial protocol. :class:`ConfigError` naming ``what`` (the option)."""
+    if not (math.isfinite(target_ml) and start_ml < target_ml <= max_volume_ml):
+        raise ConfigError(
+            f"{what} {target_ml:g} must lie above the start volume ({start_ml:g} ml) and at most "
+            f"{max_volume_ml:g} ml, the labelled range"
+        )
 
 
 def fill_bound_ml(target_ml: float, start_ml: float, tolerance_frac: float) -> float:

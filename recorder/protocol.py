@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any, cast
 
 from recorder.pour import FillStopped as FillStopped
-from recorder.pour import PumpIntegral, fill_bound_ml, fill_safety_limit_ml
+from recorder.pour import PumpIntegral, check_fill_target, fill_bound_ml, fill_safety_limit_ml
 from rigs.rig import LIFT_HEIGHT_M, Rig, TrialSpec
 from schemas.errors import ConfigError, DeviceError, VtError
 from schemas.messages import GripperCommand, TactileFrame, TrialEvent
@@ -476,13 +476,10 @@ def _validate_fill(rig: Rig, spec: TrialSpec, start_ml: float | None, max_volume
     if rig.pump is None:
         raise ConfigError("fill trials need a pump; this rig has none")
     if spec.target_ml is None:
-        raise ConfigError("a fill trial needs a target volume (--fill-to ML)")
-    start = start_ml or 0.0
-    if not start < spec.target_ml <= max_volume_ml:
-        raise ConfigError(
-            f"fill target {spec.target_ml:g} ml must lie above the start volume {start:g} ml "
-            f"and at most {max_volume_ml:g} ml"
-        )
+        raise ConfigError("a fill trial needs a target volume (--fill-to-ml ML)")
+    check_fill_target(
+        spec.target_ml, start_ml=start_ml or 0.0, max_volume_ml=max_volume_ml, what="fill target"
+    )
     if spec.flow_ml_s is not None and spec.flow_ml_s <= 0:
         raise ConfigError(f"pump flow must be positive, got {spec.flow_ml_s:g} ml/s")
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from recorder.pour import check_fill_target
 from recorder.view_server import BIND_OPTION, LOOPBACK, check_bind
 from replay.cli_common import (
     JSON_OPTION,
@@ -53,9 +54,10 @@ class ReplayConfig:
     model: Path = setting(**MODEL_OPTION)
     """A vt-train checkpoint (model.ckpt)."""
     target_ml: float | None = setting(
-        None, **TARGET_OPTION, help="pump target volume (default: the log's target)", low=0.0
+        None, **TARGET_OPTION, help="pump target volume (default: the log's target)"
     )
-    """Pump target; None: the log's metadata ``target_volume_ml`` (fill logs)."""
+    """Pump target; None: the log's metadata ``target_volume_ml`` (fill logs). The rule of
+    vt-fill's targets (:func:`recorder.pour.check_fill_target`), from the log's start volume."""
     rerun: Path | None = setting(None, metavar="OUT.rrd", help="write a Rerun recording")
     """Write the Rerun recording to this .rrd (must not exist)."""
     spawn: bool = setting(False, help="stream to a new Rerun viewer")
@@ -149,6 +151,13 @@ def _replay(argv: Sequence[str] | None) -> int:
     from schemas.metadata import TrialOutcome
 
     log = open_log(cfg.log)
+    if cfg.target_ml is not None:
+        fill = log.metadata.scenario == "fill"
+        check_fill_target(
+            cfg.target_ml,
+            start_ml=(log.metadata.premeasured_volume_ml or 0.0) if fill else 0.0,
+            max_volume_ml=log.metadata.max_volume_ml,
+        )
     estimator = Estimator.load(
         cfg.model, threads=cfg.threads, runtime=cfg.runtime, priority=cfg.priority
     )
@@ -267,7 +276,7 @@ def _replay_lines(s: dict[str, Any]) -> str:
             + (f" (fewer than the protocol's {_min_baseline()})" if s["baseline_short"] else "")
         )
     if s["target_ml"] is None:
-        lines.append("  pump: no target (pass --target ML)")
+        lines.append("  pump: no target (pass --target-ml ML)")
     elif s["stop_time_s"] is None:
         what = "the interval's lower end" if s["stop_rule"] == "interval" else "the estimate"
         lines.append(f"  pump: {what} never reached the target {s['target_ml']:g} ml")

@@ -57,7 +57,8 @@ STOP_RULE_HELP = (
 MODEL_OPTION: Final[dict[str, Any]] = {"metavar": "CKPT", "help": "vt-train model.ckpt"}
 """``--model CKPT``: the vt-train checkpoint the command runs."""
 TARGET_OPTION: Final[dict[str, Any]] = {"option": "--target", "metavar": "ML", "unit": "ml"}
-"""``--target ML``: the volume the pump stops at, ml (add the range and the help)."""
+"""``--target-ml ML``: the volume the pump stops at, ml (add the help); its one rule is
+:func:`recorder.pour.check_fill_target`."""
 STOP_RULE_OPTION: Final[dict[str, Any]] = {"choices": STOP_RULES, "help": STOP_RULE_HELP}
 """``--stop-rule``: one of :data:`replay.controllers.STOP_RULES`."""
 STOP_LEAD_OPTION: Final[dict[str, Any]] = {

@@ -26,7 +26,6 @@ from recorder.batch_folder import (
     trial_id,
 )
 from rigs.rig import TrialSpec
-from schemas.cli import RENAMED
 from schemas.errors import ConfigError
 
 FILL_PREFIX = "fill_"
@@ -123,12 +122,12 @@ def refuse_unless_resume(out: Path, *, resume: bool) -> None:
     require_resume(out, logs=sum(len(v) for v in found.values()), resume=resume, what="fill logs")
 
 
-_FLAGS = {  # each FillSettings key's vt-fill option (tested against FillConfig's fields)
+_FLAGS = {  # each FillSettings key's vt-fill option as help shows it (tested against FillConfig)
     "seed": "--seed",
     "model_id": "--model",
-    "target_ml": "--target",
+    "target_ml": "--target-ml",
     "flow_ml_s": "--flow-ml-s",
-    "start_ml": "--start-ml",
+    "start_ml": "--volume-ml",
     "hold_s": "--hold-s",
     "filter": "--filter",
     "grasp": "--no-grasp",
@@ -170,7 +169,7 @@ def plan_fills(out: Path, given: FillSettings, *, runs: int | None, resume: bool
         mismatch = contradiction(settings, given_values)
         if mismatch is not None:
             key, value, stored = mismatch
-            flag = RENAMED.get(_FLAGS[key], _FLAGS[key])  # as help spells it
+            flag = _FLAGS[key]
             what = flag if isinstance(value, bool) else f"{flag} {value}"
             raise ConfigError(
                 f"{what} contradicts the batch being resumed ({key} = {stored} in {batch_file});"

@@ -3,7 +3,8 @@
 The fills go into a batch folder (:mod:`replay.fill`): ``fill_0000.mcap``, ... and ``batch.json``
 with the batch's settings. ``--resume`` continues the batch in ``--out``: options left out take
 the batch's values, options given must match them (a contradiction is one line and exit 2);
-``--runs`` then says how many runs the batch should hold in total (default: the runs it holds).
+``--trials`` then says how many fills the batch should hold in total (default: the fills it
+holds).
 Ctrl-C closes the current fill as ``interrupted`` and stops the batch (exit 130); a second
 Ctrl-C stops at once. Every error is one line on stderr and exit code 2.
 """
@@ -18,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+from recorder.pour import check_fill_target
 from replay import cli_common
 from replay.cli_common import EARLY_STOPS, fill_stop_words, fmt
 from rigs.factory import check_rig_options
@@ -31,7 +33,6 @@ from schemas.cli import (
     run,
 )
 from schemas.errors import ConfigError, OutputExistsError
-from schemas.metadata import MAX_VOLUME_ML
 from schemas.settings import setting, settings_of
 
 T = TypeVar("T")
@@ -52,14 +53,19 @@ class FillConfig:
         None,
         **cli_common.TARGET_OPTION,
         help="volume to stop at (default: none, which a new batch refuses; --resume: the batch's)",
-        above=0.0,
-        high=MAX_VOLUME_ML,
     )
-    """The volume the pump stops at; required for a new batch (above ``start_ml``)."""
+    """The volume the pump stops at; required for a new batch (above ``start_ml``, within the
+    labelled range: :func:`recorder.pour.check_fill_target`)."""
     runs: int | None = setting(
-        None, metavar="N", low=1, help="runs in the batch (default: 1; --resume: its runs)"
+        None,
+        option="--runs",
+        metavar="N",
+        low=1,
+        help="trials (fills) in the batch, each recorded twice with --grasp-eval (default: 1; "
+        "--resume: the trials it holds)",
     )
-    """Runs the batch should hold in total (default 1; on ``--resume`` the runs it holds)."""
+    """Runs the batch should hold in total (default 1; on ``--resume`` the runs it holds);
+    ``--trials``, as vt-record's count (``--runs`` still parses)."""
     flow_ml_s: float | None = setting(
         None,
         metavar="F",
@@ -135,13 +141,9 @@ class FillConfig:
         cli_common.check_config(self)
         check_rig_options(self.rig, self.config, camera=self.camera)
         if self.target_ml is None and not self.resume:
-            raise ConfigError("--target ML is required (unless --resume continues a batch)")
-        start = _known(self.resolved(None).start_ml)
-        if self.target_ml is not None and not start < self.target_ml <= MAX_VOLUME_ML:
-            raise ConfigError(
-                f"--target-ml {self.target_ml:g} must lie above the start volume "
-                f"({start:g} ml) and at most {MAX_VOLUME_ML:g} ml"
-            )
+            raise ConfigError("--target-ml ML is required (unless --resume continues a batch)")
+        if self.target_ml is not None:
+            check_fill_target(self.target_ml, start_ml=_known(self.resolved(None).start_ml))
         from replay.fill_batch import refuse_unless_resume
 
         refuse_unless_resume(self.out, resume=self.resume)
@@ -216,7 +218,7 @@ def _fill(argv: Sequence[str] | None) -> int:
     stored = read_fill_settings(given.out) if given.resume else None
     cfg = given.resolved(stored)
     if cfg.target_ml is None:
-        raise ConfigError(f"--target ML is required: {cfg.out} holds no fill batch to resume")
+        raise ConfigError(f"--target-ml ML is required: {cfg.out} holds no fill batch to resume")
     grasp_table = None
     if cfg.config is not None:
         from rigs.hardware.config import load_rig_config

@@ -40,10 +40,12 @@ RENAMED: Final[dict[str, str]] = {
     "--flush-interval": "--flush-interval-s",
     "--target": "--target-ml",
     "--output": "--out",
+    "--runs": "--trials",
 }
 """Old option spellings and their names in the one scheme (a quantity's option ends in its
 unit). :func:`add_options` gives a renamed field both; the old one still parses, so scripts
-keep working, but help, usage and docs/commands.md show only the new one."""
+keep working, but help, usage and docs/commands.md show only the new one. ``--runs`` is
+vt-fill's old count of fills: ``--trials`` counts a batch's trials in every command."""
 
 QUIET_HELP: Final = "print only errors and the final result (no progress lines)"
 VERBOSE_HELP: Final = "print more detail"

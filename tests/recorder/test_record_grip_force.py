@@ -40,4 +40,4 @@ def test_an_impossible_grip_force_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert record_main(["--grip-force", "-1", "--out", str(tmp_path / "b"), "-q"]) == 2
-    assert "--grip-force must lie in" in capsys.readouterr().err
+    assert "--grip-force-n must lie in" in capsys.readouterr().err

@@ -108,7 +108,7 @@ def test_resume_without_a_batch_needs_the_target(
     argv = ["--model", str(work / "none.ckpt"), "--out", str(work / "empty"), "--resume"]
     assert fill_main(argv) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--target ML is required" in err, err
+    assert err.count("\n") == 1 and "--target-ml ML is required" in err, err
     assert not (work / "empty").exists()
 
 

@@ -230,7 +230,7 @@ def test_fill_with_an_image_model_logs_estimates(work: Path) -> None:
     ("extra", "match"),
     [
         (["--target", "200"], "at most 150"),
-        (["--target", "30", "--runs", "0"], "--runs 0"),
+        (["--target", "30", "--runs", "0"], "--trials 0"),
         (["--target", "30", "--rig", "hardware"], "needs --config"),
         (["--target", "30", "--flow-ml-s", "-1"], "positive flow"),
         (["--target", "30", "--rig", "hardware", "--config", "x.toml", "--no-camera"], "sim"),
