@@ -161,6 +161,30 @@ def _predict_keywords() -> set[str]:
     return set(inspect.signature(predict).parameters)
 
 
+_CHECKPOINT_NAME = "model.ckpt"
+_SHOWN_CHECKPOINTS = 6
+
+
+def _folder_message(folder: Path) -> str:
+    """What to say for a folder passed as a checkpoint: the ``model.ckpt`` files in it and up
+    to two levels below (a vt-train run holds ``RUN/<variant>/model.ckpt``)."""
+    found = sorted(
+        p
+        for pattern in (_CHECKPOINT_NAME, f"*/{_CHECKPOINT_NAME}", f"*/*/{_CHECKPOINT_NAME}")
+        for p in folder.glob(pattern)
+        if p.is_file()
+    )
+    if not found:
+        return (
+            f"{folder}: is a folder and holds no {_CHECKPOINT_NAME}; pass a {_CHECKPOINT_NAME} "
+            "from vt-train (RUN/<variant>/model.ckpt)"
+        )
+    shown = ", ".join(str(p) for p in found[:_SHOWN_CHECKPOINTS])
+    more = f", ... ({len(found)} in all)" if len(found) > _SHOWN_CHECKPOINTS else ""
+    one = "its checkpoint" if len(found) == 1 else "one of its checkpoints"
+    return f"{folder}: is a folder, not a checkpoint; pass {one}: {shown}{more}"
+
+
 class Estimator:
     """A loaded model ready for single observations. Build with :meth:`load`."""
 
@@ -208,7 +232,7 @@ class Estimator:
         """
         path = Path(path)
         if path.is_dir():
-            raise CheckpointError(f"{path}: is a directory; pass the model.ckpt inside it")
+            raise CheckpointError(_folder_message(path))
         _check_priority(priority)
         if threads is not None:
             torch.set_num_threads(threads)

@@ -32,6 +32,7 @@ from torch import Tensor
 
 from schemas.errors import CheckpointError, DiskFullError
 from schemas.files import FileReadError, open_regular, read_regular
+from schemas.log import MCAP_MAGIC
 
 _MAX_HEADER_BYTES: Final = 64 * 1024 * 1024
 _DTYPES: Final[dict[str, torch.dtype]] = {
@@ -118,14 +119,16 @@ def _is_pickle(prefix: bytes) -> bool:
 
 
 def file_kind(prefix: bytes, size: int) -> str:
-    """``safetensors``, ``zip`` (``torch.save``), ``pickle`` or ``foreign``, from a file's
-    first 9 bytes and its size."""
+    """``safetensors``, ``zip`` (``torch.save``), ``pickle``, ``mcap`` (a trial log, passed
+    where a checkpoint was wanted) or ``foreign``, from a file's first 9 bytes and its size."""
     if _has_tensor_layout(prefix, size):
         return "safetensors"
     if _is_zip(prefix):
         return "zip"
     if _is_pickle(prefix):
         return "pickle"
+    if prefix.startswith(MCAP_MAGIC):
+        return "mcap"
     return "foreign"
 
 
@@ -138,6 +141,11 @@ def _refuse_foreign(path: Path, prefix: bytes, size: int) -> None:
         )
     if kind == "pickle":
         raise CheckpointError(f"{path}: is a pickle; refusing to unpickle it")
+    if kind == "mcap":
+        raise CheckpointError(
+            f"{path}: is a trial log (MCAP), not a checkpoint; pass a model.ckpt from vt-train "
+            "(RUN/<variant>/model.ckpt)"
+        )
     if kind == "foreign":
         if size < _PREFIX_BYTES:
             raise CheckpointError(f"{path}: {size} bytes, too short to be a checkpoint")
