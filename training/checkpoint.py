@@ -129,6 +129,10 @@ class ModelInfo:
     parent_model_id: str = ""
     """The model this one was fine-tuned from (``vt-train --finetune``); "" for one trained
     from scratch."""
+    lineage: list[dict[str, Any]] = field(default_factory=list)
+    """The models a fine-tuned one descends from, nearest first: each one's ``model_id``,
+    ``dataset_sha256`` (the dataset it was trained or fine-tuned on) and ``skins``; empty for
+    a model trained from scratch."""
     software_version: str = field(default_factory=software_version)
 
     @property

@@ -24,6 +24,7 @@ if TYPE_CHECKING:  # torch and the trainer load after the options are parsed: --
 
     from training import ddp
     from training.experiment import ExperimentPlan
+    from training.finetune import Parent
 
 PROG = "vt-train"
 INTERRUPTED = "interrupted; run the same command again to resume from the last epoch"
@@ -102,6 +103,15 @@ class TrainConfig:
     )
     """torch intra-op threads; default: the cores the load average leaves idle, chosen once
     and recorded (results depend on it; see ``training.experiment._choose_threads``)."""
+    finetune: Path | None = setting(
+        None,
+        metavar="CKPT",
+        help="adapt this checkpoint to DATASET's skin or rig: its variant only, started from its "
+        "weights (default: train from scratch)",
+    )
+    """A checkpoint to fine-tune on DATASET (:mod:`training.finetune`): the run trains and
+    cross-validates that checkpoint's variant only, each model starting from its weights; its
+    modality, task and tactile input are the checkpoint's."""
     tactile: str | None = setting(
         None,
         metavar="raw|tared|all",
@@ -131,8 +141,32 @@ class TrainConfig:
                 _check_baselines(dataset)
         return modes
 
+    def _parent(self) -> Parent:
+        """The ``--finetune`` checkpoint, checked against ``--modality`` and ``--task``."""
+        from training.finetune import Parent
+
+        assert self.finetune is not None
+        parent = Parent.read(self.finetune)
+        c = parent.info.config
+        for flag, asked, own in (
+            ("--modality", self.modality, c.modality),
+            ("--task", self.task, c.task),
+        ):
+            if asked not in ("all", own):
+                raise ConfigError(
+                    f"{flag} {asked}: --finetune {self.finetune} is a {parent.info.variant} "
+                    f"model; fine-tuning keeps its variant (leave {flag} out)"
+                )
+        if self.tactile is not None and self.tactile != parent.info.tactile_input:
+            raise ConfigError(
+                f"--tactile {self.tactile}: --finetune {self.finetune} reads the "
+                f"{parent.info.tactile_input} input; fine-tuning keeps it (leave --tactile out)"
+            )
+        return parent
+
     def resolve(self, ctx: ddp.DistContext) -> ExperimentPlan:
         from training.experiment import ExperimentPlan
+        from training.finetune import finetune_preset
         from training.folds import SPLITS
         from training.model import MODALITIES, TASKS
         from training.presets import get_preset
@@ -152,7 +186,10 @@ class TrainConfig:
             raise ConfigError(f"--workers {self.workers}: must be 0 or more")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"--threads {self.threads}: must be 1 or more")
-        preset = get_preset(self.preset, epochs=self.epochs)
+        preset = get_preset(self.preset, epochs=None if self.finetune else self.epochs)
+        parent = None if self.finetune is None else self._parent()
+        if parent is not None:
+            preset = finetune_preset(preset, parent.info.config.modality, epochs=self.epochs)
         if preset.batch_size % ctx.world_size:
             raise ConfigError(
                 f"batch {preset.batch_size} does not split over {ctx.world_size} processes; "
@@ -161,14 +198,23 @@ class TrainConfig:
         if self.pretrained is not None and not self.pretrained.is_file():
             raise ConfigError(f"--pretrained {self.pretrained}: no such file")
         modalities = pick(self.modality, MODALITIES, "--modality")
-        tactile = self.tactile_inputs(modalities)
+        tasks = pick(self.task, TASKS, "--task")
+        if parent is None:
+            tactile = self.tactile_inputs(modalities)
+        else:
+            modalities, tasks = (parent.info.config.modality,), (parent.info.config.task,)
+            tactile = (parent.info.tactile_input,)
+            if parent.info.tactile_input == "tared" and parent.info.config.uses_tactile:
+                _check_baselines(self.dataset)
         extra: dict[str, Any] = {"tactile_inputs": tactile} if _plan_takes_tactile() else {}
+        if parent is not None:
+            extra["finetune"] = parent
         return ExperimentPlan(
             dataset=self.dataset,
             out=self.out,
             preset=preset,
             modalities=modalities,  # type: ignore[arg-type]
-            tasks=pick(self.task, TASKS, "--task"),  # type: ignore[arg-type]
+            tasks=tasks,  # type: ignore[arg-type]
             folds=self.folds,
             split=self.split,
             seed=self.seed,

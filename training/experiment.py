@@ -90,9 +90,8 @@ def _run_variant(
     job: JobProgress,
 ) -> VariantResult:
     vdir = plan.out / variant.name
-    spec = FitSpec(
-        variant=variant.name,
-        config=ModelConfig(
+    config = (
+        ModelConfig(
             modality=variant.modality,
             task=variant.task,
             n_classes=data.manifest.n_classes,
@@ -102,7 +101,14 @@ def _run_variant(
             fusion=plan.preset.fusion  # type: ignore[arg-type]
             if variant.modality == "fused" and variant.task != "cls"
             else "concat",
-        ),
+        )
+        if plan.finetune is None
+        else plan.finetune.config()
+    )
+    spec = FitSpec(
+        variant=variant.name,
+        config=config,
+        parent=plan.finetune,
         preset=plan.preset,
         seed=plan.seed,
         device=plan.device,
@@ -400,6 +406,8 @@ def run_experiment(plan: ExperimentPlan, ctx: DistContext) -> dict[str, list[Fol
     _check_inputs(plan)
     # bad input fails before anything else happens
     data = with_train_only(load_dataset(plan.dataset), plan.train_also)
+    if plan.finetune is not None:
+        plan.finetune.check_dataset(data)
     n = data.n_eval_rows  # the folds split the evaluated rows; the train-only ones follow
     folds = make_folds(
         plan.split,

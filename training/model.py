@@ -157,6 +157,10 @@ class ModelConfig:
     weight ``w`` (the buffer ``fusion_weight``) chosen after training from held-out errors
     (:func:`training.held_out.late_fusion_weight`); each branch has its own class head too, and
     the classes are the same mix of their log-probabilities."""
+    skin_adapter: bool = False
+    """The tactile input passes through a :class:`SkinAdapter` first: the map a model fine-tuned
+    to another skin unit (``vt-train --finetune``) learns from that skin's field to the one its
+    parent was trained on."""
 
     def __post_init__(self) -> None:
         if self.modality not in MODALITIES:
@@ -241,6 +245,36 @@ class Poly2(nn.Module):
         return (self.expand(z) - self.mean) / self.std
 
 
+class SkinAdapter(nn.Module):
+    """``z + z @ D.T + b`` on the normalised tactile input, ``D`` held block-diagonal: one 3x3
+    block per taxel (its Bx, By, Bz), and a gain for the grip force when it is read.
+
+    Another skin unit reads the same pad loads through other magnets: its patches sit, tilt and
+    are magnetised a little differently, and its Hall elements are misaligned and scaled
+    differently (rigs/sim/skin.py; docs/simulation.md, "Magnetic skin"). To first order in the
+    patch's displacement each taxel's tared field is its own 3x3 Jacobian times that
+    displacement, so one skin's field maps onto another's by a 3x3 map per taxel. Starts at the
+    identity (``D = 0``, ``b = 0``): the parent model unchanged."""
+
+    mask: Tensor
+
+    def __init__(self, n_in: int) -> None:
+        super().__init__()
+        self.delta = nn.Parameter(torch.zeros(n_in, n_in))
+        self.bias = nn.Parameter(torch.zeros(n_in))
+        mask = torch.block_diag(*[torch.ones(3, 3)] * (N_CHANNELS // 3))
+        if n_in > N_CHANNELS:
+            mask = torch.block_diag(mask, torch.ones(n_in - N_CHANNELS, n_in - N_CHANNELS))
+        self.register_buffer("mask", mask, persistent=False)
+
+    def matrix(self) -> Tensor:
+        """The map's ``D`` (zero off the blocks)."""
+        return self.delta * self.mask
+
+    def forward(self, z: Tensor) -> Tensor:
+        return z + z @ self.matrix().T.to(z.dtype) + self.bias.to(z.dtype)
+
+
 class VisuoTactileNet(nn.Module):
     """The paper's network; ``forward`` returns ``{"logits": (B, n_classes), "volume": (B,)}``.
 
@@ -269,6 +303,9 @@ class VisuoTactileNet(nn.Module):
                     self.backbone = resnet34(num_classes=None)
             self.image_fc = nn.Linear(RESNET_FEATURES, config.image_features)
             width += config.image_features
+        self.skin_adapter: SkinAdapter | None = None
+        if config.uses_tactile and config.skin_adapter:
+            self.skin_adapter = SkinAdapter(config.tactile_inputs)
         self.tactile_poly: Poly2 | None = None
         self.tactile_reg: nn.Linear | None = None
         self.touch_head: nn.Linear | None = None
@@ -315,11 +352,8 @@ class VisuoTactileNet(nn.Module):
         if self.config.uses_tactile:
             if tactile is None:
                 raise ValueError(f"a {self.config.modality} model needs tactile values")
-            if self.tactile_poly is not None:
-                poly = self.tactile_poly(tactile)
-                parts.append(poly)
-            elif self.tactile_fc is not None:
-                parts.append(self.relu(self.tactile_fc(tactile)))
+            touch, poly = self._touch_features(tactile)
+            parts.append(touch)
         # concatenation fusion; a single-branch model passes its features through
         features = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
         out: dict[str, Tensor] = {}
@@ -337,6 +371,35 @@ class VisuoTactileNet(nn.Module):
                 volume = law if volume is None else volume + law
             assert volume is not None
             out["volume"] = volume
+        return out
+
+    def _touch_features(self, tactile: Tensor) -> tuple[Tensor, Tensor | None]:
+        """The tactile branch's features, and its ``poly2`` expansion (None for ``fc``)."""
+        if self.skin_adapter is not None:
+            tactile = self.skin_adapter(tactile)
+        if self.tactile_poly is not None:
+            poly = self.tactile_poly(tactile)
+            return poly, poly
+        assert self.tactile_fc is not None
+        return self.relu(self.tactile_fc(tactile)), None
+
+    def touch(self, tactile: Tensor) -> dict[str, Tensor]:
+        """The outputs of the touch branch alone, as a tactile-only model of the task returns
+        them (``volume``, ``logits``): a tactile-only model's own, a late-fused model's touch
+        heads. A concatenating fused model has no touch-only output (ValueError)."""
+        if self.config.modality == "tactile":
+            return self.forward(None, tactile)
+        if self.config.fusion != "late":
+            raise ValueError(f"a {self.config.fusion}-fused model has no touch-only output")
+        features, poly = self._touch_features(tactile)
+        out: dict[str, Tensor] = {}
+        if self.tactile_reg is not None and poly is not None:
+            out["volume"] = self.tactile_reg(poly).squeeze(1)
+        else:
+            assert self.touch_head is not None
+            out["volume"] = self.touch_head(features).squeeze(1)
+        if self.touch_cls is not None:
+            out["logits"] = self.touch_cls(features)
         return out
 
     def _late(self, parts: list[Tensor], poly: Tensor | None) -> dict[str, Tensor]:

@@ -9,6 +9,7 @@ from typing import Any
 
 import torch
 
+from training.finetune import Parent
 from training.folds import Split
 from training.presets import Preset
 from training.table import variant_name
@@ -53,6 +54,9 @@ class ExperimentPlan:
     The first names the plain variants (``tactile-multi``); a second one trains the tactile and
     fused variants again, named with its suffix (``tactile-multi-raw``). Vision-only variants
     do not read the skin and are trained once."""
+    finetune: Parent | None = None
+    """Fine-tune this checkpoint (``vt-train --finetune``): the run trains its variant only,
+    each fold and the all-data model starting from its weights (:mod:`training.finetune`)."""
 
     @property
     def split_seed(self) -> int:
@@ -73,6 +77,9 @@ class ExperimentPlan:
         others'). Under ``fusion = "separate"`` a fused regression or multi-task variant is made
         of the run's vision-only and tactile-only variants of its task (:meth:`parts_of`),
         which are added before it when the modalities asked do not include them."""
+        if self.finetune is not None:
+            c = self.finetune.info.config
+            return [Variant(c.modality, c.task, self.tactile_input, self.finetune.info.variant)]
         out = [
             Variant(m, t, self.tactile_input, variant_name(m, t))
             for t in self.tasks
@@ -99,7 +106,8 @@ class ExperimentPlan:
         """Whether ``variant`` is made of two others rather than trained (``fusion =
         "separate"``, a fused model with a regression head)."""
         return (
-            self.preset.fusion == "separate"
+            self.finetune is None
+            and self.preset.fusion == "separate"
             and variant.modality == "fused"
             and variant.task != "cls"
         )
@@ -131,6 +139,11 @@ class ExperimentPlan:
             record["tactile_inputs"] = list(self.tactile_inputs)
         if self.fold_seed is not None:  # and one from before --fold-seed
             record["fold_seed"] = self.fold_seed
+        if self.finetune is not None:
+            record["finetune"] = {
+                "path": str(self.finetune.path),
+                "model_id": self.finetune.info.model_id,
+            }
         if self.train_also:  # and one from before --train-also
             record["train_also"] = [str(p) for p in self.train_also]
         return json.loads(json.dumps(record))

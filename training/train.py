@@ -27,6 +27,7 @@ from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo, load_train_state, save_train_state
 from training.data import LoadedDataset, tactile_inputs
 from training.ddp import DistContext, check_in_sync, wrap
+from training.finetune import Parent, fit_skin_map, start_from
 from training.inference import autocast_context, forward_batch, volumes_from_outputs
 from training.loader import PairSet, epoch_rows, make_loader, spaced_rows
 from training.losses import task_loss
@@ -58,6 +59,8 @@ class FitSpec:
     pretrained: Path | None = None
     tactile_input: str = "raw"
     """``raw`` or ``tared`` (:func:`training.preprocess.tactile_input`); vision-only: ignored."""
+    parent: Parent | None = None
+    """Fine-tune this checkpoint (:mod:`training.finetune`) instead of training from scratch."""
     num_workers: int = 0
     show_progress: bool = True
     state_every_s: float = 30.0
@@ -385,10 +388,14 @@ def fit(
     info = make_info(data, train_rows, spec)
     torch.manual_seed(stable_seed(spec.seed, label, "init"))
     model = build_model(cfg)
-    if spec.pretrained is not None and cfg.uses_image:
-        load_pretrained(model, spec.pretrained)
-    if cfg.uses_tactile and cfg.tactile_branch == "poly2":
-        _warm_start(model, data, train_rows, info=info, spec=spec)
+    if spec.parent is not None:
+        start_from(model, spec.parent, info)
+        fit_skin_map(model, data, train_rows, info=info, preset=preset)
+    else:
+        if spec.pretrained is not None and cfg.uses_image:
+            load_pretrained(model, spec.pretrained)
+        if cfg.uses_tactile and cfg.tactile_branch == "poly2":
+            _warm_start(model, data, train_rows, info=info, spec=spec)
     model.to(device)
     if info.channels_last:
         model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]

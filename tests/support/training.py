@@ -61,17 +61,21 @@ def write_dataset(
     volumes_ml: list[float] | None = None,
     without_baseline: frozenset[int] = frozenset(),
     trial_prefix: str = "trial",
+    channel_gain: np.ndarray | None = None,
+    sensor_id: str = "",
 ) -> Path:
     """Write DATASET at ``root`` (manifest.json + trials/*.parquet); returns ``root``.
 
     ``without_baseline``: indices of trials with no pre-contact baseline (NaN, 0 frames);
-    ``trial_prefix``: the trials are named ``<prefix>-000``, ...
+    ``trial_prefix``: the trials are named ``<prefix>-000``, ...; ``channel_gain``: each
+    channel's microtesla per ml (default: 0.2 to 1.0 across the channels), another skin unit's
+    response; ``sensor_id``: the skin every trial was recorded with.
     """
     rng = np.random.default_rng(seed)
     baseline_rng = np.random.default_rng([seed, 1])  # its own stream: the pairs stay the same
     root = Path(root)
     (root / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
-    gain = np.linspace(0.2, 1.0, N_CHANNELS)
+    gain = np.linspace(0.2, 1.0, N_CHANNELS) if channel_gain is None else channel_gain
     base = rng.normal(0, 30, N_CHANNELS)
     if volumes_ml is None:
         volumes_ml = [float(v) for v in np.linspace(0, max_volume_ml, n_trials).round()]
@@ -122,6 +126,7 @@ def write_dataset(
                 pairing_rate=1.0,
                 volume_source="simulator",
                 counts={"baseline_frames": 0 if t in without_baseline else 6},
+                sensor_id=sensor_id,
             )
         )
     values = np.stack(all_tactile)
