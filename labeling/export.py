@@ -37,6 +37,7 @@ import cv2
 from labeling.card import write_card
 from labeling.config import LabelConfig
 from labeling.contract import MANIFEST_NAME, TRIALS_DIR, Manifest, n_classes, read_manifest
+from labeling.inputs import discover_logs, locked, prepare_output
 from labeling.stats import merge_all
 from labeling.store import (
     Footer,
@@ -49,12 +50,9 @@ from labeling.store import (
 )
 from labeling.trial import label_bytes
 from schemas.cli import CountProgress
-from schemas.errors import ConfigError, DatasetError, LogError, OutputExistsError
-from schemas.files import FileReadError, FolderBusy, lock_folder, read_regular
+from schemas.errors import DatasetError, LogError
+from schemas.files import FileReadError, read_regular
 from schemas.metadata import MAX_VOLUME_ML
-from schemas.validate import logs_in_folder
-
-LOCK_NAME = ".vt-label.lock"
 
 
 @dataclass(slots=True)
@@ -103,69 +101,6 @@ class _KeptLog:
     source_log: str | None = None
     """The manifest's ``source_log`` of a trial whose log is not among the inputs (None: the
     path of ``path`` relative to the dataset)."""
-
-
-# -- inputs and output folder -----------------------------------------------------------------
-
-
-def discover_logs(inputs: Sequence[str | os.PathLike[str]], *, out: Path) -> list[Path]:
-    """Log files named or found (``*.mcap``, recursively, not hidden) under the inputs.
-
-    Raises :class:`ConfigError` for a path that does not exist or when nothing is found.
-    """
-    found: dict[Path, None] = {}
-    out_resolved = out.resolve()
-    for item in inputs:
-        path = Path(item)
-        if path.is_dir():
-            for p in logs_in_folder(path):
-                resolved = p.resolve()
-                if not resolved.is_relative_to(out_resolved):
-                    found.setdefault(resolved)
-        elif path.is_file():
-            found.setdefault(path.resolve())
-        elif path.exists():
-            raise ConfigError(f"{path}: not a log file or a folder of logs")
-        else:
-            raise ConfigError(f"{path}: no such file or folder")
-    if not found:
-        shown = ", ".join(str(i) for i in inputs[:3]) + (", ..." if len(inputs) > 3 else "")
-        raise ConfigError(f"no trial logs (*.mcap) found in {shown}")
-    return sorted(found, key=str)
-
-
-def prepare_output(out: Path) -> None:
-    """Create the dataset folder, or check that an existing one is a dataset (or empty)."""
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder")
-    if out.is_dir():
-        entries = {p.name for p in out.iterdir()}
-        ours = {MANIFEST_NAME, TRIALS_DIR, LOCK_NAME}
-        if entries and not entries & ours:
-            raise OutputExistsError(
-                out, "the folder holds other files and no dataset; give a new or empty folder"
-            )
-        if MANIFEST_NAME in entries:
-            read_manifest(out)  # refuses a dataset of another version before touching it
-    try:
-        (out / TRIALS_DIR).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out {out}: cannot create it ({exc.strerror or exc})") from None
-    if not os.access(out / TRIALS_DIR, os.W_OK | os.X_OK):
-        raise ConfigError(f"--out {out}: not writable")
-
-
-@contextlib.contextmanager
-def _locked(out: Path) -> Iterator[None]:
-    """Hold an exclusive lock on the dataset folder: one writer at a time."""
-    try:
-        handle = lock_folder(out, LOCK_NAME)
-    except FolderBusy:
-        raise ConfigError(f"--out {out}: another vt-label is writing this dataset") from None
-    try:
-        yield
-    finally:
-        handle.close()
 
 
 # -- worker tasks (top level: they run in spawned processes) ------------------------------------
@@ -312,7 +247,7 @@ def label_dataset(
     logs = discover_logs(inputs, out=out)
     prepare_output(out)
     trials_dir = out / TRIALS_DIR
-    with _locked(out):
+    with locked(out):
         remove_temp_files(out)
         remove_temp_files(trials_dir)
         return _run(logs, out=out, trials_dir=trials_dir, config=config, on_trial=on_trial)
