@@ -17,30 +17,37 @@ PROG = "vt-export"
 FORMATS = ("lerobot",)
 
 
-def _parser() -> ArgumentParser:
+def export_parser() -> ArgumentParser:
     parser = ArgumentParser(
         prog=PROG,
-        description="Write a vt-label dataset in another format: --format lerobot gives a "
-        f"LeRobot dataset (format {CODEBASE_VERSION}: one episode per trial, one frame per "
-        "image/tactile pair) with a dataset card. Never overwrites: --out must not exist. "
-        "Exit 0: exported; 1: some trials left out (one line each); 2: bad arguments.",
+        description="Write a vt-label dataset in another format: --format lerobot (the default "
+        f"and only one) gives a LeRobot dataset (format {CODEBASE_VERSION}: one episode per "
+        "trial, one frame per image/tactile pair) with a dataset card. Never overwrites: --out "
+        "must not exist. Exit 0: exported; 1: some trials left out (one line each); 2: bad "
+        "arguments.",
+        quiet_help="print only problems",
+        verbose_help="also print the tasks, one line each",
     )
     parser.add_argument("dataset", type=Path, metavar="DATASET", help="a vt-label dataset folder")
-    parser.add_argument("--format", required=True, choices=FORMATS, help="the output format")
     parser.add_argument(
-        "--out", required=True, type=Path, metavar="DIR", help="the new folder to write"
+        "--format",
+        choices=FORMATS,
+        default=FORMATS[0],
+        help=f"the output format (default {FORMATS[0]}: LeRobot {CODEBASE_VERSION})",
+    )
+    parser.add_argument(
+        "--out", required=True, type=Path, metavar="DIR", help="the new folder to write (required)"
     )
     parser.add_argument(
         "--robot-type",
         metavar="NAME",
         help="info.json's robot_type (default vt_liquid_ and the trials' rig kinds)",
     )
-    parser.add_argument("-q", "--quiet", action="store_true", help="print only problems")
     return parser
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    args = _parser().parse_args(argv)
+    args = export_parser().parse_args(argv)
     report = export_lerobot(args.dataset, args.out, robot_type=args.robot_type)
     for line in report.skipped:
         print(f"{PROG}: left out {line}", file=sys.stderr)
@@ -49,6 +56,9 @@ def _main(argv: Sequence[str] | None) -> int:
             f"{report.episodes} episodes, {report.frames} frames, {len(report.tasks)} tasks, "
             f"{report.data_files} data files -> {args.out} (LeRobot {CODEBASE_VERSION})"
         )
+    if args.verbose:
+        for index, task in enumerate(report.tasks):
+            print(f"  task {index}: {task}")
     return EXIT_PROBLEMS if report.skipped else EXIT_OK
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from labeling.cli import label_parser
+from labeling.export_cli import export_parser
 from recorder.cli import check_parser, record_main, record_parser, recover_parser
 from replay.cli import replay_parser
 from replay.eval_cli import eval_parser
@@ -32,6 +33,7 @@ PARSERS: dict[str, Callable[[], argparse.ArgumentParser]] = {
     "vt-fill": fill_parser,
     "vt-view": view_parser,
     "vt-eval": eval_parser,
+    "vt-export": export_parser,
 }
 VERSION = importlib.metadata.version("vt-liquid")
 

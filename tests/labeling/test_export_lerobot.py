@@ -262,3 +262,15 @@ def test_fill_trials_get_their_task_and_empty_trials_are_left_out(
     assert frames["task_index"].to_list() == [0] * PAIRS + [1] * PAIRS
     tasks = pq.read_table(out / "meta" / "tasks.parquet").to_pydict()
     assert tasks == {"task_index": [0, 1], "task": [TASKS["static"], TASKS["fill"]]}
+
+
+def test_the_one_format_is_the_default(
+    source: Path, exported: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "lerobot"
+    capsys.readouterr()
+    assert main([str(source), "--out", str(out), "-v"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].endswith(f"-> {out} (LeRobot v3.0)")
+    assert lines[1:] == [f"  task 0: {TASKS['static']}"]
+    assert _info(out) == _info(exported)
