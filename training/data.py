@@ -95,6 +95,8 @@ class TrainOnlySource:
     manifest_sha256: str
     n_pairs: int
     n_trials: int
+    sensor_ids: tuple[str, ...] = ()
+    """The skins its trials were recorded with (:attr:`Manifest.sensor_ids`)."""
 
 
 @dataclass(slots=True)
@@ -106,6 +108,14 @@ class LoadedDataset:
     pairs: Pairs
     train_only: tuple[TrainOnlySource, ...] = ()
     """Datasets appended after the evaluated one's rows (:func:`with_train_only`)."""
+
+    @property
+    def sensor_ids(self) -> list[str]:
+        """The skins of every trial trained on: the evaluated dataset's and the train-only
+        sources'."""
+        return sorted(
+            {*self.manifest.sensor_ids, *(s for t in self.train_only for s in t.sensor_ids)}
+        )
 
     @property
     def n_trials(self) -> int:
@@ -253,7 +263,10 @@ def with_train_only(data: LoadedDataset, roots: Sequence[Path]) -> LoadedDataset
     pairs = Pairs.concat([p.pairs for p in parts])
     digest = hashlib.sha256(":".join(p.manifest_sha256 for p in parts).encode()).hexdigest()
     sources = tuple(
-        TrainOnlySource(p.root, p.manifest_sha256, len(p.pairs), p.n_trials) for p in parts[1:]
+        TrainOnlySource(
+            p.root, p.manifest_sha256, len(p.pairs), p.n_trials, tuple(p.manifest.sensor_ids)
+        )
+        for p in parts[1:]
     )
     return LoadedDataset(data.root, data.manifest, digest, pairs, (*data.train_only, *sources))
 

@@ -484,7 +484,7 @@ def describe_inputs(info: ModelInfo, data: LoadedDataset, folds: Sequence[Fold])
     """What a checkpoint says about its training input beyond the statistics: the skins it was
     recorded with, and for a model with a tactile branch the novelty calibration of that
     input on ``folds`` (:mod:`training.novelty`; none without folds)."""
-    info.skins = data.manifest.sensor_ids
+    info.skins = data.sensor_ids
     if not info.config.uses_tactile or not folds:
         return
     grip = info.config.tactile_inputs == N_CHANNELS + 1

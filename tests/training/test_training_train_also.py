@@ -26,6 +26,7 @@ def fills(tmp_path_factory: pytest.TempPathFactory) -> Path:
         seed=1,
         volumes_ml=[20.0, 75.0, 130.0],
         trial_prefix="fill",
+        sensor_id="skin-b",
     )
 
 
@@ -54,6 +55,7 @@ def test_train_only_pairs_are_trained_on_in_every_fold_and_never_held_out(
 
     info, _ = read_info(run / "tactile-reg" / "model.ckpt")
     assert (info.n_train_pairs, info.n_train_trials) == (16 + 12, 4 + 3)
+    assert info.skins == ["skin-b"]  # the skins of every trial trained on
     assert read_info(plain / "tactile-reg" / "model.ckpt")[0].n_train_pairs == 16
     record = json.loads((run / "run.json").read_text())
     assert record["config"]["train_also"] == [str(fills)]
