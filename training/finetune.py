@@ -9,10 +9,13 @@ new dataset's trials in two stages (docs/training.md, "Fine-tuning to a new skin
    full-batch L-BFGS on the touch branch's own loss (:meth:`VisuoTactileNet.touch`), with a
    small ridge penalty that holds it to the identity. The parent's input statistics are kept, so
    the map, not new statistics, absorbs the other skin's gains and offsets.
-2. **The rest.** Then the preset's fine-tuning epochs (:func:`finetune_preset`) of the normal
-   training loop, every parameter at a tenth of the preset's learning rate: a model with an
-   image branch adapts it to another camera or scene. A tactile-only model stops after
-   stage 1, which measured better than training its law on a few trials (docs/training.md).
+2. **The image branch.** Then the preset's fine-tuning epochs (:func:`finetune_preset`) of the
+   normal training loop at a tenth of the preset's learning rate, for a model with an image
+   branch: it adapts to another camera or scene. The touch side stays as stage 1 left it
+   (:func:`freeze_touch`); a tactile-only model stops after stage 1, which measured better
+   than training its law on a few trials too (docs/training.md). A concatenating fused model
+   (the ``paper`` preset's) has no touch side of its own: stage 2 trains all of it, its skin
+   map included.
 
 The checkpoint records its lineage (:attr:`ModelInfo.parent_model_id`,
 :attr:`ModelInfo.lineage`); its skins, interval and novelty calibration are those of the new
@@ -178,3 +181,26 @@ def fit_skin_map(
             p.requires_grad_(True)
         model.train(was_training)
     return final
+
+
+TOUCH_MODULES: Final = ("skin_adapter", "tactile_fc", "tactile_reg", "touch_head", "touch_cls")
+"""The parts of a :class:`VisuoTactileNet` that only the touch side of a late-fused model
+reads."""
+
+
+def freeze_touch(model: VisuoTactileNet) -> int:
+    """Stage 2 leaves a tactile-only or late-fused model's touch side as stage 1 fitted it:
+    its parameters stop taking gradients (an optimizer skips them). Returns how many
+    tensors were frozen."""
+    cfg = model.config
+    if not (cfg.modality == "tactile" or cfg.fusion == "late"):
+        return 0
+    frozen = 0
+    for name in TOUCH_MODULES:
+        module = getattr(model, name, None)
+        if module is None:
+            continue
+        for p in module.parameters():
+            p.requires_grad_(False)
+            frozen += 1
+    return frozen

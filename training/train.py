@@ -27,7 +27,7 @@ from schemas.tactile import N_CHANNELS
 from training.checkpoint import ModelInfo, load_train_state, save_train_state
 from training.data import LoadedDataset, tactile_inputs
 from training.ddp import DistContext, check_in_sync, wrap
-from training.finetune import Parent, fit_skin_map, start_from
+from training.finetune import Parent, fit_skin_map, freeze_touch, start_from
 from training.inference import autocast_context, forward_batch, volumes_from_outputs
 from training.loader import PairSet, epoch_rows, make_loader, spaced_rows
 from training.losses import task_loss
@@ -391,6 +391,7 @@ def fit(
     if spec.parent is not None:
         start_from(model, spec.parent, info)
         fit_skin_map(model, data, train_rows, info=info, preset=preset)
+        freeze_touch(model)
     else:
         if spec.pretrained is not None and cfg.uses_image:
             load_pretrained(model, spec.pretrained)

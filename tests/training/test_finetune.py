@@ -148,3 +148,22 @@ def test_finetuning_refuses_a_missing_checkpoint_or_other_labels(
     code = _finetune(other, tmp_path / "ft", parent, tiny_preset)
     assert_one_line_error(code, capsys.readouterr().err, "label it as the parent's was")
     assert not (tmp_path / "ft").exists()
+
+
+def test_a_late_fused_model_adapts_its_skin_map_and_image_branch_and_keeps_its_touch_law(
+    tiny_dataset: Path, tiny_preset: Path, other_skin: Path, tmp_path: Path
+) -> None:
+    run = tmp_path / "fused"
+    argv = [str(tiny_dataset), "--out", str(run), "--preset", str(tiny_preset), "--folds", "2"]
+    assert main([*argv, "--modality", "fused", "--task", "multi", "--threads", "1"]) == 0
+    parent_ckpt = run / "fused-multi" / "model.ckpt"
+    assert _finetune(other_skin, tmp_path / "ft", parent_ckpt, tiny_preset, "--epochs", "1") == 0
+    info, _ = read_info(tmp_path / "ft" / "fused-multi" / "model.ckpt")
+    assert info.config.fusion == "late" and info.config.skin_adapter
+    parent_model, _ = load_checkpoint(parent_ckpt)
+    model, _ = load_checkpoint(tmp_path / "ft" / "fused-multi" / "model.ckpt")
+    before, after = parent_model.state_dict(), model.state_dict()
+    assert model.skin_adapter is not None and model.skin_adapter.matrix().abs().sum() > 0
+    assert torch.equal(before["tactile_reg.weight"], after["tactile_reg.weight"])
+    assert torch.equal(before["touch_cls.weight"], after["touch_cls.weight"])
+    assert not torch.equal(before["backbone.conv1.weight"], after["backbone.conv1.weight"])
