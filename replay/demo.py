@@ -142,7 +142,7 @@ def run_demo(out: Path, size: DemoSize, *, seed: int) -> dict[str, object]:
     model = train / "fused-multi" / "model.ckpt"
     stages.run("fill", [
         _bin("vt-fill"), "--rig", "sim", "--model", str(model), "--target-ml", "80",
-        "--runs", str(size.fills), "--out", str(fills), "--seed", str(seed + 2),
+        "--trials", str(size.fills), "--out", str(fills), "--seed", str(seed + 2),
         "--json", str(out / "fills.json")], produces=out / "fills.json",
         ok_codes=(0, 1))  # 1: a fill's pump was stopped early, which the summary says
     rrd = out / "replay.rrd"
