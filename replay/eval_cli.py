@@ -3,9 +3,11 @@
 Every pair of a vt-label dataset lies in the stable part of its grasp (docs/dataset.md), so the
 frames scored are the stable frames. For each dataset pair the estimator gets what a replay
 gives it (the stored image, the 27 tactile values, the grasp's pre-contact baseline, the grip
-force), through the same :class:`replay.estimator.Estimator`; the report gives the MAE overall
-and per trial, the checkpoint's interval coverage, the share of frames the novelty calibration
-flags, and the skins seen, with one line naming any the checkpoint was not trained on.
+force), through the same :class:`replay.estimator.Estimator`, a late-fused model weighing its
+heads as the estimator does (the image alone where the touch is flagged as novel); the report
+gives the MAE overall and per trial, the checkpoint's interval coverage, the share of frames
+the novelty calibration flags, and the skins seen, with one line naming any the checkpoint was
+not trained on.
 
 Exit 0 when it scored; 2 on bad input (one line, nothing written).
 """
@@ -105,6 +107,11 @@ def score_dataset(estimator: Any, root: Path) -> _Scored:
                     f"{root}: {estimator.model_id} reads the grip force; the dataset has none"
                 )
             force = grip[rows]
+        if tactile is not None:
+            novelty[rows], novel[rows] = estimator.novelty_of(tactile, baseline, force)
+        # a late-fused model weighs its heads as the estimator serves it: the camera's alone
+        # where the touch is unfamiliar (a stored pair's image is a fresh frame)
+        weights = estimator.image_weights(novel[rows], np.ones(len(rows), bool))
         volumes, _ = predict_batch(
             estimator.model,
             estimator.info,
@@ -113,10 +120,9 @@ def score_dataset(estimator: Any, root: Path) -> _Scored:
             baseline_ut=baseline,
             grip_force_n=force,
             runner=estimator.runner,
+            image_weight=weights,
         )
         pred[rows] = volumes
-        if tactile is not None:
-            novelty[rows], novel[rows] = estimator.novelty_of(tactile, baseline, force)
     low, high = (np.asarray(v) for v in zip(*(estimator.interval(p) for p in pred), strict=True))
     return _Scored(
         trial_id=np.asarray(pairs.trial_id, dtype=object),
