@@ -432,7 +432,7 @@ def _closed_loop(
             return "time_limit", "the fill ran past its time limit"
 
 
-def _annotate(rig: Rig, text: str, *, kind: int = TrialEvent.ANNOTATION) -> None:
+def _annotate(rig: Rig, text: str, *, kind: TrialEvent.Kind = TrialEvent.ANNOTATION) -> None:
     now = rig.clock.now_ns()
     rig.publish(EVENTS, now, now, TrialEvent(event_time_ns=now, kind=kind, text=text))
 

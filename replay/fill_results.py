@@ -61,7 +61,7 @@ class StepTimer:
             return TACTILE_PERIOD_S
         gaps = np.diff(np.asarray(self.log_time_ns, dtype=np.int64))
         gaps = gaps[gaps > 0]
-        return float(np.median(gaps)) / 1e9 if gaps.size else TACTILE_PERIOD_S
+        return float(np.median(gaps.astype(np.float64))) / 1e9 if gaps.size else TACTILE_PERIOD_S
 
     @property
     def missed_periods(self) -> int:
