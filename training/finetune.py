@@ -42,8 +42,9 @@ from training.presets import Preset
 
 ADAPTER_PENALTY: Final = 1e-2
 """Ridge penalty of the skin's map on its offsets from the identity (``D`` and ``b``), in
-units of the task loss: chosen among 1e-5, 1e-4 and 1e-3 on skins 777 and 4242 (10 and 20
-trials; docs/training.md), and checked on skin 31337."""
+units of the task loss (100 x the MSE of the normalised volume, plus the cross-entropy): on
+skin 777 (10 and 20 trials) penalties from 1e-3 to 1e-1 of it gave 4.7-5.4 ml, a flat
+optimum; bench/skin_transfer.py measures it on skins it was not chosen on."""
 ADAPTER_ITERATIONS: Final = 200
 """L-BFGS iterations of the map's fit (it converges in well under this on 2-20 trials)."""
 LR_SCALE: Final = 0.1
