@@ -223,7 +223,8 @@ def _fill(argv: Sequence[str] | None) -> int:
     if cfg.config is not None:
         from rigs.hardware.config import load_rig_config
 
-        grasp_table = load_rig_config(cfg.config).grasp or None
+        rig_kind = _known(cfg.rig)
+        grasp_table = load_rig_config(cfg.config, rig=rig_kind).grasp or None  # type: ignore[arg-type]
     estimator = Estimator.load(
         cfg.model,
         threads=cfg.threads,

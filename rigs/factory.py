@@ -31,31 +31,37 @@ def make_rig(
     realtime: bool = False,
     camera: bool | None = None,
 ) -> Rig:
-    """The rig of ``kind``: the simulated rig (with the ``[sim]`` table of ``config_path``, if
-    given) or the hardware rig the TOML file at ``config_path`` describes.
+    """The rig of ``kind``: the simulated rig (with the settings of ``config_path``, if given)
+    or the hardware rig the TOML file at ``config_path`` describes.
 
-    ``realtime`` paces the simulator to the wall clock; ``camera=False`` runs it without
-    rendering (None: as the sim config says). Both are simulator options; a hardware rig has the devices its
-    config names. A config that describes the other kind of rig is a :class:`ConfigError`.
+    Under ``sim`` the file is a rig config with a ``[sim]`` table or a sim settings file whose
+    top level is the simulator's (``configs/sim_default.toml``); which one is
+    :func:`rigs.hardware.config.config_shape`'s rule. ``realtime`` paces the simulator to the
+    wall clock; ``camera=False`` runs it without rendering (None: as the sim config says). Both
+    are simulator options; a hardware rig has the devices its config names. A config that
+    describes the other kind of rig is a :class:`ConfigError`.
     """
     if kind not in RIG_KINDS:
         raise ConfigError(f"unknown rig kind {kind!r}; expected one of {', '.join(RIG_KINDS)}")
     rig_config = None
+    sim_table = "sim"
     if config_path is not None:
-        from rigs.hardware.config import load_rig_config
+        from rigs.hardware.config import config_shape, kind_mismatch, rig_config_from_dict
+        from schemas.settings import read_toml
 
-        rig_config = load_rig_config(config_path)
+        data = read_toml(config_path, what="rig config")
+        rig_config = rig_config_from_dict(data, source=str(config_path), rig=kind)
+        if config_shape(data, rig=kind) == "sim settings":
+            sim_table = ""
         if rig_config.kind != kind:
-            raise ConfigError(
-                f"{config_path} describes a {rig_config.kind} rig but --rig is {kind}"
-            )
+            raise ConfigError(kind_mismatch(config_path, rig_config.kind))
     if kind == "sim":
         from rigs.sim import SimConfig, SimRig
 
         sim_config = None
         if rig_config is not None and rig_config.sim:
             sim_config = SimConfig.from_dict(
-                rig_config.sim, source=rig_config.source or str(config_path), table="sim"
+                rig_config.sim, source=rig_config.source or str(config_path), table=sim_table
             )
         return SimRig(sim_config, realtime=realtime, camera=camera)
     if rig_config is None:

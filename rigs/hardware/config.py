@@ -9,8 +9,15 @@ and the key, and saying what would be accepted. Unknown keys are errors too (a m
 ``baudrate`` must not silently fall back to the default). The tables of docs/hardware.md are
 rendered from these fields.
 
-``[rig] kind = "sim"`` selects the simulated rig; its ``[sim]`` table is passed through as a
-plain dict for the simulator to validate, and no device table is required.
+The simulated rig (``--rig sim``) takes a file of one of two shapes, told apart by
+:func:`config_shape`:
+
+- a *rig config* with a ``[sim]`` table (the simulator's settings) and, optionally, ``[rig]``
+  (``kind = "sim"``, or no kind: the ``--rig`` given) and ``[grasp]``; no device table;
+- a *sim settings file*, the simulator's settings at the top level (``[cup]``, ``[skin]``, ...,
+  like ``configs/sim_default.toml``): a file with neither ``[rig]`` nor ``[sim]``.
+
+Either way the settings are passed through as a plain dict for the simulator to validate.
 """
 
 from __future__ import annotations
@@ -221,8 +228,8 @@ class RigConfig:
     ``[rig]`` table."""
 
     kind: RigKind = setting("hardware")
-    """"sim": the simulated rig; its ``[sim]`` table is passed to it and no device table is
-    needed."""
+    """"sim": the simulated rig; its ``[sim]`` table holds the simulator's settings, and it
+    takes no device table. Left out: the ``--rig`` given (hardware where none is)."""
     name: str = setting("")
     """Recorded as the trial's ``rig_name``."""
     container: str = setting("")
@@ -247,14 +254,17 @@ class RigConfig:
         return _drop_none(asdict(self))
 
 
-def load_rig_config(path: str | Path) -> RigConfig:
-    """Read and validate a TOML rig config. Raises :class:`ConfigError` with a one-line fix."""
-    return rig_config_from_dict(read_toml(path, what="rig config"), source=str(path))
+def load_rig_config(path: str | Path, *, rig: RigKind | None = None) -> RigConfig:
+    """Read and validate a TOML rig config (or sim settings file, :func:`config_shape`) for the
+    ``--rig`` given (None: not known). Raises :class:`ConfigError` with a one-line fix."""
+    return rig_config_from_dict(read_toml(path, what="rig config"), source=str(path), rig=rig)
 
 
-def parse_rig_config(text: str, *, source: str = "<rig config>") -> RigConfig:
+def parse_rig_config(
+    text: str, *, source: str = "<rig config>", rig: RigKind | None = None
+) -> RigConfig:
     """Validate TOML text as a rig config; ``source`` names it in error messages."""
-    return rig_config_from_dict(parse_toml(text, source=source), source=source)
+    return rig_config_from_dict(parse_toml(text, source=source), source=source, rig=rig)
 
 
 DEVICES: Final = {
@@ -267,30 +277,144 @@ DEVICES: Final = {
 }
 _SECTIONS: Final = ("rig", *DEVICES, "sim", "grasp")
 _RIG_KEYS: Final = ("kind", "name", "container")
+SIM_SETTINGS_KEYS: Final = (
+    "name",
+    "physics_rate_hz",
+    "geometry_rate_hz",
+    "static_volume_max_ml",
+    "cup",
+    "liquid",
+    "pump",
+    "gripper",
+    "contact",
+    "skin",
+    "arm",
+    "camera",
+    "faults",
+)
+"""The top level of a sim settings file: the fields of :class:`rigs.sim.SimConfig` (a test
+keeps the two equal)."""
+_SIM_ONLY: Final = tuple(k for k in SIM_SETTINGS_KEYS if k not in _SECTIONS)
+"""Keys only a sim settings file has at its top level: in a rig config they go under [sim]."""
+_SIM_SHAPES: Final = (
+    'a rig config with a [sim] table ([rig] kind = "sim" optional), or the simulator\'s '
+    "settings at the top level (like configs/sim_default.toml)"
+)
+"""The two shapes of file ``--rig sim --config`` takes, as messages name them."""
+
+ConfigShape = Literal["rig config", "sim settings"]
 
 
-def rig_config_from_dict(data: dict[str, Any], *, source: str = "<rig config>") -> RigConfig:
-    """Validate an already-parsed TOML document."""
+def config_shape(data: dict[str, Any], *, rig: RigKind | None = None) -> ConfigShape:
+    """Which shape the parsed file ``data`` has, for the ``--rig`` given (None: not known).
+
+    A file with a ``[rig]`` or a ``[sim]`` table is a rig config. Any other file is a sim
+    settings file under ``--rig sim``, and, whatever ``--rig`` says, when it holds a key only
+    a sim settings file has (``name``, ``[cup]``, ``[skin]``, ``[faults]``, ...); else it is a
+    rig config (a hardware rig's, by default).
+    """
+    if "rig" in data or "sim" in data:
+        return "rig config"
+    if rig == "sim" or any(key in _SIM_ONLY for key in data):
+        return "sim settings"
+    return "rig config"
+
+
+def _sim_settings(data: dict[str, Any], source: str, rig: RigKind | None) -> RigConfig:
+    """A sim settings file as the rig config of the simulated rig it describes."""
+    hardware = [key for key in data if key in _SECTIONS and key not in SIM_SETTINGS_KEYS]
+    if hardware:
+        key = hardware[0]
+        if rig == "sim":
+            raise ConfigError(
+                f"{source}: [{key}] is a hardware rig's table, and --rig sim takes {_SIM_SHAPES}"
+            )
+        raise ConfigError(
+            f"{source}: mixes a sim settings file's tables ([{_first_sim_only(data)}]) with a "
+            f"rig config's ([{key}]): in a rig config the simulator's settings go under [sim] "
+            f"([sim.{_first_sim_only(data)}])"
+        )
+    return RigConfig(kind="sim", sim=dict(data), source=source)
+
+
+def _first_sim_only(data: dict[str, Any]) -> str:
+    return next(key for key in data if key in _SIM_ONLY)
+
+
+def _unknown(key: str, value: Any, source: str) -> ConfigError:
+    """The error for a top-level key no rig config has, saying what to write instead."""
+    if key in _SIM_ONLY:
+        if isinstance(value, dict):
+            return ConfigError(
+                f"{source}: [{key}] is a simulator setting: in a rig config it goes under "
+                f"[sim] (write [sim.{key}])"
+            )
+        return ConfigError(
+            f"{source}: {key} is a simulator setting: in a rig config it goes in the [sim] table"
+        )
+    return ConfigError(f"{source}: unknown table [{key}]{suggest(key, _SECTIONS)}")
+
+
+def kind_mismatch(source: str | Path, described: str) -> str:
+    """The one line for a config of one kind of rig given with ``--rig`` naming the other."""
+    if described == "hardware":
+        return (
+            f'{source} describes a hardware rig ([rig] kind = "hardware") but --rig is sim: for '
+            'the simulated rig write [rig] kind = "sim" and its settings under [sim], or use '
+            "--rig hardware"
+        )
+    return (
+        f"{source} describes a sim rig but --rig is hardware: use --rig sim, or a hardware "
+        "rig config with its device tables (like configs/paper_rig.toml)"
+    )
+
+
+def rig_config_from_dict(
+    data: dict[str, Any], *, source: str = "<rig config>", rig: RigKind | None = None
+) -> RigConfig:
+    """Validate an already-parsed TOML document for the ``--rig`` given (None: not known): a
+    rig config, or a sim settings file (:func:`config_shape`). A rig config without ``[rig]
+    kind`` is of the kind ``rig`` names (hardware when None)."""
+    if config_shape(data, rig=rig) == "sim settings":
+        sim = _sim_settings(data, source, rig)
+        if rig == "hardware":
+            raise ConfigError(kind_mismatch(source, "sim"))
+        return sim
     for key, value in data.items():
         if key not in _SECTIONS:
-            raise ConfigError(f"{source}: unknown table [{key}]{suggest(key, _SECTIONS)}")
+            raise _unknown(key, value, source)
         if not isinstance(value, dict):
             raise ConfigError(f"{source}: '{key}' must be a table ([{key}]), not a plain value")
-    rig = load_settings(RigConfig, data.get("rig", {}), source=source, table="rig", keys=_RIG_KEYS)
+    table = data.get("rig", {})
+    if rig is not None and isinstance(table, dict) and "kind" not in table:
+        table = {**table, "kind": rig}
+    rig_table = load_settings(RigConfig, table, source=source, table="rig", keys=_RIG_KEYS)
+    if rig is not None and rig_table.kind != rig:
+        raise ConfigError(kind_mismatch(source, rig_table.kind))
     sections: dict[str, Any] = {}
     for section, cls in DEVICES.items():
-        if section in data:
-            sections[section] = load_settings(cls, data[section], source=source, table=section)
-        elif rig.kind == "hardware" and section in ("camera", "tactile", "gripper"):
+        if section not in data:
+            if rig_table.kind == "hardware" and section in ("camera", "tactile", "gripper"):
+                hint = " (a [sim] table is the simulated rig's: use --rig sim)" * ("sim" in data)
+                raise ConfigError(
+                    f"{source}: missing table [{section}]: a hardware rig needs a camera, a "
+                    f"tactile skin and a gripper (see configs/paper_rig.toml){hint}"
+                )
+        elif rig_table.kind == "sim":
             raise ConfigError(
-                f"{source}: missing table [{section}]: a hardware rig needs a camera, a tactile "
-                f"skin and a gripper (see configs/paper_rig.toml)"
+                f"{source}: [{section}] is a hardware device table, which the simulated rig "
+                f"has no use for: its settings go under [sim] (write [sim.{section}])"
+                if section in SIM_SETTINGS_KEYS
+                else f"{source}: [{section}] is a hardware device table, which the simulated "
+                "rig has no use for: leave it out"
             )
+        else:
+            sections[section] = load_settings(cls, data[section], source=source, table=section)
     for section, cfg in sections.items():
         if section in _CHECKS:
             _CHECKS[section](cfg, source)
     return replace(
-        rig,
+        rig_table,
         sim=dict(data.get("sim", {})),
         grasp=dict(data.get("grasp", {})),
         source=source,
