@@ -151,7 +151,8 @@ def run(
     interrupted: str = "interrupted",
 ) -> int:
     """Run ``main(argv)``, turning our errors into one line on stderr and exit code 2;
-    ``interrupted`` is the line printed after Ctrl-C (exit code 130).
+    ``interrupted`` is the line printed after Ctrl-C (exit code 130) until ``main`` returns,
+    after which a Ctrl-C says the command had finished (:meth:`schemas.cli_exit.Ending.finished`).
 
     ``argv`` None is the process's own command line (a console script, ``python -m``): the
     call then ends the process (:mod:`schemas.cli_exit`), so that a Ctrl-C at any moment until
@@ -162,13 +163,14 @@ def run(
     returned, and argparse's SystemExit goes through."""
     if argv is not None:
         return _outcome(prog, main, argv, interrupted)
-    ending = Ending(f"{prog}: {interrupted}")
+    ending = Ending(f"{prog}: {interrupted}", prog=prog)
     signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         try:
-            ending.code = _outcome(prog, main, None, interrupted, ending)
+            code = _outcome(prog, main, None, interrupted, ending)
         except SystemExit as exc:  # --help, --version, usage errors (argparse)
-            ending.code = exit_status(exc)
+            code = exit_status(exc)
+        ending.finished(code)
         signal.signal(signal.SIGINT, ending.on_sigint)
     except KeyboardInterrupt:  # a second Ctrl-C as the first was reported, or one at the return
         signal.signal(signal.SIGINT, ending.on_sigint)

@@ -33,10 +33,19 @@ class Ending:
     """The end of a command's process: its exit code once the command has one, and the one
     line a Ctrl-C prints."""
 
-    def __init__(self, line: str) -> None:
+    def __init__(self, line: str, *, prog: str) -> None:
         self.line = line
+        self.prog = prog
         self.code: int | None = None
         self._said = False
+
+    def finished(self, code: int) -> None:
+        """The command is over with exit code ``code``: from now on a Ctrl-C says so (the
+        command's own line, such as vt-train's "run the same command again to resume", no
+        longer holds) and still exits 130."""
+        if code != EXIT_INTERRUPTED:
+            self.line = f"{self.prog}: interrupted after it had finished (its exit code was {code})"
+        self.code = code
 
     def interrupted(self) -> int:
         """Print the line (once) and return exit code 130."""
