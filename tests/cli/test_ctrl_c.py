@@ -1,17 +1,25 @@
 """Ctrl-C at any moment is the same in every command: exit 130, one line on stderr and no
 traceback, every output closed or absent (nothing left under a temporary name).
 
-Each command runs as its console script, and SIGINT reaches it at a chosen moment: as it loads
-(a module it imports, or a file it opens, first), mid-work, between trials or fills, while it
-writes its summary, and at exit. The moments that need a still point are made one by a
-``sitecustomize`` on the child's path (this module's :data:`SITECUSTOMIZE`): it pauses the
-command at an audit event (``import`` of a module, ``open`` of a path) or in an ``atexit``
-function registered before any of the command's own (so it runs last of them), says so on
-stderr, and the test interrupts the pause. The others wait for a line or a file.
+Each command runs as its console script, and SIGINT reaches it at a chosen moment: at start-up
+(as the console script starts to import the command's module, with numpy, torch, polars...
+still to load), as it loads (a module it imports, or a file it opens, first), mid-work,
+between trials or fills, while it writes its summary, and at exit. The moments that need a
+still point are made one by a ``sitecustomize`` on the child's path (this module's
+:data:`SITECUSTOMIZE`): it pauses the command at an audit event (``import`` of a module,
+``open`` of a path, ``os.link`` or ``os.rename`` of one) or in an ``atexit`` function
+registered before any of the command's own (so it runs last of them), says so on stderr, and
+the test interrupts the pause. A pause of no length marks the moment and lets the command go
+on (start-up: the signal lands in whatever it imports then). The others wait for a line or a
+file.
+
+Before the console script runs (the interpreter's own start, a few hundredths of a second)
+nothing of ours can take the signal (:mod:`schemas.launch`); no moment here is in that time.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import signal
@@ -25,6 +33,7 @@ from pathlib import Path
 
 import pytest
 
+from schemas.launch import COMMANDS as ENTRY_POINTS
 from schemas.log import open_log
 from tests.support.logs import write_trial_log
 from tests.support.replay import tiny_checkpoint
@@ -61,6 +70,8 @@ def _install():
             return
         if kind == "import":
             hit = args[0] == arg
+        elif not args:
+            hit = False
         else:
             path = args[0]
             hit = isinstance(path, (str, bytes, os.PathLike)) and arg in os.fsdecode(path)
@@ -142,7 +153,7 @@ def train(i: Inputs, out: Path) -> list[str | Path]:
     ]  # fmt: skip
 
 
-COMMANDS: dict[str, Args] = {
+ALL: dict[str, Args] = {
     "vt-label": lambda i, out: [i.raw, "--out", out / "dataset", "-q", "-j", "1"],
     "vt-check": lambda i, out: [i.log],
     "vt-recover": lambda i, out: [i.cut, "--out", out / "recovered.mcap"],
@@ -160,8 +171,16 @@ COMMANDS: dict[str, Args] = {
     "vt-export": lambda i, out: [i.dataset, "--format", "lerobot", "--out", out / "lerobot", "-q"],
     "vt-train": train,
     "vt-eval": lambda i, out: [i.dataset, "--model", i.model, "-q"],
+    "vt-fill": fill(),
+    "vt-record": record("-q", "--no-camera"),
 }
-"""The commands with one input and few moments: interrupted as they load and at exit."""
+"""Every command, on a small input."""
+
+COMMANDS: dict[str, Args] = {
+    p: a for p, a in ALL.items() if p not in ("vt-fill", "vt-record", "vt-train")
+}
+"""The commands with one input: interrupted as they load and at exit (vt-fill's, vt-record's
+and vt-train's moments have tests of their own)."""
 
 LOADING: dict[str, str] = {
     "vt-label": "open:trial_0000.mcap",
@@ -170,7 +189,6 @@ LOADING: dict[str, str] = {
     "vt-replay": "import:replay.estimator",
     "vt-view": "import:replay.views",
     "vt-export": "open:manifest.json",
-    "vt-train": "import:training.experiment",
     "vt-eval": "import:replay.estimator",
 }
 """Where each command of :data:`COMMANDS` is paused as it loads (after its imports at start)."""
@@ -185,6 +203,8 @@ class Moment:
     line: str = ""
     file: str = ""
     after_s: float = 0.0
+    pause_s: float = 30.0
+    """How long the pause holds (the test interrupts it long before); 0: none, a mark."""
 
 
 def interrupt(
@@ -198,6 +218,7 @@ def interrupt(
         "PYTHONUNBUFFERED": "1",
         "VT_TEST_PARENT": str(os.getpid()),
         "VT_TEST_PAUSE_AT": moment.pause,
+        "VT_TEST_PAUSE_S": str(moment.pause_s),
     }
     proc = subprocess.Popen(
         [str(BIN / prog), *map(str, args)],
@@ -282,11 +303,44 @@ def check_interrupted(prog: str, moment: Moment, inputs: Inputs, args: Args, tmp
     assert code == 130, f"{where}: exit {code}, stderr {after}"
     assert len(after) == 1 and "interrupted" in after[0], f"{where}: stderr {after}"
     assert after[0].startswith(f"{prog}: "), f"{where}: {after}"
+    assert "Traceback" not in after[0], f"{where}: {after}"
     assert not _temporary(tmp, set()), f"{where}: {_temporary(tmp, set())}"
     assert not _temporary(inputs.root, before), f"{where}: {_temporary(inputs.root, before)}"
     for log in out.rglob("*.mcap"):
         open_log(log)  # closed: its summary and footer are there
     return after[0]
+
+
+FINISHED = "interrupted after it had finished (its exit code was "
+"""The line of a Ctrl-C once the command is over (:meth:`schemas.cli_exit.Ending.finished`)."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("prog", sorted(ALL))
+def test_ctrl_c_at_start_up(prog: str, inputs: Inputs, tmp_path: Path) -> None:
+    """The regression of issue 31: SIGINT while the console script imports the command's
+    module and what it needs was a KeyboardInterrupt traceback from inside an import."""
+    module = ENTRY_POINTS[prog].partition(":")[0]
+    line = check_interrupted(
+        prog, Moment(pause=f"import:{module}", pause_s=0), inputs, ALL[prog], tmp_path
+    )
+    assert FINISHED not in line
+
+
+IN_AN_IMPORT: dict[str, str] = {
+    "vt-check": "import:numpy",
+    "vt-label": "import:polars",
+    "vt-export": "import:pyarrow",
+    "vt-view": "import:mcap",
+}
+"""A heavy module each of these commands' modules imports as it loads (vt-train, vt-fill and
+vt-replay import theirs after the options are parsed: their "loading" moments)."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("prog", sorted(IN_AN_IMPORT))
+def test_ctrl_c_at_start_up_in_an_import(prog: str, inputs: Inputs, tmp_path: Path) -> None:
+    check_interrupted(prog, Moment(pause=IN_AN_IMPORT[prog]), inputs, ALL[prog], tmp_path)
 
 
 @pytest.mark.slow
@@ -296,7 +350,78 @@ def test_ctrl_c_as_the_command_loads_and_at_exit(
     prog: str, when: str, inputs: Inputs, tmp_path: Path
 ) -> None:
     pause = LOADING[prog] if when == "loading" else "exit"
-    check_interrupted(prog, Moment(pause=pause), inputs, COMMANDS[prog], tmp_path)
+    line = check_interrupted(prog, Moment(pause=pause), inputs, COMMANDS[prog], tmp_path)
+    assert (FINISHED in line) == (when == "exit"), line
+
+
+PUBLISHING = pytest.mark.xfail(
+    strict=True,
+    reason="issue 31: a Ctrl-C as the closed file is linked to its name leaves it whole under "
+    "its hidden name (.NAME.partial, as a crash would) instead of published or removed",
+)
+"""recorder.writer.publish_no_clobber and replay.views' close have no Ctrl-C handling of their
+own between the link and the unlink; the pause makes that instant a still point."""
+
+WORK_MOMENTS: dict[str, tuple[str, Moment, Args]] = {
+    "vt-replay mid-replay": (
+        "vt-replay",
+        Moment(file=".est.mcap.partial", after_s=0.5),
+        lambda i, out: [*ALL["vt-replay"](i, out), "--realtime"],
+    ),
+    "vt-replay publishing its log": (
+        "vt-replay",
+        Moment(pause="os.link:.est.mcap.partial"),
+        ALL["vt-replay"],
+    ),
+    "vt-replay writing the summary": (
+        "vt-replay",
+        Moment(pause="open:.summary.json.tmp-"),
+        ALL["vt-replay"],
+    ),
+    "vt-label between trials": (
+        "vt-label",
+        Moment(pause="open:-0001.parquet.tmp-"),
+        ALL["vt-label"],
+    ),
+    "vt-label writing the manifest": (
+        "vt-label",
+        Moment(pause="open:.manifest.json.tmp-"),
+        ALL["vt-label"],
+    ),
+    "vt-export writing": (
+        "vt-export",
+        Moment(pause="open:meta/info.json"),
+        ALL["vt-export"],
+    ),
+    "vt-view publishing its recording": (
+        "vt-view",
+        Moment(pause="os.link:.view.rrd.partial"),
+        ALL["vt-view"],
+    ),
+    "vt-eval writing the report": (
+        "vt-eval",
+        Moment(pause="open:.eval.json.tmp-"),
+        lambda i, out: [*ALL["vt-eval"](i, out), "--json", out / "eval.json"],
+    ),
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "when",
+    [pytest.param(w, marks=PUBLISHING) if "publishing" in w else w for w in sorted(WORK_MOMENTS)],
+)
+def test_ctrl_c_mid_work(when: str, inputs: Inputs, tmp_path: Path) -> None:
+    prog, moment, args = WORK_MOMENTS[when]
+    line = check_interrupted(prog, moment, inputs, args, tmp_path)
+    assert FINISHED not in line
+    out = tmp_path / "out"
+    if when != "vt-replay writing the summary":  # the estimates' log is closed by then
+        assert not [p for p in out.rglob("*") if p.suffix in (".mcap", ".rrd", ".json")]
+    if prog == "vt-export":
+        assert not (out / "lerobot").exists()
+    if prog == "vt-label":
+        assert not (out / "dataset" / "manifest.json").exists()
 
 
 FILL_MOMENTS = {
@@ -316,6 +441,7 @@ FILL_MOMENTS = {
 def test_ctrl_c_in_vt_fill(when: str, inputs: Inputs, tmp_path: Path) -> None:
     moment, args = FILL_MOMENTS[when]
     line = check_interrupted("vt-fill", moment, inputs, args, tmp_path)
+    assert (FINISHED in line) == (when == "exit"), line
     if when == "mid-fill":
         assert "fill_0000.mcap closed as interrupted" in line
         assert open_log(tmp_path / "out" / "fill_0000.mcap").status == "interrupted"
@@ -338,18 +464,52 @@ RECORD_MOMENTS = {
 def test_ctrl_c_in_vt_record(when: str, inputs: Inputs, tmp_path: Path) -> None:
     moment, args = RECORD_MOMENTS[when]
     line = check_interrupted("vt-record", moment, inputs, args, tmp_path)
+    assert (FINISHED in line) == (when == "exit"), line
     if when == "mid-trial":
         assert "closed as interrupted" in line
         assert open_log(tmp_path / "out" / "trial_0000.mcap").status == "interrupted"
 
 
 TRAIN_MOMENTS = {
-    "mid-run": Moment(pause="open:fold1/.metrics.json.tmp-"),
+    "loading": Moment(pause="import:training.experiment"),
+    "between folds": Moment(pause="open:fold1/.metrics.json.tmp-"),
+    "writing the table": Moment(pause="open:run/.table.md.tmp-"),
     "writing the curves": Moment(pause="open:.curves.png.tmp-"),
+    "at exit": Moment(pause="exit"),
 }
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("when", sorted(TRAIN_MOMENTS))
 def test_ctrl_c_in_vt_train(when: str, inputs: Inputs, tmp_path: Path) -> None:
-    check_interrupted("vt-train", TRAIN_MOMENTS[when], inputs, train, tmp_path)
+    """Until the run is complete the line says how to resume it; once it is (its table and
+    summary written, at exit), it says the run had finished, and nothing is left to resume."""
+    line = check_interrupted("vt-train", TRAIN_MOMENTS[when], inputs, train, tmp_path)
+    run = tmp_path / "out" / "run"
+    if when == "loading":
+        assert "run the same command again to resume" in line
+        assert not (run / "run.json").exists()
+        return
+    status = json.loads((run / "run.json").read_text(encoding="utf-8"))["status"]
+    if when == "at exit":
+        assert line == "vt-train: " + FINISHED + "0)"
+        assert status == "finished"
+        assert (run / "table.md").is_file()
+    else:
+        assert "run the same command again to resume" in line
+        assert status == "interrupted"
+        assert not (run / "table.md").exists() or when == "writing the curves"
+
+
+def test_once_the_command_is_over_a_ctrl_c_says_it_had_finished(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from schemas.cli_exit import Ending
+
+    ending = Ending("vt-train: interrupted; run the same command again to resume", prog="vt-train")
+    ending.finished(1)
+    assert ending.interrupted() == 130
+    assert capsys.readouterr().err == "vt-train: " + FINISHED + "1)\n"
+    cut = Ending("vt-fill: fill_0000.mcap closed as interrupted", prog="vt-fill")
+    cut.finished(130)  # the command said already that it was interrupted
+    assert cut.line == "vt-fill: fill_0000.mcap closed as interrupted"
