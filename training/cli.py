@@ -206,6 +206,9 @@ class TrainConfig:
             tactile = (parent.info.tactile_input,)
             if parent.info.tactile_input == "tared" and parent.info.config.uses_tactile:
                 _check_baselines(self.dataset)
+        if any(m != "tactile" for m in modalities):
+            for dataset in (self.dataset, *self.train_also):
+                _check_images(dataset)
         extra: dict[str, Any] = {"tactile_inputs": tactile} if _plan_takes_tactile() else {}
         if parent is not None:
             extra["finetune"] = parent
@@ -243,6 +246,24 @@ def _check_baselines(dataset: Path) -> None:
     if missing:
         n_trials = sum(1 for e in manifest.trials if e.n_pairs > 0)
         raise DatasetError(f"{dataset}: {baseline_refusal(len(missing), n_trials, missing[0])}")
+
+
+def _check_images(dataset: Path) -> None:
+    """Refuse the models that read the camera, before anything is loaded or written, on a
+    dataset with rows without an image (trials recorded without a camera; one line naming how
+    many). A dataset folder without a manifest is left to the loader's own message."""
+    from labeling.contract import MANIFEST_NAME, read_manifest
+
+    if not (Path(dataset) / MANIFEST_NAME).is_file():
+        return
+    manifest = read_manifest(dataset)
+    missing = manifest.trials_without_images
+    if missing:
+        raise DatasetError(
+            f"{dataset}: {len(missing)} of {len(manifest.trials)} trials have no images (first: "
+            f"{missing[0]}; recorded without a camera): vision and fused models read the camera; "
+            "train with --modality tactile"
+        )
 
 
 def _device(name: str, ctx: ddp.DistContext) -> torch.device:
@@ -309,8 +330,33 @@ def _main(argv: Sequence[str] | None) -> int:
     finally:
         ddp.shutdown(ctx)
     if ctx.is_main:
-        print(f"{PROG}: {len(results)} variants, table in {plan.out / 'table.md'}", file=sys.stderr)
+        _print_result(plan, len(results))
     return 0
+
+
+def _print_result(plan: ExperimentPlan, n_variants: int) -> None:
+    """The run's table as the console shows it (:func:`training.table.console_lines`), then
+    one line naming what the run folder holds."""
+    import json
+
+    from training.table import console_lines
+
+    try:
+        table = json.loads((plan.out / "metrics.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        table = {}
+    lines = console_lines(table) if isinstance(table, dict) else []
+    if lines:
+        print(
+            f"mean absolute volume error (ml; mean ± standard error over {plan.folds} "
+            f"{plan.split} folds):"
+        )
+        print("\n".join(lines))
+    models = "a model.ckpt, folds and curves each" if plan.final_models else "folds and curves each"
+    print(
+        f"{PROG}: {n_variants} variant{'' if n_variants == 1 else 's'} ({models}) in {plan.out}; "
+        f"table in {plan.out / 'table.md'}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

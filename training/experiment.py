@@ -70,6 +70,7 @@ from training.progress import JobProgress, model_kind
 from training.reference import ReferenceResult
 from training.run_folder import (
     RUN_RECORD,
+    extend_plan,
     mark_ended,
     prepare_run_dir,
     read_run_record,
@@ -408,6 +409,14 @@ def run_experiment(plan: ExperimentPlan, ctx: DistContext) -> dict[str, list[Fol
     data = with_train_only(load_dataset(plan.dataset), plan.train_also)
     if plan.finetune is not None:
         plan.finetune.check_dataset(data)
+    plan = extend_plan(plan, data)
+    new = [n for n in plan.asked_names() if n not in {v.name for v in plan.earlier}]
+    if plan.earlier and new and plan.show_progress and ctx.is_main:
+        print(
+            f"vt-train: adding {', '.join(new)} to the run in {plan.out} (it holds "
+            f"{', '.join(v.name for v in plan.earlier)})",
+            file=sys.stderr,
+        )
     n = data.n_eval_rows  # the folds split the evaluated rows; the train-only ones follow
     folds = make_folds(
         plan.split,

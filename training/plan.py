@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 import torch
 
@@ -14,6 +14,10 @@ from training.folds import Split
 from training.presets import Preset
 from training.table import variant_name
 from training.variants import Modality, Task
+
+VARIANT_KEYS: Final = ("modalities", "tasks")
+"""The keys of :meth:`ExperimentPlan.config_record` that choose the variants: a run folder's
+variants accumulate over commands that differ in these alone."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,6 +28,15 @@ class Variant:
     task: Task
     tactile_input: str
     name: str
+
+    def to_dict(self) -> dict[str, str]:
+        """As ``run.json``'s ``variants`` lists it."""
+        return {
+            "name": self.name,
+            "modality": self.modality,
+            "task": self.task,
+            "tactile_input": self.tactile_input,
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +70,10 @@ class ExperimentPlan:
     finetune: Parent | None = None
     """Fine-tune this checkpoint (``vt-train --finetune``): the run trains its variant only,
     each fold and the all-data model starting from its weights (:mod:`training.finetune`)."""
+    earlier: tuple[Variant, ...] = ()
+    """Variants the run folder already holds from earlier commands with the same dataset and
+    options (:func:`training.run_folder.extend_plan`): read back (or finished) first, so that
+    the run's tables show them beside the variants asked now."""
 
     @property
     def split_seed(self) -> int:
@@ -76,7 +93,17 @@ class ExperimentPlan:
         """Every model to cross-validate, in training order (the first input's, then the
         others'). Under ``fusion = "separate"`` a fused regression or multi-task variant is made
         of the run's vision-only and tactile-only variants of its task (:meth:`parts_of`),
-        which are added before it when the modalities asked do not include them."""
+        which are added before it when the modalities asked do not include them. The run
+        folder's :attr:`earlier` variants come first."""
+        asked = self._asked_variants()
+        return [*self.earlier, *(v for v in asked if v not in self.earlier)]
+
+    def asked_names(self) -> list[str]:
+        """The variants this command asked for (with the parts of its composed ones), without
+        the run folder's :attr:`earlier` ones."""
+        return [v.name for v in self._asked_variants()]
+
+    def _asked_variants(self) -> list[Variant]:
         if self.finetune is not None:
             c = self.finetune.info.config
             return [Variant(c.modality, c.task, self.tactile_input, self.finetune.info.variant)]
@@ -123,7 +150,8 @@ class ExperimentPlan:
         )
 
     def config_record(self) -> dict[str, Any]:
-        """The part of the record a resumed run must match exactly (as JSON reads it back)."""
+        """The options of the run (as JSON reads them back): a resumed or extended run must
+        match them, but for :data:`VARIANT_KEYS`, which choose the variants."""
         record = {
             "preset": self.preset.to_dict(),
             "modalities": list(self.modalities),

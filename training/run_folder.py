@@ -3,11 +3,17 @@ finds there.
 
 ``run.json``'s ``status`` says how the run stands: ``running`` (while a vt-train holds
 ``RUN/.vt-train.lock``), ``finished``, ``failed`` (with the one-line ``error``: a full disk, a
-bad frame) or ``interrupted`` (Ctrl-C). A RUN holding a finished run with another
-configuration is refused; one holding a run that did not finish (failed, interrupted, or
-``running`` with its lock free: the process died) is moved aside to ``RUN.failed-N``, nothing
-in it lost, and the new run starts in RUN. A RUN another vt-train is writing is refused at
-once."""
+bad frame) or ``interrupted`` (Ctrl-C).
+
+A run grows: a command with the run's dataset and options but other ``--modality`` or
+``--task`` adds its variants beside the run's own (``run.json``'s ``variants`` lists them all,
+its ``config`` stays that of the command that started the run, ``added`` says when each
+command's variants joined), and the tables show them all. A RUN holding a finished run with
+another dataset or other options is refused with what differs (the dataset's digest, a preset
+field, an option, and both values); one holding a run that did not finish (failed,
+interrupted, or ``running`` with its lock free: the process died) is moved aside to
+``RUN.failed-N``, nothing in it lost, and the new run starts in RUN. A RUN another vt-train is
+writing is refused at once."""
 
 from __future__ import annotations
 
@@ -31,7 +37,7 @@ from training.checkpoint import software_version
 from training.data import LoadedDataset
 from training.ddp import DistContext
 from training.jsonfile import write_json
-from training.plan import ExperimentPlan
+from training.plan import VARIANT_KEYS, ExperimentPlan, Variant
 from training.presets import Preset, differences_from_paper, get_preset
 
 RUN_RECORD = "run.json"
@@ -121,45 +127,177 @@ def _set_aside(out: Path) -> Path:
     raise OutputExistsError(out, "it holds a failed run and no free name to move it to")
 
 
+_OPTION_OF: Final = {
+    "folds": "--folds",
+    "split": "--split",
+    "seed": "--seed",
+    "fold_seed": "--fold-seed",
+    "pretrained": "--pretrained",
+    "autocast_bf16": "bf16 autocast (--device)",
+    "final_models": "the all-data models (--no-final)",
+    "tactile_inputs": "--tactile",
+    "train_also": "--train-also",
+    "finetune": "--finetune",
+}
+"""How a refusal names each key of ``run.json``'s ``config`` (:meth:`ExperimentPlan.config_record`)."""
+
+
+def _word(value: object) -> str:
+    if value is None:
+        return "none"
+    if isinstance(value, list):
+        return ",".join(_word(v) for v in value) or "none"
+    if isinstance(value, dict):
+        return json.dumps(value, sort_keys=True)
+    return str(value)
+
+
+def _digest(value: object) -> str:
+    return str(value)[:12] if isinstance(value, str) else "none"
+
+
+def run_differences(old: dict[str, Any], config: dict[str, Any], data: LoadedDataset) -> list[str]:
+    """What keeps a command from resuming or adding to the run a ``run.json`` (``old``)
+    records: the dataset's digest, each preset field, each option (but ``--modality`` and
+    ``--task``), each as "what: in the run, now"; empty when the command may. A field of the
+    preset or an option the record predates counts at its default (they are added with the
+    earlier behaviour as their default)."""
+    out: list[str] = []
+    dataset = old.get("dataset") if isinstance(old.get("dataset"), dict) else {}
+    assert isinstance(dataset, dict)
+    if dataset.get("manifest_sha256") != data.manifest_sha256:
+        out.append(
+            f"dataset digest (manifest sha256) {_digest(dataset.get('manifest_sha256'))} in the "
+            f"run, {_digest(data.manifest_sha256)} now"
+        )
+    also_old = [
+        t.get("manifest_sha256") for t in dataset.get("train_also") or [] if isinstance(t, dict)
+    ]
+    also_new = [t.manifest_sha256 for t in data.train_only]
+    if also_old != also_new and len(also_old) == len(also_new):
+        out.append(
+            "--train-also dataset digest "
+            f"{','.join(map(_digest, also_old))} in the run, {','.join(map(_digest, also_new))} now"
+        )
+    trained = old.get("config") if isinstance(old.get("config"), dict) else {}
+    assert isinstance(trained, dict)
+    preset_old = trained.get("preset") if isinstance(trained.get("preset"), dict) else {}
+    assert isinstance(preset_old, dict)
+    preset_new = config["preset"]
+    defaults = {
+        f.name: json.loads(json.dumps(f.default))
+        for f in dataclasses.fields(Preset)
+        if f.default is not dataclasses.MISSING
+    }
+    for key in [*preset_new, *(k for k in preset_old if k not in preset_new)]:
+        was = preset_old.get(key, defaults.get(key))
+        if was != preset_new.get(key, defaults.get(key)):
+            out.append(
+                f"preset field {key} {_word(was)} in the run, {_word(preset_new.get(key))} now"
+            )
+    keys = [*config, *(k for k in trained if k not in config)]
+    for key in keys:
+        if key == "preset" or key in VARIANT_KEYS or trained.get(key) == config.get(key):
+            continue
+        out.append(
+            f"{_OPTION_OF.get(key, key)} {_word(trained.get(key))} in the run, "
+            f"{_word(config.get(key))} now"
+        )
+    return out
+
+
+def recorded_variants(old: dict[str, Any], plan: ExperimentPlan) -> list[Variant]:
+    """The variants a ``run.json`` says its run holds: its ``variants``, else (a record from
+    before runs grew) those its ``config``'s modalities and tasks make under ``plan``'s other
+    options."""
+    listed = old.get("variants")
+    if isinstance(listed, list):
+        try:
+            return [
+                Variant(v["modality"], v["task"], v["tactile_input"], v["name"]) for v in listed
+            ]
+        except (KeyError, TypeError):
+            pass
+    config = old.get("config") or {}
+    try:
+        made = dataclasses.replace(
+            plan, modalities=tuple(config["modalities"]), tasks=tuple(config["tasks"]), earlier=()
+        )
+        return made.variants()
+    except (KeyError, TypeError):
+        return []
+
+
+def extend_plan(plan: ExperimentPlan, data: LoadedDataset) -> ExperimentPlan:
+    """``plan`` with the variants its run folder already holds (:attr:`ExperimentPlan.earlier`)
+    when that run has ``plan``'s dataset and options (:func:`run_differences`); else ``plan``
+    as it is (:func:`prepare_run_dir` then resumes, refuses or moves the old run aside)."""
+    old = read_run_record(plan.out / RUN_RECORD)
+    if old is None or plan.finetune is not None:
+        return plan
+    if run_differences(old, plan.config_record(), data):
+        return plan
+    return dataclasses.replace(plan, earlier=tuple(recorded_variants(old, plan)))
+
+
 def _check_existing(
     plan: ExperimentPlan, data: LoadedDataset, record: dict[str, Any], lock_free: bool
 ) -> bool:
-    """Refuse a RUN/ that is not empty unless it holds this very run (which then resumes) or a
-    run that did not finish (failed, interrupted, or stopped without a word: its lock is free),
-    which a run with another configuration replaces: the old folder is moved aside to
-    ``RUN.failed-N``. Returns True when it was."""
+    """Refuse a RUN/ that is not empty unless it holds a run of this dataset and these options
+    (which then resumes, and gains the variants asked that it lacks: ``plan`` was made by
+    :func:`extend_plan`) or a run that did not finish (failed, interrupted, or stopped without a
+    word: its lock is free), which a run of another dataset or options replaces: the old folder
+    is moved aside to ``RUN.failed-N``. Returns True when it was."""
     path = plan.out / RUN_RECORD
     if path.exists() or path.is_symlink():
         old = read_run_record(path)
         if old is None:
             raise OutputExistsError(plan.out, "its run.json is unreadable; choose another --out")
-        dataset = old.get("dataset")
-        same_data = (
-            isinstance(dataset, dict) and dataset.get("manifest_sha256") == data.manifest_sha256
-        )
-        if old.get("config") == record["config"] and same_data:
+        differ = run_differences(old, record["config"], data)
+        if not differ:
+            held = recorded_variants(old, plan)
+            if any(v not in plan.variants() for v in held):  # run.json changed meanwhile
+                raise OutputExistsError(plan.out, "its run changed as this one started; try again")
+            now = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            new = [v.name for v in plan.variants() if v not in held]
+            record["config"] = old.get("config", record["config"])
             record["started_at"] = old.get("started_at", record["started_at"])
-            record["resumed_at"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            record["added"] = list(old.get("added") or [])
+            if new:
+                record["added"].append({"variants": new, "at": now, "command": sys.argv})
+            else:
+                record["resumed_at"] = now
             return False
         status = run_status(old)
+        what = _what_differs(differ)
         if status in ("failed", "interrupted") or (status == "running" and lock_free):
             aside = _set_aside(plan.out)
             why = old.get("error") if status == "failed" else None
             print(
                 f"vt-train: note: {plan.out} held a run that did not finish ({status}"
                 + (f": {str(why)[:200]}" if why else "")
-                + f") with another configuration or dataset; moved it to {aside}",
+                + f") {what}; moved it to {aside}",
                 file=sys.stderr,
             )
             return True
         raise OutputExistsError(
             plan.out,
-            f"it holds a {'finished ' if status == 'finished' else ''}run with another "
-            "configuration or dataset; choose another --out",
+            f"it holds a {'finished ' if status == 'finished' else ''}run {what}; choose "
+            "another --out (a command with the run's dataset and options adds its variants "
+            "beside the run's)",
         )
     if plan.out.exists() and (not plan.out.is_dir() or _has_other_files(plan.out)):
         raise OutputExistsError(plan.out, "it is not an empty folder and holds no vt-train run")
     return False
+
+
+def _what_differs(differ: list[str]) -> str:
+    data = any(d.startswith("dataset digest") for d in differ)
+    options = any(not d.startswith("dataset digest") for d in differ)
+    kind = " and ".join(
+        w for w, on in (("another configuration", options), ("another dataset", data)) if on
+    )
+    return f"with {kind} ({'; '.join(differ)})"
 
 
 def _has_other_files(out: Path) -> bool:
@@ -170,6 +308,7 @@ def prepare_run_dir(plan: ExperimentPlan, data: LoadedDataset, ctx: DistContext)
     """Create RUN/ or check that it holds a compatible run; returns the record."""
     record = {
         "config": plan.config_record(),
+        "variants": [v.to_dict() for v in plan.variants()],
         "dataset": {
             "path": str(plan.dataset),
             "manifest_sha256": data.manifest_sha256,

@@ -41,7 +41,7 @@ def cross_validate_references(
         mode: run_references(data, folds, rows, mode=mode, seed=plan.seed)
         for mode in plan.tactile_inputs
     }
-    if any(m != "tactile" for m in plan.modalities):  # a model sees the camera
+    if any(v.modality != "tactile" for v in plan.variants()):  # a model sees the camera
         out["image"] = {IMAGE_REFERENCE: run_image_reference(data, folds, rows, seed=plan.seed)}
     return out
 
@@ -52,7 +52,7 @@ def print_references(refs: dict[str, dict[str, ReferenceResult]]) -> None:
             maes = [f.mae_ml for f in ref.folds]
             print(
                 f"reference {kind} ({mode} input): mean absolute error {np.mean(maes):.2f} ml "
-                f"over {len(maes)} folds ({ref.seconds:.1f} s)",
+                f"over {len(maes)} folds ({ref.seconds:.1f} s wall time)",
                 file=sys.stderr,
             )
 

@@ -167,3 +167,64 @@ def table_json(
     if intervals is not None:
         out["intervals"] = {k: None if v is None else v.to_dict() for k, v in intervals.items()}
     return out
+
+
+def _json_cell(cell: dict[str, Any] | None) -> str:
+    if not cell:
+        return "-"
+    mean, se = cell.get("mae_ml_mean"), cell.get("mae_ml_se")
+    if mean is None or not math.isfinite(mean):
+        return "-"
+    return f"{mean:.2f}" if se is None else f"{mean:.2f} ± {se:.2f}"
+
+
+def _reads(column: str, inputs: Sequence[str]) -> list[str]:
+    """The reference inputs a learned column's models read: ``image`` and/or a tactile input."""
+    modality, _, suffix = column.partition("-")
+    touch = suffix or (inputs[0] if inputs else "raw")
+    return {"vision": ["image"], "tactile": [touch]}.get(modality, ["image", touch])
+
+
+def console_lines(table: dict[str, Any]) -> list[str]:
+    """What ``vt-train`` prints of its run's table (``metrics.json``'s :func:`table_json` with
+    ``tactile_inputs``): the learned cells of the trained rows, the references, and one line
+    for each learned model whose mean error is not below that of the best reference of the
+    inputs it reads ("tactile-multi (11.68 ml) does not beat the ridge reference (8.24 ml)")."""
+    inputs = list(table.get("tactile_inputs") or ["raw"])
+    rows = {name: row for name, row in (table.get("rows") or {}).items() if row}
+    cols = [c for c in columns(inputs) if any(_json_column(c[1], c[2]) in r for r in rows.values())]
+    lines: list[str] = []
+    if rows:
+        head = ["task \\ input", *(h for h, _, _ in cols)]
+        body = [
+            [name, *(_json_cell(row.get(_json_column(m, s))) for _, m, s in cols)]
+            for name, row in rows.items()
+        ]
+        widths = [max(len(r[i]) for r in [head, *body]) for i in range(len(head))]
+        for r in [head, *body]:
+            cells = "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True))
+            lines.append(("  " + cells).rstrip())
+    refs = table.get("references") or {}
+    best: dict[str, tuple[float, str]] = {}  # input -> (mae, reference)
+    parts = []
+    for kind, by_mode in refs.items():
+        for mode, cell in by_mode.items():
+            parts.append(f"{kind if mode == 'image' else f'{kind} ({mode})'} {_json_cell(cell)}")
+            mean = cell.get("mae_ml_mean")
+            if mean is not None and math.isfinite(mean) and mean < best.get(mode, (math.inf,))[0]:
+                best[mode] = (mean, kind)
+    if parts:
+        lines.append("  references: " + ", ".join(parts))
+    for row in rows.values():
+        for column, cell in row.items():
+            mean = cell.get("mae_ml_mean")
+            known = [best[i] for i in _reads(column, inputs) if i in best]
+            if mean is None or not math.isfinite(mean) or not known:
+                continue
+            ref_mae, kind = min(known)
+            if mean >= ref_mae:
+                lines.append(
+                    f"{cell.get('variant', column)} ({mean:.2f} ml) does not beat the {kind} "
+                    f"reference ({ref_mae:.2f} ml) on these folds"
+                )
+    return lines
