@@ -125,9 +125,7 @@ def card_text(
         f"{manifest.bin_width_ml:g} ml up to {manifest.max_volume_ml:g} ml)",
         "- trials per class: "
         + (", ".join(f"{k}: {n}" for k, n in sorted(per_class.items())) or "none"),
-        f"- images: {manifest.image_size[1]} x {manifest.image_size[0]} JPEG, quality "
-        f"{manifest.jpeg_quality}, fit `{manifest.image_fit}`, camera region "
-        + (str(manifest.image_roi_px) if manifest.image_roi_px else "whole frame"),
+        _images(manifest),
         f"- tactile channels: {', '.join(manifest.tactile_channels[:3])}, ... "
         f"({len(manifest.tactile_channels)}, taxel-major Bx, By, Bz)",
         "",
@@ -161,6 +159,21 @@ def card_text(
             f"{_classes(s.labels)} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _images(manifest: Manifest) -> str:
+    """The card's line on the images: how they were made, or which trials have none."""
+    made = (
+        f"{manifest.image_size[1]} x {manifest.image_size[0]} JPEG, quality "
+        f"{manifest.jpeg_quality}, fit `{manifest.image_fit}`, camera region "
+        + (str(manifest.image_roi_px) if manifest.image_roi_px else "whole frame")
+    )
+    missing = len(manifest.trials_without_images)
+    if not missing:
+        return f"- images: {made}"
+    if missing == len(manifest.trials):
+        return "- images: none (recorded without a camera): tactile only"
+    return f"- images: {made}; none in {missing} of {len(manifest.trials)} trials (no camera)"
 
 
 VT_LIQUID_LAYOUT = (

@@ -57,8 +57,16 @@ def _main(argv: Sequence[str] | None) -> int:
     for line in report.problems:
         print(f"{PROG}: {line}", file=sys.stderr)
     m = report.manifest
+    no_image = len(m.trials_without_images)
+    images = (
+        ""
+        if not no_image
+        else " (no images: tactile only)"
+        if no_image == len(m.trials)
+        else f" ({no_image} trials without images)"
+    )
     summary = (
-        f"{len(m.trials)} trials, {m.n_pairs} pairs, {m.n_classes} classes -> {args.out} "
+        f"{len(m.trials)} trials, {m.n_pairs} pairs{images}, {m.n_classes} classes -> {args.out} "
         f"({len(report.labeled)} labeled, {len(report.unchanged)} unchanged"
     )
     if report.kept:

@@ -14,7 +14,10 @@ Versions: a reader accepts any minor version of its major. 1.1 added the ``tacti
 column (a 1.0 file lacks it: read it as NaN, :data:`OPTIONAL_COLUMNS`), the camera region
 (``image_roi_px``) and the tared-input statistics; 1.2 the grip window (``grip_window_s``: the
 ``grip_force_n`` column is the mean of the gripper's readings over it; an older manifest reads
-as 0, the newest reading). Fields a reader does not know are ignored.
+as 0, the newest reading); 1.3 rows without an image (a trial recorded without a camera:
+``image_jpeg`` and ``image_time_ns`` null, counted in ``counts["no_image"]``, and the
+manifest's ``has_images`` false; an older dataset has an image on every row). Fields a reader
+does not know are ignored.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from schemas.files import FileReadError, read_regular
 from schemas.metadata import MAX_VOLUME_ML
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 
-DATASET_VERSION: Final = "1.2"
+DATASET_VERSION: Final = "1.3"
 MANIFEST_NAME: Final = "manifest.json"
 TRIALS_DIR: Final = "trials"
 BIN_WIDTH_ML: Final = 10.0
@@ -53,8 +56,10 @@ ARROW_SCHEMA: Final = pa.schema(
         pa.field("trial_id", pa.string(), nullable=False),
         pa.field("pair_index", pa.int32(), nullable=False),
         pa.field("log_time_ns", pa.int64(), nullable=False),  # the tactile frame's log time
-        pa.field("image_time_ns", pa.int64(), nullable=False),  # the paired camera frame's
-        pa.field("image_jpeg", pa.binary(), nullable=False),  # re-encoded at image_size
+        # the paired camera frame's log time and bytes, re-encoded at image_size; both null in
+        # a row without an image (a trial recorded without a camera, 1.3)
+        pa.field("image_time_ns", pa.int64(), nullable=True),
+        pa.field("image_jpeg", pa.binary(), nullable=True),
         pa.field("tactile_ut", pa.list_(pa.float32(), N_CHANNELS), nullable=False),
         # the trial's pre-contact baseline (the same on every row of a trial; NaN: none)
         pa.field("tactile_baseline_ut", pa.list_(pa.float32(), N_CHANNELS), nullable=False),
@@ -253,9 +258,21 @@ class Manifest:
         :attr:`TrialEntry.sensor_id`)."""
         return sorted({s for t in self.trials for s in t.sensor_id.split(",") if s})
 
+    @property
+    def has_images(self) -> bool:
+        """Every row has its camera frame; False where some or all rows have none (trials
+        recorded without a camera, ``counts["no_image"]``): only tactile models train on it."""
+        return self.counts.get("no_image", 0) == 0
+
+    @property
+    def trials_without_images(self) -> list[str]:
+        """The trials whose rows have no image, in manifest order."""
+        return [t.trial_id for t in self.trials if t.counts.get("no_image", 0) > 0]
+
     def to_json(self) -> str:
         out = asdict(self)
         out["sensor_ids"] = self.sensor_ids
+        out["has_images"] = self.has_images
         return json.dumps(out, indent=2, sort_keys=True) + "\n"
 
     @classmethod

@@ -389,10 +389,14 @@ def _commit(
         if entry.note:
             report.notes.append(f"{done.path}: {entry.status}: {entry.note}")
         if on_trial is not None:
+            pairing = (
+                "no camera: tactile only"
+                if entry.counts.get("no_image", 0)
+                else f"{entry.pairing_rate:.0%} paired, {entry.n_unpaired} unpaired"
+            )
             on_trial(
                 f"{progress.prefix()} {entry.trial_id}: {entry.n_pairs} pairs ({entry.status}, "
-                f"{entry.pairing_rate:.0%} paired, {entry.n_unpaired} unpaired, "
-                f"{entry.n_filtered} filtered, volume from {entry.volume_source}); "
+                f"{pairing}, {entry.n_filtered} filtered, volume from {entry.volume_source}); "
                 f"{progress.suffix()}"
             )
     else:
@@ -435,6 +439,8 @@ def _manifest(
     for e in entries:
         for name, value in e.counts.items():
             totals[name] = totals.get(name, 0) + value
+    if entries and not any(e.n_pairs for e in entries):
+        report.problems.append(_no_rows(totals, len(entries), config))
     versions = sorted(
         {e.format_version for e in entries if e.format_version},
         key=lambda v: tuple(int(x) for x in v.split(".") if x.isdigit()),
@@ -458,4 +464,23 @@ def _manifest(
         grip_window_s=config.grip_window_s,
         tactile_tared_mean=list(tared.mean) if tared.n else [],
         tactile_tared_std=list(tared.std) if tared.n else [],
+    )
+
+
+def _no_rows(totals: dict[str, int], n_trials: int, config: LabelConfig) -> str:
+    """The line for a dataset whose trials gave no row at all: where their frames went."""
+    why = {
+        "outside_stable": "outside the stable windows (from --settle-s after hold or fill "
+        "starts to the release)",
+        "unpaired": f"unpaired (no camera frame within {config.tolerance_ms:g} ms)",
+        "excluded_events": "near a slip or deformation (--events exclude)",
+        "bad_image": "with an image that does not decode",
+        "bad_tactile": "not 27 finite values",
+        "duplicate_tactile": "duplicated",
+    }
+    went = [f"{totals[k]} {text}" for k, text in why.items() if totals.get(k, 0)]
+    trials = f"{n_trials} trial{'s' if n_trials > 1 else ''}"
+    return (
+        f"no rows: the dataset is empty; of the {totals.get('tactile', 0)} tactile frames of "
+        f"{trials}: " + ("; ".join(went) if went else "none")
     )

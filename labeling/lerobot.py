@@ -13,7 +13,8 @@ One trial is one episode, one pair one frame. The layout is LeRobot's (``lerobot
 
 Images are an ``image`` feature: a ``{bytes, path}`` struct column holding the dataset's
 re-encoded JPEGs as they are (no second encoding), which is how LeRobot stores image features
-in Parquet. A data file holds whole episodes and is closed after about
+in Parquet. A dataset with rows without an image (trials recorded without a camera,
+:attr:`Manifest.has_images` false) is exported without the image feature. A data file holds whole episodes and is closed after about
 :data:`DATA_FILE_SIZE_MB` of images; at :data:`CHUNKS_SIZE` files the next chunk begins.
 """
 
@@ -56,10 +57,11 @@ IMAGE_TYPE: Final = pa.struct([pa.field("bytes", pa.binary()), pa.field("path", 
 
 
 def features(manifest: Manifest) -> dict[str, dict[str, Any]]:
-    """The ``features`` of ``info.json``: dtype, shape and names per column of the data files."""
+    """The ``features`` of ``info.json``: dtype, shape and names per column of the data files
+    (no image feature where rows have no image)."""
     height, width = manifest.image_size
     one = (1,)
-    return {
+    feats: dict[str, dict[str, Any]] = {
         "observation.state": {
             "dtype": "float32",
             "shape": (N_CHANNELS,),
@@ -87,6 +89,9 @@ def features(manifest: Manifest) -> dict[str, dict[str, Any]]:
         "index": {"dtype": "int64", "shape": one, "names": None},
         "task_index": {"dtype": "int64", "shape": one, "names": None},
     }
+    if not manifest.has_images:
+        del feats[IMAGE_KEY]
+    return feats
 
 
 def _arrow_type(ft: dict[str, Any]) -> pa.DataType:
@@ -181,11 +186,12 @@ def _episode(
     }
     arrays = [pa.array(columns[f.name], type=f.type) for f in schema]
     rows = pa.Table.from_arrays(arrays, schema=schema)
+    images = IMAGE_KEY in schema.names
     numbers = {
         "observation.state": state,
         "observation.tactile_baseline": baseline,
         "observation.grip_force": grip,
-        IMAGE_KEY: image_pixels(jpegs),
+        **({IMAGE_KEY: image_pixels(jpegs)} if images else {}),
         "volume_ml": volume,
         "label": label,
         "log_time_ns": t_ns.reshape(-1, 1),
@@ -196,7 +202,7 @@ def _episode(
         "task_index": np.asarray(columns["task_index"]).reshape(-1, 1),
     }
     summary = summarize(trial_id, volume.ravel().tolist(), label.ravel().tolist(), manifest)
-    return _Episode(trial_id, rows, numbers, summary, task, sum(len(b) for b in jpegs))
+    return _Episode(trial_id, rows, numbers, summary, task, sum(len(b or b"") for b in jpegs))
 
 
 # -- the export ----------------------------------------------------------------------------------
@@ -431,8 +437,13 @@ def _card(
         "per image/tactile pair; `timestamp` is the true time since the episode's first pair). "
         "`observation.state` is the 27 tactile values (microtesla), "
         "`observation.tactile_baseline` the trial's pre-contact baseline (subtract it to tare), "
-        "`observation.grip_force` the gripper force (N), `observation.images.camera` the camera "
-        "frame; `volume_ml` and `label` are the targets. There is no `action`: the dataset "
+        "`observation.grip_force` the gripper force (N), "
+        + (
+            "`observation.images.camera` the camera frame"
+            if manifest.has_images
+            else "and no camera frame (recorded without a camera)"
+        )
+        + "; `volume_ml` and `label` are the targets. There is no `action`: the dataset "
         "holds no pump or grip commands."
         + (f" Left out: {'; '.join(report.skipped)}." if report.skipped else "")
     )

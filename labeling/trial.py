@@ -196,23 +196,28 @@ class _Selection:
 def _select(
     time_ns: np.ndarray,
     phases: np.ndarray,
-    camera_ns: np.ndarray,
+    camera_ns: np.ndarray | None,
     s: _Streams,
     config: LabelConfig,
 ) -> _Selection:
+    """``camera_ns`` None: a log without a camera, whose stable frames are kept unpaired."""
     window = stable_window(s.events, settle_ns=config.settle_ns)
     stable = stable_mask(window, time_ns, phases)
     camera_index = np.full(time_ns.shape, UNPAIRED, dtype=np.int64)
-    camera_index[stable] = pair_nearest(
-        time_ns[stable], camera_ns, tolerance_ns=config.tolerance_ns
-    )
-    paired = camera_index != UNPAIRED
+    if camera_ns is None:
+        candidates = stable
+    else:
+        camera_index[stable] = pair_nearest(
+            time_ns[stable], camera_ns, tolerance_ns=config.tolerance_ns
+        )
+        candidates = camera_index != UNPAIRED
     flagged = {
-        kind: near_events(time_ns, s.events, kind=kind, window_ns=config.event_window_ns) & paired
+        kind: near_events(time_ns, s.events, kind=kind, window_ns=config.event_window_ns)
+        & candidates
         for kind in FLAG_KINDS
     }
     any_flag = np.logical_or.reduce([flagged[k] for k in FLAG_KINDS])
-    keep = paired & ~any_flag if config.events == "exclude" else paired.copy()
+    keep = candidates & ~any_flag if config.events == "exclude" else candidates.copy()
     return _Selection(window is not None, stable, camera_index, flagged, keep)
 
 
@@ -247,6 +252,8 @@ def _encode_images(
     """The re-encoded JPEGs of the frames that decode, and which did. One frame at a time."""
     images: list[bytes] = []
     good: list[bool] = []
+    if not camera:  # a log without a camera: its rows have no image
+        return images, [True] * len(indices)
     for cam in indices:
         try:
             jpeg = reencode_jpeg(
@@ -342,7 +349,8 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTri
         else np.full(N_CHANNELS, np.nan, dtype=np.float32)
     )
     camera_ns = np.array([m.log_time_ns for m in s.camera], dtype=np.int64)
-    sel = _select(time_ns, phases, camera_ns, s, config)
+    has_camera = bool(s.camera)
+    sel = _select(time_ns, phases, camera_ns if has_camera else None, s, config)
 
     flags = [",".join(k for k in FLAG_KINDS if sel.flagged[k][i]) for i in range(len(time_ns))]
     kept = frames.with_columns(
@@ -361,8 +369,12 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTri
             pl.lit(meta.trial_id).alias("trial_id"),
             pl.int_range(0, n, dtype=pl.Int32).alias("pair_index"),
             pl.col("log_time_ns"),
-            pl.Series("image_time_ns", camera_ns[kept["camera_index"].to_numpy()]),
-            pl.Series("image_jpeg", images, dtype=pl.Binary),
+            pl.Series(
+                "image_time_ns",
+                camera_ns[kept["camera_index"].to_numpy()] if has_camera else [None] * n,
+                dtype=pl.Int64,
+            ),
+            pl.Series("image_jpeg", images if has_camera else [None] * n, dtype=pl.Binary),
             pl.Series("tactile_ut", tactile, dtype=pl.Array(pl.Float32, N_CHANNELS)),
             pl.Series(
                 "tactile_baseline_ut",
@@ -387,7 +399,8 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTri
 
     n_stable = int(sel.stable.sum())
     n_paired = int(sel.paired.sum())
-    excluded = int((sel.paired & ~sel.keep).sum())
+    n_unpaired = n_stable - n_paired if has_camera else 0
+    excluded = int(((sel.paired if has_camera else sel.stable) & ~sel.keep).sum())
     bad_image = good.count(False)
     has_baseline = n_baseline > 0
     counts = {
@@ -395,8 +408,9 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTri
         "duplicate_tactile": s.duplicate_tactile,
         "bad_tactile": s.bad_tactile,
         "outside_stable": len(s.tactile_ns) - n_stable,
-        "unpaired": n_stable - n_paired,
+        "unpaired": n_unpaired,
         "paired": n_paired,
+        "no_image": 0 if has_camera else n,
         **{kind: int(sel.flagged[kind].sum()) for kind in FLAG_KINDS},
         "excluded_events": excluded,
         "bad_image": bad_image,

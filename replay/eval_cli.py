@@ -88,6 +88,13 @@ def score_dataset(estimator: Any, root: Path) -> _Scored:
     from training.inference import predict_batch
 
     data = load_dataset(root)
+    missing = data.manifest.trials_without_images
+    if estimator.uses_image and missing:
+        raise ConfigError(
+            f"{root}: {len(missing)} of {data.n_trials} trials have no images (first: "
+            f"{missing[0]}; recorded without a camera); {estimator.model_id} reads the camera: "
+            "score a tactile-only model on it"
+        )
     pairs = data.pairs
     skin_of = {t.trial_id: t.sensor_id for t in data.manifest.trials}
     n = len(pairs)

@@ -207,7 +207,9 @@ def test_console_script_one_line_usage_error(tmp_path: Path) -> None:
     assert shutil.which("vt-label", path=str(BIN))
 
 
-def test_trial_without_hold_gives_an_empty_file(tmp_path: Path) -> None:
+def test_trial_without_hold_gives_an_empty_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     path = tmp_path / "raw" / "early.mcap"
     path.parent.mkdir()
     meta = TrialMetadata(trial_id="early", rig="sim", premeasured_volume_ml=3.0)
@@ -217,7 +219,14 @@ def test_trial_without_hold_gives_an_empty_file(tmp_path: Path) -> None:
             w.write(T.TACTILE, TactileFrame(flux_ut=[1.0] * 27), log_time_ns=10 + k)
         w.write(T.EVENTS, TrialEvent(kind=TrialEvent.INTERRUPTED), log_time_ns=20)
     out = tmp_path / "ds"
-    assert main([str(path.parent), "--out", str(out), "-q"]) == 0
+    # A run whose trials give no row at all is exit 1, with one line saying where they went.
+    assert main([str(path.parent), "--out", str(out), "-q"]) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err[-1] == (
+        "vt-label: no rows: the dataset is empty; of the 5 tactile frames of 1 trial: 5 outside "
+        "the stable windows (from --settle-s after hold or fill starts to the release)"
+    )
+    assert [line for line in err if "no rows" in line] == err[-1:]
     (entry,) = read_manifest(out).trials
     assert (entry.n_pairs, entry.n_filtered, entry.n_tactile) == (0, 5, 5)
     assert "no stable window" in entry.note
