@@ -2,16 +2,17 @@
 
 A command's module imports numpy, torch, polars or rerun, which takes up to half a second;
 left to the interpreter, a Ctrl-C in that time is a ``KeyboardInterrupt`` traceback from
-inside an import. Each function here installs :meth:`schemas.cli_exit.Ending.on_sigint` (one
-line, exit 130 at once: the command has opened nothing yet) before it imports the command's
-module, and then calls the command's entry point, whose :func:`schemas.cli.run` takes Ctrl-C
-over from there. This module imports nothing heavy, and names the commands' modules only as
-strings (they sit above ``schemas``). ``python -m MODULE`` runs a module without it: the same
-command, with the traceback window at start-up.
+inside an import. Each function here installs a SIGINT handler (one line, exit 130 at once:
+the command has opened nothing yet) before it imports the command's module, and then calls
+the command's entry point, whose :func:`schemas.cli.run` takes Ctrl-C over from there. This
+module imports nothing heavy, and names the commands' modules only as strings (they sit above
+``schemas``). ``python -m MODULE`` runs a module without it: the same command, with the
+traceback window at start-up.
 
-What remains is the interpreter's own start, before it runs the console script (about 0.03 s
-until it handles SIGINT at all, the signal's default kills it: exit status 130 in a shell and
-no line; then its ``site`` start-up, where a Ctrl-C is Python's fatal error and exit 1).
+What remains is the interpreter's own start, before it runs the console script: for its first
+hundredths of a second it has no handler and a Ctrl-C kills it (no line; a shell reports exit
+status 130), then, while it imports ``site`` (with an editable install's path hooks), a Ctrl-C
+is Python's traceback and exit status 1.
 """
 
 from __future__ import annotations
