@@ -179,7 +179,7 @@ def grasp_controlled(rig: Rig) -> FillController:
 
 
 @dataclass(frozen=True)
-class Variant:
+class RigCase:
     name: str
     config: SimConfig
     grip: float | None = None
@@ -187,18 +187,18 @@ class Variant:
     """Static trials held 20 s and read in their last 5 s."""
 
 
-def variants() -> list[Variant]:
+def rig_cases() -> list[RigCase]:
     base = SimConfig()
     rep = dataclasses.replace
     return [
-        Variant("default", base),
-        Variant("static read 15-20 s into the hold", base, late=True),
-        Variant("`skin.creep_fraction = 0`", rep(base, skin=rep(base.skin, creep_fraction=0.0))),
-        Variant(
+        RigCase("default", base),
+        RigCase("static read 15-20 s into the hold", base, late=True),
+        RigCase("`skin.creep_fraction = 0`", rep(base, skin=rep(base.skin, creep_fraction=0.0))),
+        RigCase(
             "`liquid.jet_disturbance_frac = 0`",
             rep(base, liquid=rep(base.liquid, jet_disturbance_frac=0.0)),
         ),
-        Variant(f"every trial at {HEAVY_N} N", base, grip=HEAVY_N),
+        RigCase(f"every trial at {HEAVY_N} N", base, grip=HEAVY_N),
     ]
 
 
@@ -207,7 +207,7 @@ def touch_table(seeds: list[int]) -> list[str]:
         "| rig | volume ml | fill - static: Bx uT | Bz uT | grip N | pad shear mN | Bx as ml |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for v in variants():
+    for v in rig_cases():
         rig = SimRig(v.config, camera=False)
         diffs: dict[float, list[np.ndarray]] = {vol: [] for vol in VOLUMES}
         with rig:

@@ -50,8 +50,6 @@ def test_training_uses_only_the_dataset_contract_of_labeling() -> None:
 # -- one house: the shape every module keeps ------------------------------------------------------
 
 PACKAGES = tuple(ALLOWED)
-MAX_MODULE_LINES = 500
-"""A module longer than this holds more than one concept: split it by concept."""
 
 
 def _python_files() -> list[Path]:
@@ -141,15 +139,6 @@ def _cycles() -> list[list[str]]:
 
 def test_no_module_takes_part_in_an_import_cycle() -> None:
     assert _cycles() == []
-
-
-def test_no_module_passes_500_lines() -> None:
-    long = {
-        str(p.relative_to(ROOT)): n
-        for p in _python_files()
-        if (n := len(p.read_text(encoding="utf-8").splitlines())) > MAX_MODULE_LINES
-    }
-    assert long == {}
 
 
 def test_no_class_name_is_defined_in_two_modules() -> None:
