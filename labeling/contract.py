@@ -16,8 +16,10 @@ column (a 1.0 file lacks it: read it as NaN, :data:`OPTIONAL_COLUMNS`), the came
 ``grip_force_n`` column is the mean of the gripper's readings over it; an older manifest reads
 as 0, the newest reading); 1.3 rows without an image (a trial recorded without a camera:
 ``image_jpeg`` and ``image_time_ns`` null, counted in ``counts["no_image"]``, and the
-manifest's ``has_images`` false; an older dataset has an image on every row). Fields a reader
-does not know are ignored.
+manifest's ``has_images`` false; an older dataset has an image on every row); 1.4 the commands
+in force at each row (:data:`COMMAND_COLUMNS`: ``pump_on``, ``pump_flow_ml_s``,
+``grip_command_force_n``; an older file lacks them, and a reader that needs them says so).
+Fields a reader does not know are ignored.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from typing import Any, Final, Literal
 import cv2
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import simplejpeg
 
 from schemas.errors import DatasetError
@@ -39,7 +42,7 @@ from schemas.files import FileReadError, read_regular
 from schemas.metadata import MAX_VOLUME_ML
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 
-DATASET_VERSION: Final = "1.3"
+DATASET_VERSION: Final = "1.4"
 MANIFEST_NAME: Final = "manifest.json"
 TRIALS_DIR: Final = "trials"
 BIN_WIDTH_ML: Final = 10.0
@@ -71,10 +74,19 @@ ARROW_SCHEMA: Final = pa.schema(
         pa.field("grip_force_n", pa.float32(), nullable=False),
         pa.field("flags", pa.string(), nullable=False),  # "" or comma-separated: slip,deformation
         pa.field("scenario", pa.string(), nullable=False),  # static|fill
+        # the commands in force at log_time_ns (the newest at or before it, 1.4): the pump's
+        # last PumpState (off and 0 ml/s before any) and the gripper's last GripperCommand
+        # force (NaN before any)
+        pa.field("pump_on", pa.bool_(), nullable=False),
+        pa.field("pump_flow_ml_s", pa.float32(), nullable=False),
+        pa.field("grip_command_force_n", pa.float32(), nullable=False),
     ]
 )
-OPTIONAL_COLUMNS: Final = ("tactile_baseline_ut",)
-"""Columns added in a minor version: a file of an older minor lacks them (read as NaN)."""
+COMMAND_COLUMNS: Final = ("pump_on", "pump_flow_ml_s", "grip_command_force_n")
+"""The commands in force at each row (1.4): a dataset's actions."""
+OPTIONAL_COLUMNS: Final = ("tactile_baseline_ut", *COMMAND_COLUMNS)
+"""Columns added in a minor version: a file of an older minor lacks them (the baseline reads
+as NaN; the commands are absent, see :func:`has_commands`)."""
 
 
 def n_classes(max_volume_ml: float) -> int:
@@ -325,6 +337,18 @@ def manifest_from_bytes(raw: bytes, *, source: object) -> Manifest:
 
 def read_manifest(dataset: Path) -> Manifest:
     return manifest_from_bytes(read_manifest_bytes(dataset), source=Path(dataset) / MANIFEST_NAME)
+
+
+def has_commands(paths: Sequence[Path]) -> bool:
+    """Every file of ``paths`` has the :data:`COMMAND_COLUMNS` (a dataset of 1.4 or later)."""
+    for path in paths:
+        try:
+            names = pq.read_schema(path).names
+        except (pa.ArrowInvalid, OSError) as exc:
+            raise DatasetError(f"{path}: not a Parquet file ({exc})") from None
+        if not set(COMMAND_COLUMNS) <= set(names):
+            return False
+    return True
 
 
 def trial_files(dataset: Path, manifest: Manifest) -> list[Path]:

@@ -72,6 +72,8 @@ class _Streams:
     pump_ns: list[int] = field(default_factory=list)
     pump_on: list[bool] = field(default_factory=list)
     pump_flow: list[float] = field(default_factory=list)
+    grip_command_ns: list[int] = field(default_factory=list)
+    grip_command_force_n: list[float] = field(default_factory=list)
 
 
 def trial_file_name(trial_id: str) -> str:
@@ -114,6 +116,9 @@ def _read_streams(log: TrialLog) -> _Streams:
         elif topic == T.GRIPPER_STATE:
             s.grip_ns.append(raw.log_time_ns)
             s.grip_force_n.append(log.decode(raw).force_n)
+        elif topic == T.GRIPPER_COMMAND:
+            s.grip_command_ns.append(raw.log_time_ns)
+            s.grip_command_force_n.append(log.decode(raw).force_n)
         elif topic == T.EVENTS:
             s.events.append(EventMark.of(raw.log_time_ns, log.decode(raw)))
         elif topic == T.GROUND_TRUTH:
@@ -150,9 +155,24 @@ def _samples(streams: _Streams, source: int) -> Samples:
     return Samples(np.array(times, dtype=np.int64), np.array(values, dtype=np.float64))
 
 
+def _commands(s: _Streams) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """The pump's states and the gripper's commanded forces by log time, sorted (a stable sort:
+    of two at one log time, the later logged wins in the as-of join)."""
+    pump = pl.DataFrame(
+        {"log_time_ns": s.pump_ns, "pump_on": s.pump_on, "pump_flow_ml_s": s.pump_flow},
+        schema={"log_time_ns": pl.Int64, "pump_on": pl.Boolean, "pump_flow_ml_s": pl.Float64},
+    ).sort("log_time_ns", maintain_order=True)
+    grip = pl.DataFrame(
+        {"log_time_ns": s.grip_command_ns, "grip_command_force_n": s.grip_command_force_n},
+        schema={"log_time_ns": pl.Int64, "grip_command_force_n": pl.Float64},
+    ).sort("log_time_ns", maintain_order=True)
+    return pump, grip
+
+
 def _frame_table(s: _Streams, grip_window_s: float) -> pl.DataFrame:
-    """Tactile frames with the phase in force at each (latest at or before) and the grip force
-    the models read (:func:`schemas.grip.grip_window_means` over ``grip_window_s``)."""
+    """Tactile frames with the phase and the commands in force at each (latest at or before;
+    the pump off at 0 ml/s and no grip command before the first) and the grip force the models
+    read (:func:`schemas.grip.grip_window_means` over ``grip_window_s``)."""
     frames = pl.DataFrame(
         {"log_time_ns": s.tactile_ns, "frame": range(len(s.tactile_ns))},
         schema={"log_time_ns": pl.Int64, "frame": pl.Int64},
@@ -170,11 +190,18 @@ def _frame_table(s: _Streams, grip_window_s: float) -> pl.DataFrame:
         np.asarray(s.tactile_ns, dtype=np.int64),
         grip_window_s,
     )
-    return frames.join_asof(
-        phases, on="log_time_ns", strategy="backward", check_sortedness=False
-    ).with_columns(
-        pl.col("phase").fill_null(""),
-        pl.Series("grip_force_n", grip, dtype=pl.Float64),
+    pump, grip_command = _commands(s)
+    return (
+        frames.join_asof(phases, on="log_time_ns", strategy="backward", check_sortedness=False)
+        .join_asof(pump, on="log_time_ns", strategy="backward", check_sortedness=False)
+        .join_asof(grip_command, on="log_time_ns", strategy="backward", check_sortedness=False)
+        .with_columns(
+            pl.col("phase").fill_null(""),
+            pl.Series("grip_force_n", grip, dtype=pl.Float64),
+            pl.col("pump_on").fill_null(False),
+            pl.col("pump_flow_ml_s").fill_null(0.0),
+            pl.col("grip_command_force_n").fill_null(float("nan")),
+        )
     )
 
 
@@ -392,6 +419,9 @@ def label_log(log: TrialLog, *, sha256: str, config: LabelConfig) -> LabelledTri
             pl.col("grip_force_n").cast(pl.Float32),
             pl.col("flags"),
             pl.lit(meta.scenario).alias("scenario"),
+            pl.col("pump_on"),
+            pl.col("pump_flow_ml_s").cast(pl.Float32),
+            pl.col("grip_command_force_n").cast(pl.Float32),
         )
         .to_arrow()
         .cast(ARROW_SCHEMA)

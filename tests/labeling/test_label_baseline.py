@@ -62,7 +62,7 @@ def test_every_pair_carries_its_trials_pre_contact_baseline(
 ) -> None:
     _, synths = logs
     manifest = read_manifest(dataset)
-    assert manifest.dataset_version == DATASET_VERSION == "1.3"
+    assert manifest.dataset_version == DATASET_VERSION == "1.4"
     for entry in manifest.trials:
         synth = synths[entry.trial_id]
         table = _table(dataset, entry.trial_id)

@@ -44,7 +44,7 @@ def test_camera_free_trials_label_into_rows_without_images(
     raw: Path, dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     manifest = read_manifest(dataset)
-    assert manifest.dataset_version == DATASET_VERSION == "1.3"
+    assert manifest.dataset_version == DATASET_VERSION == "1.4"
     assert not manifest.has_images and manifest.n_pairs > 0
     assert json.loads((dataset / "manifest.json").read_text())["has_images"] is False
     assert len(manifest.trials_without_images) == len(manifest.trials) == 2

@@ -19,7 +19,7 @@ from labeling.config import LabelConfig
 from labeling.contract import ARROW_SCHEMA, IMAGE_SIZE, read_manifest, trial_files, volume_to_label
 from labeling.trial import label_bytes
 from tests.labeling.expect import expected_pairs, sha, snapshot, stable_frames, write_dataset_logs
-from tests.support.labels import MS, S, Synth, write_trial
+from tests.support.labels import GRIP_COMMAND_N, MS, S, Synth, write_trial
 
 BIN = Path(sys.executable).parent
 
@@ -117,6 +117,31 @@ def test_slip_pairs_marked(logs: tuple[Path, dict[str, Synth]], dataset: Path) -
         assert table["flags"] == want
         assert entry.counts["slip"] == want.count("slip")
         assert (entry.counts["slip"] > 0) == bool(synth.slip_ns)
+
+
+def test_commands_in_force_at_each_pair(logs: tuple[Path, dict[str, Synth]], dataset: Path) -> None:
+    """1.4: the pump state and the grip command in force at each pair's tactile frame (the
+    newest logged at or before it), as the log says."""
+    _, synths = logs
+    fills = 0
+    for entry in read_manifest(dataset).trials:
+        synth = synths[entry.trial_id]
+        table = pq.read_table(dataset / entry.file).to_pydict()
+        on, flow, grip = [], [], []
+        for t in table["log_time_ns"]:
+            _, pump_on, pump_flow = [p for p in synth.pump if p[0] <= t][-1]
+            on.append(pump_on)
+            flow.append(pump_flow)
+            grip.append([f for gt, f in synth.grip_commands if gt <= t][-1])
+        assert table["pump_on"] == on
+        assert table["pump_flow_ml_s"] == pytest.approx(flow)
+        assert table["grip_command_force_n"] == pytest.approx(grip)
+        assert set(grip) == {GRIP_COMMAND_N}  # the stable window lies between close and release
+        if entry.scenario == "fill":
+            fills += 1
+            assert any(on) and not all(on)  # the pump runs during part of the window
+            assert all(not o for o, ph in zip(on, table["phase"], strict=True) if ph == "hold")
+    assert fills > 0
 
 
 def test_images_show_the_frame_at_training_size(

@@ -19,6 +19,7 @@ from recorder.writer import TrialWriter
 from schemas import topics as T
 from schemas.messages import (
     CompressedImage,
+    GripperCommand,
     GripperState,
     PumpState,
     TactileFrame,
@@ -30,6 +31,8 @@ from tests.support.logs import START_NS
 
 MS = 1_000_000
 S = 1_000_000_000
+GRIP_COMMAND_N = 15.0
+"""The force the scripted close commands (released at 0 N)."""
 
 
 @dataclass(slots=True)
@@ -44,6 +47,8 @@ class Synth:
     truth_ml: list[float] = field(default_factory=list)
     slip_ns: list[int] = field(default_factory=list)
     pump: list[tuple[int, bool, float]] = field(default_factory=list)
+    grip_commands: list[tuple[int, float]] = field(default_factory=list)
+    """(log time, commanded force): the close and release commands."""
     final_ml: float | None = None
     duplicates: int = 0
     """Tactile messages written a second time (not in ``tactile_ns``/``tactile``)."""
@@ -169,6 +174,14 @@ def write_trial(
 
     for pt, ph in synth.phases:
         put(pt, T.EVENTS, TrialEvent(event_time_ns=pt, kind=TrialEvent.PHASE, phase=ph))
+    for pt, ph in synth.phases:
+        force = {"close": GRIP_COMMAND_N, "release": 0.0}.get(ph)
+        if force is not None:
+            synth.grip_commands.append((pt, force))
+            cmd = GripperCommand(
+                command_time_ns=pt, position_m=0.0 if force else 0.08, force_n=force
+            )
+            put(pt, T.GRIPPER_COMMAND, cmd)
     if slip_at_s is not None:
         st = hold0 + round(slip_at_s * S)
         synth.slip_ns.append(st)

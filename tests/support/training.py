@@ -107,6 +107,9 @@ def write_dataset(
                 ("grip_force_n", 10.0),
                 ("flags", ""),
                 ("scenario", "static"),
+                ("pump_on", False),
+                ("pump_flow_ml_s", 0.0),
+                ("grip_command_force_n", 12.0),
             ):
                 rows[name].append(value)
         file = f"{TRIALS_DIR}/{trial_id}.parquet"

@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from labeling.cli import main as label_main
-from labeling.contract import fit_image, trial_files
+from labeling.contract import COMMAND_COLUMNS, fit_image, trial_files
 from schemas.errors import ConfigError, DatasetError
 from tests.support.datasets import manifest_as_1_0
 from tests.support.labels import Synth, write_trial
@@ -269,6 +269,16 @@ def test_a_dataset_1_0_without_the_baseline_column_still_reads(tmp_path: Path) -
     with pytest.raises(DatasetError, match="3 of 3 trials"):
         tactile_inputs(data.pairs, None, "tared")
     assert len(manifest_trials_without_baseline(data.manifest)) == 3
+
+
+def test_a_dataset_1_3_without_the_command_columns_still_reads(tmp_path: Path) -> None:
+    root = write_dataset(tmp_path / "ds", n_trials=2, pairs_per_trial=3)
+    want = load_dataset(root).pairs
+    for path in (root / "trials").glob("*.parquet"):
+        table = pq.read_table(path).drop_columns(list(COMMAND_COLUMNS))
+        pq.write_table(table, path)
+    got = load_dataset(root).pairs
+    assert np.array_equal(got.tactile_ut, want.tactile_ut) and got.image_jpeg == want.image_jpeg
 
 
 def test_the_dataset_check_refuses_baselines_of_the_wrong_shape(tmp_path: Path) -> None:
