@@ -52,9 +52,17 @@ def _main(argv: Sequence[str] | None) -> int:
     for line in report.skipped:
         print(f"{PROG}: left out {line}", file=sys.stderr)
     if not args.quiet:
+        split = f", {len(report.split_trials)} split at gaps" if report.split_trials else ""
         print(
-            f"{report.episodes} episodes, {report.frames} frames, {len(report.tasks)} tasks, "
-            f"{report.data_files} data files -> {args.out} (LeRobot {CODEBASE_VERSION})"
+            f"{report.episodes} episodes ({report.trials} trials{split}), {report.frames} "
+            f"frames, {len(report.tasks)} tasks, {report.data_files} data files -> {args.out} "
+            f"(LeRobot {CODEBASE_VERSION})"
+        )
+    if not report.actions:
+        print(
+            f"{PROG}: no action feature: the dataset predates version 1.4 and holds no pump or "
+            "grip commands (relabel its logs with vt-label to add them)",
+            file=sys.stderr,
         )
     if args.verbose:
         for index, task in enumerate(report.tasks):

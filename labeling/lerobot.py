@@ -14,12 +14,24 @@ One trial is one episode, one pair one frame. The layout is LeRobot's (``lerobot
 Images are an ``image`` feature: a ``{bytes, path}`` struct column holding the dataset's
 re-encoded JPEGs as they are (no second encoding), which is how LeRobot stores image features
 in Parquet. A dataset with rows without an image (trials recorded without a camera,
-:attr:`Manifest.has_images` false) is exported without the image feature. A data file holds whole episodes and is closed after about
+:attr:`Manifest.has_images` false) is exported without the image feature. The commands in
+force at each pair (dataset 1.4) are the ``action`` feature (:data:`ACTION_NAMES`); an older
+dataset is exported without it. A data file holds whole episodes and is closed after about
 :data:`DATA_FILE_SIZE_MB` of images; at :data:`CHUNKS_SIZE` files the next chunk begins.
+
+LeRobot reads an episode as frames on a regular grid: ``delta_timestamps`` become frame
+offsets (``round(dt * fps)``, ``get_delta_indices``) and are never checked against the
+``timestamp`` column. So a trial whose pairs leave a gap in time (a pair the labeler dropped:
+unpaired, a damaged frame, an excluded event) is split there into episodes (:data:`GAP_S`):
+within an episode frame ``k + d`` is ``d / fps`` after frame ``k``, and a query that would
+cross the gap is padded at the episode's edge (``_is_pad``) rather than landing on a frame
+0.1 s away from the one asked for. ``trial_id`` and ``trial_segment`` in the episodes' metadata
+name the trial and the part.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import shutil
@@ -33,8 +45,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from labeling.card import CARD_NAME, TrialSummary, card_text, summarize
-from labeling.contract import OPTIONAL_COLUMNS, Manifest, read_manifest, trial_files
-from labeling.lerobot_stats import feature_stats, image_pixels
+from labeling.contract import (
+    COMMAND_COLUMNS,
+    OPTIONAL_COLUMNS,
+    Manifest,
+    has_commands,
+    read_manifest,
+    trial_files,
+)
+from labeling.lerobot_stats import feature_stats, finite_stats, image_pixels
 from schemas.errors import ConfigError, OutputExistsError
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
 
@@ -48,6 +67,13 @@ CHUNK_FILE: Final = "chunk-{chunk_index:03d}/file-{file_index:03d}"
 DATA_PATH: Final = "data/" + CHUNK_FILE + ".parquet"
 EPISODES_PATH: Final = "meta/episodes/" + CHUNK_FILE + ".parquet"
 IMAGE_KEY: Final = "observation.images.camera"
+ACTION_KEY: Final = "action"
+ACTION_NAMES: Final = COMMAND_COLUMNS
+"""The ``action`` vector: the pump on (1.0) or off (0.0), its commanded flow (ml/s), the
+gripper's commanded force (N; NaN before the first command), from the dataset's columns of the
+same names."""
+GAP_S: Final = 1.5 / FPS
+"""Consecutive pairs further apart than this (1.5 frame periods) start a new episode."""
 TASKS: Final = {
     "static": "hold the cup still while the liquid in it settles",
     "fill": "hold the cup while it is filled",
@@ -56,9 +82,9 @@ TASKS: Final = {
 IMAGE_TYPE: Final = pa.struct([pa.field("bytes", pa.binary()), pa.field("path", pa.string())])
 
 
-def features(manifest: Manifest) -> dict[str, dict[str, Any]]:
+def features(manifest: Manifest, *, actions: bool = True) -> dict[str, dict[str, Any]]:
     """The ``features`` of ``info.json``: dtype, shape and names per column of the data files
-    (no image feature where rows have no image)."""
+    (no image feature where rows have no image; ``action`` where ``actions``)."""
     height, width = manifest.image_size
     one = (1,)
     feats: dict[str, dict[str, Any]] = {
@@ -73,6 +99,11 @@ def features(manifest: Manifest) -> dict[str, dict[str, Any]]:
             "names": list(CHANNEL_NAMES),
         },
         "observation.grip_force": {"dtype": "float32", "shape": one, "names": ["grip_force_n"]},
+        ACTION_KEY: {
+            "dtype": "float32",
+            "shape": (len(ACTION_NAMES),),
+            "names": list(ACTION_NAMES),
+        },
         IMAGE_KEY: {
             "dtype": "image",
             "shape": (height, width, 3),
@@ -91,6 +122,8 @@ def features(manifest: Manifest) -> dict[str, dict[str, Any]]:
     }
     if not manifest.has_images:
         del feats[IMAGE_KEY]
+    if not actions:
+        del feats[ACTION_KEY]
     return feats
 
 
@@ -119,19 +152,18 @@ def data_schema(feats: dict[str, dict[str, Any]]) -> pa.Schema:
     )
 
 
-# -- one trial as an episode ---------------------------------------------------------------------
+# -- one trial as episodes -----------------------------------------------------------------------
 
 
 @dataclass(slots=True)
 class _Episode:
-    trial_id: str
     table: pa.Table
     """The data rows, :func:`data_schema`."""
     numbers: dict[str, np.ndarray]
     """Per feature with statistics: (n, d) values; the image key: (n, 3, s, s) pixels."""
-    summary: TrialSummary
-    task: str
     image_bytes: int
+    segment: int
+    """Its part of the trial: 0, 1, ... (a trial split at gaps in time, :data:`GAP_S`)."""
 
 
 def _column(table: pa.Table, name: str, width: int) -> np.ndarray:
@@ -143,18 +175,51 @@ def _column(table: pa.Table, name: str, width: int) -> np.ndarray:
     return values.flatten().to_numpy(zero_copy_only=False).reshape(-1, width)
 
 
-def _episode(
-    path: Path,
-    trial_id: str,
+def segments(log_time_ns: np.ndarray, *, gap_s: float = GAP_S) -> list[slice]:
+    """The runs of consecutive pairs no more than ``gap_s`` apart (log times in ns,
+    ascending): one slice per episode, covering every pair in order."""
+    t = np.asarray(log_time_ns, dtype=np.int64)
+    if len(t) == 0:
+        return []
+    cuts = (np.flatnonzero(np.diff(t) > round(gap_s * 1e9)) + 1).tolist()
+    bounds = [0, *cuts, len(t)]
+    return [slice(a, b) for a, b in itertools.pairwise(bounds)]
+
+
+def _trial_episodes(
+    table: pa.Table,
     *,
-    manifest: Manifest,
+    first_episode: int,
+    first_index: int,
+    task_index: int,
+    schema: pa.Schema,
+) -> list[_Episode]:
+    """A trial's rows as episodes, split at gaps in time (:func:`segments`)."""
+    t_ns = _column(table, "log_time_ns", 1).astype(np.int64).ravel()
+    out = []
+    for k, part in enumerate(segments(t_ns)):
+        rows = table.slice(part.start, part.stop - part.start)
+        ep = _episode(
+            rows,
+            episode_index=first_episode + k,
+            first_index=first_index,
+            task_index=task_index,
+            schema=schema,
+        )
+        ep.segment = k
+        first_index += rows.num_rows
+        out.append(ep)
+    return out
+
+
+def _episode(
+    table: pa.Table,
+    *,
     episode_index: int,
     first_index: int,
     task_index: int,
-    task: str,
     schema: pa.Schema,
 ) -> _Episode:
-    table = pq.read_table(path)
     n = table.num_rows
     t_ns = _column(table, "log_time_ns", 1).astype(np.int64).ravel()
     jpegs = table.column("image_jpeg").to_pylist()
@@ -164,10 +229,17 @@ def _episode(
     volume = _column(table, "volume_ml", 1).astype(np.float32)
     label = _column(table, "label", 1).astype(np.int64)
     frame_index = np.arange(n, dtype=np.int64)
+    actions = ACTION_KEY in schema.names
+    action = (
+        np.hstack([_column(table, c, 1).astype(np.float32) for c in ACTION_NAMES])
+        if actions
+        else np.zeros((n, 0), np.float32)
+    )
     columns: dict[str, Any] = {
         "observation.state": state.tolist(),
         "observation.tactile_baseline": baseline.tolist(),
         "observation.grip_force": grip.ravel(),
+        ACTION_KEY: action.tolist(),
         IMAGE_KEY: [
             {"bytes": b, "path": f"episode-{episode_index:06d}/frame-{i:06d}.jpg"}
             for i, b in enumerate(jpegs)
@@ -177,7 +249,7 @@ def _episode(
         "phase": table.column("phase"),
         "flags": table.column("flags"),
         "log_time_ns": t_ns,
-        # seconds since the episode's first pair: the true times (a dropped pair leaves a gap)
+        # seconds since the episode's first pair: the true times (no gap within an episode)
         "timestamp": ((t_ns - t_ns[0]) / 1e9).astype(np.float32) if n else t_ns.astype(np.float32),
         "frame_index": frame_index,
         "episode_index": np.full(n, episode_index, np.int64),
@@ -191,6 +263,7 @@ def _episode(
         "observation.state": state,
         "observation.tactile_baseline": baseline,
         "observation.grip_force": grip,
+        **({ACTION_KEY: action} if actions else {}),
         **({IMAGE_KEY: image_pixels(jpegs)} if images else {}),
         "volume_ml": volume,
         "label": label,
@@ -201,8 +274,7 @@ def _episode(
         "index": np.asarray(columns["index"]).reshape(-1, 1),
         "task_index": np.asarray(columns["task_index"]).reshape(-1, 1),
     }
-    summary = summarize(trial_id, volume.ravel().tolist(), label.ravel().tolist(), manifest)
-    return _Episode(trial_id, rows, numbers, summary, task, sum(len(b or b"") for b in jpegs))
+    return _Episode(rows, numbers, sum(len(b or b"") for b in jpegs), 0)
 
 
 # -- the export ----------------------------------------------------------------------------------
@@ -219,6 +291,14 @@ class LerobotReport:
     tasks: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     """Trials left out: a LeRobot episode has at least one frame."""
+    trials: int = 0
+    """Trials exported (each one episode or more)."""
+    split_trials: list[str] = field(default_factory=list)
+    """Trials split into several episodes at gaps in time (:data:`GAP_S`)."""
+    actions: bool = True
+    """The export has the ``action`` feature (False: a dataset before 1.4)."""
+    no_stats: list[str] = field(default_factory=list)
+    """Features left out of ``meta/stats.json``: some dimension has no finite value."""
 
 
 def _temp_dir(out: Path) -> Path:
@@ -265,9 +345,10 @@ def _write(
     *,
     robot_type: str | None,
 ) -> LerobotReport:
-    feats = features(manifest)
+    actions = has_commands(paths)
+    feats = features(manifest, actions=actions)
     schema = data_schema(feats)
-    report = LerobotReport(out=root)
+    report = LerobotReport(out=root, actions=actions)
     tasks: dict[str, int] = {}
     episodes: list[dict[str, Any]] = []
     all_numbers: dict[str, list[np.ndarray]] = {}
@@ -278,41 +359,46 @@ def _write(
             if entry.n_pairs == 0:
                 report.skipped.append(f"{entry.trial_id}: no pairs")
                 continue
-            task = TASKS.get(entry.scenario, f"hold the cup ({entry.scenario})")
-            ep = _episode(
-                path,
-                entry.trial_id,
-                manifest=manifest,
-                episode_index=len(episodes),
-                first_index=report.frames,
-                task_index=tasks.setdefault(task, len(tasks)),
-                task=task,
-                schema=schema,
-            )
-            if ep.table.num_rows == 0:
+            table = pq.read_table(path)
+            if table.num_rows == 0:
                 report.skipped.append(f"{entry.trial_id}: no pairs")
                 continue
-            chunk, file = files.add(ep)
-            n = ep.table.num_rows
-            row: dict[str, Any] = {
-                "episode_index": len(episodes),
-                "tasks": [task],
-                "length": n,
-                "data/chunk_index": chunk,
-                "data/file_index": file,
-                "dataset_from_index": report.frames,
-                "dataset_to_index": report.frames + n,
-                "meta/episodes/chunk_index": 0,
-                "meta/episodes/file_index": 0,
-                "trial_id": entry.trial_id,
-            }
-            for key, values in ep.numbers.items():
-                all_numbers.setdefault(key, []).append(values)
-                for stat, value in feature_stats(values).items():
-                    row[f"stats/{key}/{stat}"] = value
-            episodes.append(row)
-            summaries.append(ep.summary)
-            report.frames += n
+            task = TASKS.get(entry.scenario, f"hold the cup ({entry.scenario})")
+            parts = _trial_episodes(
+                table,
+                first_episode=len(episodes),
+                first_index=report.frames,
+                task_index=tasks.setdefault(task, len(tasks)),
+                schema=schema,
+            )
+            for ep in parts:
+                chunk, file = files.add(ep)
+                n = ep.table.num_rows
+                row: dict[str, Any] = {
+                    "episode_index": len(episodes),
+                    "tasks": [task],
+                    "length": n,
+                    "data/chunk_index": chunk,
+                    "data/file_index": file,
+                    "dataset_from_index": report.frames,
+                    "dataset_to_index": report.frames + n,
+                    "meta/episodes/chunk_index": 0,
+                    "meta/episodes/file_index": 0,
+                    "trial_id": entry.trial_id,
+                    "trial_segment": ep.segment,
+                }
+                for key, values in ep.numbers.items():
+                    all_numbers.setdefault(key, []).append(values)
+                    for stat, value in feature_stats(values).items():
+                        row[f"stats/{key}/{stat}"] = value
+                episodes.append(row)
+                report.frames += n
+            report.trials += 1
+            if len(parts) > 1:
+                report.split_trials.append(entry.trial_id)
+            volume = _column(table, "volume_ml", 1).astype(np.float32).ravel().tolist()
+            labels = table.column("label").to_pylist()
+            summaries.append(summarize(entry.trial_id, volume, labels, manifest))
     finally:
         files.close()
     report.episodes = len(episodes)
@@ -322,7 +408,8 @@ def _write(
     _write_episodes(root / EPISODES_PATH.format(chunk_index=0, file_index=0), episodes)
     _write_tasks(meta / "tasks.parquet", tasks)
     stats = {k: feature_stats(np.concatenate(v)) for k, v in all_numbers.items()}
-    _write_json(meta / "stats.json", stats)
+    report.no_stats = [k for k, v in stats.items() if not finite_stats(v)]
+    _write_json(meta / "stats.json", {k: v for k, v in stats.items() if k not in report.no_stats})
     info = {
         "codebase_version": CODEBASE_VERSION,
         "robot_type": robot_type or _robot_type(manifest),
@@ -430,22 +517,42 @@ def _write_json(path: Path, value: Any) -> None:
 def _card(
     manifest: Manifest, summaries: list[TrialSummary], report: LerobotReport, dataset: Path
 ) -> str:
+    split = (
+        f", {len(report.split_trials)} of them split at gaps in time into several episodes"
+        if report.split_trials
+        else ""
+    )
     layout = (
         f"This is a [LeRobot](https://github.com/huggingface/lerobot) dataset, format "
         f"{CODEBASE_VERSION}, exported by vt-export from the vt-liquid dataset `{dataset.name}`: "
-        f"{report.episodes} episodes (one per trial), {report.frames} frames at {FPS} fps (one "
-        "per image/tactile pair; `timestamp` is the true time since the episode's first pair). "
+        f"{report.episodes} episodes from {report.trials} trials{split}, {report.frames} frames "
+        f"at {FPS} fps (one per image/tactile pair; `timestamp` is the true time since the "
+        "episode's first pair, and a trial is split where consecutive pairs lie more than "
+        f"{GAP_S:g} s apart, so that frame k + d is d / {FPS} s after frame k; the episodes' "
+        "`trial_id` and `trial_segment` name the trial and the part). "
         "`observation.state` is the 27 tactile values (microtesla), "
         "`observation.tactile_baseline` the trial's pre-contact baseline (subtract it to tare), "
-        "`observation.grip_force` the gripper force (N), "
+        "`observation.grip_force` the gripper's measured force (N)"
         + (
-            "`observation.images.camera` the camera frame"
+            ", `observation.images.camera` the camera frame"
             if manifest.has_images
-            else "and no camera frame (recorded without a camera)"
+            else ", and no camera frame (recorded without a camera)"
         )
-        + "; `volume_ml` and `label` are the targets. There is no `action`: the dataset "
-        "holds no pump or grip commands."
+        + "; `volume_ml` and `label` are the targets. "
+        + (
+            "`action` is the commands in force at each frame: `pump_on` (1 on, 0 off), "
+            "`pump_flow_ml_s` (the pump's commanded flow, delivered while it is on) and "
+            "`grip_command_force_n` (the gripper's commanded force, N)."
+            if report.actions
+            else "There is no `action`: the dataset (before version 1.4) holds no pump or "
+            "grip commands; relabel its logs with vt-label to add them."
+        )
         + (f" Left out: {'; '.join(report.skipped)}." if report.skipped else "")
+        + (
+            f" Without statistics (no finite value): {', '.join(report.no_stats)}."
+            if report.no_stats
+            else ""
+        )
     )
     front = [
         "task_categories:",

@@ -1,7 +1,14 @@
 """Statistics of a LeRobot export, as LeRobot's ``compute_stats.py`` writes them to
 ``meta/stats.json`` and to each episode's ``stats/<feature>/<stat>`` columns: ``min``, ``max``,
 ``mean``, ``std`` (population), ``count`` and the quantiles ``q01`` ... ``q99``; images per
-RGB channel in [0, 1], shape (3, 1, 1)."""
+RGB channel in [0, 1], shape (3, 1, 1).
+
+NaN values are left out of every statistic. A statistic with no finite value (a feature that
+is NaN throughout, such as the baseline of a dataset without one) is NaN in the episodes'
+Parquet columns, which hold it as a float; ``meta/stats.json`` leaves such a feature out
+(:func:`finite_stats`) rather than writing ``null`` (which LeRobot reads as an object array
+its normaliser refuses) or ``NaN`` (not JSON): LeRobot's normaliser passes a feature without
+statistics through unchanged."""
 
 from __future__ import annotations
 
@@ -23,7 +30,7 @@ STATS_IMAGE_PX: Final = 32
 def feature_stats(values: np.ndarray) -> dict[str, list[Any]]:
     """Statistics over axis 0 of ``values`` ((n, d) numbers, or (n, 3, h, w) images in [0, 1],
     reduced per channel to shape (3, 1, 1)). NaN (a trial without a baseline, no grip force
-    yet) is left out; a statistic with no finite value is written as null."""
+    yet) is left out; a statistic with no finite value is NaN."""
     v = np.asarray(values, dtype=np.float64)
     axes: tuple[int, ...] = (0, 2, 3) if v.ndim == 4 else (0,)
     finite = np.isfinite(v)
@@ -34,7 +41,7 @@ def feature_stats(values: np.ndarray) -> dict[str, list[Any]]:
             out[key] = nan
     else:
         with np.errstate(all="ignore"), warnings.catch_warnings():
-            # all-NaN columns: those statistics become null on purpose
+            # all-NaN columns: those statistics become NaN on purpose
             warnings.simplefilter("ignore", RuntimeWarning)
             out["min"] = np.nanmin(v, axis=axes)
             out["max"] = np.nanmax(v, axis=axes)
@@ -49,18 +56,19 @@ def feature_stats(values: np.ndarray) -> dict[str, list[Any]]:
         arr = np.asarray(value, dtype=np.float64)
         if v.ndim == 4:
             arr = arr.reshape(-1, 1, 1)
-        out[key] = _json_numbers(arr.tolist())
+        out[key] = arr.tolist()
     return out
+
+
+def finite_stats(stats: dict[str, list[Any]]) -> bool:
+    """Every value of a feature's statistics is finite (it can go into ``meta/stats.json``)."""
+    return all(
+        math.isfinite(v) for values in stats.values() for v in np.ravel(np.asarray(values, float))
+    )
 
 
 def _quantile_keys() -> list[str]:
     return [f"q{round(q * 100):02d}" for q in QUANTILES]
-
-
-def _json_numbers(value: Any) -> Any:
-    if isinstance(value, list):
-        return [_json_numbers(x) for x in value]
-    return value if math.isfinite(value) else None
 
 
 def image_pixels(jpegs: list[bytes]) -> np.ndarray:

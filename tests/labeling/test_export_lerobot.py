@@ -19,7 +19,7 @@ import pytest
 from labeling.card import CARD_NAME, write_card
 from labeling.contract import read_manifest
 from labeling.export_cli import main
-from labeling.lerobot import IMAGE_KEY, TASKS
+from labeling.lerobot import ACTION_KEY, GAP_S, IMAGE_KEY, TASKS, segments
 from schemas.tactile import CHANNEL_NAMES
 from tests.support.training import write_dataset
 
@@ -161,7 +161,7 @@ def test_cards(source: Path, exported: Path) -> None:
     card = (exported / CARD_NAME).read_text()
     assert card.startswith("---\n") and "- LeRobot" in card and "v3.0" in card
     assert "| trial-003 | static | complete | 5 | 150.0 | 14 |" in card
-    assert "There is no `action`" in card
+    assert "`action` is the commands in force" in card and "of them split" not in card
     write_card(source, read_manifest(source))
     own = (source / CARD_NAME).read_text()
     assert (
@@ -274,3 +274,120 @@ def test_the_one_format_is_the_default(
     assert lines[0].endswith(f"-> {out} (LeRobot v3.0)")
     assert lines[1:] == [f"  task 0: {TASKS['static']}"]
     assert _info(out) == _info(exported)
+
+
+def _no_nan_json(text: str) -> object:
+    def refuse(name: str) -> None:
+        raise ValueError(f"{name} in JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_action_is_the_commands_in_force(source: Path, exported: Path) -> None:
+    feats = _info(exported)["features"]
+    assert feats[ACTION_KEY] == {
+        "dtype": "float32",
+        "shape": [3],
+        "names": ["pump_on", "pump_flow_ml_s", "grip_command_force_n"],
+    }
+    frames = pl.read_parquet(exported / "data" / "chunk-000" / "file-000.parquet")
+    trials = pl.read_parquet(source / "trials" / "*.parquet")
+    want = np.column_stack(
+        [
+            trials["pump_on"].cast(pl.Float32),
+            trials["pump_flow_ml_s"],
+            trials["grip_command_force_n"],
+        ]
+    )
+    assert np.array_equal(np.stack(frames[ACTION_KEY].to_list()), want)
+    stats = json.loads((exported / "meta" / "stats.json").read_text())
+    assert stats[ACTION_KEY]["max"] == [0.0, 0.0, 12.0] and stats[ACTION_KEY]["count"] == [20]
+
+
+def test_a_dataset_before_1_4_exports_without_action(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    source = write_dataset(tmp_path / "ds", n_trials=2, pairs_per_trial=PAIRS)
+    for path in (source / "trials").glob("*.parquet"):
+        pq.write_table(
+            pq.read_table(path).drop_columns(["pump_on", "pump_flow_ml_s", "grip_command_force_n"]),
+            path,
+        )
+    out = tmp_path / "lerobot"
+    assert main([str(source), "--out", str(out), "-q"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no action feature" in err and "1.4" in err
+    assert ACTION_KEY not in _info(out)["features"]
+    assert ACTION_KEY not in json.loads((out / "meta" / "stats.json").read_text())
+    assert ACTION_KEY not in pq.read_schema(out / "data" / "chunk-000" / "file-000.parquet").names
+    assert "There is no `action`" in (out / CARD_NAME).read_text()
+
+
+def test_stats_json_holds_no_null_without_any_baseline(tmp_path: Path) -> None:
+    """Regression: a feature with no finite value (no trial has a baseline) was a list of
+    null in stats.json, which LeRobot's normaliser refuses; it is left out, and the episodes'
+    columns hold NaN."""
+    source = write_dataset(
+        tmp_path / "ds", n_trials=2, pairs_per_trial=PAIRS, without_baseline=frozenset({0, 1})
+    )
+    out = tmp_path / "lerobot"
+    assert main([str(source), "--out", str(out), "-q"]) == 0
+    text = (out / "meta" / "stats.json").read_text()
+    stats = _no_nan_json(text)
+    assert "null" not in text and isinstance(stats, dict)
+    assert "observation.tactile_baseline" not in stats and "observation.state" in stats
+    episodes = pl.read_parquet(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    mean = episodes["stats/observation.tactile_baseline/mean"].to_list()
+    assert all(np.isnan(v).all() for v in mean)
+    assert (
+        "Without statistics (no finite value): observation.tactile_baseline."
+        in (out / CARD_NAME).read_text()
+    )
+    _no_nan_json((out / "meta" / "info.json").read_text())
+
+
+def test_segments_split_at_gaps() -> None:
+    ms = 1_000_000
+    assert segments(np.array([], np.int64)) == []
+    assert segments(np.array([0, 100, 200]) * ms) == [slice(0, 3)]
+    assert segments(np.array([0, 100, 300, 400, 410, 700]) * ms) == [
+        slice(0, 2),
+        slice(2, 5),
+        slice(5, 6),
+    ]
+    assert segments(np.array([0, 150]) * ms) == [slice(0, 2)]  # 1.5 periods: the same episode
+    assert segments(np.array([0, 151]) * ms) == [slice(0, 1), slice(1, 2)]
+    assert pytest.approx(0.15) == GAP_S
+
+
+def test_a_gap_in_time_splits_the_episode(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A pair the labeler dropped leaves 0.2 s between two frames: LeRobot would read the next
+    frame as 0.1 s later, so the trial becomes two episodes, each on a regular grid."""
+    source = write_dataset(tmp_path / "ds", n_trials=2, pairs_per_trial=PAIRS)
+    manifest = read_manifest(source)
+    entry = manifest.trials[1]
+    table = pq.read_table(source / entry.file)
+    kept = pa.concat_tables([table.slice(0, 2), table.slice(3)])  # pair 2 dropped
+    pq.write_table(kept, source / entry.file)
+    entry.n_pairs, manifest.n_pairs = PAIRS - 1, manifest.n_pairs - 1
+    (source / "manifest.json").write_text(manifest.to_json())
+    out = tmp_path / "lerobot"
+    assert main([str(source), "--out", str(out)]) == 0
+    assert "3 episodes (2 trials, 1 split at gaps), 9 frames" in capsys.readouterr().out
+    info = _info(out)
+    assert (info["total_episodes"], info["total_frames"]) == (3, 2 * PAIRS - 1)
+    episodes = pl.read_parquet(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    assert episodes["trial_id"].to_list() == ["trial-000", "trial-001", "trial-001"]
+    assert episodes["trial_segment"].to_list() == [0, 0, 1]
+    assert episodes["length"].to_list() == [PAIRS, 2, 2]
+    assert episodes["dataset_from_index"].to_list() == [0, 5, 7]
+    frames = pl.read_parquet(out / "data" / "chunk-000" / "file-000.parquet")
+    for row in episodes.iter_rows(named=True):
+        ep = frames.filter(pl.col("episode_index") == row["episode_index"])
+        assert ep["frame_index"].to_list() == list(range(row["length"]))
+        # frame k lies k / fps after the episode's first: offsets in frames are offsets in time
+        assert ep["timestamp"].to_list() == pytest.approx([0.1 * k for k in range(row["length"])])
+    assert frames["log_time_ns"].to_list()[5:] == kept.column("log_time_ns").to_pylist()
+    assert "1 of them split at gaps in time" in (out / CARD_NAME).read_text()
