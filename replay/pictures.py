@@ -86,11 +86,14 @@ def plot_fill(log_path: Path, out: Path) -> Path:
         ax.plot(te, ve, ".", ms=3, color="tab:orange", label="estimate")
         if np.isfinite(vf).any():
             ax.plot(te, vf, color="tab:blue", lw=1.5, label="filtered estimate")
+    shaded = False
     for (ts, on), nxt in zip(
         pump, [*pump[1:], (log.end_time_ns / 1e9 - t0 / 1e9, False)], strict=True
     ):
         if on:
-            ax.axvspan(ts, nxt[0], color="tab:green", alpha=0.1, lw=0)
+            label = None if shaded else "pump on"
+            ax.axvspan(ts, nxt[0], color="tab:green", alpha=0.1, lw=0, label=label)
+            shaded = True
     target = log.metadata.target_volume_ml
     if target is not None:
         ax.axhline(target, color="tab:red", ls="--", lw=1, label=f"target {target:g} ml")
@@ -98,7 +101,7 @@ def plot_fill(log_path: Path, out: Path) -> Path:
     ax.set_xlabel("time since trial start (s)")
     ax.set_ylabel("volume (ml)")
     ax.legend(fontsize=8, loc="center left")
-    title = f"{log.metadata.trial_id}: estimate vs ground truth (green: pump on)"
+    title = f"{log.metadata.trial_id}: estimate vs ground truth"
     final = log.outcome.final_measured_volume_ml if log.outcome is not None else None
     if final is None and gt:
         final = gt[-1][1]

@@ -49,15 +49,17 @@ def plot_replay(result: ReplayResult, folder: Path) -> Path:
     if result.target_ml is not None:
         ax.axhline(result.target_ml, color="tab:red", lw=0.8, ls="--", label="target")
     if result.stop_time_ns is not None and result.times_ns.size:
-        ax.axvline((result.stop_time_ns - result.times_ns[0]) / 1e9, color="tab:red", lw=0.8)
+        stop_s = (result.stop_time_ns - result.times_ns[0]) / 1e9
+        ax.axvline(stop_s, color="tab:red", lw=0.8, label=f"pump stop ({stop_s:.1f} s)")
     ax.set_ylabel("volume (ml)")
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title(f"{result.trial_id}: {result.model_id}", fontsize=9)
     pump = np.array([np.nan if c is None else float(c) for c in result.pump_command])
     ax2.step(t, pump, where="post", color="tab:red")
     ax2.set_ylabel("pump cmd")
-    ax2.set_xlabel("time (s)")
+    ax2.set_xlabel("log time since the first step (s)")
     ax2.set_ylim(-0.1, 1.1)
+    ax2.set_yticks([0, 1], ["off", "on"])
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     fig.savefig(tmp, dpi=100, format="png")

@@ -125,7 +125,7 @@ def _run_variant(
         done = _run_fold(plan, data, ctx, spec, fold, vdir, signature_base, job)
         _model_done(plan, ctx, job)
         result.folds.append(done)
-        histories[f"fold {fold.index}"] = done.history
+        histories[f"fold {fold.index + 1}"] = done.history  # numbered as the console numbers it
     if spec.config.fusion == "late":
         result.fusion_weight = _fuse_folds(plan, data, ctx, result, vdir, folds)
     result.interval = variant_interval(result)
