@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import sys
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from schemas.cli import (
     EXIT_BAD_INPUT,
@@ -17,7 +19,10 @@ from schemas.cli import (
     run,
 )
 from schemas.errors import LogError
-from schemas.validate import check_log, find_logs
+from schemas.validate import CheckReport, check_log, find_logs
+
+if TYPE_CHECKING:
+    from recorder.batch import BatchResult
 
 
 def check_parser() -> ArgumentParser:
@@ -39,15 +44,30 @@ def check_parser() -> ArgumentParser:
 def _check(argv: Sequence[str] | None) -> int:
     args = check_parser().parse_args(argv)
     worst = EXIT_OK
+    reports = []
     for path in find_logs(args.logs):
         report = check_log(path)
+        reports.append(report)
         if not report.readable:
             worst = EXIT_BAD_INPUT
         elif not report.ok:
             worst = max(worst, EXIT_PROBLEMS)
         if not (args.quiet and report.ok):
             print("\n".join(report.lines(verbose=args.verbose)))
+    print(_totals_line(reports))
     return worst
+
+
+def _totals_line(reports: Sequence[CheckReport]) -> str:
+    """``vt-check: 24 logs checked: 23 ok, 1 with problems, 0 unreadable; 214.3 s of log time``."""
+    ok = sum(r.ok for r in reports)
+    unreadable = sum(not r.readable for r in reports)
+    span = sum(r.log_s for r in reports if r.readable)
+    return (
+        f"vt-check: {len(reports)} log{'' if len(reports) == 1 else 's'} checked: {ok} ok, "
+        f"{len(reports) - ok - unreadable} with problems, {unreadable} unreadable; "
+        f"{span:.1f} s of log time"
+    )
 
 
 def check_main(argv: Sequence[str] | None = None) -> int:
@@ -56,6 +76,7 @@ def check_main(argv: Sequence[str] | None = None) -> int:
 
 def record_parser() -> ArgumentParser:
     from recorder.config import RecordConfig
+    from recorder.view_server import add_rerun_option
 
     parser = ArgumentParser(
         prog="vt-record",
@@ -67,14 +88,7 @@ def record_parser() -> ArgumentParser:
     )
     add_options(parser, RecordConfig)
     # ``--rerun`` alone spawns a viewer: an optional value, which no settings field describes
-    parser.add_argument(
-        "--rerun",
-        nargs="?",
-        const="spawn",
-        metavar="DEST",
-        help="live view in Rerun: a viewer (no value), FILE.rrd, or a rerun+http:// URL "
-        "(default: off)",
-    )
+    add_rerun_option(parser)
     return parser
 
 
@@ -104,7 +118,21 @@ def _record(argv: Sequence[str] | None) -> int:
         for r in result.results:
             reason = f" ({r.outcome.reason})" if r.outcome.reason else ""
             print(f"{r.path}: {r.metadata.trial_id} {r.status}{reason}")
+    if result.results:
+        print(_written_line(result, args.out))
     return EXIT_OK
+
+
+def _written_line(result: BatchResult, out: Path) -> str:
+    """What vt-record wrote: ``vt-record: wrote 10 trial logs in raw/ (10 complete); the batch
+    holds 12``."""
+    statuses = Counter(r.status for r in result.results)
+    words = ", ".join(f"{n} {status}" for status, n in statuses.items())
+    n = len(result.results)
+    held = n + result.skipped
+    return f"vt-record: wrote {n} trial log{'' if n == 1 else 's'} in {out} ({words})" + (
+        f"; the batch holds {held}" if result.skipped else ""
+    )
 
 
 def record_main(argv: Sequence[str] | None = None) -> int:

@@ -18,6 +18,9 @@ MAX_SETTINGS_FILE_BYTES = CONFIG_FILE_LIMIT
 """``batch.json`` and a rig config are a few hundred bytes; a larger file is not one (the
 limit of every settings file, :data:`schemas.files.CONFIG_FILE_LIMIT`)."""
 
+RIG_CONFIG_HELP = "TOML rig config: required for hardware, optional simulator settings for sim"
+"""``--config``'s help in vt-record and vt-fill."""
+
 
 @dataclass(slots=True)
 class RecordConfig:
@@ -28,11 +31,13 @@ class RecordConfig:
     out: Path = setting(metavar="DIR")
     """The batch folder; created if missing."""
     rig: RigKind = setting("sim", help="the simulated rig or real devices")
-    config_path: Path | None = setting(None, option="--config", metavar="RIG.toml")
+    config_path: Path | None = setting(
+        None, option="--config", metavar="RIG.toml", help=RIG_CONFIG_HELP
+    )
     """TOML rig config (required for ``hardware``; optional ``[sim]`` settings for ``sim``)."""
     trials: int | None = setting(None, metavar="N")
     """Trials the batch should hold in total (default 1)."""
-    seed: int | None = setting(None, metavar="S")
+    seed: int | None = setting(None, metavar="SEED")
     """Batch seed; per-trial seeds derive from it (default 0)."""
     volume_ml: float | None = setting(None, option="--volume", metavar="ML", unit="ml")
     """Static trials: every trial holds this volume (default: the rig draws one per trial).
@@ -40,13 +45,15 @@ class RecordConfig:
     fill_to_ml: float | None = setting(None, option="--fill-to", metavar="ML", unit="ml")
     """Run fill trials to this volume under open-loop pump control."""
     flow_ml_s: float | None = setting(None, option="--flow", metavar="ML_S", unit="ml/s")
-    """Pump flow of fill trials (default: the protocol's)."""
-    grip_force_n: float | None = setting(None, option="--grip-force", metavar="N", unit="N")
+    """Pump flow of fill trials (default: the protocol's 5)."""
+    grip_force_n: float | None = setting(None, option="--grip-force", metavar="FORCE_N", unit="N")
     """Commanded grip force of every trial, N (default: the rig's nominal force, which the
     simulated rig perturbs per trial). Training data for a closed loop whose grasp controller
     changes the grip should cover the forces it commands."""
     hold_s: float | None = setting(None, option="--hold", metavar="S", unit="s")
-    """Hold duration, s (default 5; fill trials: the settling hold after the fill)."""
+    """Hold duration: static trials hold the cup this long, the stable grasp vt-label labels;
+    fill trials settle this long after the fill; vt-fill's 2 s suffices for its fills, which
+    need no labelled stable part (default 5)."""
     realtime: bool = setting(False)
     """Pace the simulated rig to the wall clock (hardware always runs in real time)."""
     camera: bool | None = setting(

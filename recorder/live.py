@@ -54,7 +54,7 @@ class LiveView:
         try:
             # Imported here: vt-record without --rerun never loads the Rerun SDK.
             from recorder.view import TrialView, default_blueprint, open_stream
-            from recorder.view_server import spawn
+            from recorder.view_server import is_rerun_url, spawn
 
             def stopped(text: str) -> None:
                 if live is not None:
@@ -67,7 +67,7 @@ class LiveView:
             blueprint = default_blueprint(estimates=False)  # the rig logs no estimates
             if destination == "spawn":
                 spawn(rec, blueprint=blueprint, bind=bind)
-            elif destination.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+            elif is_rerun_url(destination):
                 rec.connect_grpc(destination, default_blueprint=blueprint)
             else:
                 rec.save(destination, default_blueprint=blueprint)

@@ -71,7 +71,7 @@ class Progress:
         drops = sum(result.outcome.drops.values())
         line = (
             f"{self._position()} {result.metadata.trial_id} {result.status}: {counts} messages "
-            f"({self._rates()}), {drops} dropped, {result.wall_s:.1f} s | {self._times()}"
+            f"({self._rates()}), {drops} dropped, {result.wall_s:.1f} s wall | {self._times()}"
         )
         if result.status != "complete":
             line += f" | {result.outcome.reason}"
@@ -110,7 +110,8 @@ class Progress:
         wall = time.monotonic() - self._trial_t0
         speed = f" (x{span_ns / 1e9 / wall:.1f})" if wall > 0 and span_ns > 0 else ""
         return (
-            f"{self._position()} | {rates} | drops {drops} | {span_ns / 1e9:.1f} s recorded{speed}"
+            f"{self._position()} | {rates} | drops {drops} | {span_ns / 1e9:.1f} s of log time"
+            f"{speed}"
             f" | {self._times()}"
         )
 

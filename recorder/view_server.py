@@ -19,6 +19,7 @@ Rerun is imported when a view is opened, not by the options (``--help`` stays fa
 
 from __future__ import annotations
 
+import argparse
 import atexit
 import ipaddress
 import os
@@ -51,6 +52,27 @@ BIND_OPTION: Final[dict[str, Any]] = {
     "network, with no password (docs/replay.md)",
 }
 """``--bind ADDR``: ``setting(LOOPBACK, **BIND_OPTION)``, checked with :func:`check_bind`."""
+
+RERUN_VIEWER: Final = "spawn"
+"""``--rerun`` given without a value: a new Rerun viewer."""
+RERUN_URL_PREFIXES: Final = ("rerun://", "rerun+http://", "rerun+https://")
+"""``--rerun URL``: stream to the Rerun viewer or server listening there."""
+RERUN_HELP: Final = (
+    "Rerun view: a new viewer (no value), FILE.rrd (must not exist), or a rerun+http:// URL "
+    "(default: off)"
+)
+
+
+def add_rerun_option(parser: argparse.ArgumentParser) -> None:
+    """``--rerun [DEST]``, as every command that shows a view has it: no value opens a viewer
+    (:data:`RERUN_VIEWER`), else a FILE.rrd or a URL (:data:`RERUN_URL_PREFIXES`)."""
+    parser.add_argument(
+        "--rerun", nargs="?", const=RERUN_VIEWER, default=None, metavar="DEST", help=RERUN_HELP
+    )
+
+
+def is_rerun_url(destination: str) -> bool:
+    return destination.startswith(RERUN_URL_PREFIXES)
 
 
 def check_bind(address: str) -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from recorder.pour import check_fill_target
-from recorder.view_server import BIND_OPTION, LOOPBACK, check_bind
+from recorder.view_server import BIND_OPTION, LOOPBACK, RERUN_HELP, add_rerun_option, check_bind
 from replay.cli_common import (
     JSON_OPTION,
     MODEL_OPTION,
@@ -35,6 +35,7 @@ from replay.cli_common import (
     fmt,
     serve_until_interrupted,
     skin_line,
+    view_target_fields,
     write_json_new,
 )
 from replay.fill_cli import fill_main as fill_main  # the vt-fill entry point (pyproject.toml)
@@ -58,8 +59,9 @@ class ReplayConfig:
     )
     """Pump target; None: the log's metadata ``target_volume_ml`` (fill logs). The rule of
     vt-fill's targets (:func:`recorder.pour.check_fill_target`), from the log's start volume."""
-    rerun: Path | None = setting(None, metavar="OUT.rrd", help="write a Rerun recording")
-    """Write the Rerun recording to this .rrd (must not exist)."""
+    rerun: str | None = setting(None, metavar="DEST", help=RERUN_HELP)
+    """``--rerun [DEST]`` (:func:`recorder.view_server.add_rerun_option`): a viewer, an .rrd
+    (must not exist) or a URL."""
     spawn: bool = setting(False, help="stream to a new Rerun viewer")
     """Stream to a spawned Rerun viewer."""
     serve: bool = setting(False, help="serve to a web viewer (gRPC), until Ctrl-C")
@@ -126,7 +128,9 @@ def replay_parser() -> ArgumentParser:
         quiet_help="print only errors and the summary's first two lines (model, MAE)",
         verbose_help="also print every field of the summary (as --json writes it)",
     )
-    add_config_options(p, ReplayConfig, exclusive=("rerun", "spawn", "serve"))
+    add_config_options(
+        p, ReplayConfig, exclusive=("spawn", "serve"), by_hand={"rerun": add_rerun_option}
+    )
     return p
 
 
@@ -187,7 +191,9 @@ def _replay(argv: Sequence[str] | None) -> int:
         stop_lead_s=cfg.stop_lead_s,
         stop_confirm=cfg.stop_confirm,
     )
-    target_view = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve, bind=cfg.bind)
+    target_view = ViewTarget(
+        **view_target_fields(cfg.rerun, spawn=cfg.spawn, serve=cfg.serve), bind=cfg.bind
+    )
     view = ReplayView(
         target_view,
         recording_name=f"{log.metadata.trial_id} ({estimator.model_id})",
@@ -230,9 +236,28 @@ def _replay(argv: Sequence[str] | None) -> int:
     print("\n".join(lines[:2] if quiet else lines))
     if verbose:
         print("\n".join(f"  {k}: {v}" for k, v in sorted(summary.items())))
+    if not quiet:
+        print(_written_line(summary, cfg))
     if cfg.serve and view.server is not None:
         serve_until_interrupted(view.server)
     return EXIT_OK
+
+
+def _written_line(s: dict[str, Any], cfg: ReplayConfig) -> str:
+    """What vt-replay wrote: ``vt-replay: wrote 2 files: replay.rrd (recording), est.mcap
+    (estimate log)``, or that it wrote none."""
+    files = [
+        (s.get("rrd"), "recording"),
+        (None if cfg.out is None else str(cfg.out), "estimate log"),
+        (None if cfg.json is None else str(cfg.json), "summary"),
+        (s.get("plot"), "picture"),
+    ]
+    written = [f"{path} ({what})" for path, what in files if path]
+    if written:
+        n = len(written)
+        return f"vt-replay: wrote {n} file{'' if n == 1 else 's'}: " + ", ".join(written)
+    shown = " (shown in the viewer)" if cfg.spawn or cfg.serve or cfg.rerun else ""
+    return f"vt-replay: wrote no file{shown}"
 
 
 def _replay_lines(s: dict[str, Any]) -> str:
@@ -266,7 +291,7 @@ def _replay_lines(s: dict[str, Any]) -> str:
         lines.append(f"  {s['skin_line']}")
     if s.get("guard_stop"):
         lines.append(
-            f"  pump guard: would stop the pump at {s['guard_stop_time_s']:.1f} s: "
+            f"  pump guard: would stop the pump at {s['guard_stop_time_s']:.1f} s of log time: "
             f"{s['guard_stop']}"
         )
     if s["tactile_input"] == "tared":
@@ -285,7 +310,7 @@ def _replay_lines(s: dict[str, Any]) -> str:
         if s["stop_low_ml"] is not None and s["stop_high_ml"] is not None:
             interval = f" [{s['stop_low_ml']:.1f}, {s['stop_high_ml']:.1f}]"
         lines.append(
-            f"  pump: would stop at {s['stop_time_s']:.1f} s, estimate "
+            f"  pump: would stop at {s['stop_time_s']:.1f} s of log time, estimate "
             f"{fmt(s['stop_estimate_ml'], ' ml')}{interval}, ground truth "
             f"{fmt(s['stop_ground_truth_ml'], ' ml')} against the target {s['target_ml']:g} ml"
             f" (estimate error {fmt(s['estimate_error_at_stop_ml'], ' ml')}, ground truth - "

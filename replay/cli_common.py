@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Final, cast
 
-from recorder.view_server import Server
+from recorder.view_server import RERUN_VIEWER, Server, is_rerun_url
 from replay.controllers import MAX_CONFIRM_STEPS, MAX_LEAD_S
 from replay.controllers import STOP_RULES as STOP_RULES
 from schemas.cli import add_options, shown_option_name
@@ -87,7 +87,7 @@ JSON_OPTION: Final[dict[str, Any]] = {
 THREADS_OPTION: Final[dict[str, Any]] = {
     "metavar": "N",
     "low": 1,
-    "help": "torch threads (default: torch's choice)",
+    "help": "torch threads (default: torch's)",
 }
 """``--threads N``: torch intra-op threads (None: torch's choice)."""
 RUNTIME_OPTION: Final[dict[str, Any]] = {
@@ -106,14 +106,14 @@ PRIORITY_OPTION: Final[dict[str, Any]] = {
 }
 """``--priority``: :data:`training.runtime_names.PRIORITIES`."""
 MIN_LATENCY_OPTION: Final[dict[str, Any]] = {
-    "option": "--min-latency",
+    "option": "--min-latency",  # --min-latency-s: schemas.cli.RENAMED
     "metavar": "S",
     "unit": "s",
     "low": 0.0,
     "high": 10.0,
     "help": "every estimate takes at least S seconds (a slower computer's latency)",
 }
-"""``--min-latency S``: the estimator waits until each estimate has taken ``S`` s."""
+"""``--min-latency-s S``: the estimator waits until each estimate has taken ``S`` s."""
 
 
 def serve_until_interrupted(server: Server) -> None:
@@ -206,14 +206,38 @@ def _problem(s: Setting, value: Any) -> str:
     return "must be " + " ".join(w for w in words if w)
 
 
-def check_view_target(rerun: Path | None, *, spawn: bool, serve: bool) -> None:
-    """At most one of ``--rerun``, ``--spawn``, ``--serve``; an .rrd path that does not exist."""
+def check_view_target(rerun: str | None, *, spawn: bool, serve: bool) -> None:
+    """At most one of ``--rerun``, ``--spawn``, ``--serve``; ``--rerun`` alone (a viewer), a
+    rerun+http:// URL, or an .rrd path that does not exist."""
     if sum((rerun is not None, spawn, serve)) > 1:
         raise ConfigError("give at most one of --rerun, --spawn, --serve")
-    if rerun is not None and rerun.suffix != ".rrd":
-        raise ConfigError(f"--rerun {rerun}: the recording file must end in .rrd")
-    if rerun is not None and rerun.exists():
+    if rerun is None or rerun == RERUN_VIEWER or is_rerun_url(rerun):
+        return
+    if Path(rerun).suffix != ".rrd":
+        raise ConfigError(
+            f"--rerun {rerun}: the recording file must end in .rrd (or give a rerun+http:// URL, "
+            "or no value for a viewer)"
+        )
+    if Path(rerun).exists():
         raise OutputExistsError(rerun, "pass another --rerun path")
+
+
+def rerun_file(rerun: str | None) -> Path | None:
+    """The .rrd a checked ``--rerun`` value names; None for a viewer, a URL or no view."""
+    if rerun is None or rerun == RERUN_VIEWER or is_rerun_url(rerun):
+        return None
+    return Path(rerun)
+
+
+def view_target_fields(rerun: str | None, *, spawn: bool, serve: bool) -> dict[str, Any]:
+    """``replay.views.ViewTarget``'s ``rrd``, ``url``, ``spawn`` and ``serve`` for checked
+    ``--rerun``, ``--spawn`` and ``--serve`` values (``--rerun`` alone is ``--spawn``)."""
+    return {
+        "rrd": rerun_file(rerun),
+        "url": rerun if rerun is not None and is_rerun_url(rerun) else None,
+        "spawn": spawn or rerun == RERUN_VIEWER,
+        "serve": serve,
+    }
 
 
 FILL_STOP_WORDS: Final = {

@@ -14,11 +14,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+from recorder.config import RIG_CONFIG_HELP
 from recorder.pour import check_fill_target
 from replay import cli_common
 from replay.cli_common import EARLY_STOPS, fill_stop_words, fmt
@@ -31,6 +33,7 @@ from schemas.cli import (
     ArgumentParser,
     option_values,
     run,
+    show_required,
 )
 from schemas.errors import ConfigError, OutputExistsError
 from schemas.settings import setting, settings_of
@@ -44,15 +47,17 @@ class FillConfig:
     the fields, in this order). An option left out is None: on ``--resume`` it takes the batch's
     recorded value, for a new batch the field's default (:meth:`resolved`)."""
 
-    rig: str | None = setting("sim", choices=("sim", "hardware"), help="rig")
+    rig: str | None = setting(
+        "sim", choices=("sim", "hardware"), help="the simulated rig or real devices"
+    )
     """"sim" (the simulated rig) or "hardware" (real devices, from ``--config``)."""
-    config: Path | None = setting(None, metavar="RIG.toml", help="rig config")
+    config: Path | None = setting(None, metavar="RIG.toml", help=RIG_CONFIG_HELP)
     """Rig config TOML (required for hardware; optional [sim] settings for sim)."""
     model: Path = setting(**cli_common.MODEL_OPTION)
     target_ml: float | None = setting(
         None,
         **cli_common.TARGET_OPTION,
-        help="volume to stop at (default: none, which a new batch refuses; --resume: the batch's)",
+        help="volume to stop at (required for a new batch; --resume: the batch's)",
     )
     """The volume the pump stops at; required for a new batch (above ``start_ml``, within the
     labelled range: :func:`recorder.pour.check_fill_target`)."""
@@ -68,17 +73,25 @@ class FillConfig:
     ``--trials``, as vt-record's count (``--runs`` still parses)."""
     flow_ml_s: float | None = setting(
         None,
-        metavar="F",
+        metavar="ML_S",
         unit="ml/s",
         above=0.0,
         expect="a positive flow in ml/s",
         help="pump flow (default: the protocol's 5)",
     )
     """Pump flow (None: the protocol's 5 ml/s)."""
-    start_ml: float | None = setting(0.0, metavar="V", unit="ml", low=0.0, help="volume before")
+    start_ml: float | None = setting(
+        0.0, metavar="ML", unit="ml", low=0.0, help="volume in the cup before the fill"
+    )
     """Volume in the cup before the fill."""
     hold_s: float | None = setting(
-        2.0, metavar="S", unit="s", low=0.0, high=3600.0, help="hold after the fill"
+        2.0,
+        metavar="S",
+        unit="s",
+        low=0.0,
+        high=3600.0,
+        help="settling hold after the fill, before the final volume is read; shorter than "
+        "vt-record's 5 s, which a static trial's labelled stable part needs (default 2)",
     )
     """Settling hold after the fill."""
     out: Path = setting(metavar="DIR", help="batch folder")
@@ -88,10 +101,13 @@ class FillConfig:
         low=0,
         below=2**63,
         expect="a non-negative integer below 2**63",
-        help="batch seed",
+        metavar="SEED",
+        help="batch seed; per-fill seeds derive from it",
     )
     """Batch seed; fill ``i``'s seed derives from it and ``i``."""
-    filter: bool | None = setting(False, help="causal Kalman filter on the estimates")
+    filter: bool | None = setting(
+        False, help="causal Kalman filter on the estimates (default off: the paper's single step)"
+    )
     grasp: bool | None = setting(True, option="--no-grasp", help="no grasp changes")
     """Send grasp-plan changes to the gripper (eq. 4.2)."""
     manipulation: bool | None = setting(False, help="carry the cup after the fill")
@@ -101,7 +117,11 @@ class FillConfig:
     )
     """Run every fill twice, with and without the grasp controller, each with the carry move."""
     grip_force_n: float | None = setting(
-        None, metavar="F", unit="N", above=0.0, help="nominal grip force (default: the rig's)"
+        None,
+        metavar="FORCE_N",
+        unit="N",
+        above=0.0,
+        help="nominal grip force (default: the rig's nominal force)",
     )
     """Nominal grip force of every trial (None: the rig's); the plans scale around it."""
     stop_rule: str | None = setting("estimate", **cli_common.STOP_RULE_OPTION)
@@ -119,7 +139,8 @@ class FillConfig:
         1,
         **{
             **cli_common.THREADS_OPTION,
-            "help": "torch threads (one: the robust choice on a busy CPU)",
+            "help": "torch threads; not torch's one per core, as one thread keeps each estimate "
+            "inside the tactile period on a busy CPU (default 1)",
         },
     )
     """torch intra-op threads: 1 by default, which docs/benchmarks.md ("Estimator runtimes")
@@ -205,6 +226,7 @@ def fill_parser() -> ArgumentParser:
         verbose_help="also each fill's log, how it ended and its grasp-plan changes",
     )
     cli_common.add_config_options(p, FillConfig, by_hand={"camera": _camera_options})
+    show_required(p, "target_ml")  # a new batch needs it; --resume takes the batch's
     return p
 
 
@@ -291,6 +313,8 @@ def _fill(argv: Sequence[str] | None) -> int:
                 f"vt-fill: {r['log']}: pump stopped early ({fill_stop_words(r['fill_stop'])}): "
                 f"{r['reason']}"
             )
+        if summary["runs_detail"]:
+            print(_written_line(summary["runs_detail"], cfg.out))
         return EXIT_PROBLEMS if early else EXIT_OK
     if stopped["status"] == "interrupted":
         where = (
@@ -353,6 +377,16 @@ def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
         f"grasp plans: {', '.join(r['plan_changes']) or 'none'}"
         for r in runs
     ]
+
+
+def _written_line(runs: list[dict[str, Any]], out: Path) -> str:
+    """What vt-fill wrote: ``vt-fill: wrote 4 fill logs in fills/ (stopped: 4 by controller)``."""
+    endings = Counter(fill_stop_words(r["fill_stop"]) for r in runs)
+    words = ", ".join(
+        f"{n} by {e}" if e == "controller" else f"{n} {e}" for e, n in endings.items()
+    )
+    n = len(runs)
+    return f"vt-fill: wrote {n} fill log{'' if n == 1 else 's'} in {out} (stopped: {words})"
 
 
 def _fill_lines(s: dict[str, Any]) -> str:

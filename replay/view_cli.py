@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from recorder.view_server import BIND_OPTION, LOOPBACK, check_bind
+from recorder.view_server import BIND_OPTION, LOOPBACK, RERUN_HELP, add_rerun_option, check_bind
 from replay import cli_common
 from schemas.cli import EXIT_OK, ArgumentParser, option_values, run
 from schemas.errors import ConfigError, OutputExistsError, VtError
@@ -44,8 +44,9 @@ class ViewConfig:
 
     logs: tuple[Path, ...] = setting(option="", metavar="LOG", help="trial logs (.mcap)")
     """The trial logs to show, one recording each."""
-    rerun: Path | None = setting(None, metavar="OUT.rrd", help="write a Rerun recording")
-    """Write the recordings to this .rrd (must not exist)."""
+    rerun: str | None = setting(None, metavar="DEST", help=RERUN_HELP)
+    """``--rerun [DEST]`` (:func:`recorder.view_server.add_rerun_option`): a viewer, an .rrd
+    (must not exist; several logs: one recording each, joined) or a URL."""
     spawn: bool = setting(False, help="stream to a new Rerun viewer")
     """Stream to a spawned Rerun viewer."""
     serve: bool = setting(False, help="serve to a web viewer (gRPC), until Ctrl-C")
@@ -59,7 +60,7 @@ class ViewConfig:
         cli_common.check_view_target(self.rerun, spawn=self.spawn, serve=self.serve)
         check_bind(self.bind)
         if not (self.rerun is not None or self.spawn or self.serve):
-            raise ConfigError("give one of --rerun OUT.rrd, --spawn, --serve")
+            raise ConfigError("give one of --rerun [DEST], --spawn, --serve")
         if self.serve and len(self.logs) > 1:
             raise ConfigError(
                 f"--serve shows one log, got {len(self.logs)}: use --rerun or --spawn for several"
@@ -90,7 +91,12 @@ def view_parser() -> ArgumentParser:
             help="trial logs (.mcap), one recording each",
         )
 
-    add_config_options(p, ViewConfig, exclusive=("rerun", "spawn", "serve"), by_hand={"logs": logs})
+    add_config_options(
+        p,
+        ViewConfig,
+        exclusive=("spawn", "serve"),
+        by_hand={"logs": logs, "rerun": add_rerun_option},
+    )
     return p
 
 
@@ -103,16 +109,25 @@ def _main(argv: Sequence[str] | None) -> int:
     from replay.views import ViewTarget
 
     logs = [open_log(path) for path in cfg.logs]  # every log is read before anything is written
-    if cfg.rerun is not None and len(logs) > 1:
-        _write_joined(logs, cfg.rerun, strict=cfg.strict_view)
+    rrd = cli_common.rerun_file(cfg.rerun)
+    if rrd is not None and len(logs) > 1:
+        _write_joined(logs, rrd, strict=cfg.strict_view)
         views: list[ReplayView] = []
-        shown = f"{cfg.rerun} (open with: rerun {cfg.rerun})"
+        shown = f"{rrd} (open with: rerun {rrd})"
     else:
-        target = ViewTarget(rrd=cfg.rerun, spawn=cfg.spawn, serve=cfg.serve, bind=cfg.bind)
+        fields = cli_common.view_target_fields(cfg.rerun, spawn=cfg.spawn, serve=cfg.serve)
+        target = ViewTarget(**fields, bind=cfg.bind)
         views = [show_log(log, target, strict=cfg.strict_view) for log in logs]
-        shown = f"{cfg.rerun} (open with: rerun {cfg.rerun})" if cfg.rerun else "the viewer"
+        shown = (
+            f"{rrd} (open with: rerun {rrd})"
+            if rrd is not None
+            else (fields["url"] or "the viewer")
+        )
     for log in [] if args.quiet else logs:
-        print(f"{log.metadata.trial_id}: {len(log.raw)} messages, {_span_s(log):.1f} s -> {shown}")
+        print(
+            f"{log.metadata.trial_id}: {len(log.raw)} messages, {_span_s(log):.1f} s of log "
+            f"time -> {shown}"
+        )
         if args.verbose:
             print("\n".join(f"  {t}: {n}" for t, n in sorted(log.counts().items())))
     if cfg.serve and views and views[0].server is not None:

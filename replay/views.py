@@ -65,9 +65,11 @@ REPLAY_STYLES: dict[str, Style] = {
 
 @dataclass(frozen=True, slots=True)
 class ViewTarget:
-    """Where the view goes: an .rrd file, a spawned viewer, or a gRPC + web server."""
+    """Where the view goes: an .rrd file, a URL, a spawned viewer, or a gRPC + web server."""
 
     rrd: Path | None = None
+    url: str | None = None
+    """A rerun+http:// URL to stream to (a viewer or server listening there)."""
     spawn: bool = False
     serve: bool = False
     memory: bool = False
@@ -77,7 +79,9 @@ class ViewTarget:
 
     @property
     def enabled(self) -> bool:
-        return self.rrd is not None or self.spawn or self.serve or self.memory
+        return (
+            self.rrd is not None or self.url is not None or self.spawn or self.serve or self.memory
+        )
 
 
 class ReplayView(TrialView):
@@ -114,6 +118,8 @@ class ReplayView(TrialView):
                 self._partial = target.rrd.with_name(f".{target.rrd.name}.partial")
                 self._partial.unlink(missing_ok=True)
                 rec.save(self._partial, default_blueprint=blueprint)
+            elif target.url is not None:
+                rec.connect_grpc(target.url, default_blueprint=blueprint)
             elif target.spawn:
                 spawn(rec, blueprint=blueprint, bind=target.bind)
             elif target.serve:

@@ -41,11 +41,14 @@ RENAMED: Final[dict[str, str]] = {
     "--target": "--target-ml",
     "--output": "--out",
     "--runs": "--trials",
+    "--workers": "--jobs",
+    "--min-latency": "--min-latency-s",
 }
 """Old option spellings and their names in the one scheme (a quantity's option ends in its
 unit). :func:`add_options` gives a renamed field both; the old one still parses, so scripts
 keep working, but help, usage and docs/commands.md show only the new one. ``--runs`` is
-vt-fill's old count of fills: ``--trials`` counts a batch's trials in every command."""
+vt-fill's old count of fills: ``--trials`` counts a batch's trials in every command;
+``--workers`` vt-train's old count of worker processes, ``-j/--jobs`` in every command."""
 
 QUIET_HELP: Final = "print only errors and the final result (no progress lines)"
 VERBOSE_HELP: Final = "print more detail"
@@ -65,8 +68,33 @@ def shown_option_strings(action: argparse.Action) -> list[str]:
     return [o for o in strings if not (o in RENAMED and RENAMED[o] in strings)]
 
 
+REQUIRED_SHOWN: Final = "vt_required_shown"
+"""The attribute :func:`show_required` sets on an option that a command needs in all but one
+case (vt-fill's ``--target-ml``, which ``--resume`` takes from the batch): argparse cannot
+require it, but usage shows it as required."""
+
+
+def show_required(parser: argparse.ArgumentParser, dest: str) -> None:
+    """Usage shows the option of ``dest`` without brackets (:data:`REQUIRED_SHOWN`); its help
+    says when it is needed ("(required for ...)")."""
+    for action in parser._actions:
+        if action.dest == dest:
+            setattr(action, REQUIRED_SHOWN, True)
+
+
 class HelpFormatter(argparse.HelpFormatter):
-    """argparse's help, without the old spellings of renamed options."""
+    """argparse's help, without the old spellings of renamed options; options marked with
+    :func:`show_required` show in usage as required."""
+
+    def _format_usage(self, usage: Any, actions: Any, groups: Any, prefix: Any) -> str:
+        marked = [a for a in actions if getattr(a, REQUIRED_SHOWN, False) and not a.required]
+        for action in marked:
+            action.required = True
+        try:
+            return super()._format_usage(usage, actions, groups, prefix)
+        finally:
+            for action in marked:
+                action.required = False
 
     def _format_action_invocation(self, action: argparse.Action) -> str:
         shown = shown_option_strings(action)
@@ -234,7 +262,7 @@ def option_help(s: Setting) -> str:
     shown = s.default
     if shown is dataclasses.MISSING:
         return (text + ("" if not option_name(s) else " (required)")).replace("%", "%%")
-    if "default" in text.lower():
+    if "default" in text.lower() or "(required" in text:
         return text.replace("%", "%%")
     if strip_none(s.kind) is bool:
         value = "off"  # a flag: given, it sets the other value
@@ -314,6 +342,7 @@ OPTIONS_TABLE_START: Final = "<!-- options-table "
 OPTIONS_TABLE_END: Final = "<!-- /options-table -->"
 _UNIT = re.compile(r" \[([^\]]+)\]")
 _DEFAULT = re.compile(r"\s*\(default:? ([^()]*)\)")
+_REQUIRED = re.compile(r"\s*\((required[^()]*)\)")
 
 
 def _cell(text: str) -> str:
@@ -344,8 +373,10 @@ def option_rows(parser: argparse.ArgumentParser) -> list[tuple[str, str, str, st
         text = _UNIT.sub("", text)
         if m := _DEFAULT.search(text):
             default, text = m.group(1), _DEFAULT.sub("", text, count=1)
-        elif "(required)" in text or (action.required and action.option_strings):
-            default, text = "required", text.replace(" (required)", "")
+        elif m := _REQUIRED.search(text):
+            default, text = m.group(1), _REQUIRED.sub("", text, count=1)
+        elif action.required and action.option_strings:
+            default = "required"
         elif not action.option_strings or isinstance(action, _VersionAction):
             default = ""
         elif action.nargs == 0:

@@ -42,6 +42,8 @@ class CheckReport:
     kind: LogKind = "trial"
     counts: dict[str, int] = field(default_factory=dict)
     """Messages per topic (``vt-check -v`` prints them)."""
+    log_s: float = 0.0
+    """The log's span in log time, s (first to last message)."""
 
     @property
     def ok(self) -> bool:
@@ -128,10 +130,10 @@ def check_log(path: str | os.PathLike[str]) -> CheckReport:
     except LogError as exc:  # a payload that does not decode with its schema
         problems.append(exc.detail)
     report.counts = counts = log.counts()
-    duration_s = (log.end_time_ns - log.start_time_ns) / 1e9
+    report.log_s = duration_s = (log.end_time_ns - log.start_time_ns) / 1e9
     what = "estimates of trial" if report.kind == "estimates" else "trial"
     report.summary = (
-        f"{what} {log.metadata.trial_id}, {log.status}, {duration_s:.1f} s, "
+        f"{what} {log.metadata.trial_id}, {log.status}, {duration_s:.1f} s of log time, "
         f"{sum(counts.values())} messages on {len(counts)} topics"
     )
     return report

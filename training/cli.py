@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 from schemas.cli import ArgumentParser, add_options, option_values, run
 from schemas.errors import ConfigError, DatasetError
 from schemas.settings import setting
+from training.variants import MODALITIES, TASKS
 
 if TYPE_CHECKING:  # torch and the trainer load after the options are parsed: --help is instant
     import torch
@@ -55,11 +56,17 @@ class TrainConfig:
     """The run folder; created, or resumed if it holds this same run."""
     preset: str = setting("cpu", help="paper, cpu or a preset .toml file")
     """``paper`` (Zhu et al., needs a GPU) or ``cpu`` (the demo-sized preset)."""
-    modality: str = setting("all", help="vision|tactile|fused|all")
+    modality: str = setting(
+        "all", choices=(*MODALITIES, "all"), help="what the models read (all: each of the three)"
+    )
     """vision, tactile, fused, or all three. Under the preset's ``fusion = "separate"`` (the
     ``cpu`` preset) a fused regression or multi-task model is made of the vision-only and
     tactile-only models of its task, which ``fused`` then trains too (rows of the table)."""
-    task: str = setting("all", help="cls|reg|multi|all")
+    task: str = setting(
+        "all",
+        choices=(*TASKS, "all"),
+        help="classification, regression or multi-task heads (all: each of the three)",
+    )
     """cls, reg, multi, or all three."""
     folds: int = setting(3, metavar="K", help="K-fold cross-validation (K >= 2)")
     """K of the K-fold cross-validation (>= 2)."""
@@ -73,12 +80,16 @@ class TrainConfig:
         None, metavar="PATH", help="ImageNet resnet34 state dict (torchvision naming)"
     )
     """ImageNet ResNet-34 state dict in torchvision naming (.pth or .safetensors)."""
-    device: str = setting("auto", help="auto|cpu|cuda")
+    device: str = setting(
+        "auto", choices=("auto", "cpu", "cuda"), help="auto: CUDA when present, else the CPU"
+    )
     """auto (CUDA if available), cpu, or cuda."""
-    seed: int = setting(0, help="seed of the folds, the initial weights and the batches")
+    seed: int = setting(
+        0, metavar="SEED", help="seed of the folds, the initial weights and the batches"
+    )
     fold_seed: int | None = setting(
         None,
-        metavar="N",
+        metavar="SEED",
         low=0,
         help="seed of the folds alone (default: --seed): other training seeds on the same folds",
     )
@@ -93,13 +104,20 @@ class TrainConfig:
     never the held-out side: fills, say, for a table of static grasps. Their labelling must be
     the evaluated dataset's, and no trial may be in two of them."""
     workers: int | None = setting(
-        None, metavar="N", help="DataLoader workers (default: the preset's)"
+        None,
+        flags=("-j",),
+        metavar="N",
+        help="worker processes that load batches, DataLoader workers (default: the preset's)",
     )
-    """DataLoader worker processes; default: the preset's."""
+    """DataLoader worker processes; default: the preset's. ``-j/--jobs``, as vt-label's count of
+    worker processes (``--workers`` still parses)."""
     final: bool = setting(True, option="--no-final", help="skip the all-data models")
     """Train one model per variant on all data after cross-validation."""
     threads: int | None = setting(
-        None, metavar="N", help="torch intra-op threads (default: the idle cores, chosen once)"
+        None,
+        metavar="N",
+        help="torch intra-op threads; not torch's one per core, as two threads on a core that "
+        "other work uses wait on each other (default: the idle cores, chosen once and recorded)",
     )
     """torch intra-op threads; default: the cores the load average leaves idle, chosen once
     and recorded (results depend on it; see ``training.experiment._choose_threads``)."""
@@ -183,7 +201,7 @@ class TrainConfig:
         if self.folds < 2:
             raise ConfigError(f"--folds {self.folds}: cross-validation needs at least 2 folds")
         if self.workers is not None and self.workers < 0:
-            raise ConfigError(f"--workers {self.workers}: must be 0 or more")
+            raise ConfigError(f"--jobs {self.workers}: must be 0 or more")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"--threads {self.threads}: must be 1 or more")
         preset = get_preset(self.preset, epochs=None if self.finetune else self.epochs)

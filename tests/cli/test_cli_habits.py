@@ -72,7 +72,7 @@ def test_every_option_says_its_default_or_that_it_is_required(prog: str) -> None
         if not action.option_strings or action.dest in ("help", argparse.SUPPRESS):
             continue
         text = (action.help or "").lower()
-        assert "default" in text or "(required)" in text, (prog, action.option_strings)
+        assert "default" in text or "(required" in text, (prog, action.option_strings)
 
 
 @pytest.mark.parametrize("prog", sorted(PARSERS))

@@ -99,8 +99,9 @@ def test_endless_input_log_refused_by_vt_check(
     code = check_main([str(path)])
     out = capsys.readouterr()
     assert code == 2 and "Traceback" not in out.out + out.err
-    lines = out.out.strip().splitlines()
-    assert len(lines) == 1 and "UNREADABLE" in lines[0] and "not a regular file" in lines[0]
+    verdict, totals = out.out.strip().splitlines()
+    assert "UNREADABLE" in verdict and "not a regular file" in verdict
+    assert totals.startswith("vt-check: 1 log checked: 0 ok, 0 with problems, 1 unreadable")
 
 
 @pytest.mark.parametrize("kind", ["fifo", "symlink_to_dev_zero"])

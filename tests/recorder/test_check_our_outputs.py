@@ -35,7 +35,10 @@ def test_the_raw_log_and_its_estimate_log_pass(
     capsys.readouterr()
     assert check_main([str(fill_log), str(est)]) == 0, capsys.readouterr().out
     out = capsys.readouterr().out
-    assert "PROBLEMS" not in out and "estimates of trial" in out
+    assert "PROBLEMS" not in out and "estimates of trial" in out and " s of log time, " in out
+    totals = out.splitlines()[-1]
+    assert totals.startswith("vt-check: 2 logs checked: 2 ok, 0 with problems, 0 unreadable; ")
+    assert totals.endswith(" s of log time")
     # a folder: every log under it; -v adds the messages per topic
     assert check_main([str(fill_log.parent), str(est.parent), "-v"]) == 0
     assert "/estimate/volume:" in capsys.readouterr().out
@@ -47,9 +50,10 @@ def test_a_fill_batch_folder_passes(
     out = tmp_path / "fills"
     argv = ["--model", str(ckpt), "--target-ml", "20", "--flow-ml-s", "15", "--hold-s", "0"]
     assert fill_main([*argv, "--out", str(out), "-q"]) in FILLED
-    capsys.readouterr()
-    assert check_main([str(out), "-q"]) == 0
-    assert capsys.readouterr().out == ""
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last.startswith(f"vt-fill: wrote 1 fill log in {out} (stopped: ")
+    assert check_main([str(out), "-q"]) == 0  # -q: only the totals
+    assert capsys.readouterr().out.startswith("vt-check: 1 log checked: 1 ok, 0 with problems")
 
 
 def test_an_estimate_log_with_a_bad_estimate_is_reported(fill_log: Path, tmp_path: Path) -> None:

@@ -119,12 +119,19 @@ def test_same_seed_gives_identical_payloads(batch: Path, tmp_path: Path) -> None
     )
 
 
-def test_resume_continues_without_touching_recorded_trials(batch: Path, tmp_path: Path) -> None:
+def test_resume_continues_without_touching_recorded_trials(
+    batch: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "raw"
     assert record_main(["--trials", "2", "--out", str(out), "--seed", "1", *QUICK]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == f"vt-record: wrote 2 trial logs in {out} (2 complete)"
     before = {p.name: (_sha(p), p.stat().st_mtime_ns) for p in out.glob("*.mcap")}
     # Settings come from batch.json; --trials extends the batch.
     assert record_main(["--trials", "3", "--out", str(out), "--resume", "-q"]) == 0
+    assert capsys.readouterr().out == (
+        f"vt-record: wrote 1 trial log in {out} (1 complete); the batch holds 3\n"
+    )
     for name, (digest, mtime) in before.items():
         assert (_sha(out / name), (out / name).stat().st_mtime_ns) == (digest, mtime)
     # Trial 2 is the trial 2 of a batch recorded in one go: seeds depend on the index only.

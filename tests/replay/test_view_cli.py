@@ -112,7 +112,7 @@ def test_an_existing_output_is_refused_and_kept(
     [
         (["{tmp}/missing.mcap", "--rerun", "{tmp}/x.rrd"], "no such log file"),
         (["{tmp}/not_a_log.mcap", "--rerun", "{tmp}/x.rrd"], "not an MCAP file"),
-        (["{log}"], "give one of --rerun OUT.rrd, --spawn, --serve"),
+        (["{log}"], "give one of --rerun [DEST], --spawn, --serve"),
         (["{log}", "--rerun", "{tmp}/x.txt"], "must end in .rrd"),
         (["{log}", "{log}", "--serve"], "--serve shows one log"),
     ],

@@ -88,8 +88,9 @@ def test_vt_check_reports_one_unreadable_line(
     code = check_main([str(damaged)])
     out = capsys.readouterr()
     assert code == 2 and "Traceback" not in out.out + out.err
-    lines = out.out.strip().splitlines()
-    assert len(lines) == 1 and "UNREADABLE" in lines[0] and str(damaged) in lines[0], lines
+    lines = out.out.strip().splitlines()  # the file's one line, then the totals
+    assert len(lines) == 2 and "UNREADABLE" in lines[0] and str(damaged) in lines[0], lines
+    assert lines[1].startswith("vt-check: 1 log checked: 0 ok, 0 with problems, 1 unreadable")
 
 
 def test_vt_label_skips_and_reports_the_log(

@@ -269,7 +269,9 @@ def test_fault_suite_gives_typed_errors_and_one_line_vt_check(
             assert "run vt-recover" in res.stdout, name
         else:
             assert res.returncode == 2, (name, res.stdout, res.stderr)
-            assert len(lines) == 1 and "UNREADABLE" in lines[0], (name, lines)
+            # the file's one line, then the totals
+            assert len(lines) == 2 and "UNREADABLE" in lines[0], (name, lines)
+            assert lines[1].startswith("vt-check: 1 log checked: 0 ok, 0 with problems, 1 unread")
 
 
 def test_truncated_log_keeps_every_message_of_its_complete_chunks(

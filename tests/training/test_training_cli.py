@@ -120,7 +120,7 @@ def test_bad_options_exit_2_with_one_line(
     tiny_dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     base = [str(tiny_dataset), "--out", str(tmp_path / "run")]
-    _one_line_error(capsys, [*base, "--modality", "sonar"], "--modality 'sonar'")
+    _one_line_error(capsys, [*base, "--modality", "sonar"], "--modality: invalid choice: 'sonar'")
     _one_line_error(capsys, [*base, "--folds", "1"], "at least 2 folds")
     _one_line_error(capsys, [*base, "--folds", "9"], "4 trials cannot make 9 grouped folds")
     _one_line_error(capsys, [*base, "--preset", "fast"], "--preset 'fast'")
