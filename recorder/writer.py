@@ -32,6 +32,7 @@ from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, IndexType, Writer
 from mcap_protobuf.schema import register_schema
 
+from schemas.cli_exit import sigint_held
 from schemas.errors import DiskFullError, OutputExistsError, VtError
 from schemas.messages import MESSAGE_TYPES
 from schemas.metadata import OUTCOME_RECORD, TRIAL_RECORD, TrialMetadata, TrialOutcome
@@ -224,12 +225,14 @@ class TrialWriter:
 
 
 def publish_no_clobber(src: Path, dst: Path, *, fsync: bool) -> None:
-    """Give ``src`` the name ``dst`` atomically, failing rather than replacing ``dst``."""
-    try:
-        os.link(src, dst)
-    except FileExistsError:
-        raise OutputExistsError(dst, f"the finished trial stays at {src}") from None
-    os.unlink(src)
+    """Give ``src`` the name ``dst`` atomically, failing rather than replacing ``dst``; a
+    Ctrl-C in between waits until it has its one name (:func:`schemas.cli_exit.sigint_held`)."""
+    with sigint_held():
+        try:
+            os.link(src, dst)
+        except FileExistsError:
+            raise OutputExistsError(dst, f"the finished trial stays at {src}") from None
+        os.unlink(src)
     if fsync:
         dir_fd = os.open(dst.parent, os.O_RDONLY)
         try:

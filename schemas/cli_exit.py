@@ -18,8 +18,11 @@ from __future__ import annotations
 import atexit
 import contextlib
 import os
+import signal
 import sys
 import threading
+from collections.abc import Iterator
+from types import FrameType
 from typing import Final, NoReturn
 
 EXIT_OK: Final = 0
@@ -70,6 +73,27 @@ def exit_status(exc: SystemExit) -> int:
         return exc.code or EXIT_OK
     print(exc.code, file=sys.stderr)
     return EXIT_PROBLEMS
+
+
+@contextlib.contextmanager
+def sigint_held() -> Iterator[None]:
+    """Hold a Ctrl-C over a few system calls that must not be parted (publishing a closed
+    file: a link to its name, then the unlink of its temporary name), then act on it as the
+    handler in force would. Off the main thread, where Python delivers no signal, it does
+    nothing."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[tuple[int, FrameType | None]] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append((signum, frame)))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if held and callable(previous):
+            previous(*held[-1])
+        elif held and previous == signal.SIG_DFL:
+            os.kill(os.getpid(), signal.SIGINT)
 
 
 def flush_std() -> None:

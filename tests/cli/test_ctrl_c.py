@@ -17,6 +17,7 @@ import json
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 from schemas.launch import COMMANDS as ENTRY_POINTS
 from schemas.log import open_log
@@ -98,11 +99,12 @@ def test_ctrl_c_as_the_command_loads_and_at_exit(
 
 PUBLISHING = pytest.mark.xfail(
     strict=True,
-    reason="issue 31: a Ctrl-C as the closed file is linked to its name leaves it whole under "
-    "its hidden name (.NAME.partial, as a crash would) instead of published or removed",
+    reason="issue 31: a Ctrl-C as the closed recording is linked to its name leaves it whole "
+    "under its hidden name (.NAME.partial, as a crash would) instead of published or removed",
 )
-"""recorder.writer.publish_no_clobber and replay.views' close have no Ctrl-C handling of their
-own between the link and the unlink; the pause makes that instant a still point."""
+"""replay.views' close has no Ctrl-C handling of its own between the link and the unlink; the
+pause makes that instant a still point. recorder.writer.publish_no_clobber holds the Ctrl-C
+until the file has its one name (schemas.cli_exit.sigint_held)."""
 
 WORK_MOMENTS: dict[str, tuple[str, Moment, Args]] = {
     "vt-replay mid-replay": (
@@ -112,7 +114,7 @@ WORK_MOMENTS: dict[str, tuple[str, Moment, Args]] = {
     ),
     "vt-replay publishing its log": (
         "vt-replay",
-        Moment(pause="os.link:.est.mcap.partial"),
+        Moment(pause="os.link:.est.mcap.partial", pause_s=2.0),  # held until published
         ALL["vt-replay"],
     ),
     "vt-replay writing the summary": (
@@ -151,14 +153,22 @@ WORK_MOMENTS: dict[str, tuple[str, Moment, Args]] = {
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "when",
-    [pytest.param(w, marks=PUBLISHING) if "publishing" in w else w for w in sorted(WORK_MOMENTS)],
+    [
+        pytest.param(w, marks=PUBLISHING) if w == "vt-view publishing its recording" else w
+        for w in sorted(WORK_MOMENTS)
+    ],
 )
 def test_ctrl_c_mid_work(when: str, inputs: Inputs, tmp_path: Path) -> None:
     prog, moment, args = WORK_MOMENTS[when]
     line = check_interrupted(prog, moment, inputs, args, tmp_path)
     assert FINISHED not in line
     out = tmp_path / "out"
-    if when != "vt-replay writing the summary":  # the estimates' log is closed by then
+    if when == "vt-replay publishing its log":  # closed and published, nothing left hidden
+        assert not [p for p in out.rglob("*") if p.name.endswith(".partial")]
+        for log in out.rglob("*.mcap"):
+            with log.open("rb") as f:
+                assert make_reader(f).get_summary() is not None
+    elif when != "vt-replay writing the summary":  # the estimates' log is closed by then
         assert not [p for p in out.rglob("*") if p.suffix in (".mcap", ".rrd", ".json")]
     if prog == "vt-export":
         assert not (out / "lerobot").exists()
