@@ -43,6 +43,7 @@ from recorder.view import (
     open_stream,
 )
 from recorder.view_server import LOOPBACK, Server, serve, spawn
+from schemas.cli_exit import sigint_held
 from schemas.errors import OutputExistsError
 
 __all__ = ["REPLAY_STYLES", "ReplayView", "ViewTarget", "ViewWarning"]
@@ -147,18 +148,21 @@ class ReplayView(TrialView):
         final = self.target.rrd
         if self._partial is None or final is None or not self._partial.exists():
             return None
-        try:
-            os.link(self._partial, final)
-        except FileExistsError:
-            raise OutputExistsError(final, f"the recording is kept at {self._partial}") from None
-        except OSError:  # a file system without hard links
-            if final.exists():
+        with sigint_held():  # a Ctrl-C waits until the recording has its one name
+            try:
+                os.link(self._partial, final)
+            except FileExistsError:
                 raise OutputExistsError(
                     final, f"the recording is kept at {self._partial}"
                 ) from None
-            os.replace(self._partial, final)
-            return final
-        self._partial.unlink()
+            except OSError:  # a file system without hard links
+                if final.exists():
+                    raise OutputExistsError(
+                        final, f"the recording is kept at {self._partial}"
+                    ) from None
+                os.replace(self._partial, final)
+                return final
+            self._partial.unlink()
         return final
 
     @property

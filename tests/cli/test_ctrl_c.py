@@ -97,14 +97,9 @@ def test_ctrl_c_as_the_command_loads_and_at_exit(
     assert (FINISHED in line) == (when == "exit"), line
 
 
-PUBLISHING = pytest.mark.xfail(
-    strict=True,
-    reason="issue 31: a Ctrl-C as the closed recording is linked to its name leaves it whole "
-    "under its hidden name (.NAME.partial, as a crash would) instead of published or removed",
-)
-"""replay.views' close has no Ctrl-C handling of its own between the link and the unlink; the
-pause makes that instant a still point. recorder.writer.publish_no_clobber holds the Ctrl-C
-until the file has its one name (schemas.cli_exit.sigint_held)."""
+# recorder.writer.publish_no_clobber and replay.views' close hold a Ctrl-C until the closed
+# file has its one name (schemas.cli_exit.sigint_held): the pause at the link lasts 2 s.
+PUBLISHED = ("vt-replay publishing its log", "vt-view publishing its recording")
 
 WORK_MOMENTS: dict[str, tuple[str, Moment, Args]] = {
     "vt-replay mid-replay": (
@@ -139,7 +134,7 @@ WORK_MOMENTS: dict[str, tuple[str, Moment, Args]] = {
     ),
     "vt-view publishing its recording": (
         "vt-view",
-        Moment(pause="os.link:.view.rrd.partial"),
+        Moment(pause="os.link:.view.rrd.partial", pause_s=2.0),
         ALL["vt-view"],
     ),
     "vt-eval writing the report": (
@@ -153,17 +148,14 @@ WORK_MOMENTS: dict[str, tuple[str, Moment, Args]] = {
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "when",
-    [
-        pytest.param(w, marks=PUBLISHING) if w == "vt-view publishing its recording" else w
-        for w in sorted(WORK_MOMENTS)
-    ],
+    sorted(WORK_MOMENTS),
 )
 def test_ctrl_c_mid_work(when: str, inputs: Inputs, tmp_path: Path) -> None:
     prog, moment, args = WORK_MOMENTS[when]
     line = check_interrupted(prog, moment, inputs, args, tmp_path)
     assert FINISHED not in line
     out = tmp_path / "out"
-    if when == "vt-replay publishing its log":  # closed and published, nothing left hidden
+    if when in PUBLISHED:  # closed and published, nothing left under a hidden name
         assert not [p for p in out.rglob("*") if p.name.endswith(".partial")]
         for log in out.rglob("*.mcap"):
             with log.open("rb") as f:
