@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from training.checkpoint import ModelInfo
-from training.data import LoadedDataset
+from training.data import LoadedDataset, stored_image
 from training.inference import model_image
 
 N_CALIBRATION: Final = 32
@@ -52,7 +52,7 @@ def calibration_images(
         phase = (first * _GOLDEN) % 1.0
         picked += [int(frames[int((phase + j) / share * len(frames))]) for j in range(share)]
     chosen = list(dict.fromkeys(picked))  # a trial shorter than its share gives fewer
-    return torch.stack([model_image(data.pairs.image_jpeg[r], info) for r in chosen])
+    return torch.stack([model_image(stored_image(data.pairs, r), info) for r in chosen])
 
 
 _GOLDEN = (5**0.5 - 1) / 2

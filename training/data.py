@@ -1,7 +1,9 @@
 """Reading a labeled dataset (``labeling/contract.py``) into memory.
 
-:func:`load_dataset` reads every trial's Parquet file into memory (JPEG bytes stay encoded) and
-checks it against the contract; :func:`tactile_inputs` makes the model's tactile input of each
+:func:`load_dataset` reads every trial's Parquet file and checks it against the contract,
+keeping the tactile columns and the index in memory and the JPEGs in their files
+(:class:`training.image_store.ImageStore`: each read on demand, so memory does not grow with
+the images); :func:`tactile_inputs` makes the model's tactile input of each
 row before z-scoring (the raw values, or minus each trial's pre-contact baseline).
 :mod:`training.loader` feeds the rows to the model.
 """
@@ -33,6 +35,7 @@ from labeling.contract import (
 )
 from schemas.errors import ConfigError, DatasetError
 from schemas.tactile import CHANNEL_NAMES, N_CHANNELS
+from training.image_store import ImageStore
 from training.preprocess import TACTILE_INPUTS, tactile_input
 
 _COLUMNS = (
@@ -54,7 +57,9 @@ class Pairs:
     trial_id: np.ndarray
     """(N,) trial ids (str objects)."""
     pair_index: np.ndarray
-    image_jpeg: list[bytes]
+    image_jpeg: ImageStore | list[bytes]
+    """Each row's stored JPEG (None: a row without an image, dataset 1.3); from a loaded
+    dataset an :class:`ImageStore`, which reads each from its file when indexed."""
     tactile_ut: np.ndarray
     """(N, 27) float32, microtesla, schemas.tactile order."""
     tactile_baseline_ut: np.ndarray
@@ -77,13 +82,33 @@ class Pairs:
         return Pairs(
             trial_id=np.concatenate([p.trial_id for p in parts]),
             pair_index=np.concatenate([p.pair_index for p in parts]),
-            image_jpeg=[b for p in parts for b in p.image_jpeg],
+            image_jpeg=_concat_images([p.image_jpeg for p in parts]),
             tactile_ut=np.concatenate([p.tactile_ut for p in parts]),
             tactile_baseline_ut=np.concatenate([p.tactile_baseline_ut for p in parts]),
             volume_ml=np.concatenate([p.volume_ml for p in parts]),
             label=np.concatenate([p.label for p in parts]),
             grip_force_n=np.concatenate(grips) if len(grips) == len(parts) else None,
         )
+
+
+def stored_image(pairs: Pairs, row: int) -> bytes:
+    """The JPEG of ``row``; DatasetError (one line) where the row has none (a trial recorded
+    without a camera): only tactile models read such rows."""
+    jpeg: bytes | None = pairs.image_jpeg[row]
+    if jpeg is None:
+        raise DatasetError(
+            f"trial {pairs.trial_id[row]} pair {pairs.pair_index[row]} has no image (recorded "
+            "without a camera): train a tactile model on it"
+        )
+    return jpeg
+
+
+def _concat_images(
+    parts: Sequence[ImageStore | list[bytes]],
+) -> ImageStore | list[bytes]:
+    if all(isinstance(p, ImageStore) for p in parts):
+        return ImageStore.concat([p for p in parts if isinstance(p, ImageStore)])
+    return [b for p in parts for b in p]
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,7 +206,7 @@ def _read_trial(path: Path, trial_id: str) -> Pairs:
     return Pairs(
         trial_id=ids.astype(object),
         pair_index=table.column("pair_index").to_numpy().astype(np.int32),
-        image_jpeg=table.column("image_jpeg").to_pylist(),
+        image_jpeg=ImageStore.of_trial(path, table.column("image_jpeg")),
         tactile_ut=tactile,
         tactile_baseline_ut=baseline,
         volume_ml=table.column("volume_ml").to_numpy().astype(np.float64),

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 
 from schemas.errors import DatasetError
-from training.data import Pairs, tactile_inputs
+from training.data import Pairs, stored_image, tactile_inputs
 from training.preprocess import jitter_image, prepare_image, random_crop_image
 
 
@@ -98,7 +98,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         return len(self.rows)
 
     def _image(self, i: int, row: int) -> Tensor:
-        jpeg = self.pairs.image_jpeg[row]
+        jpeg = stored_image(self.pairs, row)
         try:
             if self.offsets is None:
                 return prepare_image(

@@ -209,6 +209,10 @@ class ModelConfig:
         return cls(**raw)
 
 
+_FIT_ROWS: Final = 4096
+"""Rows expanded at a time when fitting a ``poly2`` branch's statistics and law."""
+
+
 class Poly2(nn.Module):
     """The second-order expansion ``[z, z_i z_j for i <= j]`` of ``(B, d)`` inputs, each output
     column standardised with statistics of the training rows (buffers, set by :meth:`fit`).
@@ -237,9 +241,14 @@ class Poly2(nn.Module):
 
     @torch.no_grad()
     def fit(self, z: Tensor) -> None:
-        cols = self.expand(z.float())
-        self.mean.copy_(cols.mean(dim=0))
-        self.std.copy_(cols.std(dim=0, unbiased=False).clamp_min(1e-6))
+        # two passes over chunks of rows, summed in float64: the expansion of every row at once
+        # (434 columns for 28 inputs) would grow with the dataset
+        parts = torch.split(z.float(), _FIT_ROWS)
+        total = sum(self.expand(c).double().sum(dim=0) for c in parts)
+        mean = torch.as_tensor(total) / len(z)
+        sq = sum(((self.expand(c).double() - mean) ** 2).sum(dim=0) for c in parts)
+        self.mean.copy_(mean.float())
+        self.std.copy_((torch.as_tensor(sq) / len(z)).sqrt().float().clamp_min(1e-6))
 
     def forward(self, z: Tensor) -> Tensor:
         return (self.expand(z) - self.mean) / self.std
@@ -446,11 +455,16 @@ class VisuoTactileNet(nn.Module):
         self.tactile_poly.fit(tactile)
         if self.tactile_reg is None:
             return
-        cols = self.tactile_poly(tactile.float()).double()
         y = target.double()
         y_mean = y.mean()
-        gram = cols.T @ cols + alpha * torch.eye(cols.shape[1], dtype=torch.float64)
-        w = torch.linalg.solve(gram, cols.T @ (y - y_mean))  # columns are centred: no intercept
+        n_out = self.tactile_poly.n_out
+        gram = alpha * torch.eye(n_out, dtype=torch.float64)
+        xty = torch.zeros(n_out, dtype=torch.float64)
+        for rows in torch.split(torch.arange(len(tactile)), _FIT_ROWS):
+            cols = self.tactile_poly(tactile[rows].float()).double()
+            gram += cols.T @ cols
+            xty += cols.T @ (y[rows] - y_mean)
+        w = torch.linalg.solve(gram, xty)  # columns are centred: no intercept
         self.tactile_reg.weight.copy_(w.to(self.tactile_reg.weight.dtype)[None])
         self.tactile_reg.bias.fill_(float(y_mean))
 

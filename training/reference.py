@@ -37,7 +37,7 @@ import numpy as np
 
 from schemas.errors import DatasetError
 from schemas.tactile import N_CHANNELS
-from training.data import LoadedDataset, tactile_inputs
+from training.data import LoadedDataset, stored_image, tactile_inputs
 from training.folds import Fold, grouped_folds
 from training.metrics import FoldMetrics
 
@@ -126,6 +126,15 @@ def _expand(kind: str, z: np.ndarray) -> np.ndarray:
     raise ValueError(f"reference {kind!r}: expected one of {', '.join(REFERENCES)}")
 
 
+_CHUNK_ROWS: Final = 4096
+"""Rows expanded at a time: a poly2 design is 434 float64 columns (3.5 KB) a row, so the
+whole matrix would grow with the dataset; its sums and Gram matrix are taken in chunks."""
+
+
+def _chunks(n: int) -> list[slice]:
+    return [slice(a, min(a + _CHUNK_ROWS, n)) for a in range(0, n, _CHUNK_ROWS)]
+
+
 def _scale(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mean = x.mean(axis=0)
     std = x.std(axis=0)
@@ -146,13 +155,25 @@ class Design:
     def fit(cls, kind: str, x: np.ndarray) -> Design:
         x = np.asarray(x, dtype=np.float64)
         mean, std = _scale(x)
-        cols = _expand(kind, (x - mean) / std)
-        col_mean, col_std = _scale(cols)
-        return cls(kind, mean, std, col_mean, col_std)
+        parts = _chunks(len(x))
+        # the expanded columns' mean and (population) std, two passes over chunks of rows
+        total = sum(_expand(kind, (x[c] - mean) / std).sum(axis=0) for c in parts)
+        col_mean = np.asarray(total) / len(x)
+        sq = sum(((_expand(kind, (x[c] - mean) / std) - col_mean) ** 2).sum(axis=0) for c in parts)
+        col_std = np.sqrt(np.asarray(sq) / len(x))
+        return cls(kind, mean, std, col_mean, np.where(col_std > _MIN_STD, col_std, 1.0))
 
     def transform(self, x: np.ndarray) -> np.ndarray:
         z = (np.asarray(x, dtype=np.float64) - self.mean) / self.std
         return (_expand(self.kind, z) - self.col_mean) / self.col_std
+
+    def apply(self, x: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """``transform(x) @ weights``, a chunk of rows at a time."""
+        x = np.asarray(x, dtype=np.float64)
+        out = np.empty((len(x), *weights.shape[1:]), dtype=np.float64)
+        for c in _chunks(len(x)):
+            out[c] = self.transform(x[c]) @ weights
+        return out
 
     @property
     def n_columns(self) -> int:
@@ -171,11 +192,18 @@ class _Solution:
     y_mean: float
 
     @classmethod
-    def of(cls, design_x: np.ndarray, y: np.ndarray) -> _Solution:
+    def of(cls, design: Design, x: np.ndarray, y: np.ndarray) -> _Solution:
+        """Of the rows ``x`` through ``design``: the Gram matrix summed a chunk at a time."""
         y = np.asarray(y, dtype=np.float64)
         y_mean = float(y.mean())
-        eigs, vecs = np.linalg.eigh(design_x.T @ design_x)
-        return cls(vecs, np.maximum(eigs, 0.0), vecs.T @ (design_x.T @ (y - y_mean)), y_mean)
+        gram = np.zeros((design.n_columns, design.n_columns))
+        xty = np.zeros(design.n_columns)
+        for c in _chunks(len(x)):
+            d = design.transform(x[c])
+            gram += d.T @ d
+            xty += d.T @ (y[c] - y_mean)
+        eigs, vecs = np.linalg.eigh(gram)
+        return cls(vecs, np.maximum(eigs, 0.0), vecs.T @ xty, y_mean)
 
     def weights(self, alphas: np.ndarray) -> np.ndarray:
         """``(columns, len(alphas))``."""
@@ -197,7 +225,7 @@ class RidgeModel:
     max_volume_ml: float | None = None
 
     def predict(self, x: np.ndarray) -> np.ndarray:
-        pred = self.design.transform(x) @ self.weights + self.intercept
+        pred = self.design.apply(x, self.weights) + self.intercept
         return _clip(pred, self.max_volume_ml)
 
 
@@ -219,7 +247,7 @@ _DEFAULT_SEARCH: Final = PenaltySearch()
 def _solve(kind: str, x: np.ndarray, y: np.ndarray) -> tuple[Design, _Solution]:
     """The design of ``kind`` fitted on the rows ``x`` and the ridge solutions of ``y`` on it."""
     design = Design.fit(kind, x)
-    return design, _Solution.of(design.transform(x), y)
+    return design, _Solution.of(design, x, y)
 
 
 @_on_one_blas_thread
@@ -243,7 +271,7 @@ def choose_alpha(
     k = min(search.inner_folds, n_groups)
     for fold in grouped_folds(groups, y, k=k, seed=search.seed):
         design, sol = _solve(kind, x[fold.train], y[fold.train])
-        pred = design.transform(x[fold.test]) @ sol.weights(grid) + sol.y_mean
+        pred = design.apply(x[fold.test], sol.weights(grid)) + sol.y_mean
         abs_err += np.abs(_clip(pred, search.max_volume_ml) - y[fold.test][:, None]).sum(axis=0)
         n += len(fold.test)
     mae = abs_err / n
@@ -432,7 +460,8 @@ def image_features(data: LoadedDataset, side: int = IMAGE_GRID) -> np.ndarray:
     (0-255): decoded at 1/8 scale, then area-averaged."""
     out = np.empty((len(data.pairs), 3 * side * side), dtype=np.float64)
     for i, jpeg in enumerate(data.pairs.image_jpeg):
-        small = cv2.imdecode(np.frombuffer(jpeg, dtype=np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
+        stored = stored_image(data.pairs, i) if jpeg is None else jpeg
+        small = cv2.imdecode(np.frombuffer(stored, dtype=np.uint8), cv2.IMREAD_REDUCED_COLOR_8)
         if small is None:
             raise DatasetError(
                 f"{data.root}: trial {data.pairs.trial_id[i]} pair {data.pairs.pair_index[i]}: "

@@ -113,7 +113,15 @@ def write_dataset(
             ):
                 rows[name].append(value)
         file = f"{TRIALS_DIR}/{trial_id}.parquet"
-        pq.write_table(pa.Table.from_pydict(rows, schema=ARROW_SCHEMA), root / file)
+        table = pa.Table.from_pydict(rows, schema=ARROW_SCHEMA)
+        # the image column as the labeler stores it: uncompressed, PLAIN (labeling/store.py)
+        others = [f.name for f in ARROW_SCHEMA if f.name != "image_jpeg"]
+        pq.write_table(
+            table,
+            root / file,
+            compression={"image_jpeg": "NONE", **dict.fromkeys(others, "SNAPPY")},
+            use_dictionary=others,
+        )
         entries.append(
             TrialEntry(
                 trial_id=trial_id,

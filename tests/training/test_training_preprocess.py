@@ -274,11 +274,12 @@ def test_a_dataset_1_0_without_the_baseline_column_still_reads(tmp_path: Path) -
 def test_a_dataset_1_3_without_the_command_columns_still_reads(tmp_path: Path) -> None:
     root = write_dataset(tmp_path / "ds", n_trials=2, pairs_per_trial=3)
     want = load_dataset(root).pairs
+    images = list(want.image_jpeg)
     for path in (root / "trials").glob("*.parquet"):
         table = pq.read_table(path).drop_columns(list(COMMAND_COLUMNS))
         pq.write_table(table, path)
     got = load_dataset(root).pairs
-    assert np.array_equal(got.tactile_ut, want.tactile_ut) and got.image_jpeg == want.image_jpeg
+    assert np.array_equal(got.tactile_ut, want.tactile_ut) and got.image_jpeg == images
 
 
 def test_the_dataset_check_refuses_baselines_of_the_wrong_shape(tmp_path: Path) -> None:

@@ -367,9 +367,9 @@ def test_the_references_run_numpys_blas_on_one_thread_and_restore_it() -> None:
     seen: list[int] = []
     real = reference._Solution.of
 
-    def spy(design_x: np.ndarray, y: np.ndarray) -> object:
+    def spy(design: object, x: np.ndarray, y: np.ndarray) -> object:
         seen.append(int(blas.get()))
-        return real(design_x, y)
+        return real(design, x, y)  # type: ignore[arg-type]
 
     x, ids, noise = _trials(9, 3, 2, seed=8)
     with pytest.MonkeyPatch.context() as mp:
