@@ -370,6 +370,13 @@ def _print_result(plan: ExperimentPlan, n_variants: int) -> None:
             f"{plan.split} folds):"
         )
         print("\n".join(lines))
+    if plan.finetune is not None:
+        p = plan.finetune.info
+        print(
+            f"{PROG}: {p.variant} fine-tuned from {p.model_id} (skins "
+            f"{', '.join(p.skins) or 'not recorded'}) on {plan.dataset}; check it on trials it "
+            "did not see with vt-eval"
+        )
     models = "a model.ckpt, folds and curves each" if plan.final_models else "folds and curves each"
     print(
         f"{PROG}: {n_variants} variant{'' if n_variants == 1 else 's'} ({models}) in {plan.out}; "

@@ -89,10 +89,16 @@ def test_the_skin_map_starts_at_the_identity() -> None:
 
 
 def test_finetuning_adapts_the_parent_to_another_skin_and_records_its_lineage(
-    parent: Path, other_skin: Path, tiny_dataset: Path, tiny_preset: Path, tmp_path: Path
+    parent: Path,
+    other_skin: Path,
+    tiny_dataset: Path,
+    tiny_preset: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     run = tmp_path / "ft"
     assert _finetune(other_skin, run, parent, tiny_preset) == 0
+    assert "tactile-reg fine-tuned from tactile-reg-" in capsys.readouterr().out
     ckpt = run / "tactile-reg" / "model.ckpt"
     info, _ = read_info(ckpt)
     before, _ = read_info(parent)
