@@ -22,7 +22,8 @@ def export_parser() -> ArgumentParser:
         prog=PROG,
         description="Write a vt-label dataset in another format: --format lerobot (the default "
         f"and only one) gives a LeRobot dataset (format {CODEBASE_VERSION}: one episode per "
-        "trial, one frame per image/tactile pair) with a dataset card. Never overwrites: --out "
+        "trial, split where the labeler dropped pairs; one frame per pair; the pump and grip "
+        "commands as action) with a dataset card. Never overwrites: --out "
         "must not exist. Exit 0: exported; 1: some trials left out (one line each); 2: bad "
         "arguments.",
         quiet_help="print only problems",
