@@ -43,7 +43,7 @@ from training.checkpoint import ModelInfo, load_calibrated
 from training.inference import predict
 from training.model import VisuoTactileNet
 from training.novelty import Novelty
-from training.preprocess import prepare_tactile, resize_size_for
+from training.preprocess import check_image_window, prepare_tactile, resize_size_for
 from training.runtime_names import AUTO, PRIORITIES
 from training.runtimes import Runner, build_runner
 
@@ -92,6 +92,11 @@ def _check_info(path: Path, info: ModelInfo) -> None:
             f"{path}: stored image size {tuple(info.stored_size)} is smaller than the input "
             f"size {info.input_size} px"
         )
+    if info.image_window_px is not None:
+        try:
+            check_image_window(info.image_window_px, info.stored_size)
+        except ValueError as exc:
+            raise CheckpointError(f"{path}: {exc}") from None
     if info.image_fit not in IMAGE_FITS:
         raise CheckpointError(
             f"{path}: image fit {info.image_fit!r} is not one the labeler writes "
@@ -366,7 +371,7 @@ class Estimator:
         except (RuntimeError, ValueError) as exc:
             raise CheckpointError(
                 f"{self.path}: the model does not run on an observation at its input size "
-                f"{self.info.input_size} px ({_first_line(exc)})"
+                f"{'x'.join(map(str, self.info.input_hw))} px ({_first_line(exc)})"
             ) from None
 
     def estimate(

@@ -43,7 +43,7 @@ from schemas.errors import CheckpointError, DiskFullError
 from schemas.grip import check_window
 from training.model import ModelConfig, VisuoTactileNet, build_model
 from training.novelty import Novelty
-from training.preprocess import TACTILE_INPUTS
+from training.preprocess import TACTILE_INPUTS, check_image_window, input_shape
 from training.tensorfile import (
     DTYPE_NAMES,
     json_type,
@@ -103,6 +103,10 @@ class ModelInfo:
     image_roi_px: list[int] | None = None
     """``[x, y, width, height]`` the labeler cut camera frames to before fitting them to
     ``stored_size`` (None: the whole frame); a raw frame is cut to it the same way."""
+    image_window_px: list[int] | None = None
+    """``[x, y, width, height]`` of the stored-size image the network sees, unresized
+    (:func:`training.preprocess.prepare_image`); None: the whole image resized to
+    ``resize_size`` and centre-cropped to ``input_size`` (every checkpoint from before it)."""
     interval_ml: float | None = None
     """Half-width of the split-conformal interval at ``interval_level``, ml: the quantile of the
     absolute errors on held-out trials (cross-validation folds). None: no interval."""
@@ -135,6 +139,11 @@ class ModelInfo:
     def n_classes(self) -> int:
         return self.config.n_classes
 
+    @property
+    def input_hw(self) -> tuple[int, int]:
+        """(height, width) of the network's image input."""
+        return input_shape(self.input_size, self.image_window_px)
+
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["config"] = self.config.to_dict()
@@ -156,6 +165,11 @@ class ModelInfo:
             isinstance(roi, list) and len(roi) == 4 and all(isinstance(v, int) for v in roi)
         ):
             raise ValueError(f"camera region {roi!r} is not [x, y, width, height]")
+        window = raw.get("image_window_px")
+        if window is not None:
+            if not (isinstance(window, list) and all(isinstance(v, int) for v in window)):
+                raise ValueError(f"image window {window!r} is not [x, y, width, height]")
+            check_image_window(window, raw["stored_size"])
         if raw.get("novelty") is not None:
             Novelty.from_dict(raw["novelty"])  # ValueError for a damaged calibration
         raw["config"] = ModelConfig.from_dict(raw["config"])
@@ -195,7 +209,7 @@ def save_checkpoint(
 
     The header's metadata holds the weights' full sha256 (``weights_sha256``); the model id
     carries its first 12 hex digits. Both are checked on load. ``calibration``: the model's
-    calibration images, uint8 ``(N, 3, input_size, input_size)`` (ValueError for another
+    calibration images, uint8 ``(N, 3, height, width)`` of :attr:`ModelInfo.input_hw` (ValueError for another
     shape or dtype, or for a model without an image branch), stored beside the weights."""
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
     digest = tensors_digest(tensors)
@@ -217,18 +231,18 @@ def save_checkpoint(
 
 
 def _check_calibration(images: Tensor, info: ModelInfo, path: Path) -> None:
-    side = info.input_size
+    height, width = info.input_hw
     if not info.config.uses_image:
         raise ValueError(f"{path}: a {info.variant} model reads no images to calibrate on")
     if (
         images.dtype != torch.uint8
         or images.ndim != 4
         or images.shape[0] < 1
-        or tuple(images.shape[1:]) != (3, side, side)
+        or tuple(images.shape[1:]) != (3, height, width)
     ):
         raise ValueError(
             f"{path}: calibration images are {DTYPE_NAMES.get(images.dtype, images.dtype)} "
-            f"{tuple(images.shape)}, not uint8 (N, 3, {side}, {side})"
+            f"{tuple(images.shape)}, not uint8 (N, 3, {height}, {width})"
         )
 
 

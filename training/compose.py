@@ -46,9 +46,16 @@ _TOUCH = {"reg_head.": "touch_head.", "cls_head.": "touch_cls."}
 ``tactile_poly``, ``tactile_reg`` and ``tactile_fc`` keep their names)."""
 
 
-def fused_config(tactile: ModelConfig) -> ModelConfig:
-    """The late-fused network's structure for a tactile-only model's ``tactile`` config."""
-    return replace(tactile, modality="fused", fusion="late")
+def fused_config(tactile: ModelConfig, vision: ModelConfig) -> ModelConfig:
+    """The late-fused network's structure for a tactile-only model's ``tactile`` config and a
+    vision-only model's ``vision`` config (its image branch: the backbone and its width)."""
+    return replace(
+        tactile,
+        modality="fused",
+        fusion="late",
+        backbone=vision.backbone,
+        image_features=vision.image_features,
+    )
 
 
 def compose_late(
@@ -79,7 +86,7 @@ def compose_late(
         raise ValueError(f"{v_info.variant} and {t_info.variant} differ in {', '.join(differ)}")
     if not 0.0 <= weight <= 1.0:
         raise ValueError(f"image weight {weight}: expected 0 to 1")
-    config = fused_config(t_cfg)
+    config = fused_config(t_cfg, v_cfg)
     model = build_model(config)
     state: dict[str, torch.Tensor] = {}
     for key, value in v_model.state_dict().items():
@@ -99,6 +106,7 @@ def compose_late(
         stored_size=v_info.stored_size,
         image_fit=v_info.image_fit,
         image_roi_px=v_info.image_roi_px,
+        image_window_px=v_info.image_window_px,
         image_mean=v_info.image_mean,
         image_std=v_info.image_std,
         autocast_bf16=v_info.autocast_bf16,

@@ -97,6 +97,8 @@ def _run_variant(
             task=variant.task,
             n_classes=data.manifest.n_classes,
             tactile_branch=plan.preset.tactile_branch,  # type: ignore[arg-type]
+            # a tactile-only model has no image branch: its config keeps the default
+            backbone=plan.preset.backbone if variant.modality != "tactile" else "resnet34",
             tactile_inputs=N_CHANNELS + 1 if plan.preset.grip_force_input else N_CHANNELS,
             # late fusion weighs two regression heads: a fused model that has one
             fusion=plan.preset.fusion  # type: ignore[arg-type]

@@ -124,15 +124,17 @@ def forward_batch(
 
 
 def model_image(image: bytes | np.ndarray, info: ModelInfo) -> Tensor:
-    """One JPEG or BGR frame as the checkpoint's network sees it, uint8 ``(3, side, side)``:
-    :func:`training.preprocess.prepare_image` with the checkpoint's geometry (cut to
-    ``info.image_roi_px`` and fitted as the labeler does when it is a raw camera frame)."""
+    """One JPEG or BGR frame as the checkpoint's network sees it, uint8 ``(3, height, width)``
+    of ``info.input_hw``: :func:`training.preprocess.prepare_image` with the checkpoint's
+    geometry (cut to ``info.image_roi_px`` and fitted as the labeler does when it is a raw
+    camera frame; then its image window, ``info.image_window_px``, if it has one)."""
     return prepare_image(
         image,
         input_size=info.input_size,
         stored_size=info.stored_size,
         image_fit=info.image_fit,
         roi_px=info.image_roi_px,
+        window_px=info.image_window_px,
     )
 
 

@@ -53,7 +53,7 @@ def spaced_rows(groups: Iterable[np.ndarray], *, frames_per_trial: int | None) -
 
 
 class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
-    """``(image uint8 (3, S, S) or empty, tactile (27,), volume_ml, label)`` per row.
+    """``(image uint8 (3, S, S) or (3, height, width) of a window, or empty, tactile (27,), volume_ml, label)`` per row.
 
     ``tactile`` is the model's tactile input of ``tactile_input`` before z-scoring
     (:func:`tactile_inputs`; ``raw``: the values as logged). With ``offsets`` (one
@@ -77,6 +77,8 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         tactile_input: str = "raw",
         grip: bool = False,
         gains: np.ndarray | None = None,
+        window_px: tuple[int, ...] | list[int] | None = None,
+        shift: int = 0,
     ) -> None:
         self.pairs = pairs
         self.rows = np.asarray(rows, dtype=np.int64)
@@ -91,6 +93,9 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
         self.gains = gains
         """``(len(rows), 3)`` per-channel photometric gains of training crops, or None."""
         self.image_fit = image_fit
+        self.window_px = window_px
+        """The model's image window (:func:`training.preprocess.prepare_image`), or None."""
+        self.shift = shift
         if offsets is not None and offsets.shape != (len(self.rows), 2):
             raise ValueError(f"offsets {offsets.shape} do not match {len(self.rows)} rows")
 
@@ -106,6 +111,7 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
                     input_size=self.input_size,
                     stored_size=self.stored_size,
                     image_fit=self.image_fit,
+                    window_px=self.window_px,
                 )
             top, left = (int(v) for v in self.offsets[i])
             crop = random_crop_image(
@@ -116,6 +122,8 @@ class PairSet(TorchDataset[tuple[Tensor, Tensor, Tensor, Tensor]]):
                 top=top,
                 left=left,
                 pad=self.pad,
+                window_px=self.window_px,
+                shift=self.shift,
             )
             return crop if self.gains is None else jitter_image(crop, self.gains[i])
         except ValueError as exc:

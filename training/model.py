@@ -42,6 +42,15 @@ from training.variants import (  # re-exported: replay and the vt-train CLI name
 RESNET34_LAYERS: Final = (3, 4, 6, 3)
 RESNET_FEATURES: Final = 512
 
+#: Image backbones by name: blocks per stage and the first stage's width (the stages double
+#: it). ``resnet34`` is the paper's (torchvision's, names and shapes); ``resnet10-w32`` one
+#: block per stage at half the width, sized for the ``cpu`` preset's 2 cores (~1/12 of
+#: ResNet-34's multiply-adds per pixel, 1.2 M parameters; docs/training.md, "The image branch").
+BACKBONES: Final[dict[str, tuple[tuple[int, ...], int]]] = {
+    "resnet34": (RESNET34_LAYERS, 64),
+    "resnet10-w32": ((1, 1, 1, 1), 32),
+}
+
 
 # -- ResNet-34 (torchvision naming) ------------------------------------------------------------
 
@@ -79,21 +88,26 @@ class BasicBlock(nn.Module):
 
 
 class ResNet(nn.Module):
-    """torchvision's ResNet with BasicBlocks; ``num_classes=None`` ends at the 512-d pool."""
+    """torchvision's ResNet with BasicBlocks; ``num_classes=None`` ends at the pool
+    (``8 * width`` features: 512 at torchvision's ``width`` 64). Another ``width`` scales every
+    stage and keeps the parameter names."""
 
-    def __init__(self, layers: tuple[int, ...], *, num_classes: int | None = 1000) -> None:
+    def __init__(
+        self, layers: tuple[int, ...], *, num_classes: int | None = 1000, width: int = 64
+    ) -> None:
         super().__init__()
-        self.inplanes = 64
+        self.inplanes = width
+        self.features = 8 * width
         self.conv1 = nn.Conv2d(3, self.inplanes, kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = nn.BatchNorm2d(self.inplanes)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(kernel_size=3, stride=2, padding=1)
-        self.layer1 = self._make_layer(64, layers[0])
-        self.layer2 = self._make_layer(128, layers[1], stride=2)
-        self.layer3 = self._make_layer(256, layers[2], stride=2)
-        self.layer4 = self._make_layer(512, layers[3], stride=2)
+        self.layer1 = self._make_layer(width, layers[0])
+        self.layer2 = self._make_layer(2 * width, layers[1], stride=2)
+        self.layer3 = self._make_layer(4 * width, layers[2], stride=2)
+        self.layer4 = self._make_layer(8 * width, layers[3], stride=2)
         self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
-        self.fc = nn.Linear(512, num_classes) if num_classes is not None else None
+        self.fc = nn.Linear(self.features, num_classes) if num_classes is not None else None
         # torchvision's initialisation, so from-scratch training starts where theirs does
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
@@ -125,6 +139,12 @@ def resnet34(*, num_classes: int | None = 1000) -> ResNet:
     return ResNet(RESNET34_LAYERS, num_classes=num_classes)
 
 
+def backbone(name: str, *, num_classes: int | None = None) -> ResNet:
+    """The image backbone :data:`BACKBONES` names (KeyError for another name)."""
+    layers, width = BACKBONES[name]
+    return ResNet(layers, num_classes=num_classes, width=width)
+
+
 # -- the visuo-tactile network -----------------------------------------------------------------
 
 
@@ -141,6 +161,8 @@ class ModelConfig:
     tactile_features: int = N_CHANNELS
     """Units of the tactile fully-connected layer (the paper: 27); ``fc`` branch only."""
     backbone: str = "resnet34"
+    """The image branch's ResNet (:data:`BACKBONES`): ``resnet34``, the paper's, or the
+    ``cpu`` preset's ``resnet10-w32``."""
     tactile_branch: TactileBranch = "fc"
     """``fc``: the paper's fully-connected layer + ReLU. ``poly2``: the standardised inputs, their
     squares and pairwise products (a second-order expansion, no learned layer of its own); the
@@ -165,8 +187,8 @@ class ModelConfig:
             raise ValueError(f"task {self.task!r} not one of {TASKS}")
         if self.n_classes < 1:
             raise ValueError(f"n_classes must be >= 1, got {self.n_classes}")
-        if self.backbone != "resnet34":
-            raise ValueError(f"backbone {self.backbone!r}: only resnet34 is implemented")
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone {self.backbone!r} not one of {tuple(BACKBONES)}")
         if self.tactile_branch not in TACTILE_BRANCHES:
             raise ValueError(
                 f"tactile branch {self.tactile_branch!r} not one of {TACTILE_BRANCHES}"
@@ -263,11 +285,11 @@ class VisuoTactileNet(nn.Module):
         self.tactile_fc: nn.Linear | None = None
         if config.uses_image:
             if initialise:
-                self.backbone = resnet34(num_classes=None)
+                self.backbone = backbone(config.backbone)
             else:  # shapes only (no memory, no random init): weights are assigned from a file
                 with torch.device("meta"):
-                    self.backbone = resnet34(num_classes=None)
-            self.image_fc = nn.Linear(RESNET_FEATURES, config.image_features)
+                    self.backbone = backbone(config.backbone)
+            self.image_fc = nn.Linear(self.backbone.features, config.image_features)
             width += config.image_features
         self.tactile_poly: Poly2 | None = None
         self.tactile_reg: nn.Linear | None = None

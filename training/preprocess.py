@@ -11,7 +11,10 @@ size by the labeler; a raw camera frame (any other size) goes through the same
 
 The paper's pipeline: resize to 256x256, random 224x224 crops when training, the centre crop when
 evaluating. With a smaller ``input_size`` the resize keeps the paper's ratio
-(``resize = round(input_size * 256 / 224)``). Images are handled as uint8 until they are on the
+(``resize = round(input_size * 256 / 224)``). A model with an image window (``window_px``, the
+``cpu`` preset's) skips the resize: it sees that ``[x, y, width, height]`` window of the stored
+image at the stored resolution (training crops: the window shifted by up to ``shift`` px each
+way). Images are handled as uint8 until they are on the
 compute device: shipping float32 batches between loader processes costs more than decoding
 (docs/benchmarks.md, the loader measurements).
 """
@@ -73,6 +76,24 @@ def _resize(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
     )
 
 
+def _stored(
+    image: bytes | np.ndarray,
+    *,
+    stored_size: tuple[int, int],
+    image_fit: str,
+    roi_px: Sequence[int] | None = None,
+) -> np.ndarray:
+    """Decode and bring to the dataset's stored size exactly as ``vt-label`` does
+    (:func:`labeling.contract.fit_image`: cut to ``roi_px``, then fitted). A frame already of
+    the stored size is a stored pair's image: not cut again."""
+    rgb = decode_image(image)
+    if rgb.shape[:2] != tuple(stored_size):
+        rgb = fit_image(
+            rgb, size=(int(stored_size[0]), int(stored_size[1])), fit=image_fit, roi_px=roi_px
+        )
+    return rgb
+
+
 def _resized(
     image: bytes | np.ndarray,
     *,
@@ -81,20 +102,49 @@ def _resized(
     image_fit: str,
     roi_px: Sequence[int] | None = None,
 ) -> np.ndarray:
-    """Decode, bring to the dataset's stored size exactly as ``vt-label`` does
-    (:func:`labeling.contract.fit_image`: cut to ``roi_px``, then fitted), then to the resize
-    side. A frame already of the stored size is a stored pair's image: not cut again."""
-    rgb = decode_image(image)
-    if rgb.shape[:2] != tuple(stored_size):
-        rgb = fit_image(
-            rgb, size=(int(stored_size[0]), int(stored_size[1])), fit=image_fit, roi_px=roi_px
-        )
+    """:func:`_stored`, then resized to the resize side."""
+    rgb = _stored(image, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px)
     side = resize_size_for(input_size)
     return _resize(rgb, side, side)
 
 
-def _crop(rgb: np.ndarray, top: int, left: int, size: int) -> Tensor:
-    patch = rgb[top : top + size, left : left + size]
+def check_image_window(window_px: Sequence[int], stored_size: Sequence[int]) -> tuple[int, ...]:
+    """``window_px`` as ``(x, y, width, height)`` ints; ValueError unless it lies inside an
+    image of ``stored_size`` (height, width) and is at least 8 x 8 px."""
+    if len(window_px) != 4:
+        raise ValueError(f"an image window is [x, y, width, height], got {list(window_px)}")
+    x, y, w, h = (int(v) for v in window_px)
+    height, width = (int(v) for v in stored_size)
+    if min(w, h) < 8 or x < 0 or y < 0 or x + w > width or y + h > height:
+        raise ValueError(
+            f"image window [{x}, {y}, {w}, {h}] is not inside the {width} x {height} px "
+            "stored image (or is under 8 x 8 px)"
+        )
+    return x, y, w, h
+
+
+def window_px_for(
+    window: Sequence[float], stored_size: Sequence[int], shift: float = 0.0
+) -> tuple[list[int], int]:
+    """A preset's window (fractions of the stored image, :attr:`Preset.image_window`) in pixels
+    of an image of ``stored_size`` (height, width), ``[x, y, width, height]``, and its training
+    shift (a fraction of the shorter side) in pixels."""
+    height, width = (int(v) for v in stored_size)
+    x, y, w, h = (float(v) for v in window)
+    px = [round(x * width), round(y * height), round(w * width), round(h * height)]
+    px[2], px[3] = min(px[2], width - px[0]), min(px[3], height - px[1])
+    return px, round(shift * min(height, width))
+
+
+def input_shape(input_size: int, window_px: Sequence[int] | None = None) -> tuple[int, int]:
+    """(height, width) of the network's input: the window's, or the square ``input_size``."""
+    if window_px is None:
+        return input_size, input_size
+    return int(window_px[3]), int(window_px[2])
+
+
+def _crop(rgb: np.ndarray, top: int, left: int, height: int, width: int | None = None) -> Tensor:
+    patch = rgb[top : top + height, left : left + (height if width is None else width)]
     return torch.from_numpy(np.ascontiguousarray(patch.transpose(2, 0, 1)))
 
 
@@ -105,8 +155,10 @@ def prepare_image(
     stored_size: tuple[int, int] = IMAGE_SIZE,
     image_fit: str = "squash",
     roi_px: Sequence[int] | None = None,
+    window_px: Sequence[int] | None = None,
 ) -> Tensor:
-    """The evaluation preprocessing: uint8 ``(3, input_size, input_size)`` RGB tensor.
+    """The evaluation preprocessing: uint8 ``(3, input_size, input_size)`` RGB tensor, or
+    ``(3, height, width)`` of the window ``window_px``.
 
     ``image`` is JPEG bytes (a dataset row, a logged ``CompressedImage``'s data) or a BGR uint8
     array. A frame of another size than ``stored_size`` (height, width; the dataset's JPEG
@@ -114,9 +166,15 @@ def prepare_image(
     ``image_roi_px``; None: the whole frame) and fitted to the stored size as the labeler does
     (``image_fit``: the manifest's ``squash`` or ``crop``), so a raw camera frame goes through
     the same geometry as a labeled one. Then it is resized to ``resize_size_for(input_size)``
-    square and the centre ``input_size`` square is cropped. Raises ValueError for bytes that
-    do not decode or a region that leaves less than 8 x 8 px of the frame.
+    square and the centre ``input_size`` square is cropped; or, with ``window_px`` (``[x, y,
+    width, height]`` in stored-image pixels), that window is cut from the stored-size image,
+    not resized. Raises ValueError for bytes that do not decode, a region that leaves less
+    than 8 x 8 px of the frame, or a window outside the stored image.
     """
+    if window_px is not None:
+        x, y, w, h = check_image_window(window_px, stored_size)
+        rgb = _stored(image, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px)
+        return _crop(rgb, y, x, h, w)
     rgb = _resized(
         image, input_size=input_size, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px
     )
@@ -134,13 +192,26 @@ def random_crop_image(
     left: int,
     roi_px: Sequence[int] | None = None,
     pad: int = 0,
+    window_px: Sequence[int] | None = None,
+    shift: int = 0,
 ) -> Tensor:
     """The training augmentation: as :func:`prepare_image` but crops at ``(top, left)`` of the
     resized image, first padded by ``pad`` px on each side with its edge pixels.
 
     Offsets lie in ``[0, resize_size_for(input_size) + 2 pad - input_size]``; the caller draws
-    them (from a seeded generator, so an epoch's crops do not depend on loader workers).
+    them (from a seeded generator, so an epoch's crops do not depend on loader workers). With
+    ``window_px`` the crop is the window moved by ``(top - shift, left - shift)`` px in the
+    stored-size image (its edge pixels repeated where that leaves it): offsets lie in
+    ``[0, 2 shift]``, and ``(shift, shift)`` is the evaluation crop.
     """
+    if window_px is not None:
+        x, y, w, h = check_image_window(window_px, stored_size)
+        if not (0 <= top <= 2 * shift and 0 <= left <= 2 * shift):
+            raise ValueError(f"crop offset ({top}, {left}) outside [0, {2 * shift}]")
+        rgb = _stored(image, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px)
+        if shift:
+            rgb = np.pad(rgb, ((shift, shift), (shift, shift), (0, 0)), mode="edge")
+        return _crop(rgb, y + top, x + left, h, w)
     rgb = _resized(
         image, input_size=input_size, stored_size=stored_size, image_fit=image_fit, roi_px=roi_px
     )

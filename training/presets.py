@@ -84,9 +84,35 @@ class Preset:
     """Training crops are drawn from the resized image padded by this many pixels on each side
     (its edge pixels repeated): shifts of up to ``(resize - input) / 2 + pad`` px instead of
     ``(resize - input) / 2``; evaluation is unchanged."""
+    backbone: str = setting("resnet34", choices=("resnet34", "resnet10-w32"))
+    """The image branch's ResNet (training/model.py ``BACKBONES``): ``resnet34``, the paper's,
+    or ``resnet10-w32``, one block per stage at half the width."""
+    image_window: tuple[float, float, float, float] | None = setting(None, none_word="none")
+    """``[x, y, width, height]`` as fractions of the stored image's width and height: the
+    window of the stored image (the dataset's ``image_size``, 256 x 256) that image models see
+    at the stored resolution, instead of the whole image resized to ``input_size``; "none":
+    the whole image (the paper). The checkpoint records it in pixels (``image_window_px``)."""
+    window_shift: float = setting(0.0, low=0.0, below=0.5)
+    """Training crops of a window model are the window shifted by up to this fraction of the
+    stored image's side each way (uniform; the edge pixels repeated beyond the image);
+    evaluation is the window itself."""
     warm_lr_scale: float = setting(0.1, above=0.0, high=1.0)
     """Learning-rate factor of a ``poly2`` branch's regression weights, which start at the ridge
     solution: at the full rate Adam's steps walk them away from it (docs/training.md)."""
+
+    def __post_init__(self) -> None:
+        w = self.image_window
+        if w is not None and not (
+            len(w) == 4
+            and min(w) >= 0
+            and min(w[2], w[3]) > 0
+            and w[0] + w[2] <= 1
+            and w[1] + w[3] <= 1
+        ):
+            raise ConfigError(
+                f"image_window {list(w)}: give [x, y, width, height] as fractions of the "
+                "stored image, inside it (x + width <= 1, y + height <= 1)"
+            )
 
     def lr_at(self, epoch: int, progress: float = 0.0) -> float:
         """The MultiStepLR schedule as a function, lr * gamma ** (milestones passed), times the

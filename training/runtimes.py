@@ -192,8 +192,8 @@ def example_inputs(
     only needs the shapes)."""
     g = torch.Generator().manual_seed(0)
     cfg = info.config
-    side = info.input_size
-    image = torch.randn(batch, 3, side, side, generator=g) if cfg.uses_image else None
+    height, width = info.input_hw
+    image = torch.randn(batch, 3, height, width, generator=g) if cfg.uses_image else None
     tactile = torch.randn(batch, cfg.tactile_inputs, generator=g) if cfg.uses_tactile else None
     if device is not None:
         image = None if image is None else image.to(device)

@@ -39,6 +39,7 @@ from training.preprocess import (
     normalise_tactile,
     resize_size_for,
     tactile_stats,
+    window_px_for,
 )
 from training.presets import Preset
 from training.progress import EpochProgress, JobProgress, model_kind
@@ -78,17 +79,20 @@ def make_info(data: LoadedDataset, train_rows: np.ndarray, spec: FitSpec) -> Mod
     grip = spec.config.tactile_inputs > N_CHANNELS
     mean, std = tactile_stats(tactile_inputs(data.pairs, train_rows, tactile, grip=grip))
     m = data.manifest
+    stored = (int(m.image_size[0]), int(m.image_size[1]))
+    window = spec.preset.image_window if spec.config.uses_image else None
     return ModelInfo(
         config=spec.config,
         variant=spec.variant,
         input_size=spec.preset.input_size,
         resize_size=resize_size_for(spec.preset.input_size),
-        stored_size=(int(m.image_size[0]), int(m.image_size[1])),
+        stored_size=stored,
         image_fit=m.image_fit,
         tactile_mean=[float(v) for v in mean],
         tactile_std=[float(v) for v in std],
         tactile_input=tactile,
         image_roi_px=None if m.image_roi_px is None else [int(v) for v in m.image_roi_px],
+        image_window_px=None if window is None else window_px_for(window, stored)[0],
         grip_window_s=float(m.grip_window_s),
         bin_width_ml=float(m.bin_width_ml),
         max_volume_ml=float(m.max_volume_ml),
@@ -201,6 +205,7 @@ def predict_rows(
         stored_size=info.stored_size,
         with_images=cfg.uses_image,
         image_fit=info.image_fit,
+        window_px=info.image_window_px,
     )
     grip = data.pairs.grip_force_n
     loader = make_loader(dataset, batch_size=batch_size, num_workers=num_workers)
@@ -308,7 +313,8 @@ def _train_step(
 
 
 def crop_offsets(rng: np.random.Generator, n: int, margin: int, mode: str) -> np.ndarray:
-    """``(n, 2)`` training crop offsets (top, left) in ``[0, margin]``: drawn from ``rng``, or
+    """``(n, 2)`` training crop offsets (top, left) in ``[0, margin]`` (``2 shift`` for a
+    window model): drawn from ``rng``, or
     for ``centre`` the evaluation crop's ``margin // 2`` (drawn all the same, so that the rest
     of the epoch's plan does not change with the mode)."""
     offsets = rng.integers(0, margin + 1, size=(n, 2))
@@ -333,7 +339,15 @@ def _epoch_loader(
     frames = spec.preset.frames_per_trial if spec.config.uses_image else None
     rows = epoch_rows(groups, frames_per_trial=frames, rng=rng)
     pad = spec.preset.crop_pad_px
-    margin = info.resize_size - info.input_size + 2 * pad
+    shift = 0
+    if info.image_window_px is None:
+        margin = info.resize_size - info.input_size + 2 * pad
+    else:
+        assert spec.preset.image_window is not None
+        _, shift = window_px_for(
+            spec.preset.image_window, info.stored_size, spec.preset.window_shift
+        )
+        margin = 2 * shift
     offsets = crop_offsets(rng, len(rows), margin, spec.preset.train_crop)
     jitter = spec.preset.photometric_jitter
     gains = None
@@ -355,6 +369,8 @@ def _epoch_loader(
             tactile_input=info.tactile_input,
             grip=spec.config.tactile_inputs > N_CHANNELS,
             gains=None if gains is None else gains[mine],
+            window_px=info.image_window_px,
+            shift=shift,
         ),
         batch_size=local_batch,
         num_workers=spec.num_workers,

@@ -20,23 +20,41 @@ from training.model import ModelConfig, build_model
 from training.runtimes import fresh_model
 
 
-def _part(modality: str, branch: str, seed: int) -> tuple[torch.nn.Module, ModelInfo]:
+def _part(
+    modality: str, branch: str, seed: int, backbone: str = "resnet34"
+) -> tuple[torch.nn.Module, ModelInfo]:
     torch.manual_seed(seed)
-    cfg = ModelConfig(modality, "multi", 15, tactile_branch=branch, tactile_inputs=28)  # type: ignore[arg-type]
+    cfg = ModelConfig(
+        modality,  # type: ignore[arg-type]
+        "multi",
+        15,
+        tactile_branch=branch,  # type: ignore[arg-type]
+        tactile_inputs=28,
+        backbone=backbone if modality == "vision" else "resnet34",
+    )
     model = build_model(cfg).eval()
     if model.tactile_poly is not None:  # statistics a trained model would have
         model.tactile_poly.fit(torch.randn(64, 28))
     _, info = fresh_model(32)
-    return model, replace(info, config=cfg, variant=f"{modality}-multi")
+    window = [2, 0, 24, 32] if backbone != "resnet34" and modality == "vision" else None
+    return model, replace(info, config=cfg, variant=f"{modality}-multi", image_window_px=window)
 
 
-@pytest.mark.parametrize("branch", ["poly2", "fc"])
-def test_the_composed_model_serves_each_parts_own_outputs_and_their_mix(branch: str) -> None:
-    vision, tactile = _part("vision", branch, 1), _part("tactile", branch, 2)
+@pytest.mark.parametrize(
+    ("branch", "backbone"), [("poly2", "resnet34"), ("fc", "resnet34"), ("poly2", "resnet10-w32")]
+)
+def test_the_composed_model_serves_each_parts_own_outputs_and_their_mix(
+    branch: str, backbone: str
+) -> None:
+    vision = _part("vision", branch, 1, backbone)
+    tactile = _part("tactile", branch, 2)
     model, info = compose_late(vision, tactile, weight=0.2, variant="fused-multi")  # type: ignore[arg-type]
     assert info.config.modality == "fused" and info.config.fusion == "late"
     assert info.variant == "fused-multi" and info.input_size == vision[1].input_size
-    image, touch = torch.randn(4, 3, 32, 32), torch.randn(4, 28)
+    # the image branch and its geometry are the vision model's
+    assert info.config.backbone == backbone
+    assert info.image_window_px == vision[1].image_window_px
+    image, touch = torch.randn(4, 3, *info.input_hw), torch.randn(4, 28)
     with torch.no_grad():
         out = model(image, touch)
         v, t = vision[0](image, None), tactile[0](None, touch)
