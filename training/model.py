@@ -44,7 +44,7 @@ RESNET_FEATURES: Final = 512
 
 #: Image backbones by name: blocks per stage and the first stage's width (the stages double
 #: it). ``resnet34`` is the paper's (torchvision's, names and shapes); ``resnet10-w32`` one
-#: block per stage at half the width, sized for the ``cpu`` preset's 2 cores (~1/12 of
+#: block per stage at half the width, sized for the ``cpu`` preset's 2 cores (1/15 of
 #: ResNet-34's multiply-adds per pixel, 1.2 M parameters; docs/training.md, "The image branch").
 BACKBONES: Final[dict[str, tuple[tuple[int, ...], int]]] = {
     "resnet34": (RESNET34_LAYERS, 64),

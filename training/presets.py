@@ -159,10 +159,23 @@ def cpu() -> Preset:
 
     Differences from ``paper``, each with its reason:
 
-    - ``input_size`` 64 (resize 73) instead of 224 (resize 256): the fused model's training
-      step runs at ~95-110 img/s at 64 px in bf16 on 2 idle cores; below ~96 px fixed per-step
-      costs (weight casts, the optimizer) dominate, so smaller inputs gain little more. The
-      liquid column is still ~20 px tall.
+    - ``backbone`` ``resnet10-w32`` instead of ResNet-34, and ``image_window`` (x 0.3125,
+      y 0.125, width 0.375, height 0.625: 96 x 160 px of the 256 x 256 stored image, the cup
+      from above its rim to below its base) seen at the stored resolution, instead of the whole
+      image resized to 256 (here 73) and centre-cropped: squashed to 64 px the liquid column was
+      ~20 px tall and a millimetre of level ~0.3 px, and the ResNet-34 branch read the level
+      against the gripper rather than the cup (5.81 ml vision-only, docs/training.md, "The image
+      branch"). The window keeps the meniscus, the rim and the base at ~1 px a millimetre, and
+      one block per stage at half width costs 1/15 of ResNet-34's multiply-adds a pixel: on the
+      3.75x larger input 77 M an image against ResNet-34's 299 M at 64 px. Vision-only
+      multi-task: 4.22 ml on Table 1's folds and 4.25 ml on 60 trials of an unseen seed
+      (ResNet-34 at 64 px: 5.81 and 7.1); the fused model 1.93 and 2.21 against touch's 1.96
+      and 2.34 (docs/training.md, "The image branch"). ``input_size`` (64) then only names the
+      square crop of a preset file without a window.
+    - ``window_shift`` 1/32 (8 px): training crops are the window moved by up to 8 px each way,
+      about the ResNet-34 preset's 4.5 px of a 73 px resize at the stored scale; without a
+      random shift a branch on 110 trials learns each trial's framing (the centre crop alone:
+      7.82 against 5.81 ml, docs/training.md).
     - ``epochs`` 8 instead of 100, with ``milestones`` (6,) instead of (40, 70): the same
       two-stage schedule compressed to the budget. Fewer steps cost accuracy quickly (6 epochs
       or 6 frames per trial gave clearly worse held-out errors in our trials).
@@ -183,8 +196,6 @@ def cpu() -> Preset:
       information at a sixth of the cost. Tactile-only models still see every frame.
     - ``eval_frames_per_trial`` 8 instead of every frame: evenly spaced frames of each held-out
       trial; the mean error over near-duplicate frames barely changes.
-    - ``bf16_cpu`` on: bf16 autocast on the CPU's AMX units trains ~1.5x faster than fp32 and
-      infers ~2x faster; held-out errors matched fp32 within noise (docs/training.md).
     - ``tactile_branch`` ``poly2`` instead of the paper's FC 27, and ``grip_force_input``: the
       skin's volume signal is second-order in its channels and depends on the grip; an FC 27
       branch trained from scratch on a few dozen grasps fits the training grasps and misses new
@@ -198,6 +209,10 @@ def cpu() -> Preset:
       Concatenated, the fused multi-task model trailed touch alone in every training seed
       (2.11 / 2.20 / 2.11 ml against 2.03 / 2.11 / 2.05); made of the parts it scores 1.99 /
       2.07 / 1.99 (docs/training.md, "Fusion").
+    - ``bf16_cpu`` stays off, as in ``paper``: on a CPU without bf16 units (AVX2 only, no
+      AVX512-BF16 or AMX) autocast emulates bf16 and the ``resnet10-w32`` step on the window ran
+      at 7 img/s against 22 in fp32 (ResNet-34 at 64 px: 0.7 against 6.6, on a shared 2-core
+      machine); with AMX bf16 was 1.5x faster for ResNet-34 (docs/training.md, "bf16 on CPU").
     - ``num_workers`` 0 instead of 4: on two cores a decoding worker process preempts the
       training threads, which then wait on each other; decoding in the training process
       (~1 ms an image) is cheaper (bench_training.py: 101 img/s with 0 workers, 51 with 1).
@@ -212,9 +227,12 @@ def cpu() -> Preset:
         warm_lr_scale=1 / 30,
         milestones=(6,),
         input_size=64,
+        backbone="resnet10-w32",
+        image_window=(0.3125, 0.125, 0.375, 0.625),
+        window_shift=0.03125,
         frames_per_trial=8,
         eval_frames_per_trial=8,
-        bf16_cpu=True,
+        bf16_cpu=False,
         num_workers=0,
         tactile_branch="poly2",
         grip_force_input=True,

@@ -339,14 +339,11 @@ def _epoch_loader(
     frames = spec.preset.frames_per_trial if spec.config.uses_image else None
     rows = epoch_rows(groups, frames_per_trial=frames, rng=rng)
     pad = spec.preset.crop_pad_px
-    shift = 0
-    if info.image_window_px is None:
+    shift, p = 0, spec.preset
+    if info.image_window_px is None or p.image_window is None:
         margin = info.resize_size - info.input_size + 2 * pad
     else:
-        assert spec.preset.image_window is not None
-        _, shift = window_px_for(
-            spec.preset.image_window, info.stored_size, spec.preset.window_shift
-        )
+        shift = window_px_for(p.image_window, info.stored_size, p.window_shift)[1]
         margin = 2 * shift
     offsets = crop_offsets(rng, len(rows), margin, spec.preset.train_crop)
     jitter = spec.preset.photometric_jitter

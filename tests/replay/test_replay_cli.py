@@ -192,7 +192,7 @@ def test_checkpoint_whose_input_size_does_not_match(
     [
         ({"image_fit": "stretch"}, "image fit 'stretch'"),
         ({"tactile_mean": [0.0] * 9}, "tactile statistics have 9/27 values"),
-        ({"stored_size": [8, 8]}, "smaller than the input size"),
+        ({"stored_size": [8, 8], "image_window_px": None}, "smaller than the input size"),
     ],
 )
 def test_inconsistent_checkpoints(

@@ -35,7 +35,7 @@ def test_one_frame_per_trial_spread_over_the_trials_and_over_each_trials_course(
     trial = data.pairs.trial_id
     four = calibration_images(data, rows, info, n=4)
     assert four is not None and four.dtype == torch.uint8
-    assert tuple(four.shape) == (4, 3, info.input_size, info.input_size)
+    assert tuple(four.shape) == (4, 3, *info.input_hw)
     picked = _rows_of(four, data, info)
     assert len({trial[r] for r in picked}) == 4  # every trial once
     position = [int(r - np.flatnonzero(trial == trial[r])[0]) for r in picked]

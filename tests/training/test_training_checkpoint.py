@@ -250,8 +250,7 @@ def test_a_checkpoint_is_a_plain_safetensors_file_other_tools_open(
 
 def _calibration(info: ModelInfo, n: int = 5) -> torch.Tensor:
     g = torch.Generator().manual_seed(3)
-    side = info.input_size
-    return torch.randint(0, 256, (n, 3, side, side), generator=g, dtype=torch.uint8)
+    return torch.randint(0, 256, (n, 3, *info.input_hw), generator=g, dtype=torch.uint8)
 
 
 def test_calibration_images_travel_beside_the_weights_and_leave_the_model_id_alone(
@@ -288,11 +287,13 @@ def test_calibration_images_of_the_wrong_kind_are_refused_when_saved(
     data: LoadedDataset, tmp_path: Path
 ) -> None:
     model, info = _info(data, "fused", "multi")
-    with pytest.raises(ValueError, match=r"calibration images are F32 \(5, 3, 16, 16\), not uint8"):
+    h, w = info.input_hw
+    with pytest.raises(
+        ValueError, match=rf"calibration images are F32 \(5, 3, {h}, {w}\), not uint8"
+    ):
         save_checkpoint(tmp_path / "a.ckpt", model, info, calibration=_calibration(info).float())  # type: ignore[arg-type]
-    side = info.input_size
-    odd = torch.zeros(2, 3, side + 1, side + 1, dtype=torch.uint8)
-    with pytest.raises(ValueError, match=f"not uint8 \\(N, 3, {side}, {side}\\)"):
+    odd = torch.zeros(2, 3, h + 1, w + 1, dtype=torch.uint8)
+    with pytest.raises(ValueError, match=f"not uint8 \\(N, 3, {h}, {w}\\)"):
         save_checkpoint(tmp_path / "b.ckpt", model, info, calibration=odd)  # type: ignore[arg-type]
     tactile, t_info = _info(data, "tactile", "reg")
     with pytest.raises(ValueError, match="tactile-reg model reads no images"):

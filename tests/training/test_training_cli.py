@@ -180,7 +180,8 @@ def test_the_cpu_presets_docstring_names_every_difference_from_the_paper() -> No
     from training.presets import cpu, differences_from_paper
 
     diffs = differences_from_paper(cpu())
-    assert {"input_size", "epochs", "optimizer", "frames_per_trial", "bf16_cpu"} <= diffs.keys()
+    assert {"backbone", "image_window", "epochs", "optimizer", "frames_per_trial"} <= diffs.keys()
+    assert "bf16_cpu" not in diffs  # fp32, as the paper: no bf16 units on AVX2-only CPUs
     doc = cpu.__doc__ or ""
     assert [f for f in diffs if f"``{f}``" not in doc] == []
 

@@ -29,7 +29,7 @@ from training.preprocess import (
     random_crop_image,
     window_px_for,
 )
-from training.presets import paper
+from training.presets import cpu, paper
 from training.train import FitSpec, fit, make_info
 
 WINDOW = (5, 3, 12, 18)
@@ -96,6 +96,9 @@ def test_a_presets_window_is_fractions_of_the_stored_image() -> None:
     assert window_px_for(window, (128, 128), shift) == ([40, 16, 48, 80], 4)
     with pytest.raises(ConfigError, match="image_window"):
         replace(paper(), image_window=(0.5, 0.0, 0.6, 0.5))
+    p = cpu()  # the cup's column from above the rim to below the base, 8 px shifts
+    assert p.image_window is not None and p.backbone == "resnet10-w32"
+    assert window_px_for(p.image_window, (256, 256), p.window_shift) == ([80, 32, 96, 160], 8)
 
 
 def test_a_raw_camera_frame_is_cut_to_the_region_fitted_then_windowed() -> None:
