@@ -172,10 +172,11 @@ def cpu() -> Preset:
       (ResNet-34 at 64 px: 5.81 and 7.1); the fused model 1.93 and 2.21 against touch's 1.96
       and 2.34 (docs/training.md, "The image branch"). ``input_size`` (64) then only names the
       square crop of a preset file without a window.
-    - ``window_shift`` 1/32 (8 px): training crops are the window moved by up to 8 px each way,
-      about the ResNet-34 preset's 4.5 px of a 73 px resize at the stored scale; without a
-      random shift a branch on 110 trials learns each trial's framing (the centre crop alone:
-      7.82 against 5.81 ml, docs/training.md).
+    - ``window_shift`` 1/32 (8 px): training crops are the window moved by up to 8 px each way
+      (a millimetre of level is ~1 px, so ~8 mm of the cup's framing; the ResNet-34 preset's
+      4.5 px of a 73 px resize were ~16 px of the stored image; not tuned): without a random
+      shift a branch on 110 trials learns each trial's framing (ResNet-34 with the centre crop
+      alone: 7.82 against 5.81 ml, docs/training.md).
     - ``epochs`` 8 instead of 100, with ``milestones`` (6,) instead of (40, 70): the same
       two-stage schedule compressed to the budget. Fewer steps cost accuracy quickly (6 epochs
       or 6 frames per trial gave clearly worse held-out errors in our trials).
