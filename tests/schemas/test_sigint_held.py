@@ -12,10 +12,9 @@ from schemas.cli_exit import sigint_held
 
 def test_a_ctrl_c_inside_waits_for_the_end_of_the_block() -> None:
     done = []
-    with pytest.raises(KeyboardInterrupt):
-        with sigint_held():
-            os.kill(os.getpid(), signal.SIGINT)
-            done.append("after the signal")  # not interrupted here
+    with pytest.raises(KeyboardInterrupt), sigint_held():
+        os.kill(os.getpid(), signal.SIGINT)
+        done.append("after the signal")  # not interrupted here
     assert done == ["after the signal"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
