@@ -32,17 +32,17 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))  # bench/shift_and_safety.py
 
-from bench.shift_and_safety import BIN, config, evaluate, label, record, sh  # noqa: E402
+from bench.shift_and_safety import config, evaluate, fmt, label, record  # noqa: E402
+from bench.shift_and_safety import train as train_tactile  # noqa: E402
 
 
-def train(out: Path, dataset: Path, *extra: str | Path) -> tuple[Path, float]:
-    """The run's tactile multi-task checkpoint and the wall time it took (0 when reused)."""
-    ckpt = out / "tactile-multi" / "model.ckpt"
+def train(out: Path, dataset: Path, *extra: str | Path) -> tuple[Path, float | None]:
+    """The run's tactile multi-task checkpoint (:func:`bench.shift_and_safety.train`) and the
+    wall time it took (None when an earlier run is reused)."""
+    reused = (out / "tactile-multi" / "model.ckpt").exists()
     t0 = time.perf_counter()
-    if not ckpt.exists():
-        sh(BIN / "vt-train", dataset, "--out", out, "--modality", "tactile", "--task", "multi",
-           "-q", *extra)  # fmt: skip
-    return ckpt, time.perf_counter() - t0
+    ckpt = train_tactile(out, dataset, *extra)
+    return ckpt, None if reused else time.perf_counter() - t0
 
 
 def first(raw: Path, n: int, out: Path) -> Path:
@@ -53,12 +53,6 @@ def first(raw: Path, n: int, out: Path) -> Path:
         for log in logs[:n] if n > 0 else logs[n:]:
             (out / log.name).symlink_to(log.resolve())
     return out
-
-
-def fmt(v: float | None, pct: bool = False) -> str:
-    if v is None:
-        return "n/a"
-    return f"{100 * v:.0f} %" if pct else f"{v:.2f}"
 
 
 def main() -> None:
@@ -115,10 +109,10 @@ def main() -> None:
                 ckpt, took = train(w / f"run_ft{skin}_{tag}_{n}", ds, "--finetune", parent,
                                    "--folds", folds)  # fmt: skip
                 r = evaluate(ckpt, test, w / f"eval_ft{skin}_{tag}_{n}.json")
-                rows.append((skin, pname, "fine-tuned", n, r, took or None))
+                rows.append((skin, pname, "fine-tuned", n, r, took))
             ckpt, took = train(w / f"run_scratch{skin}_{n}", ds, "--folds", folds)
             r = evaluate(ckpt, test, w / f"eval_scratch{skin}_{n}.json")
-            rows.append((skin, "-", "from scratch", n, r, took or None))
+            rows.append((skin, "-", "from scratch", n, r, took))
     print(f"\n## New skins ({a.test} static trials each, never trained on)\n")
     print("| skin (sensor_seed) | model | how | trials of the skin | MAE ml | "
           "interval coverage | flagged | wall s |")  # fmt: skip
