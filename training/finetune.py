@@ -24,7 +24,7 @@ dataset, from the fine-tuning run's own folds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final
 
@@ -57,16 +57,17 @@ class Parent:
 
     path: Path
     info: ModelInfo
+    weights: dict[str, torch.Tensor] = field(repr=False, compare=False)
+    """Its network's weights, read and checked once for every model of the run."""
 
     @classmethod
     def read(cls, path: Path) -> Parent:
-        """The checkpoint's description (:class:`CheckpointError` for a bad file)."""
-        from training.checkpoint import read_info
-
+        """The checkpoint, checked as a model to serve is (:class:`CheckpointError` for a bad
+        file)."""
         if not path.is_file():
             raise ConfigError(f"--finetune {path}: no such checkpoint file")
-        info, _ = read_info(path)
-        return cls(path, info)
+        model, info = load_checkpoint(path)
+        return cls(path, info, model.state_dict())
 
     def check_dataset(self, data: LoadedDataset) -> None:
         """Refuse a dataset labelled otherwise than the parent's (its bins and volume scale)."""
@@ -115,8 +116,7 @@ def finetune_preset(preset: Preset, modality: str, *, epochs: int | None) -> Pre
 def start_from(model: VisuoTactileNet, parent: Parent, info: ModelInfo) -> None:
     """Load the parent's weights into ``model`` (its structure plus a skin map at the
     identity) and make ``info`` the parent's input description with its lineage."""
-    loaded, _ = load_checkpoint(parent.path)
-    missing, unexpected = model.load_state_dict(loaded.state_dict(), strict=False)
+    missing, unexpected = model.load_state_dict(parent.weights, strict=False)
     if unexpected or any(not k.startswith("skin_adapter.") for k in missing):
         raise ConfigError(f"--finetune {parent.path}: its weights do not fit its own network")
     p = parent.info
